@@ -1,0 +1,20 @@
+# Two commands set up a fresh machine and do the main jobs:
+#   make run    set up, then run the main job
+#   make test   set up, then run the test suite
+VENV ?= .venv
+PYTHON := $(VENV)/bin/python
+
+.PHONY: setup run test lint
+
+setup:
+	@VENV=$(VENV) scripts/setup.sh train,dev
+
+run: setup
+	$(PYTHON) -m edge.models --step
+
+test: setup
+	$(VENV)/bin/ruff check .
+	$(PYTHON) -m pytest -q
+
+lint: setup
+	$(VENV)/bin/ruff check .

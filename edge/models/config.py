@@ -1,0 +1,98 @@
+"""The architecture of one model as plain data: what a checkpoint stores and the builder reads."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+from edge.camera import Intrinsics
+
+EXTRACTORS = ("rgb", "early", "late", "dcn", "zacn")
+CORES = ("lstm", "ltc", "cfc", "lrc")
+ARCHITECTURES = tuple(f"{extractor}-{core}" for extractor in EXTRACTORS for core in CORES)
+NORMALIZATIONS = ("none", "minmax", "zscore", "both")
+ELASTANCES = ("asymmetric", "symmetric")
+
+
+class ConfigError(ValueError):
+    """A model configuration value is not allowed; the message names the key and the choices."""
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """One of the 20 architectures and its options.
+
+    Frames enter the model as float C × `input_height` × `input_width`: RGB in [0, 1], then (for
+    every extractor but `rgb`) depth in metres with 0 meaning "no data".
+    """
+
+    architecture: str = "early-lstm"
+    normalization: str = "none"
+    padded: bool = False
+    input_height: int = 120
+    input_width: int = 212
+    # Camera intrinsics at the camera's own resolution; required by ZACN (geometry offsets).
+    intrinsics: Intrinsics | None = None
+    # The authors put a ReLU on DCN offsets (offsets ≥ 0 only); signed offsets are the default.
+    dcn_offset_relu: bool = False
+    lrc_elastance: str = "asymmetric"
+    ltc_ode_unfolds: int = 6
+    wiring_seed: int = 22222
+
+    def __post_init__(self) -> None:
+        if self.architecture not in ARCHITECTURES:
+            raise ConfigError(
+                f"architecture: unknown {self.architecture!r}; "
+                f"choose one of {', '.join(ARCHITECTURES)}"
+            )
+        _choice("normalization", self.normalization, NORMALIZATIONS)
+        _choice("lrc_elastance", self.lrc_elastance, ELASTANCES)
+        if self.input_height < 40 or self.input_width < 40:
+            raise ConfigError(
+                f"input size: {self.input_height}x{self.input_width} is too small for the "
+                "convolutional head; at least 40x40 is needed"
+            )
+        if self.ltc_ode_unfolds < 1:
+            raise ConfigError(f"ltc_ode_unfolds: must be ≥ 1, got {self.ltc_ode_unfolds}")
+        if self.extractor == "zacn" and self.intrinsics is None:
+            raise ConfigError(
+                "intrinsics: ZACN computes its offsets from camera geometry and needs the camera "
+                "intrinsics (from the camera or the dataset's metadata)"
+            )
+
+    @property
+    def extractor(self) -> str:
+        return self.architecture.split("-")[0]
+
+    @property
+    def core(self) -> str:
+        return self.architecture.split("-")[1]
+
+    @property
+    def in_channels(self) -> int:
+        """3 (RGB) for the `rgb` extractor, 4 (RGB + depth) for every other."""
+        return 3 if self.extractor == "rgb" else 4
+
+    @property
+    def uses_depth(self) -> bool:
+        return self.in_channels == 4
+
+    def to_dict(self) -> dict:
+        data = asdict(self)
+        data["intrinsics"] = self.intrinsics.to_dict() if self.intrinsics else None
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict) -> ModelConfig:
+        known = {field.name for field in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ConfigError(f"unknown model config keys: {', '.join(unknown)}")
+        values = dict(data)
+        if values.get("intrinsics") is not None:
+            values["intrinsics"] = Intrinsics.from_dict(values["intrinsics"])
+        return cls(**values)
+
+
+def _choice(key: str, value: str, allowed: tuple[str, ...]) -> None:
+    if value not in allowed:
+        raise ConfigError(f"{key}: unknown {value!r}; choose one of {', '.join(allowed)}")
