@@ -64,11 +64,17 @@ def deform_conv2d(
 
 
 class _DeformConvOnnx(torch.autograd.Function):
-    """Only used while exporting: computes the same result and records one `DeformConv` node."""
+    """Only used while exporting: records one `DeformConv` node.
+
+    Its forward returns zeros of the output shape: when the real computation runs inside the
+    traced Function, the TorchScript exporter fails ("Argument passed to at() was not in the
+    map"), and the trace needs only the shape. The export's parity check compares the ONNX
+    file with the eager model, so the values are checked there.
+    """
 
     @staticmethod
     def forward(ctx, x, weight, offset, bias, stride, padding, dilation):  # noqa: ARG004
-        return deform_conv2d(x, offset, weight, bias, stride, padding, dilation)
+        return x.new_zeros(x.shape[0], weight.shape[0], offset.shape[2], offset.shape[3])
 
     @staticmethod
     def symbolic(g, x, weight, offset, bias, stride, padding, dilation):

@@ -1,0 +1,1 @@
+"""Checkpoint → ONNX: one stateful recurrent step per call, raw frames in, parity-checked."""

@@ -1,0 +1,227 @@
+"""Exports a checkpoint to ONNX and checks the file against torch before keeping it."""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import torch
+
+import edge
+from edge.metadata import METADATA_KEY, ModelMetadata, StateSpec, TensorSpec
+from edge.models import load_checkpoint
+from edge.preprocess import FrameSpec
+from edge.synthetic import synthetic_frames
+from export.graph import StepGraph
+
+MIN_OPSET = 17
+DEFORM_CONV_OPSET = 19  # DeformConv entered the standard ONNX domain in opset 19
+TOLERANCE = 1e-4
+DEFAULT_STEERING_LIMITS_RAD = (-0.4, 0.4)
+
+
+class ExportError(Exception):
+    """Export cannot go on; the message says what is wrong and what to do."""
+
+
+@dataclass
+class ParityReport:
+    steps: int
+    steering_max_abs_diff: float
+    state_max_abs_diff: float
+
+    @property
+    def ok(self) -> bool:
+        return self.steering_max_abs_diff <= TOLERANCE and self.state_max_abs_diff <= TOLERANCE
+
+    def __str__(self) -> str:
+        return (
+            f"torch vs onnxruntime over {self.steps} steps: steering max abs diff "
+            f"{self.steering_max_abs_diff:.2e} rad, "
+            f"state max abs diff {self.state_max_abs_diff:.2e}"
+        )
+
+
+def frame_spec_from_facts(facts: dict, input_height: int, input_width: int) -> FrameSpec:
+    """The checkpoint's frame facts, or a D435i-style 4× downscale to the model's input size."""
+    if "frame_spec" in facts:
+        try:
+            return FrameSpec.from_dict(facts["frame_spec"])
+        except (TypeError, ValueError) as error:
+            raise ExportError(f"checkpoint facts: frame_spec: {error}") from None
+    return FrameSpec(raw_width=input_width * 4, raw_height=input_height * 4, downscale=4)
+
+
+def export_checkpoint(
+    checkpoint_path: str | Path,
+    output_path: str | Path,
+    opset: int = DEFORM_CONV_OPSET,
+    parity_steps: int = 32,
+) -> ParityReport:
+    """Writes `output_path` only when the onnx checker and the parity check pass."""
+    checkpoint_path, output_path = Path(checkpoint_path), Path(output_path)
+    if not output_path.parent.is_dir():
+        raise ExportError(
+            f"{output_path}: the directory {output_path.parent} does not exist; create it or "
+            "choose another -o"
+        )
+    checkpoint = load_checkpoint(checkpoint_path)
+    model, config = checkpoint.model, checkpoint.model.config
+    needs = DEFORM_CONV_OPSET if config.extractor in ("dcn", "zacn") else MIN_OPSET
+    if opset < needs:
+        reason = "DeformConv" if needs == DEFORM_CONV_OPSET else "this exporter"
+        raise ExportError(
+            f"opset {opset} is too low for {reason}: {config.architecture} needs ≥ {needs}"
+        )
+    spec = frame_spec_from_facts(checkpoint.facts, config.input_height, config.input_width)
+    try:
+        graph = StepGraph(model, spec).eval()
+    except ValueError as error:
+        raise ExportError(f"{checkpoint_path}: {error}") from None
+
+    names = _io_names(model)
+    proto = _trace(graph, spec, model, names, opset)
+    metadata = _metadata(checkpoint, spec, names, opset, model)
+    proto.metadata_props.add(key=METADATA_KEY, value=metadata.to_json())
+    try:
+        onnx.checker.check_model(proto, full_check=True)
+    except onnx.checker.ValidationError as error:
+        raise ExportError(
+            f"onnx checker rejected the graph: {str(error).splitlines()[0]}"
+        ) from None
+
+    serialized = proto.SerializeToString()
+    report = check_parity(graph, serialized, metadata, spec, parity_steps)
+    if not report.ok:
+        raise ExportError(
+            f"parity check failed (tolerance {TOLERANCE}): {report}; file not written"
+        )
+    temporary = output_path.with_name(output_path.name + ".partial")
+    temporary.write_bytes(serialized)
+    temporary.replace(output_path)
+    return report
+
+
+def _io_names(model) -> dict:
+    state = list(model.state_names)
+    frames = ["rgb", "depth"] if model.config.uses_depth else ["rgb"]
+    return {
+        "frames": frames,
+        "state_in": [f"state_{name}" for name in state],
+        "state_out": [f"next_state_{name}" for name in state],
+        "state": state,
+    }
+
+
+def _trace(graph: StepGraph, spec: FrameSpec, model, names: dict, opset: int) -> onnx.ModelProto:
+    height, width = spec.raw_height, spec.raw_width
+    args = [torch.zeros(1, height, width, 3, dtype=torch.uint8)]
+    if model.config.uses_depth:
+        # The TorchScript exporter has no uint16: trace with int32 and retype the input below.
+        args.append(torch.zeros(1, height, width, dtype=torch.int32))
+    args.extend(model.initial_state(1))
+    buffer = io.BytesIO()
+    with warnings.catch_warnings(), torch.no_grad():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            graph,
+            tuple(args),
+            buffer,
+            dynamo=False,
+            opset_version=opset,
+            input_names=names["frames"] + names["state_in"],
+            output_names=["steering"] + names["state_out"],
+            do_constant_folding=True,
+        )
+    proto = onnx.load_from_string(buffer.getvalue())
+    if model.config.uses_depth:
+        _retype_depth_input(proto)
+    proto.producer_name, proto.producer_version = "edge-export", edge.__version__
+    return proto
+
+
+def _retype_depth_input(proto: onnx.ModelProto) -> None:
+    """Declares `depth` uint16, as the camera delivers it. Safe only because its consumers
+    are Casts to float: check that rather than assume it."""
+    consumers = [node for node in proto.graph.node if "depth" in node.input]
+    if not consumers or any(node.op_type != "Cast" for node in consumers):
+        raise ExportError(
+            "internal: the depth input is not consumed by Casts only; cannot retype it"
+        )
+    for value in proto.graph.input:
+        if value.name == "depth":
+            value.type.tensor_type.elem_type = onnx.TensorProto.UINT16
+
+
+def _metadata(checkpoint, spec: FrameSpec, names: dict, opset: int, model) -> ModelMetadata:
+    config = model.config
+    facts = checkpoint.facts
+    inputs = [TensorSpec("rgb", (1, spec.raw_height, spec.raw_width, 3), "uint8", "RGB8")]
+    if config.uses_depth:
+        units = f"depth units of {spec.depth_units_m} m, 0 = no data"
+        inputs.append(TensorSpec("depth", (1, spec.raw_height, spec.raw_width), "uint16", units))
+    state = [
+        StateSpec(name, state_in, state_out, (1, size))
+        for name, state_in, state_out, size in zip(
+            names["state"], names["state_in"], names["state_out"], model.state_sizes, strict=True
+        )
+    ]
+    inputs += [TensorSpec(item.input, item.shape, "float32") for item in state]
+    outputs = [TensorSpec("steering", (1,), "float32", "rad")]
+    outputs += [TensorSpec(item.output, item.shape, "float32") for item in state]
+    limits = tuple(facts.get("steering_limits_rad", DEFAULT_STEERING_LIMITS_RAD))
+    training = {
+        key: value
+        for key, value in facts.items()
+        if key not in ("frame_spec", "steering_limits_rad")
+    }
+    return ModelMetadata(
+        architecture=config.architecture,
+        inputs=tuple(inputs),
+        outputs=tuple(outputs),
+        state=tuple(state),
+        frame=spec,
+        steering_limits_rad=limits,
+        normalization=config.normalization,
+        model_config=config.to_dict(),
+        intrinsics=config.intrinsics,
+        checkpoint_sha256=hashlib.sha256(checkpoint.path.read_bytes()).hexdigest(),
+        package_version=edge.__version__,
+        opset=opset,
+        training=training,
+    )
+
+
+def check_parity(
+    graph: StepGraph, serialized: bytes, metadata: ModelMetadata, spec: FrameSpec, steps: int
+):
+    """Runs torch and onnxruntime side by side over `steps` different frames, each feeding its
+    own state back, and reports the largest differences."""
+    session = ort.InferenceSession(serialized, providers=["CPUExecutionProvider"])
+    torch_state = graph.model.initial_state(1)
+    onnx_state = [state.numpy() for state in torch_state]
+    steering_diff = state_diff = 0.0
+    with torch.no_grad():
+        for rgb, depth in synthetic_frames(spec, steps, seed=1):
+            args = [torch.from_numpy(rgb)[None]]
+            feeds = {"rgb": rgb[None]}
+            if metadata.uses_depth:
+                args.append(torch.from_numpy(depth.astype(np.int32))[None])
+                feeds["depth"] = depth[None]
+            steering, *torch_state = graph(*args, *torch_state)
+            feeds.update(
+                {item.input: value for item, value in zip(metadata.state, onnx_state, strict=True)}
+            )
+            onnx_steering, *onnx_state = session.run(None, feeds)
+            steering_diff = max(
+                steering_diff, float(np.abs(onnx_steering - steering.numpy()).max())
+            )
+            for ours, theirs in zip(onnx_state, torch_state, strict=True):
+                state_diff = max(state_diff, float(np.abs(ours - theirs.numpy()).max()))
+    return ParityReport(steps, steering_diff, state_diff)

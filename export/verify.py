@@ -1,0 +1,99 @@
+"""Re-checks an exported file with onnxruntime only (no torch): usable on the car."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from edge.metadata import MetadataError, ModelMetadata, read_metadata
+from edge.synthetic import synthetic_frames
+
+_ONNX_TYPES = {"uint8": "tensor(uint8)", "uint16": "tensor(uint16)", "float32": "tensor(float)"}
+
+
+class VerifyError(Exception):
+    """The file is not a usable edge model; the message says why."""
+
+
+@dataclass
+class VerifyReport:
+    metadata: ModelMetadata
+    steps: int
+    steering_rad: list[float]
+
+    def __str__(self) -> str:
+        meta = self.metadata
+        inputs = ", ".join(f"{t.name} {t.dtype}{list(t.shape)}" for t in meta.inputs)
+        return (
+            f"{meta.architecture}: metadata consistent; inputs {inputs}; "
+            f"{self.steps} steps ran with the state fed back, steering "
+            + ", ".join(f"{value:+.4f}" for value in self.steering_rad)
+            + " rad"
+        )
+
+
+def verify_model(path: str | Path, steps: int = 3) -> VerifyReport:
+    path = Path(path)
+    try:
+        metadata = read_metadata(path)
+    except MetadataError as error:
+        raise VerifyError(str(error)) from None
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    _compare(path, "input", metadata.inputs, session.get_inputs())
+    _compare(path, "output", metadata.outputs, session.get_outputs())
+    names_in = {spec.name for spec in metadata.inputs}
+    names_out = {spec.name for spec in metadata.outputs}
+    for state in metadata.state:
+        if state.input not in names_in or state.output not in names_out:
+            raise VerifyError(
+                f"{path}: state {state.name} has no {state.input} input or {state.output} output"
+            )
+    frame = metadata.frame
+    expected_rgb = (1, frame.raw_height, frame.raw_width, 3)
+    rgb_spec = next((spec for spec in metadata.inputs if spec.name == "rgb"), None)
+    if rgb_spec is None or rgb_spec.shape != expected_rgb:
+        raise VerifyError(
+            f"{path}: rgb input should be {list(expected_rgb)} for the frame spec {frame}"
+        )
+
+    state = {spec.input: np.zeros(spec.shape, np.float32) for spec in metadata.state}
+    outputs = [spec.name for spec in metadata.outputs]
+    steering_values = []
+    for rgb, depth in synthetic_frames(frame, steps, seed=2):
+        feeds = {"rgb": rgb[None], **state}
+        if metadata.uses_depth:
+            feeds["depth"] = depth[None]
+        results = dict(zip(outputs, session.run(outputs, feeds), strict=True))
+        steering = results["steering"]
+        if steering.shape != (1,) or not np.isfinite(steering).all():
+            raise VerifyError(f"{path}: steering output is {steering!r}, expected one finite value")
+        steering_values.append(float(steering[0]))
+        for spec in metadata.state:
+            value = results[spec.output]
+            if (
+                value.shape != spec.shape
+                or value.dtype != np.float32
+                or not np.isfinite(value).all()
+            ):
+                raise VerifyError(f"{path}: {spec.output} does not round-trip into {spec.input}")
+            state[spec.input] = value
+    return VerifyReport(metadata, steps, steering_values)
+
+
+def _compare(path: Path, kind: str, declared, actual) -> None:
+    found = {item.name: item for item in actual}
+    if set(found) != {spec.name for spec in declared}:
+        raise VerifyError(
+            f"{path}: metadata lists {kind}s {sorted(spec.name for spec in declared)}, "
+            f"the graph has {sorted(found)}"
+        )
+    for spec in declared:
+        item = found[spec.name]
+        if item.type != _ONNX_TYPES.get(spec.dtype) or tuple(item.shape) != spec.shape:
+            raise VerifyError(
+                f"{path}: {kind} {spec.name} is {item.type}{item.shape} in the graph but "
+                f"{spec.dtype}{list(spec.shape)} in the metadata"
+            )
