@@ -10,7 +10,8 @@ setup:
 	@VENV=$(VENV) scripts/setup.sh train,dev
 
 run: setup
-	$(PYTHON) -m edge.models --step
+	$(PYTHON) -m edge.models
+	$(PYTHON) -m edge.demo
 
 test: setup
 	$(VENV)/bin/ruff check .

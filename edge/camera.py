@@ -19,13 +19,9 @@ class Intrinsics:
 
     def __post_init__(self) -> None:
         if self.width <= 0 or self.height <= 0:
-            raise ValueError(
-                f"intrinsics: image size must be positive, got {self.width}x{self.height}"
-            )
+            raise ValueError(f"intrinsics: image size must be positive, got {self.width}x{self.height}")
         if not (self.fx > 0 and self.fy > 0):
-            raise ValueError(
-                f"intrinsics: focal lengths must be positive, got fx={self.fx}, fy={self.fy}"
-            )
+            raise ValueError(f"intrinsics: focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
 
     def scaled(self, width: int, height: int) -> Intrinsics:
         """The same camera seen through an image resized to `width` × `height`."""

@@ -119,9 +119,7 @@ def read_metadata(source) -> ModelMetadata:
         try:
             session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
         except Exception as error:  # onnxruntime raises its own exception types
-            message = (
-                str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-            )
+            message = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
             raise MetadataError(f"{path}: not a loadable ONNX model: {message}") from None
     else:
         session, path = source, "model"

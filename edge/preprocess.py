@@ -133,9 +133,7 @@ def downscale_depth(depth: np.ndarray, factor: int) -> np.ndarray:
     return np.clip(np.rint(out), 0, 65535).astype(np.uint16)
 
 
-def model_input(
-    rgb_small: np.ndarray, depth_small: np.ndarray | None, depth_units_m: float
-) -> np.ndarray:
+def model_input(rgb_small: np.ndarray, depth_small: np.ndarray | None, depth_units_m: float) -> np.ndarray:
     """Downscaled uint8 RGB and uint16 depth → float32 [C, h, w]: RGB/255, then depth in metres."""
     channels = [np.moveaxis(rgb_small.astype(np.float32) / 255.0, -1, 0)]
     if depth_small is not None:

@@ -15,12 +15,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("checkpoint", nargs="?", help="checkpoint file written by training")
     parser.add_argument("-o", "--output", help="ONNX file to write")
-    parser.add_argument(
-        "--opset", type=int, default=19, help="ONNX opset (default 19; DCN/ZACN need ≥ 19)"
-    )
-    parser.add_argument(
-        "--steps", type=int, default=32, help="steps of the torch/onnxruntime parity check"
-    )
+    parser.add_argument("--opset", type=int, default=19, help="ONNX opset (default 19; DCN/ZACN need ≥ 19)")
+    parser.add_argument("--steps", type=int, default=32, help="steps of the torch/onnxruntime parity check")
     parser.add_argument("--verify", metavar="MODEL", help="re-check an exported ONNX file and exit")
     parser.add_argument(
         "--int8",
@@ -30,8 +26,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--calibration",
         metavar="FRAMES.npz",
-        help="raw frames for --int8: rgb uint8 [N,H,W,3] (and depth uint16 [N,H,W]), "
-        "in driving order",
+        help="raw frames for --int8: rgb uint8 [N,H,W,3] (and depth uint16 [N,H,W]), in driving order",
     )
     args = parser.parse_args(argv)
 
@@ -55,9 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     from export.onnx_export import ExportError, export_checkpoint
 
     try:
-        report = export_checkpoint(
-            args.checkpoint, args.output, opset=args.opset, parity_steps=args.steps
-        )
+        report = export_checkpoint(args.checkpoint, args.output, opset=args.opset, parity_steps=args.steps)
     except (CheckpointError, ExportError) as error:
         return _fail(error)
     print(f"wrote {args.output}\n{report}")

@@ -45,10 +45,7 @@ class LanczosWidth(nn.Module):
         padded[self.pad_left : self.pad_left + size] = 1.0
         start = self.pad_left - left
         covered = np.array(
-            [
-                padded[start + factor * i : start + factor * i + len(taps)] @ taps
-                for i in range(out_size)
-            ]
+            [padded[start + factor * i : start + factor * i + len(taps)] @ taps for i in range(out_size)]
         )
         self.register_buffer("kernel", torch.tensor(kernel, dtype=torch.float32))
         self.register_buffer("renormalize", torch.tensor(1 / covered, dtype=torch.float32))
@@ -57,9 +54,7 @@ class LanczosWidth(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         n, c, h, _ = x.shape
         x = F.pad(x, (self.pad_left, self.pad_right)).reshape(n, c, h, -1, self.block_in)
-        out = sum(
-            x[:, :, :, k : k + self.blocks] @ self.kernel[k] for k in range(self.kernel.shape[0])
-        )
+        out = sum(x[:, :, :, k : k + self.blocks] @ self.kernel[k] for k in range(self.kernel.shape[0]))
         out = out.reshape(n, c, h, self.blocks * self.block)[..., : self.out_size]
         return out * self.renormalize
 
@@ -108,9 +103,7 @@ class Preprocess(nn.Module):
         filtered = self.downscale(torch.cat((valid, depth * valid), dim=1), to_uint8=False)
         weight, total = filtered[:, :1], filtered[:, 1:]
         usable = weight >= DEPTH_VALID_WEIGHT
-        depth = torch.where(
-            usable, total / torch.where(usable, weight, torch.ones_like(weight)), 0.0
-        )
+        depth = torch.where(usable, total / torch.where(usable, weight, torch.ones_like(weight)), 0.0)
         return image, torch.clamp(torch.round(depth), 0, 65535)
 
 

@@ -76,9 +76,7 @@ def export_checkpoint(
     needs = DEFORM_CONV_OPSET if config.extractor in ("dcn", "zacn") else MIN_OPSET
     if opset < needs:
         reason = "DeformConv" if needs == DEFORM_CONV_OPSET else "this exporter"
-        raise ExportError(
-            f"opset {opset} is too low for {reason}: {config.architecture} needs ≥ {needs}"
-        )
+        raise ExportError(f"opset {opset} is too low for {reason}: {config.architecture} needs ≥ {needs}")
     spec = frame_spec_from_facts(checkpoint.facts, config.input_height, config.input_width)
     try:
         graph = StepGraph(model, spec).eval()
@@ -92,16 +90,12 @@ def export_checkpoint(
     try:
         onnx.checker.check_model(proto, full_check=True)
     except onnx.checker.ValidationError as error:
-        raise ExportError(
-            f"onnx checker rejected the graph: {str(error).splitlines()[0]}"
-        ) from None
+        raise ExportError(f"onnx checker rejected the graph: {str(error).splitlines()[0]}") from None
 
     serialized = proto.SerializeToString()
     report = check_parity(graph, serialized, metadata, spec, parity_steps)
     if not report.ok:
-        raise ExportError(
-            f"parity check failed (tolerance {TOLERANCE}): {report}; file not written"
-        )
+        raise ExportError(f"parity check failed (tolerance {TOLERANCE}): {report}; file not written")
     temporary = output_path.with_name(output_path.name + ".partial")
     temporary.write_bytes(serialized)
     temporary.replace(output_path)
@@ -151,9 +145,7 @@ def _retype_depth_input(proto: onnx.ModelProto) -> None:
     are Casts to float: check that rather than assume it."""
     consumers = [node for node in proto.graph.node if "depth" in node.input]
     if not consumers or any(node.op_type != "Cast" for node in consumers):
-        raise ExportError(
-            "internal: the depth input is not consumed by Casts only; cannot retype it"
-        )
+        raise ExportError("internal: the depth input is not consumed by Casts only; cannot retype it")
     for value in proto.graph.input:
         if value.name == "depth":
             value.type.tensor_type.elem_type = onnx.TensorProto.UINT16
@@ -177,9 +169,7 @@ def _metadata(checkpoint, spec: FrameSpec, names: dict, opset: int, model) -> Mo
     outputs += [TensorSpec(item.output, item.shape, "float32") for item in state]
     limits = tuple(facts.get("steering_limits_rad", DEFAULT_STEERING_LIMITS_RAD))
     training = {
-        key: value
-        for key, value in facts.items()
-        if key not in ("frame_spec", "steering_limits_rad")
+        key: value for key, value in facts.items() if key not in ("frame_spec", "steering_limits_rad")
     }
     return ModelMetadata(
         architecture=config.architecture,
@@ -198,9 +188,7 @@ def _metadata(checkpoint, spec: FrameSpec, names: dict, opset: int, model) -> Mo
     )
 
 
-def check_parity(
-    graph: StepGraph, serialized: bytes, metadata: ModelMetadata, spec: FrameSpec, steps: int
-):
+def check_parity(graph: StepGraph, serialized: bytes, metadata: ModelMetadata, spec: FrameSpec, steps: int):
     """Runs torch and onnxruntime side by side over `steps` different frames, each feeding its
     own state back, and reports the largest differences."""
     session = ort.InferenceSession(serialized, providers=["CPUExecutionProvider"])
@@ -215,13 +203,9 @@ def check_parity(
                 args.append(torch.from_numpy(depth.astype(np.int32))[None])
                 feeds["depth"] = depth[None]
             steering, *torch_state = graph(*args, *torch_state)
-            feeds.update(
-                {item.input: value for item, value in zip(metadata.state, onnx_state, strict=True)}
-            )
+            feeds.update({item.input: value for item, value in zip(metadata.state, onnx_state, strict=True)})
             onnx_steering, *onnx_state = session.run(None, feeds)
-            steering_diff = max(
-                steering_diff, float(np.abs(onnx_steering - steering.numpy()).max())
-            )
+            steering_diff = max(steering_diff, float(np.abs(onnx_steering - steering.numpy()).max()))
             for ours, theirs in zip(onnx_state, torch_state, strict=True):
                 state_diff = max(state_diff, float(np.abs(ours - theirs.numpy()).max()))
     return ParityReport(steps, steering_diff, state_diff)

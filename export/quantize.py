@@ -68,9 +68,7 @@ def load_calibration(path: str | Path, metadata: ModelMetadata) -> list[dict[str
     return [{key: arrays[key][i : i + 1] for key in wanted} for i in range(count)]
 
 
-def run_sequence(
-    session: ort.InferenceSession, metadata: ModelMetadata, frames
-) -> tuple[np.ndarray, list]:
+def run_sequence(session: ort.InferenceSession, metadata: ModelMetadata, frames) -> tuple[np.ndarray, list]:
     """Steps through `frames` carrying the state; returns steering and the feeds used."""
     state = {spec.input: np.zeros(spec.shape, np.float32) for spec in metadata.state}
     outputs = ["steering"] + [spec.output for spec in metadata.state]
@@ -92,9 +90,7 @@ class _Reader(CalibrationDataReader):
         return next(self._feeds, None)
 
 
-def quantize_model(
-    fp32_path: str | Path, output_path: str | Path, calibration: str | Path
-) -> QuantizeReport:
+def quantize_model(fp32_path: str | Path, output_path: str | Path, calibration: str | Path) -> QuantizeReport:
     """Writes an int8 (QDQ) copy of `fp32_path`, with the same metadata, and reports the
     steering error against fp32 on the calibration frames."""
     fp32_path, output_path = Path(fp32_path), Path(output_path)

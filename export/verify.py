@@ -55,9 +55,7 @@ def verify_model(path: str | Path, steps: int = 3) -> VerifyReport:
     expected_rgb = (1, frame.raw_height, frame.raw_width, 3)
     rgb_spec = next((spec for spec in metadata.inputs if spec.name == "rgb"), None)
     if rgb_spec is None or rgb_spec.shape != expected_rgb:
-        raise VerifyError(
-            f"{path}: rgb input should be {list(expected_rgb)} for the frame spec {frame}"
-        )
+        raise VerifyError(f"{path}: rgb input should be {list(expected_rgb)} for the frame spec {frame}")
 
     state = {spec.input: np.zeros(spec.shape, np.float32) for spec in metadata.state}
     outputs = [spec.name for spec in metadata.outputs]
@@ -73,11 +71,7 @@ def verify_model(path: str | Path, steps: int = 3) -> VerifyReport:
         steering_values.append(float(steering[0]))
         for spec in metadata.state:
             value = results[spec.output]
-            if (
-                value.shape != spec.shape
-                or value.dtype != np.float32
-                or not np.isfinite(value).all()
-            ):
+            if value.shape != spec.shape or value.dtype != np.float32 or not np.isfinite(value).all():
                 raise VerifyError(f"{path}: {spec.output} does not round-trip into {spec.input}")
             state[spec.input] = value
     return VerifyReport(metadata, steps, steering_values)

@@ -72,9 +72,7 @@ def test_unknown_architecture_in_the_file_is_reported(tmp_path):
     payload = torch.load(path, weights_only=True)
     payload["config"] = payload["config"].replace("early-lstm", "early-gru")
     torch.save(payload, path)
-    with pytest.raises(
-        CheckpointError, match="invalid model config: architecture: unknown 'early-gru'"
-    ):
+    with pytest.raises(CheckpointError, match="invalid model config: architecture: unknown 'early-gru'"):
         load_checkpoint(path)
 
 

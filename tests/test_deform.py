@@ -94,6 +94,4 @@ def test_gradients_flow_to_input_weight_and_offsets():
 
 def test_wrong_offset_shape_is_rejected_with_the_expected_shape():
     with pytest.raises(ValueError, match=r"offset must be \(1, 18, 5, 16\)"):
-        deform_conv2d(
-            torch.zeros(1, 4, 5, 16), torch.zeros(1, 18, 3, 14), torch.zeros(2, 4, 3, 3), padding=1
-        )
+        deform_conv2d(torch.zeros(1, 4, 5, 16), torch.zeros(1, 18, 3, 14), torch.zeros(2, 4, 3, 3), padding=1)

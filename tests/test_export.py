@@ -106,9 +106,7 @@ def test_graph_preprocessing_matches_the_reference_and_pillow(spec):
         )
     )
     for rgb, depth in frames:
-        graph_rgb, graph_depth = session.run(
-            None, {"rgb": rgb[None], "depth": depth[None].astype(np.int32)}
-        )
+        graph_rgb, graph_depth = session.run(None, {"rgb": rgb[None], "depth": depth[None].astype(np.int32)})
         graph_rgb = graph_rgb[0].transpose(1, 2, 0)
         reference_rgb = downscale_rgb(rgb, spec.downscale).astype(np.float32)
         assert np.abs(graph_rgb - reference_rgb).max() <= 1
@@ -137,9 +135,7 @@ def test_metadata_reader_and_a_step_do_not_import_torch(tmp_path, intrinsics):
         print(steering.shape, "torch" in sys.modules)
         """
     )
-    result = subprocess.run(
-        [sys.executable, "-c", script], capture_output=True, text=True, check=True
-    )
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
     assert result.stdout.split() == ["(1,)", "False"]
 
 
@@ -194,9 +190,7 @@ def test_cli_opset_too_low_for_deform_conv(tmp_path, capsys, intrinsics):
 
 def test_cli_verify_reports_a_file_without_metadata(tmp_path, capsys):
     plain = tmp_path / "plain.onnx"
-    torch.onnx.export(
-        torch.nn.Linear(2, 1), (torch.zeros(1, 2),), plain, dynamo=False, opset_version=19
-    )
+    torch.onnx.export(torch.nn.Linear(2, 1), (torch.zeros(1, 2),), plain, dynamo=False, opset_version=19)
     code, err = run_cli(capsys, "--verify", plain)
     assert_one_line_error(code, err, "no 'edge' metadata")
     with pytest.raises(MetadataError):
@@ -235,9 +229,7 @@ def test_int8_export_reports_the_steering_error_and_keeps_metadata(tmp_path, cap
     path = checkpoint(tmp_path, "early-lstm", intrinsics)
     frames = list(synthetic_frames(HALF, 6, seed=9))
     calibration = tmp_path / "calibration.npz"
-    np.savez(
-        calibration, rgb=np.stack([f[0] for f in frames]), depth=np.stack([f[1] for f in frames])
-    )
+    np.savez(calibration, rgb=np.stack([f[0] for f in frames]), depth=np.stack([f[1] for f in frames]))
     code = export_main(
         [
             str(path),
@@ -274,6 +266,4 @@ def test_int8_calibration_of_the_wrong_resolution_is_refused(tmp_path, capsys, i
         "--calibration",
         calibration,
     )
-    assert_one_line_error(
-        code, err, "'rgb' is uint8[2, 480, 848, 3], the model takes uint8[N, 240, 424, 3]"
-    )
+    assert_one_line_error(code, err, "'rgb' is uint8[2, 480, 848, 3], the model takes uint8[N, 240, 424, 3]")

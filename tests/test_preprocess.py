@@ -27,9 +27,7 @@ def hard_edges_image(seed: int = 0) -> np.ndarray:
 
 def pillow_lanczos(rgb: np.ndarray, factor: int) -> np.ndarray:
     height, width = rgb.shape[:2]
-    return np.asarray(
-        Image.fromarray(rgb).resize((width // factor, height // factor), Image.LANCZOS)
-    )
+    return np.asarray(Image.fromarray(rgb).resize((width // factor, height // factor), Image.LANCZOS))
 
 
 @pytest.mark.parametrize("factor", [2, 3, 4])

@@ -49,8 +49,7 @@ def step_all() -> None:
             steering, _ = model.step(frame, model.initial_state(1))
             elapsed_ms = (time.perf_counter() - start) * 1e3
         print(
-            f"  {architecture:<10} steering {steering.item():+.4f} rad"
-            f"  ({elapsed_ms:5.1f} ms, eager torch)"
+            f"  {architecture:<10} steering {steering.item():+.4f} rad  ({elapsed_ms:5.1f} ms, eager torch)"
         )
 
 

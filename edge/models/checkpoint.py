@@ -75,9 +75,7 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> Checkpoint:
         facts = json.loads(payload["facts"])
         state_dict = payload["state_dict"]
     except (KeyError, TypeError, json.JSONDecodeError) as error:
-        raise CheckpointError(
-            f"{path}: checkpoint is missing or has a malformed entry: {error}"
-        ) from None
+        raise CheckpointError(f"{path}: checkpoint is missing or has a malformed entry: {error}") from None
     except (ConfigError, ValueError) as error:
         raise CheckpointError(f"{path}: invalid model config: {error}") from None
     model = Policy(config)

@@ -41,8 +41,7 @@ class ModelConfig:
     def __post_init__(self) -> None:
         if self.architecture not in ARCHITECTURES:
             raise ConfigError(
-                f"architecture: unknown {self.architecture!r}; "
-                f"choose one of {', '.join(ARCHITECTURES)}"
+                f"architecture: unknown {self.architecture!r}; choose one of {', '.join(ARCHITECTURES)}"
             )
         _choice("normalization", self.normalization, NORMALIZATIONS)
         _choice("lrc_elastance", self.lrc_elastance, ELASTANCES)

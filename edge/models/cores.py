@@ -39,9 +39,7 @@ class Core(nn.Module):
     state_names: tuple[str, ...] = ("h",)
     state_sizes: tuple[int, ...] = ()
 
-    def initial_state(
-        self, batch: int, device: torch.device | None = None
-    ) -> tuple[torch.Tensor, ...]:
+    def initial_state(self, batch: int, device: torch.device | None = None) -> tuple[torch.Tensor, ...]:
         return tuple(torch.zeros(batch, size, device=device) for size in self.state_sizes)
 
     def step(self, x: torch.Tensor, state: tuple[torch.Tensor, ...]):
@@ -137,16 +135,10 @@ class LRCCell(nn.Module):
         recurrent = torch.sigmoid(self.sigma * (v.unsqueeze(-1) - self.mu))
         leak = F.softplus(self.gleak)
         g = leak + (self.h * recurrent).sum(1) + (self.sensory_h * sensory).sum(1)
-        f = (
-            leak
-            + (F.softplus(self.w) * recurrent).sum(1)
-            + (F.softplus(self.sensory_w) * sensory).sum(1)
-        )
+        f = leak + (F.softplus(self.w) * recurrent).sum(1) + (F.softplus(self.sensory_w) * sensory).sum(1)
         z = self.elastance_layer(torch.cat((v, x), dim=1))
         if self.elastance == "symmetric":
-            epsilon = torch.sigmoid(z + self.elastance_spread) - torch.sigmoid(
-                z - self.elastance_spread
-            )
+            epsilon = torch.sigmoid(z + self.elastance_spread) - torch.sigmoid(z - self.elastance_spread)
         else:
             epsilon = torch.sigmoid(z)
         return v + epsilon * (-v * torch.sigmoid(f) + self.vleak * torch.tanh(g))

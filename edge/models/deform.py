@@ -40,20 +40,16 @@ def deform_conv2d(
     cols = torch.arange(out_w, dtype=dtype, device=device) * stride - padding
     kernel_rows = torch.arange(kernel_h, dtype=dtype, device=device) * dilation
     kernel_cols = torch.arange(kernel_w, dtype=dtype, device=device) * dilation
-    base_y = (kernel_rows.view(-1, 1, 1, 1) + rows.view(1, 1, -1, 1)).expand(
-        kernel_h, kernel_w, out_h, out_w
-    )
-    base_x = (kernel_cols.view(1, -1, 1, 1) + cols.view(1, 1, 1, -1)).expand(
-        kernel_h, kernel_w, out_h, out_w
-    )
+    base_y = (kernel_rows.view(-1, 1, 1, 1) + rows.view(1, 1, -1, 1)).expand(kernel_h, kernel_w, out_h, out_w)
+    base_x = (kernel_cols.view(1, -1, 1, 1) + cols.view(1, 1, 1, -1)).expand(kernel_h, kernel_w, out_h, out_w)
     offset = offset.view(batch, kernel_points, 2, out_h, out_w)
     sample_y = base_y.reshape(1, kernel_points, out_h, out_w) + offset[:, :, 0]
     sample_x = base_x.reshape(1, kernel_points, out_h, out_w) + offset[:, :, 1]
     # grid_sample with align_corners=False puts pixel i's centre at (2i + 1)/size − 1; zero
     # padding then gives exactly torchvision's "corners outside the image read as zero".
-    grid = torch.stack(
-        ((2 * sample_x + 1) / width - 1, (2 * sample_y + 1) / height - 1), dim=-1
-    ).view(batch, kernel_points * out_h, out_w, 2)
+    grid = torch.stack(((2 * sample_x + 1) / width - 1, (2 * sample_y + 1) / height - 1), dim=-1).view(
+        batch, kernel_points * out_h, out_w, 2
+    )
     sampled = F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
     columns = sampled.view(batch, channels * kernel_points, out_h * out_w)
     out = torch.matmul(weight.reshape(out_channels, channels * kernel_points), columns)
@@ -117,9 +113,7 @@ class DeformConv2d(nn.Module):
             return _DeformConvOnnx.apply(
                 x, self.weight, offset, self.bias, self.stride, self.padding, self.dilation
             )
-        return deform_conv2d(
-            x, offset, self.weight, self.bias, self.stride, self.padding, self.dilation
-        )
+        return deform_conv2d(x, offset, self.weight, self.bias, self.stride, self.padding, self.dilation)
 
     def extra_repr(self) -> str:
         out_channels, in_channels, kernel, _ = self.weight.shape

@@ -92,9 +92,7 @@ class SingleHead(nn.Module):
     def __init__(self, config: ModelConfig):
         super().__init__()
         self.normalize = PerImageNormalization(config.normalization)
-        self.head = ConvHead(
-            config.in_channels, (config.input_height, config.input_width), config.padded
-        )
+        self.head = ConvHead(config.in_channels, (config.input_height, config.input_width), config.padded)
         self.features = FEATURES
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:

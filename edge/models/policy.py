@@ -46,9 +46,7 @@ class Policy(nn.Module):
                 f"got {list(frames.shape)}"
             )
 
-    def forward(
-        self, frames: torch.Tensor, state: State | None = None
-    ) -> tuple[torch.Tensor, State]:
+    def forward(self, frames: torch.Tensor, state: State | None = None) -> tuple[torch.Tensor, State]:
         self._check_frames(frames, 5)
         batch, steps = frames.shape[:2]
         features = self.extractor(frames.flatten(0, 1)).view(batch, steps, -1)
@@ -61,11 +59,7 @@ class Policy(nn.Module):
 
 def build_model(architecture: str | ModelConfig = "early-lstm", **options) -> Policy:
     """Builds one of the 20 architectures by name (e.g. `zacn-lrc`) or from a config."""
-    config = (
-        architecture
-        if isinstance(architecture, ModelConfig)
-        else ModelConfig(architecture, **options)
-    )
+    config = architecture if isinstance(architecture, ModelConfig) else ModelConfig(architecture, **options)
     return Policy(config)
 
 

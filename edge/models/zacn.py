@@ -33,12 +33,8 @@ def zacn_offsets(depth_m: torch.Tensor, intrinsics: Intrinsics) -> torch.Tensor:
 
     depth = windows(depth_m)
     inside = windows(torch.ones(1, 1, height, width, dtype=dtype, device=device))
-    kernel_r = torch.tensor([-1, -1, -1, 0, 0, 0, 1, 1, 1], dtype=dtype, device=device).view(
-        1, 9, 1, 1
-    )
-    kernel_c = torch.tensor([-1, 0, 1, -1, 0, 1, -1, 0, 1], dtype=dtype, device=device).view(
-        1, 9, 1, 1
-    )
+    kernel_r = torch.tensor([-1, -1, -1, 0, 0, 0, 1, 1, 1], dtype=dtype, device=device).view(1, 9, 1, 1)
+    kernel_c = torch.tensor([-1, 0, 1, -1, 0, 1, -1, 0, 1], dtype=dtype, device=device).view(1, 9, 1, 1)
     v_center = torch.arange(height, dtype=dtype, device=device).view(1, 1, -1, 1)
     u_center = torch.arange(width, dtype=dtype, device=device).view(1, 1, 1, -1)
 

@@ -1,0 +1,51 @@
+"""Recorded episodes: raw framesets with the commands actually sent, torch-free.
+
+`edge-run --record DIR` (and, later, the simulator) writes them; the dataset builder reads
+them. An episode is a directory:
+- `episode.json`: format, source, resolution, fps, depth units and alignment, intrinsics, who
+  drove, frame and chunk counts;
+- `chunk-00000.npz`, …: `rgb` uint8 [n, H, W, 3], `depth` uint16 [n, H, W] (when recorded),
+  `frame_number` int64, `timestamp_ms` float64 (device clock), `steering_rad`, `servo`, `duty`,
+  `erpm` float32 [n] (servo NaN where no command reached the VESC).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+FORMAT = "edge-episode"
+FORMAT_VERSION = 1
+FIELDS = ("frame_number", "timestamp_ms", "steering_rad", "servo", "duty", "erpm")
+
+
+class EpisodeError(Exception):
+    pass
+
+
+def read_episode_meta(directory: str | Path) -> dict:
+    path = Path(directory) / "episode.json"
+    if not path.is_file():
+        raise EpisodeError(f"{directory}: no episode.json; not a recorded episode")
+    try:
+        meta = json.loads(path.read_text())
+    except json.JSONDecodeError as error:
+        raise EpisodeError(f"{path}: corrupt: {error}") from None
+    if meta.get("format") != FORMAT or meta.get("format_version") != FORMAT_VERSION:
+        raise EpisodeError(f"{path}: not a version {FORMAT_VERSION} {FORMAT}")
+    return meta
+
+
+def iter_chunks(directory: str | Path) -> Iterator[dict[str, np.ndarray]]:
+    """The episode's chunks in order, each a dict of arrays (see the module docstring)."""
+    directory = Path(directory)
+    read_episode_meta(directory)
+    for path in sorted(directory.glob("chunk-*.npz")):
+        try:
+            with np.load(path) as data:
+                yield {key: data[key] for key in data.files}
+        except (OSError, ValueError, EOFError) as error:
+            raise EpisodeError(f"{path}: corrupt chunk: {error}") from None

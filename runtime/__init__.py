@@ -1,0 +1,1 @@
+"""The lean loop on the car: frames → onnxruntime step → VESC. Never imports torch."""

@@ -1,0 +1,122 @@
+"""`edge-run`: the daemon on the car. Camera (or a recording) → model → VESC.
+
+Exit codes: 0 after a signal, `--max-steps` or the end of a recording; 1 when the loop failed
+(a non-finite steering angle, an error while driving); 2 for bad input (config, model,
+camera, serial port), in which case the motor was never commanded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from runtime.config import RunConfig, load_config
+from runtime.errors import ConfigError, RuntimeFault
+from runtime.frames import FrameSource
+from runtime.loop import DriveLoop, StopRequest, install_signal_handlers
+from runtime.policy import OnnxPolicy
+from runtime.telemetry import Telemetry
+from runtime.vesc import Vesc
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="edge-run", description=__doc__.splitlines()[0])
+    parser.add_argument("--config", help="TOML file with every setting (see runtime/deploy/car.toml)")
+    parser.add_argument("--model", help="exported ONNX model (overrides model.path)")
+    parser.add_argument("--port", help="VESC serial port (overrides vesc.port)")
+    parser.add_argument("--source", choices=("realsense", "bag", "synthetic"), help="frame source")
+    parser.add_argument("--bag", help="replay a RealSense recording (.bag/.db3); implies --source bag")
+    parser.add_argument("--fps", type=int, help="camera frame rate (30 or 60)")
+    parser.add_argument("--duty", type=float, help="constant duty cycle while armed (speed.mode duty)")
+    parser.add_argument("--record", metavar="DIR", help="record episodes (frames + commands) under DIR")
+    parser.add_argument("--telemetry", metavar="FILE", help="per-step log (read with runtime.telemetry)")
+    parser.add_argument("--max-steps", type=int, help="stop after this many steps")
+    return parser
+
+
+def make_source(config: RunConfig, policy: OnnxPolicy) -> FrameSource:
+    frame = policy.metadata.frame
+    kind = config.camera.source
+    if kind == "bag":
+        from runtime.realsense import RecordingSource
+
+        return RecordingSource(config.camera.bag, align_depth_to_color=frame.depth_aligned_to_color)
+    if kind == "synthetic":
+        from runtime.synthetic import SyntheticSource
+
+        return SyntheticSource(frame, fps=config.camera.fps)
+    from runtime.realsense import RealSenseSource
+
+    return RealSenseSource(
+        frame.raw_width,
+        frame.raw_height,
+        config.camera.fps,
+        align_depth_to_color=frame.depth_aligned_to_color,
+        serial=config.camera.serial,
+    )
+
+
+def run(config: RunConfig, max_steps: int | None = None) -> int:
+    if not config.model.path:
+        raise ConfigError("model.path: give the exported model (--model model.onnx)")
+    policy = OnnxPolicy(config.model.path, threads=config.model.threads)
+    with make_source(config, policy) as source:
+        policy.check_source(source.info)  # refuse before the VESC is even opened
+        stop = StopRequest()
+        telemetry = Telemetry(config.output.telemetry or None)
+        recorder = None
+        vesc = Vesc(config.vesc.port, config.steering, config.speed, config.vesc.baud)
+        with vesc:
+            install_signal_handlers(stop, vesc)
+            if config.output.record:
+                from runtime.record import EpisodeRecorder
+
+                recorder = EpisodeRecorder(
+                    config.output.record,
+                    source.info,
+                    driver="model",
+                    extra={"model": str(policy.path), "architecture": policy.metadata.architecture},
+                )
+            print(
+                f"edge-run: {policy.metadata.architecture} on {source.info.name} "
+                f"{source.info.width}x{source.info.height}@{source.info.fps:g}, VESC {config.vesc.port}",
+                flush=True,
+            )
+            loop = DriveLoop(source, policy, vesc, config, telemetry, recorder, stop)
+            try:
+                result = loop.run(max_steps)
+            finally:
+                telemetry.close()
+                if recorder is not None:
+                    recorder.close()
+                    print(
+                        f"edge-run: recorded {recorder.frames} frames to {recorder.directory}",
+                        flush=True,
+                    )
+    counts = f"{result.steps} steps, {result.drops} dropped frames, {result.stalls} stalls"
+    print(f"edge-run: stopped ({result.reason}) after {counts}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    overrides = {
+        "model.path": args.model,
+        "vesc.port": args.port,
+        "camera.source": "bag" if args.bag else args.source,
+        "camera.bag": args.bag,
+        "camera.fps": args.fps,
+        "speed.duty": args.duty,
+        "output.record": args.record,
+        "output.telemetry": args.telemetry,
+    }
+    try:
+        config = load_config(args.config, overrides)
+        return run(config, args.max_steps)
+    except RuntimeFault as error:
+        print(f"edge-run: error: {error}", file=sys.stderr, flush=True)
+        return error.exit_code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

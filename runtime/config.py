@@ -1,0 +1,157 @@
+"""edge-run's settings: typed dataclasses loaded from TOML, validated in one place.
+
+Every error names the key, the value and what is allowed. Defaults fit an F1TENTH car.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from runtime.errors import ConfigError
+
+
+@dataclass
+class ModelSettings:
+    path: str = ""
+    threads: int = 1  # onnxruntime intra-op threads; 1 measured fastest for these small graphs
+
+
+@dataclass
+class CameraSettings:
+    source: str = "realsense"  # realsense | bag | synthetic
+    bag: str = ""  # recording to replay when source = "bag" (.bag or .db3)
+    fps: int = 30
+    serial: str = ""  # RealSense serial number; empty = the first camera found
+    timeout_ms: int = 100  # no fresh frameset for this long = a stall: stop the car
+
+
+@dataclass
+class VescSettings:
+    port: str = "/dev/sensors/vesc"
+    baud: int = 115200
+
+
+@dataclass
+class SteeringSettings:
+    # F1TENTH mapping: servo = gain · angle + offset, clamped.
+    servo_gain: float = -1.2135
+    servo_offset: float = 0.5304
+    servo_min: float = 0.15
+    servo_max: float = 0.85
+    max_rate_rad_s: float = 0.0  # 0 = no steering rate limit
+
+    @property
+    def neutral_servo(self) -> float:
+        return min(max(self.servo_offset, self.servo_min), self.servo_max)
+
+
+@dataclass
+class SpeedSettings:
+    mode: str = "duty"  # duty | erpm
+    duty: float = 0.05
+    speed_m_s: float = 0.5
+    erpm_per_m_s: float = 4614.0
+
+
+@dataclass
+class SafetySettings:
+    stale_ms: int = 100  # watchdog: no fresh command for this long = zero duty, neutral servo
+    arm_frames: int = 5  # valid steps before the car may move (after start and after a stall)
+
+
+@dataclass
+class OutputSettings:
+    telemetry: str = ""  # per-step log file; empty = none
+    summary_s: float = 1.0  # stdout summary period; 0 = none
+    record: str = ""  # directory for recorded episodes; empty = none
+
+
+@dataclass
+class RunConfig:
+    model: ModelSettings = field(default_factory=ModelSettings)
+    camera: CameraSettings = field(default_factory=CameraSettings)
+    vesc: VescSettings = field(default_factory=VescSettings)
+    steering: SteeringSettings = field(default_factory=SteeringSettings)
+    speed: SpeedSettings = field(default_factory=SpeedSettings)
+    safety: SafetySettings = field(default_factory=SafetySettings)
+    output: OutputSettings = field(default_factory=OutputSettings)
+
+    def validate(self) -> RunConfig:
+        _choice("camera.source", self.camera.source, ("realsense", "bag", "synthetic"))
+        _choice("camera.fps", self.camera.fps, (6, 15, 30, 60, 90))
+        _range("camera.timeout_ms", self.camera.timeout_ms, 10, 5000)
+        if self.camera.source == "bag" and not self.camera.bag:
+            raise ConfigError("camera.bag: give the recording to replay when camera.source = 'bag'")
+        _range("model.threads", self.model.threads, 1, 16)
+        _range("vesc.baud", self.vesc.baud, 9600, 4_000_000)
+        steering = self.steering
+        _range("steering.servo_min", steering.servo_min, 0.0, 1.0)
+        _range("steering.servo_max", steering.servo_max, steering.servo_min, 1.0)
+        _range("steering.servo_gain", steering.servo_gain, -10.0, 10.0)
+        _range("steering.servo_offset", steering.servo_offset, 0.0, 1.0)
+        _range("steering.max_rate_rad_s", steering.max_rate_rad_s, 0.0, 100.0)
+        _choice("speed.mode", self.speed.mode, ("duty", "erpm"))
+        _range("speed.duty", self.speed.duty, -1.0, 1.0)
+        _range("speed.speed_m_s", self.speed.speed_m_s, -10.0, 10.0)
+        _range("speed.erpm_per_m_s", self.speed.erpm_per_m_s, 1.0, 100_000.0)
+        # Above the F1TENTH mux's 0.2 s the watchdog would act later than the mux does.
+        _range("safety.stale_ms", self.safety.stale_ms, 20, 200)
+        _range("safety.arm_frames", self.safety.arm_frames, 1, 1000)
+        _range("output.summary_s", self.output.summary_s, 0.0, 3600.0)
+        return self
+
+
+def load_config(path: str | Path | None = None, overrides: dict[str, object] | None = None) -> RunConfig:
+    """Reads a TOML file (or the defaults), applies `{"section.key": value}` overrides, validates."""
+    config = RunConfig()
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise ConfigError(f"{path}: no such config file")
+        try:
+            data = tomllib.loads(path.read_text())
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
+            raise ConfigError(f"{path}: not valid TOML: {error}") from None
+        for section, values in data.items():
+            if not isinstance(values, dict):
+                raise ConfigError(f"{path}: '{section}' must be a [section] of settings")
+            for key, value in values.items():
+                _set(config, f"{section}.{key}", value)
+    for dotted, value in (overrides or {}).items():
+        if value is not None:
+            _set(config, dotted, value)
+    return config.validate()
+
+
+def _set(config: RunConfig, dotted: str, value: object) -> None:
+    section_name, _, key = dotted.partition(".")
+    sections = {f.name for f in dataclasses.fields(config)}
+    if section_name not in sections:
+        raise ConfigError(
+            f"unknown config section [{section_name}]; sections are {', '.join(sorted(sections))}"
+        )
+    section = getattr(config, section_name)
+    known = {f.name: f for f in dataclasses.fields(section)}
+    if key not in known:
+        raise ConfigError(f"unknown config key {dotted}; [{section_name}] has {', '.join(known)}")
+    default = getattr(section, key)
+    expected = type(default)
+    if expected is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if type(value) is not expected:
+        raise ConfigError(f"{dotted} = {value!r}: expected a {expected.__name__}")
+    setattr(section, key, value)
+
+
+def _range(key: str, value: float, low: float, high: float) -> None:
+    if not (low <= value <= high) or (isinstance(value, float) and not math.isfinite(value)):
+        raise ConfigError(f"{key} = {value!r} is out of range; allowed {low} … {high}")
+
+
+def _choice(key: str, value, allowed: tuple) -> None:
+    if value not in allowed:
+        raise ConfigError(f"{key} = {value!r} is not allowed; choose one of {', '.join(map(str, allowed))}")

@@ -1,0 +1,65 @@
+"""The one frame type, and the small interface every frame source offers."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from edge.camera import Intrinsics
+
+
+@dataclass(frozen=True, slots=True)
+class Frameset:
+    """Color and depth taken together, with the device's frame number and timestamp.
+
+    rgb: uint8 [H, W, 3]; depth: uint16 [H, W] in the camera's units (0 = no data) or None.
+    The arrays are read-only: a frameset never changes after it was made.
+    """
+
+    rgb: np.ndarray
+    depth: np.ndarray | None
+    frame_number: int
+    timestamp_ms: float
+
+    @staticmethod
+    def of(rgb: np.ndarray, depth: np.ndarray | None, frame_number: int, timestamp_ms: float) -> Frameset:
+        rgb.flags.writeable = False
+        if depth is not None:
+            depth.flags.writeable = False
+        return Frameset(rgb, depth, int(frame_number), float(timestamp_ms))
+
+
+@dataclass(frozen=True)
+class SourceInfo:
+    """What a source delivers, compared with the model's metadata before the loop starts."""
+
+    name: str
+    width: int
+    height: int
+    fps: float
+    has_depth: bool
+    depth_aligned_to_color: bool
+    depth_units_m: float
+    intrinsics: Intrinsics | None = None
+    realtime: bool = True  # False for recordings played frame by frame
+
+
+class FrameSource(Protocol):
+    """A context manager that yields framesets.
+
+    `read(timeout_s)` blocks until the newest fresh frameset (never an older one than the last
+    returned) and raises SourceStalled after `timeout_s`, SourceEnded at the end of a
+    recording. `reopen()` tries to recover after a stall (a camera that came back).
+    """
+
+    info: SourceInfo
+
+    def __enter__(self) -> FrameSource: ...
+
+    def __exit__(self, *exc) -> None: ...
+
+    def read(self, timeout_s: float) -> Frameset: ...
+
+    def reopen(self) -> bool: ...

@@ -1,0 +1,92 @@
+"""The exported model on the car: one onnxruntime session, the recurrent state in buffers."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from edge.metadata import MetadataError, ModelMetadata, read_metadata
+from runtime.errors import ModelMismatch, SourceError
+from runtime.frames import Frameset, SourceInfo
+
+
+def session_options(threads: int) -> ort.SessionOptions:
+    """Options for a small graph on 2 cores, next to the camera's and the watchdog's threads.
+
+    One intra-op thread (measured faster than two for these graphs, see benchmarks/), no
+    spinning (a spinning pool would take the core the camera driver needs), full graph
+    optimization, sequential execution.
+    """
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    return options
+
+
+class OnnxPolicy:
+    """`step(frameset) -> steering_rad` carrying the state; `reset()` zeroes it.
+
+    Everything parseable is read once here; the per-frame path only fills the feed dict and
+    copies the next state into preallocated buffers. The loop checks the steering angle.
+    """
+
+    def __init__(self, path: str | Path, threads: int = 1, options: ort.SessionOptions | None = None):
+        path = Path(path)
+        try:
+            self.metadata: ModelMetadata = read_metadata(path)
+        except MetadataError as error:
+            raise SourceError(f"model: {error}") from None
+        self.session = ort.InferenceSession(
+            str(path), options or session_options(threads), providers=["CPUExecutionProvider"]
+        )
+        self.path = path
+        meta = self.metadata
+        self._state = [np.zeros(spec.shape, np.float32) for spec in meta.state]
+        self._outputs = ["steering"] + [spec.output for spec in meta.state]
+        self._feeds: dict[str, np.ndarray] = {
+            spec.input: buffer for spec, buffer in zip(meta.state, self._state, strict=True)
+        }
+        self.uses_depth = meta.uses_depth
+
+    def check_source(self, info: SourceInfo) -> None:
+        """Refuses a source that does not deliver what the model was trained on."""
+        frame = self.metadata.frame
+        model = f"model {self.path.name} ({self.metadata.architecture})"
+        if (info.width, info.height) != (frame.raw_width, frame.raw_height):
+            raise ModelMismatch(
+                f"{model} takes {frame.raw_width}x{frame.raw_height} frames, but {info.name} delivers "
+                f"{info.width}x{info.height}; set the camera to the model's resolution or re-export"
+            )
+        if self.uses_depth and not info.has_depth:
+            raise ModelMismatch(f"{model} needs depth, but {info.name} has no depth stream")
+        if self.uses_depth and info.depth_aligned_to_color != frame.depth_aligned_to_color:
+            wanted = "aligned to color" if frame.depth_aligned_to_color else "unaligned"
+            given = "aligned to color" if info.depth_aligned_to_color else "unaligned"
+            raise ModelMismatch(
+                f"{model} was trained on {wanted} depth, but {info.name} delivers {given} depth"
+            )
+        if self.uses_depth and not math.isclose(info.depth_units_m, frame.depth_units_m, rel_tol=1e-3):
+            raise ModelMismatch(
+                f"{model} expects depth units of {frame.depth_units_m} m, but {info.name} "
+                f"reports {info.depth_units_m} m"
+            )
+
+    def reset(self) -> None:
+        for buffer in self._state:
+            buffer.fill(0.0)
+
+    def step(self, frameset: Frameset) -> float:
+        feeds = self._feeds
+        feeds["rgb"] = frameset.rgb[None]
+        if self.uses_depth:
+            feeds["depth"] = frameset.depth[None]
+        steering, *next_state = self.session.run(self._outputs, feeds)
+        for buffer, update in zip(self._state, next_state, strict=True):
+            np.copyto(buffer, update)
+        return float(steering[0])

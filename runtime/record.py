@@ -1,0 +1,92 @@
+"""`edge-run --record DIR`: raw framesets and the commands actually sent, as episodes
+(format in edge.episodes). Chunks are written by a thread; if the disk falls behind, frames
+are dropped from the recording (and counted), never held up in the loop."""
+
+from __future__ import annotations
+
+import json
+import queue
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from edge.episodes import FIELDS, FORMAT, FORMAT_VERSION
+from runtime.frames import Frameset, SourceInfo
+from runtime.vesc import Command
+
+CHUNK_FRAMES = 32
+
+
+class EpisodeRecorder:
+    def __init__(self, root: str | Path, info: SourceInfo, driver: str, extra: dict | None = None):
+        self.directory = Path(root) / time.strftime("episode-%Y%m%d-%H%M%S")
+        suffix = 1
+        while self.directory.exists():
+            suffix += 1
+            self.directory = Path(root) / time.strftime(f"episode-%Y%m%d-%H%M%S-{suffix}")
+        self.directory.mkdir(parents=True)
+        self.meta = {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "source": info.name,
+            "width": info.width,
+            "height": info.height,
+            "fps": info.fps,
+            "has_depth": info.has_depth,
+            "depth_units_m": info.depth_units_m,
+            "depth_aligned_to_color": info.depth_aligned_to_color,
+            "intrinsics": info.intrinsics.to_dict() if info.intrinsics else None,
+            "driver": driver,
+            "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            **(extra or {}),
+        }
+        self.frames = self.chunks = self.dropped = 0
+        self._pending: list = []
+        self._queue: queue.Queue = queue.Queue(maxsize=4)
+        self._thread = threading.Thread(target=self._write, name="recorder", daemon=True)
+        self._thread.start()
+        self._write_meta()
+
+    def write(self, frameset: Frameset, steering_rad: float, command: Command | None) -> None:
+        servo = command.servo if command else np.nan
+        duty = command.duty if command else 0.0
+        erpm = command.erpm if command else 0.0
+        self._pending.append((frameset, steering_rad, servo, duty, erpm))
+        if len(self._pending) >= CHUNK_FRAMES:
+            self._hand_over()
+
+    def _hand_over(self) -> None:
+        batch, self._pending = self._pending, []
+        try:
+            self._queue.put_nowait(batch)
+        except queue.Full:
+            self.dropped += len(batch)
+
+    def close(self) -> None:
+        if self._pending:
+            self._hand_over()
+        self._queue.put(None)
+        self._thread.join(timeout=30)
+        self._write_meta()
+
+    def _write(self) -> None:
+        while (batch := self._queue.get()) is not None:
+            arrays = {
+                "rgb": np.stack([item[0].rgb for item in batch]),
+                "frame_number": np.array([item[0].frame_number for item in batch], np.int64),
+                "timestamp_ms": np.array([item[0].timestamp_ms for item in batch], np.float64),
+            }
+            if batch[0][0].depth is not None:
+                arrays["depth"] = np.stack([item[0].depth for item in batch])
+            for index, name in enumerate(FIELDS[2:], start=1):
+                arrays[name] = np.array([item[index] for item in batch], np.float32)
+            # Uncompressed: zlib at 60 MB/s of raw frames would need a core of its own.
+            np.savez(self.directory / f"chunk-{self.chunks:05d}.npz", **arrays)
+            self.chunks += 1
+            self.frames += len(batch)
+
+    def _write_meta(self) -> None:
+        meta = {**self.meta, "frames": self.frames, "chunks": self.chunks, "dropped": self.dropped}
+        (self.directory / "episode.json").write_text(json.dumps(meta, indent=2))

@@ -1,0 +1,104 @@
+"""Per-step telemetry in a preallocated ring buffer, flushed in chunks by a writer thread,
+and a periodic one-line summary. Nothing per frame but a row assignment."""
+
+from __future__ import annotations
+
+import json
+import queue
+import threading
+from pathlib import Path
+
+import numpy as np
+
+ROW = np.dtype(
+    [
+        ("frame_number", "<i8"),
+        ("timestamp_ms", "<f8"),
+        ("wait_ms", "<f4"),  # waiting for the frameset
+        ("infer_ms", "<f4"),  # preprocessing + inference (one onnxruntime call)
+        ("write_ms", "<f4"),  # serial write
+        ("total_ms", "<f4"),  # frameset available → command bytes written
+        ("steering_rad", "<f4"),
+        ("servo", "<f4"),
+        ("duty", "<f4"),
+        ("drops", "<i4"),  # frames missed before this one (frame-number gap)
+        ("armed", "u1"),
+    ]
+)
+CHUNK_ROWS = 256
+
+
+class Telemetry:
+    """`row()` hands out the next row to fill; `commit()` closes it.
+
+    With a `path`, full chunks are appended to `<path>` (raw rows, dtype in `<path>.json`) by a
+    background thread; `read_telemetry(path)` gives them back as a structured array.
+    """
+
+    def __init__(self, path: str | Path | None = None, capacity: int = 8 * CHUNK_ROWS):
+        self.rows = np.zeros(capacity, ROW)
+        self.count = 0
+        self.path = Path(path) if path else None
+        self._queue: queue.Queue | None = None
+        if self.path:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.path.write_bytes(b"")
+            self.path.with_name(self.path.name + ".json").write_text(json.dumps({"dtype": ROW.descr}))
+            self._queue = queue.Queue()
+            self._writer = threading.Thread(target=self._write_chunks, name="telemetry", daemon=True)
+            self._writer.start()
+
+    def row(self):
+        return self.rows[self.count % len(self.rows)]
+
+    def commit(self) -> None:
+        self.count += 1
+        if self._queue is not None and self.count % CHUNK_ROWS == 0:
+            start = (self.count - CHUNK_ROWS) % len(self.rows)
+            self._queue.put(self.rows[start : start + CHUNK_ROWS].copy())
+
+    def recent(self, count: int) -> np.ndarray:
+        """The last `count` committed rows (at most the capacity), oldest first."""
+        count = min(count, self.count, len(self.rows))
+        end = self.count % len(self.rows)
+        if end >= count:
+            return self.rows[end - count : end]
+        return np.concatenate((self.rows[len(self.rows) - (count - end) :], self.rows[:end]))
+
+    def close(self) -> None:
+        if self._queue is None:
+            return
+        tail = self.count % CHUNK_ROWS
+        if tail:
+            self._queue.put(self.recent(tail).copy())
+        self._queue.put(None)
+        self._writer.join(timeout=5)
+        self._queue = None
+
+    def _write_chunks(self) -> None:
+        with open(self.path, "ab") as file:
+            while (chunk := self._queue.get()) is not None:
+                chunk.tofile(file)
+                file.flush()
+
+
+def read_telemetry(path: str | Path) -> np.ndarray:
+    path = Path(path)
+    meta = json.loads(path.with_name(path.name + ".json").read_text())
+    dtype = np.dtype([tuple(field) for field in meta["dtype"]])
+    return np.fromfile(path, dtype=dtype)
+
+
+def summary_line(rows: np.ndarray, seconds: float, stalls: int) -> str:
+    """fps, latency percentiles, drops, state: one line for stdout or the journal."""
+    if len(rows) == 0:
+        return f"no frames in the last {seconds:.1f} s; stalls {stalls}"
+    total = rows["total_ms"]
+    infer = rows["infer_ms"]
+    state = "ARMED" if rows["armed"][-1] else "disarmed"
+    return (
+        f"{len(rows) / seconds:5.1f} fps | e2e p50 {np.percentile(total, 50):5.2f} "
+        f"p99 {np.percentile(total, 99):5.2f} ms | infer p50 {np.percentile(infer, 50):5.2f} ms | "
+        f"drops {int(rows['drops'].sum())} | stalls {stalls} | steer {rows['steering_rad'][-1]:+.3f} rad "
+        f"| duty {rows['duty'][-1]:.3f} | {state}"
+    )

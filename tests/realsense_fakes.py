@@ -1,0 +1,95 @@
+"""librealsense without a camera: a software_device with color and depth sensors, fed with
+synthetic frames, and recordings made from it with librealsense's own recorder."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pyrealsense2 as rs
+
+from edge.preprocess import FrameSpec
+from edge.synthetic import synthetic_frames
+
+
+class SoftwareCamera:
+    def __init__(self, spec: FrameSpec, fps: int = 30):
+        self.spec, self.fps = spec, fps
+        self.device = rs.software_device()
+        self.device.register_info(rs.camera_info.name, "software D435i")
+        width, height = spec.raw_width, spec.raw_height
+        intrinsics = rs.intrinsics()
+        intrinsics.width, intrinsics.height = width, height
+        intrinsics.fx = intrinsics.fy = 0.72 * width
+        intrinsics.ppx, intrinsics.ppy = (width - 1) / 2, (height - 1) / 2
+        intrinsics.model, intrinsics.coeffs = rs.distortion.none, [0.0] * 5
+        self.sensors, self.profiles = {}, {}
+        for uid, (name, stream, fmt, bpp) in enumerate(
+            (
+                ("Stereo Module", rs.stream.depth, rs.format.z16, 2),
+                ("RGB Camera", rs.stream.color, rs.format.rgb8, 3),
+            )
+        ):
+            sensor = self.device.add_sensor(name)
+            video = rs.video_stream()
+            video.type, video.width, video.height, video.fps = stream, width, height, fps
+            video.bpp, video.fmt, video.intrinsics, video.index, video.uid = (
+                bpp,
+                fmt,
+                intrinsics,
+                0,
+                uid,
+            )
+            self.profiles[stream] = sensor.add_video_stream(video)
+            self.sensors[stream] = sensor
+        self.sensors[rs.stream.depth].add_read_only_option(rs.option.depth_units, spec.depth_units_m)
+        self.device.create_matcher(rs.matchers.default)
+        self.frames = list(synthetic_frames(spec, 8, seed=11))
+        self.sent = 0
+
+    def send(self, index: int) -> None:
+        """One frameset: frame number index + 1, timestamp on a 1/fps clock."""
+        rgb, depth = self.frames[index % len(self.frames)]
+        timestamp_ms = index * 1000.0 / self.fps
+        for stream, pixels, bpp in ((rs.stream.depth, depth, 2), (rs.stream.color, rgb, 3)):
+            frame = rs.software_video_frame()
+            frame.pixels, frame.stride, frame.bpp = pixels, self.spec.raw_width * bpp, bpp
+            frame.timestamp, frame.domain = timestamp_ms, rs.timestamp_domain.hardware_clock
+            frame.frame_number = index + 1
+            frame.profile = self.profiles[stream].as_video_stream_profile()
+            self.sensors[stream].on_video_frame(frame)
+        self.sent += 1
+
+    def stream(self, count: int | None = None) -> threading.Event:
+        """Feeds framesets at the frame rate from a thread until the returned event is set."""
+        halt = threading.Event()
+
+        def feed():
+            index = 0
+            while not halt.is_set() and (count is None or index < count):
+                self.send(index)
+                index += 1
+                time.sleep(1.0 / self.fps)
+
+        threading.Thread(target=feed, daemon=True).start()
+        return halt
+
+
+def record(path, spec: FrameSpec, count: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Writes `count` framesets to a recording with librealsense's recorder (.db3)."""
+    camera = SoftwareCamera(spec)
+    recorder = rs.recorder(str(path), camera.device)
+    queue = rs.frame_queue(2 * count + 10)
+    for stream in (rs.stream.depth, rs.stream.color):
+        camera.sensors[stream].open(camera.profiles[stream])
+        camera.sensors[stream].start(queue)
+    for index in range(count):
+        camera.send(index)
+        time.sleep(0.005)
+    time.sleep(0.2)
+    for stream in (rs.stream.depth, rs.stream.color):
+        camera.sensors[stream].stop()
+        camera.sensors[stream].close()
+    del recorder  # the file is complete once the recorder is gone
+    return [camera.frames[i % len(camera.frames)] for i in range(count)]

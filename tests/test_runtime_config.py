@@ -1,0 +1,59 @@
+"""edge-run's configuration: defaults, TOML, overrides and errors that name the key."""
+
+from __future__ import annotations
+
+import pytest
+
+from runtime.config import load_config
+from runtime.errors import ConfigError
+
+
+def test_defaults_fit_an_f1tenth_car():
+    config = load_config()
+    assert config.vesc.port == "/dev/sensors/vesc" and config.vesc.baud == 115200
+    assert (config.steering.servo_gain, config.steering.servo_offset) == (-1.2135, 0.5304)
+    assert (config.steering.servo_min, config.steering.servo_max) == (0.15, 0.85)
+    assert config.safety.stale_ms == 100 and config.camera.fps == 30
+
+
+def test_the_shipped_car_toml_is_valid_and_complete():
+    config = load_config("runtime/deploy/car.toml")
+    assert config.model.path == "/opt/edge/model.onnx"
+
+
+def test_toml_then_overrides(tmp_path):
+    path = tmp_path / "car.toml"
+    path.write_text('[speed]\nmode = "erpm"\nspeed_m_s = 0.8\n[camera]\nfps = 60\n')
+    config = load_config(path, {"camera.fps": None, "speed.speed_m_s": 0.6})
+    assert config.speed.mode == "erpm" and config.camera.fps == 60 and config.speed.speed_m_s == 0.6
+
+
+@pytest.mark.parametrize(
+    "text,message",
+    [
+        ("[speed]\nduty = 2.0\n", "speed.duty = 2.0 is out of range; allowed -1.0 … 1.0"),
+        ("[safety]\nstale_ms = 500\n", "safety.stale_ms = 500 is out of range; allowed 20 … 200"),
+        ("[camera]\nfps = 45\n", "camera.fps = 45 is not allowed; choose one of 6, 15, 30, 60, 90"),
+        ("[camera]\nframe_rate = 30\n", "unknown config key camera.frame_rate"),
+        ("[engine]\nx = 1\n", "unknown config section [engine]"),
+        ('[speed]\nduty = "fast"\n', "speed.duty = 'fast': expected a float"),
+        (
+            "[steering]\nservo_min = 0.9\n",
+            "steering.servo_max = 0.85 is out of range; allowed 0.9 … 1.0",
+        ),
+        ("[camera]\nsource = 'bag'\n", "camera.bag: give the recording"),
+        ("speed = 3\n", "'speed' must be a [section]"),
+        ("[speed\n", "not valid TOML"),
+    ],
+)
+def test_errors_name_the_key_the_value_and_what_is_allowed(tmp_path, text, message):
+    path = tmp_path / "car.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as error:
+        load_config(path)
+    assert message in str(error.value)
+
+
+def test_missing_config_file_is_named(tmp_path):
+    with pytest.raises(ConfigError, match="nope.toml: no such config file"):
+        load_config(tmp_path / "nope.toml")

@@ -1,0 +1,73 @@
+"""The camera path through real librealsense: a software_device and recorded files."""
+
+from __future__ import annotations
+
+import gc
+
+import numpy as np
+import pytest
+
+from edge.preprocess import FrameSpec
+from runtime.errors import SourceEnded, SourceError, SourceStalled
+from runtime.realsense import RealSenseSource, RecordingSource
+from tests.realsense_fakes import SoftwareCamera, record
+
+SPEC = FrameSpec(raw_width=424, raw_height=240, downscale=2)
+
+
+def test_live_source_delivers_synthetic_framesets_through_librealsense():
+    camera = SoftwareCamera(SPEC)
+    source = RealSenseSource(424, 240, 30, align_depth_to_color=False, device=camera.device)
+    with source:
+        halt = camera.stream()
+        try:
+            framesets = [source.read(timeout_s=1.0) for _ in range(10)]
+        finally:
+            halt.set()
+    assert source.info.depth_units_m == pytest.approx(0.001)
+    assert source.info.intrinsics.width == 424
+    numbers = [f.frame_number for f in framesets]
+    assert numbers == sorted(numbers) and len(set(numbers)) == 10
+    for frameset in framesets:
+        rgb, depth = camera.frames[(frameset.frame_number - 1) % len(camera.frames)]
+        assert np.array_equal(frameset.rgb, rgb) and np.array_equal(frameset.depth, depth)
+        assert not frameset.rgb.flags.writeable
+
+
+def test_live_source_keeps_only_the_newest_and_reports_a_stall():
+    camera = SoftwareCamera(SPEC)
+    with RealSenseSource(424, 240, 30, align_depth_to_color=False, device=camera.device) as source:
+        for index in range(5):  # five framesets arrive before the loop asks for one
+            camera.send(index)
+        newest = source.read(timeout_s=1.0)
+        assert newest.frame_number == 5  # the stale four were dropped, not queued
+        with pytest.raises(SourceStalled, match="within 100 ms"):
+            source.read(timeout_s=0.1)
+
+
+def test_unsupported_resolution_is_refused_with_the_reason():
+    camera = SoftwareCamera(SPEC)
+    with pytest.raises(SourceError, match="no RGB8 or Z16 stream at 848x480 30 fps"):
+        RealSenseSource(848, 480, 30, device=camera.device).__enter__()
+
+
+def test_recording_replays_every_frame(tmp_path):
+    path = tmp_path / "drive.db3"
+    sent = record(path, SPEC, 20)
+    gc.collect()
+    with RecordingSource(path, align_depth_to_color=False) as source:
+        assert not source.info.realtime and (source.info.width, source.info.height) == (424, 240)
+        framesets = []
+        with pytest.raises(SourceEnded):
+            while True:
+                framesets.append(source.read(timeout_s=0.1))
+    assert [f.frame_number for f in framesets] == list(range(1, 21))
+    for frameset, (rgb, depth) in zip(framesets, sent, strict=True):
+        assert np.array_equal(frameset.rgb, rgb) and np.array_equal(frameset.depth, depth)
+
+
+def test_recording_paths_are_checked(tmp_path):
+    with pytest.raises(SourceError, match="ends in .bag or .db3"):
+        RecordingSource(tmp_path / "drive.mp4")
+    with pytest.raises(SourceError, match="no such recording"):
+        RecordingSource(tmp_path / "missing.bag")
