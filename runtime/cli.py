@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from edge.preprocess import FrameSpec
 from runtime.config import RunConfig, load_config
 from runtime.errors import ConfigError, RuntimeFault
 from runtime.frames import FrameSource
@@ -30,12 +31,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--duty", type=float, help="constant duty cycle while armed (speed.mode duty)")
     parser.add_argument("--record", metavar="DIR", help="record episodes (frames + commands) under DIR")
     parser.add_argument("--telemetry", metavar="FILE", help="per-step log (read with runtime.telemetry)")
+    parser.add_argument(
+        "--teleop", metavar="DEVICE", help="drive by hand from /dev/input/eventN, not the model"
+    )
     parser.add_argument("--max-steps", type=int, help="stop after this many steps")
     return parser
 
 
-def make_source(config: RunConfig, policy: OnnxPolicy) -> FrameSource:
-    frame = policy.metadata.frame
+def make_source(config: RunConfig, frame: FrameSpec) -> FrameSource:
     kind = config.camera.source
     if kind == "bag":
         from runtime.realsense import RecordingSource
@@ -56,12 +59,24 @@ def make_source(config: RunConfig, policy: OnnxPolicy) -> FrameSource:
     )
 
 
-def run(config: RunConfig, max_steps: int | None = None) -> int:
+def make_driver(config: RunConfig):
+    """The model, or a human on a gamepad; and the frame spec the source must deliver."""
+    if config.teleop.device:
+        from runtime.teleop import GamepadTeleop
+
+        return GamepadTeleop(config.teleop), FrameSpec()
     if not config.model.path:
-        raise ConfigError("model.path: give the exported model (--model model.onnx)")
+        raise ConfigError("model.path: give the exported model (--model model.onnx), or --teleop DEVICE")
     policy = OnnxPolicy(config.model.path, threads=config.model.threads)
-    with make_source(config, policy) as source:
-        policy.check_source(source.info)  # refuse before the VESC is even opened
+    return policy, policy.metadata.frame
+
+
+def run(config: RunConfig, max_steps: int | None = None) -> int:
+    driver, frame = make_driver(config)
+    human = not isinstance(driver, OnnxPolicy)
+    with make_source(config, frame) as source:
+        if not human:
+            driver.check_source(source.info)  # refuse before the VESC is even opened
         stop = StopRequest()
         telemetry = Telemetry(config.output.telemetry or None)
         recorder = None
@@ -71,28 +86,27 @@ def run(config: RunConfig, max_steps: int | None = None) -> int:
             if config.output.record:
                 from runtime.record import EpisodeRecorder
 
-                recorder = EpisodeRecorder(
-                    config.output.record,
-                    source.info,
-                    driver="model",
-                    extra={"model": str(policy.path), "architecture": policy.metadata.architecture},
+                extra = (
+                    {} if human else {"model": str(driver.path), "architecture": driver.metadata.architecture}
                 )
+                recorder = EpisodeRecorder(
+                    config.output.record, source.info, driver="human" if human else "model", extra=extra
+                )
+            who = "teleop " + config.teleop.device if human else driver.metadata.architecture
+            info = source.info
             print(
-                f"edge-run: {policy.metadata.architecture} on {source.info.name} "
-                f"{source.info.width}x{source.info.height}@{source.info.fps:g}, VESC {config.vesc.port}",
+                f"edge-run: {who} on {info.name} {info.width}x{info.height}@{info.fps:g}, "
+                f"VESC {config.vesc.port}",
                 flush=True,
             )
-            loop = DriveLoop(source, policy, vesc, config, telemetry, recorder, stop)
+            loop = DriveLoop(source, driver, vesc, config, telemetry, recorder, stop)
             try:
                 result = loop.run(max_steps)
             finally:
                 telemetry.close()
                 if recorder is not None:
                     recorder.close()
-                    print(
-                        f"edge-run: recorded {recorder.frames} frames to {recorder.directory}",
-                        flush=True,
-                    )
+                    print(f"edge-run: recorded {recorder.frames} frames to {recorder.directory}", flush=True)
     counts = f"{result.steps} steps, {result.drops} dropped frames, {result.stalls} stalls"
     print(f"edge-run: stopped ({result.reason}) after {counts}")
     return 0
@@ -109,6 +123,7 @@ def main(argv: list[str] | None = None) -> int:
         "speed.duty": args.duty,
         "output.record": args.record,
         "output.telemetry": args.telemetry,
+        "teleop.device": args.teleop,
     }
     try:
         config = load_config(args.config, overrides)

@@ -64,6 +64,18 @@ class SafetySettings:
 
 
 @dataclass
+class TeleopSettings:
+    """A human driver on a gamepad or wheel instead of the model (for recording drives)."""
+
+    device: str = ""  # /dev/input/eventN; empty = the model drives
+    steering_axis: str = "ABS_X"  # left stick, or the wheel
+    throttle_axis: str = "ABS_RZ"  # right trigger: fraction of the configured speed
+    deadman_button: str = "BTN_TR"  # right shoulder: hold to drive
+    max_steering_rad: float = 0.34
+    invert_steering: bool = True  # stick right (positive) = steer right (negative angle)
+
+
+@dataclass
 class OutputSettings:
     telemetry: str = ""  # per-step log file; empty = none
     summary_s: float = 1.0  # stdout summary period; 0 = none
@@ -78,6 +90,7 @@ class RunConfig:
     steering: SteeringSettings = field(default_factory=SteeringSettings)
     speed: SpeedSettings = field(default_factory=SpeedSettings)
     safety: SafetySettings = field(default_factory=SafetySettings)
+    teleop: TeleopSettings = field(default_factory=TeleopSettings)
     output: OutputSettings = field(default_factory=OutputSettings)
 
     def validate(self) -> RunConfig:
@@ -102,6 +115,7 @@ class RunConfig:
         _range("safety.stale_ms", self.safety.stale_ms, 20, 200)
         _range("safety.arm_frames", self.safety.arm_frames, 1, 1000)
         _range("output.summary_s", self.output.summary_s, 0.0, 3600.0)
+        _range("teleop.max_steering_rad", self.teleop.max_steering_rad, 0.0, 1.0)
         return self
 
 

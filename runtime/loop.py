@@ -143,7 +143,7 @@ class DriveLoop:
                 valid_steps = 0  # the car was stopped behind the loop's back: re-arm
             valid_steps += 1
             armed = valid_steps > arm_frames
-            command = vesc.drive(steering, moving=armed)
+            command = vesc.drive(steering, moving=armed, throttle=policy.throttle)
             written_s = clock()
             if command is None:
                 valid_steps = 0  # port down: nothing was sent

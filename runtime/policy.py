@@ -36,6 +36,8 @@ class OnnxPolicy:
     copies the next state into preallocated buffers. The loop checks the steering angle.
     """
 
+    throttle = 1.0  # the model steers; the speed comes from the config
+
     def __init__(self, path: str | Path, threads: int = 1, options: ort.SessionOptions | None = None):
         path = Path(path)
         try:

@@ -117,12 +117,13 @@ class Vesc:
         s = self.steering
         return min(max(s.servo_gain * steering_rad + s.servo_offset, s.servo_min), s.servo_max)
 
-    def drive(self, steering_rad: float, moving: bool) -> Command | None:
-        """Servo from the steering angle; duty/ERPM from the speed settings when `moving`."""
+    def drive(self, steering_rad: float, moving: bool, throttle: float = 1.0) -> Command | None:
+        """Servo from the steering angle; when `moving`, duty/ERPM from the speed settings
+        scaled by `throttle` in [0, 1] (a human driver's trigger; 1 for the model)."""
         servo = self.servo_for(steering_rad)
         speed = self.speed
-        duty = speed.duty if moving and speed.mode == "duty" else 0.0
-        erpm = speed.speed_m_s * speed.erpm_per_m_s if moving and speed.mode == "erpm" else 0.0
+        duty = speed.duty * throttle if moving and speed.mode == "duty" else 0.0
+        erpm = speed.speed_m_s * speed.erpm_per_m_s * throttle if moving and speed.mode == "erpm" else 0.0
         payload = encode_erpm(erpm) if speed.mode == "erpm" and moving else encode_duty(duty)
         with self._lock:
             if not self._write(payload + encode_servo(servo)):

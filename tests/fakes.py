@@ -58,6 +58,8 @@ class FakeSource:
 class ScriptedPolicy:
     """Returns scripted steering values (repeating the last); can raise or hang on a step."""
 
+    throttle = 1.0
+
     def __init__(self, values, raise_at: int | None = None, hang_at: int | None = None, hang_s: float = 0.5):
         self.values, self.raise_at, self.hang_at, self.hang_s = (
             list(values),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+import time
 
 import numpy as np
 import pytest
@@ -71,3 +72,21 @@ def test_recording_paths_are_checked(tmp_path):
         RecordingSource(tmp_path / "drive.mp4")
     with pytest.raises(SourceError, match="no such recording"):
         RecordingSource(tmp_path / "missing.bag")
+
+
+def test_live_source_reopens_after_a_stall_and_streams_again():
+    camera = SoftwareCamera(SPEC)
+    with RealSenseSource(424, 240, 30, align_depth_to_color=False, device=camera.device) as source:
+        halt = camera.stream(count=10)
+        first = source.read(timeout_s=1.0).frame_number
+        time.sleep(0.5)  # the camera stops sending
+        with pytest.raises(SourceStalled):
+            while True:
+                source.read(timeout_s=0.1)
+        assert source.reopen()  # sensors closed and opened again, as after a USB reset
+        halt = camera.stream(count=10)
+        try:
+            again = source.read(timeout_s=1.0)
+        finally:
+            halt.set()
+        assert first >= 1 and again.frame_number >= 1
