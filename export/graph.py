@@ -12,63 +12,86 @@ import torch.nn.functional as F
 from torch import nn
 
 from edge.models import Policy
-from edge.preprocess import DEPTH_VALID_WEIGHT, FrameSpec, lanczos_taps, lanczos_weights
+from edge.preprocess import DEPTH_VALID_WEIGHT, FrameSpec, lanczos_taps
 
 
-class LanczosWidth(nn.Module):
-    """Lanczos-3 downscale of [N, C, H, W] along W by an integer factor.
+class LanczosAxis(nn.Module):
+    """Lanczos-3 downscale of a channels-last image [N, H, W, C] by an integer factor along H
+    (`axis=1`, `other_size` = the width it will see) or W (`axis=2`).
 
-    A banded matrix product done in blocks: W is cut into blocks of `block · factor` pixels
-    that give `block` output pixels each; an output block reads its own input block and
-    `reach` neighbours on each side, so the product is a few dense [.., bi] @ [bi, block]
-    matmuls instead of a 1×24 strided depthwise convolution (which onnxruntime runs ~4×
-    slower). Zero padding plus a per-column renormalization gives Pillow's border handling.
+    A banded matrix product done in blocks: the axis is cut into blocks of `block · factor`
+    pixels that give `block` output pixels each, and an output block sums the contributions
+    of its own input block and `reach` neighbours on each side. All contributions come from
+    ONE matmul of every input block with the stacked kernels; the shifted sum then runs on the
+    small result. The full-resolution image is read once, with no transpose, pad or slice at
+    full resolution: those memory-bound passes, not the arithmetic, were what cost time in
+    onnxruntime (benchmarks/README.md). Zero blocks at the ends plus a per-pixel
+    renormalization give Pillow's border handling.
     """
 
-    def __init__(self, size: int, factor: int, block: int = 4):
+    def __init__(self, size: int, factor: int, channels: int, axis: int, other_size: int = 1, block: int = 4):
         super().__init__()
         taps, left = lanczos_taps(factor)
         out_size = size // factor
         block_in = block * factor
         self.blocks = -(-out_size // block)
         self.reach = -(-max(left, len(taps) - left) // block_in)
-        self.pad_right = self.blocks * block_in - size + self.reach * block_in
-        self.pad_left = self.reach * block_in
+        self.pad_end = self.blocks * block_in - size  # only when the size is not a block multiple
         neighbours = 2 * self.reach + 1
+        # kernel[k, p, j]: weight of pixel p of input block b + k − reach for output j of block b
         kernel = np.zeros((neighbours, block_in, block))
         for j in range(block):
             for q in range(neighbours * block_in):  # q counts from the start of block b − reach
                 t = q - self.reach * block_in - (factor * j - left)
                 if 0 <= t < len(taps):
                     kernel[q // block_in, q % block_in, j] = taps[t]
-        padded = np.zeros(self.pad_left + size + self.pad_right)
-        padded[self.pad_left : self.pad_left + size] = 1.0
-        start = self.pad_left - left
+        # Contribution of input block b to output block b + reach − k, as neighbour k.
+        eye = np.eye(channels)
+        if axis == 2:  # [.., bi·C] @ [bi·C, K·block·C], channels kept apart
+            stacked = np.einsum("kpj,cd->pckjd", kernel, eye).reshape(block_in * channels, -1)
+        else:  # [K·block, bi] @ [.., bi, W·C]
+            stacked = kernel.transpose(0, 2, 1).reshape(neighbours * block, block_in)
+        padded = np.zeros(self.reach * block_in + size + self.pad_end + self.reach * block_in)
+        padded[self.reach * block_in : self.reach * block_in + size] = 1.0
+        start = self.reach * block_in - left
         covered = np.array(
             [padded[start + factor * i : start + factor * i + len(taps)] @ taps for i in range(out_size)]
         )
-        self.register_buffer("kernel", torch.tensor(kernel, dtype=torch.float32))
-        self.register_buffer("renormalize", torch.tensor(1 / covered, dtype=torch.float32))
-        self.block, self.block_in, self.out_size = block, block_in, out_size
+        # Full trailing shape, so that onnxruntime takes its fast broadcast path (a [out, 1]
+        # factor against [1, H, out, C] was 10× slower than the matmul itself).
+        if axis == 2:
+            renormalize = np.repeat((1 / covered)[:, None], channels, axis=1)
+        else:
+            renormalize = np.broadcast_to((1 / covered)[:, None, None], (out_size, other_size, channels))
+        self.register_buffer("stacked", torch.tensor(stacked, dtype=torch.float32))
+        self.register_buffer(
+            "renormalize", torch.tensor(np.ascontiguousarray(renormalize), dtype=torch.float32)
+        )
+        self.axis, self.block, self.block_in, self.out_size = axis, block, block_in, out_size
+        self.neighbours = neighbours
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        n, c, h, _ = x.shape
-        x = F.pad(x, (self.pad_left, self.pad_right)).reshape(n, c, h, -1, self.block_in)
-        out = sum(x[:, :, :, k : k + self.blocks] @ self.kernel[k] for k in range(self.kernel.shape[0]))
-        out = out.reshape(n, c, h, self.blocks * self.block)[..., : self.out_size]
+        n, h, w, c = x.shape
+        blocks, neighbours, reach = self.blocks, self.neighbours, self.reach
+        if self.axis == 2:
+            if self.pad_end:
+                x = F.pad(x, (0, 0, 0, self.pad_end))
+            parts = (x.reshape(n, h, blocks, self.block_in * c) @ self.stacked).reshape(
+                n, h, blocks, neighbours, self.block * c
+            )
+            parts = F.pad(parts, (0, 0, 0, 0, reach, reach))
+            out = sum(parts[:, :, k : k + blocks, k] for k in range(neighbours))
+            out = out.reshape(n, h, blocks * self.block, c)[:, :, : self.out_size]
+        else:
+            if self.pad_end:
+                x = F.pad(x, (0, 0, 0, 0, 0, self.pad_end))
+            parts = (self.stacked @ x.reshape(n, blocks, self.block_in, w * c)).reshape(
+                n, blocks, neighbours, self.block, w * c
+            )
+            parts = F.pad(parts, (0, 0, 0, 0, 0, 0, reach, reach))
+            out = sum(parts[:, k : k + blocks, k] for k in range(neighbours))
+            out = out.reshape(n, blocks * self.block, w, c)[:, : self.out_size]
         return out * self.renormalize
-
-
-class LanczosHeight(nn.Module):
-    """Lanczos-3 downscale of [N, C, H, W] along H: Pillow's exact matrix, one matmul."""
-
-    def __init__(self, size: int, factor: int):
-        super().__init__()
-        weights = lanczos_weights(size, size // factor)
-        self.register_buffer("weights", torch.tensor(weights, dtype=torch.float32))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.matmul(self.weights, x)
 
 
 class Preprocess(nn.Module):
@@ -77,31 +100,31 @@ class Preprocess(nn.Module):
 
     def __init__(self, spec: FrameSpec, with_depth: bool):
         super().__init__()
-        self.identity = spec.downscale == 1
-        self.width = LanczosWidth(spec.raw_width, spec.downscale)
-        self.height = LanczosHeight(spec.raw_height, spec.downscale)
+        height, width, factor = spec.raw_height, spec.raw_width, spec.downscale
+        self.identity = factor == 1
+        self.rgb_width = LanczosAxis(width, factor, 3, axis=2)
+        self.rgb_height = LanczosAxis(height, factor, 3, axis=1, other_size=spec.model_width)
         self.with_depth = with_depth
-
-    def downscale(self, x: torch.Tensor, to_uint8: bool) -> torch.Tensor:
-        if self.identity:
-            return x
-        # Like Pillow: horizontal pass (back to 8 bits for RGB), then vertical.
-        x = self.width(x)
-        if to_uint8:
-            x = torch.clamp(torch.round(x), 0, 255)
-        return self.height(x)
+        if with_depth:
+            self.depth_width = LanczosAxis(width, factor, 2, axis=2)
+            self.depth_height = LanczosAxis(height, factor, 2, axis=1, other_size=spec.model_width)
 
     def forward(self, rgb: torch.Tensor, depth: torch.Tensor | None = None):
-        # Transpose while still uint8: 4× less memory to move than after the cast.
-        image = rgb.permute(0, 3, 1, 2).to(torch.float32)
-        image = torch.clamp(torch.round(self.downscale(image, to_uint8=True)), 0, 255)
+        image = rgb.to(torch.float32)  # channels-last as the camera gives it
+        if not self.identity:
+            # Like Pillow: horizontal pass back to 8 bits, then vertical.
+            image = torch.clamp(torch.round(self.rgb_width(image)), 0, 255)
+            image = torch.clamp(torch.round(self.rgb_height(image)), 0, 255)
+        image = image.permute(0, 3, 1, 2)  # at model resolution: cheap
         if not self.with_depth:
             return image, None
-        depth = depth.to(torch.float32).unsqueeze(1)
-        valid = (depth > 0).to(torch.float32)
-        # Validity and depth·validity filtered together: a normalized convolution.
-        filtered = self.downscale(torch.cat((valid, depth * valid), dim=1), to_uint8=False)
-        weight, total = filtered[:, :1], filtered[:, 1:]
+        depth = depth.to(torch.float32)
+        # A normalized convolution over valid pixels: filter validity and depth together.
+        # Depth is 0 exactly where it is invalid, so depth · validity is depth itself.
+        stacked = torch.stack((torch.clamp(depth, max=1.0), depth), dim=-1)
+        if not self.identity:
+            stacked = self.depth_height(self.depth_width(stacked))
+        weight, total = stacked[..., 0].unsqueeze(1), stacked[..., 1].unsqueeze(1)
         usable = weight >= DEPTH_VALID_WEIGHT
         depth = torch.where(usable, total / torch.where(usable, weight, torch.ones_like(weight)), 0.0)
         return image, torch.clamp(torch.round(depth), 0, 65535)

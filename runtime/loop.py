@@ -151,6 +151,7 @@ class DriveLoop:
             row = telemetry.row()
             row["frame_number"] = frameset.frame_number
             row["timestamp_ms"] = frameset.timestamp_ms
+            row["host_s"] = written_s
             row["wait_ms"] = (ready_s - start_s) * 1e3
             row["infer_ms"] = (inferred_s - ready_s) * 1e3
             row["write_ms"] = (written_s - inferred_s) * 1e3

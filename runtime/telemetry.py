@@ -13,7 +13,8 @@ import numpy as np
 ROW = np.dtype(
     [
         ("frame_number", "<i8"),
-        ("timestamp_ms", "<f8"),
+        ("timestamp_ms", "<f8"),  # device clock
+        ("host_s", "<f8"),  # host clock (time.perf_counter) when the command bytes were written
         ("wait_ms", "<f4"),  # waiting for the frameset
         ("infer_ms", "<f4"),  # preprocessing + inference (one onnxruntime call)
         ("write_ms", "<f4"),  # serial write

@@ -10,12 +10,12 @@ import time
 import numpy as np
 import pytest
 
+from benchmarks.devices import record
 from edge.episodes import iter_chunks, read_episode_meta
 from edge.preprocess import FrameSpec
 from runtime.cli import main as run_main
 from runtime.telemetry import read_telemetry
 from tests.fakes import VescWire
-from tests.realsense_fakes import record
 
 NEUTRAL = 0.5304
 SPEC = FrameSpec(raw_width=424, raw_height=240, downscale=2)

@@ -8,10 +8,10 @@ import time
 import numpy as np
 import pytest
 
+from benchmarks.devices import SoftwareCamera, record
 from edge.preprocess import FrameSpec
 from runtime.errors import SourceEnded, SourceError, SourceStalled
 from runtime.realsense import RealSenseSource, RecordingSource
-from tests.realsense_fakes import SoftwareCamera, record
 
 SPEC = FrameSpec(raw_width=424, raw_height=240, downscale=2)
 

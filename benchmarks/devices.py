@@ -1,8 +1,10 @@
-"""librealsense without a camera: a software_device with color and depth sensors, fed with
-synthetic frames, and recordings made from it with librealsense's own recorder."""
+"""Mocked devices for benchmarks and tests: librealsense without a camera (a software_device
+with color and depth sensors fed with synthetic frames, and recordings made from it with
+librealsense's own recorder), and a VESC whose pseudo-terminal end is only drained."""
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 
@@ -14,6 +16,8 @@ from edge.synthetic import synthetic_frames
 
 
 class SoftwareCamera:
+    """A librealsense software_device shaped like a D435i: depth (Z16) and color (RGB8)."""
+
     def __init__(self, spec: FrameSpec, fps: int = 30):
         self.spec, self.fps = spec, fps
         self.device = rs.software_device()
@@ -61,18 +65,25 @@ class SoftwareCamera:
             self.sensors[stream].on_video_frame(frame)
         self.sent += 1
 
-    def stream(self, count: int | None = None) -> threading.Event:
-        """Feeds framesets at the frame rate from a thread until the returned event is set."""
+    def stream(self, count: int | None = None, sent_at: dict | None = None) -> threading.Event:
+        """Feeds framesets at the frame rate (on a fixed schedule, not drifting) from a thread
+        until the returned event is set; `sent_at[frame_number]` gets each send time
+        (time.perf_counter)."""
         halt = threading.Event()
 
         def feed():
+            start = time.perf_counter()
             index = 0
             while not halt.is_set() and (count is None or index < count):
+                delay = start + index / self.fps - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+                if sent_at is not None:
+                    sent_at[index + 1] = time.perf_counter()
                 self.send(index)
                 index += 1
-                time.sleep(1.0 / self.fps)
 
-        threading.Thread(target=feed, daemon=True).start()
+        threading.Thread(target=feed, name="software-camera", daemon=True).start()
         return halt
 
 
@@ -93,3 +104,26 @@ def record(path, spec: FrameSpec, count: int) -> list[tuple[np.ndarray, np.ndarr
         camera.sensors[stream].close()
     del recorder  # the file is complete once the recorder is gone
     return [camera.frames[i % len(camera.frames)] for i in range(count)]
+
+
+class DrainedPort:
+    """A pseudo-terminal for the VESC whose far end is read and discarded (bytes counted)."""
+
+    def __init__(self):
+        self.master, self._slave = os.openpty()
+        self.port = os.ttyname(self._slave)
+        self.bytes = 0
+        self._running = True
+        threading.Thread(target=self._drain, name="vesc-drain", daemon=True).start()
+
+    def _drain(self) -> None:
+        while self._running:
+            try:
+                self.bytes += len(os.read(self.master, 65536))
+            except OSError:
+                time.sleep(0.01)
+
+    def close(self) -> None:
+        self._running = False
+        os.close(self._slave)
+        os.close(self.master)
