@@ -51,12 +51,14 @@ def test_lost_port_reconnects_and_sends_zero_duty_first(wire):
     vesc = Vesc(wire.port, SteeringSettings(), SpeedSettings(duty=0.1), reconnect_interval_s=0.0)
     with vesc:
         assert vesc.drive(0.0, moving=True) is not None
+        assert wire.wait_for(lambda w: len(w.of("duty")) >= 2)  # opening stop + that drive
         os.close(vesc._port.fd)  # the cable is pulled: the next write fails
         assert vesc.drive(0.0, moving=True) is None
         assert not vesc.connected
         before = len(wire.snapshot())
         command = vesc.drive(0.0, moving=True)
         assert command is not None and vesc.reconnects == 1
+    assert wire.wait_for(lambda w: len(w.snapshot()) >= before + 4)  # stop pair, then drive pair
     after = [type(m).__name__ for _, m in wire.snapshot()[before:]]
     duty_values = [m.duty_cycle for _, m in wire.snapshot()[before:] if type(m).__name__ == "SetDutyCycle"]
     assert after[0] == "SetDutyCycle" and duty_values[0] == 0  # stop first, then drive
