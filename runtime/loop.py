@@ -21,6 +21,8 @@ from runtime.safety import Watchdog
 from runtime.telemetry import Telemetry, summary_line
 from runtime.vesc import Vesc
 
+REOPEN_AFTER_S = 1.0  # a camera silent this long is closed and opened again
+
 
 @dataclass
 class LoopResult:
@@ -106,22 +108,28 @@ class DriveLoop:
         last_steering, last_time_s = 0.0, None
         watchdog_seen = reconnects_seen = 0
         next_summary_s, summary_from = clock() + summary_s, 0
+        stalled_since_s = 0.0
         while not self.stop and (max_steps is None or result.steps < max_steps):
             start_s = clock()
             try:
                 frameset = self.source.read(timeout_s)
             except SourceStalled:
-                # Stale frames: stop, forget the state, re-arm only on fresh frames.
+                # Stale frames: stop, forget the state, re-arm only on fresh frames. A camera
+                # silent for REOPEN_AFTER_S is restarted (it may have been unplugged).
                 vesc.stop()
                 policy.reset()
                 result.stalls += 1
+                stalled_since_s = stalled_since_s or start_s
                 valid_steps, last_frame_number = 0, None
-                self.source.reopen()
+                if clock() - stalled_since_s >= REOPEN_AFTER_S:
+                    self.source.reopen()
+                    stalled_since_s = 0.0
                 continue
             except SourceEnded:
                 result.reason = "end of recording"
                 return
             ready_s = clock()
+            stalled_since_s = 0.0
             drops = 0
             if last_frame_number is not None:
                 drops = max(frameset.frame_number - last_frame_number - 1, 0)

@@ -13,7 +13,7 @@ from runtime.errors import ModelMismatch, SourceError
 from runtime.frames import Frameset, SourceInfo
 
 
-def session_options(threads: int) -> ort.SessionOptions:
+def session_options(threads: int, spinning: bool = False) -> ort.SessionOptions:
     """Options for a small graph on 2 cores, next to the camera's and the watchdog's threads.
 
     One intra-op thread (measured faster than two for these graphs, see benchmarks/), no
@@ -25,7 +25,7 @@ def session_options(threads: int) -> ort.SessionOptions:
     options.inter_op_num_threads = 1
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    options.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
     return options
 
 

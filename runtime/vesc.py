@@ -86,6 +86,7 @@ class Vesc:
         self.last_command_s = 0.0  # clock time of the last fresh command (not stops)
         self.stopped = True
         self.reconnects = 0
+        self._closed = False
         self._stop_bytes = encode_duty(0.0) + encode_servo(steering.neutral_servo)
 
     def __enter__(self) -> Vesc:
@@ -109,6 +110,7 @@ class Vesc:
                 except (serial.SerialException, OSError):
                     pass
                 self._port = None
+            self._closed = True  # no reconnecting after this (e.g. a late signal handler)
 
     def _open(self) -> serial.Serial:
         return serial.Serial(self.port_name, self.baud, timeout=0, write_timeout=0.05)
@@ -140,6 +142,8 @@ class Vesc:
             return self._write(self._stop_bytes)
 
     def _write(self, payload: bytes) -> bool:
+        if self._closed:
+            return False
         if self._port is None and not self._reconnect():
             return False
         try:

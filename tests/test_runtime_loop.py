@@ -128,7 +128,7 @@ def test_stalled_source_stops_the_car_resets_and_keeps_waiting(wire):
     loop, vesc = make_loop(wire, source, policy)
 
     def stall_then_stop():
-        assert wire.wait_for(lambda w: source.reopened >= 2, 3.0)
+        assert wire.wait_for(lambda w: source.reopened >= 2, 5.0)  # once a second while silent
         loop.stop.set("test")
         return 0.0
 

@@ -67,3 +67,13 @@ def test_lost_port_reconnects_and_sends_zero_duty_first(wire):
 def test_missing_port_is_an_actuator_error_naming_it():
     with pytest.raises(ActuatorError, match="VESC port /dev/does-not-exist: cannot open"):
         Vesc("/dev/does-not-exist", SteeringSettings(), SpeedSettings()).__enter__()
+
+
+def test_after_closing_nothing_reopens_the_port(wire):
+    vesc = Vesc(wire.port, SteeringSettings(), SpeedSettings(), reconnect_interval_s=0.0)
+    with vesc:
+        pass
+    assert wire.wait_for(lambda w: len(w.of("servo")) >= 2)  # the opening and the closing stop
+    count = len(wire.snapshot())
+    assert vesc.stop() is False and vesc.drive(0.0, moving=True) is None  # e.g. a late signal
+    assert not vesc.connected and len(wire.snapshot()) == count

@@ -1,0 +1,319 @@
+"""`edge-bench`: latency and throughput of the real `edge-run` loop on pinned cores, with
+mocked devices (a librealsense software_device for the camera, a drained pseudo-terminal
+for the VESC), beside the paper-style pipeline (Pillow + torch eager) and onnxruntime with
+default options, measured in the same process.
+
+Writes `results.json` (one record per model × setting), `results.md` and `latency.png`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+from tqdm import tqdm
+
+import edge
+from edge.models import ARCHITECTURES
+from edge.preprocess import FrameSpec
+from edge.synthetic import synthetic_frames
+from runtime.config import load_config
+from runtime.loop import DriveLoop, StopRequest
+from runtime.policy import OnnxPolicy, session_options
+from runtime.synthetic import SyntheticSource
+from runtime.telemetry import Telemetry
+from runtime.vesc import Vesc
+
+SPEC = FrameSpec()  # the car's camera: 848×480, 4× down to 212×120
+STAGES = ("wait_ms", "infer_ms", "write_ms", "total_ms")
+
+
+def percentiles(values: np.ndarray) -> dict[str, float]:
+    values = np.asarray(values, dtype=np.float64)
+    return {
+        "p50": float(np.percentile(values, 50)),
+        "p90": float(np.percentile(values, 90)),
+        "p99": float(np.percentile(values, 99)),
+        "max": float(values.max()),
+    }
+
+
+def cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def export_models(architectures, directory: Path, parity_steps: int) -> dict[str, Path]:
+    """Untrained, seeded models (latency does not depend on the weights), cached on disk."""
+    import torch
+
+    from edge.camera import Intrinsics
+    from edge.models import build_model, save_checkpoint
+    from export.onnx_export import export_checkpoint
+
+    directory.mkdir(parents=True, exist_ok=True)
+    paths = {}
+    for architecture in tqdm(architectures, desc="export", unit="model"):
+        path = directory / f"{architecture}.onnx"
+        if not path.exists():
+            torch.manual_seed(0)
+            model = build_model(architecture, intrinsics=Intrinsics.from_fov(848, 480, 69.0, 42.0))
+            checkpoint = save_checkpoint(directory / f"{architecture}.pt", model)
+            export_checkpoint(checkpoint, path, parity_steps=parity_steps)
+        paths[architecture] = path
+    return paths
+
+
+def run_loop(
+    model: Path, steps: int, fps: float | None, threads: int = 1, spinning: bool = False
+) -> tuple[dict, np.ndarray]:
+    """The edge-run loop for `steps` steps. fps None: frames from memory as fast as the loop
+    takes them (throughput); otherwise frames pushed through a librealsense software_device
+    at `fps` (drops, and latency from the moment a frameset was handed to librealsense)."""
+    from benchmarks.devices import DrainedPort, SoftwareCamera
+    from runtime.realsense import RealSenseSource
+
+    config = load_config(None, {"output.summary_s": 0.0, "model.threads": threads, "camera.timeout_ms": 1000})
+    policy = OnnxPolicy(model, options=session_options(threads, spinning))
+    port = DrainedPort()
+    telemetry = Telemetry(capacity=max(steps, 256))
+    sent_at: dict[int, float] = {}
+    halt = None
+    if fps is None:
+        source = SyntheticSource(SPEC, paced=False)
+    else:
+        camera = SoftwareCamera(SPEC, fps=int(fps))
+        source = RealSenseSource(848, 480, int(fps), align_depth_to_color=False, device=camera.device)
+    try:
+        with source, Vesc(port.port, config.steering, config.speed) as vesc:
+            if fps is not None:
+                halt = camera.stream(sent_at=sent_at)
+            loop = DriveLoop(
+                source, policy, vesc, config, telemetry, stop=StopRequest(), print_fn=lambda *a, **k: None
+            )
+            result = loop.run(max_steps=steps)
+    finally:
+        if halt is not None:
+            halt.set()
+        port.close()
+    rows = telemetry.recent(steps)
+    record = {stage: percentiles(rows[stage]) for stage in STAGES}
+    span_s = rows["host_s"][-1] - rows["host_s"][0]
+    record["fps"] = float((len(rows) - 1) / span_s) if span_s > 0 else 0.0
+    record["steps"] = int(len(rows))
+    record["drops"] = int(result.drops)
+    if fps is not None:
+        e2e = [
+            1e3 * (row["host_s"] - sent_at[row["frame_number"]])
+            for row in rows
+            if row["frame_number"] in sent_at
+        ]
+        record["frame_to_command_ms"] = percentiles(e2e)
+        record["offered_fps"] = fps
+    return record, rows["total_ms"].copy()
+
+
+def paper_baseline(architecture: str, steps: int) -> dict:
+    """The paper's way on the car: Pillow Lanczos resize, then a torch eager step."""
+    import torch
+    from PIL import Image
+
+    from edge.camera import Intrinsics
+    from edge.models import build_model
+
+    torch.manual_seed(0)
+    model = build_model(architecture, intrinsics=Intrinsics.from_fov(848, 480, 69.0, 42.0)).eval()
+    state = model.initial_state(1)
+    frames = list(synthetic_frames(SPEC, 8, seed=4))
+    size = (SPEC.model_width, SPEC.model_height)
+    times = []
+    with torch.no_grad():
+        for index in range(steps):
+            rgb, depth = frames[index % len(frames)]
+            start = time.perf_counter()
+            small = np.asarray(Image.fromarray(rgb).resize(size, Image.LANCZOS), dtype=np.float32) / 255.0
+            channels = [torch.from_numpy(small).permute(2, 0, 1)]
+            if model.config.uses_depth:
+                metres = Image.fromarray(depth.astype(np.float32) * 0.001, mode="F").resize(
+                    size, Image.LANCZOS
+                )
+                channels.append(torch.from_numpy(np.asarray(metres))[None])
+            steering, state = model.step(torch.cat(channels)[None], state)
+            float(steering[0])
+            times.append((time.perf_counter() - start) * 1e3)
+    return {"step_ms": percentiles(times[min(5, steps // 10) :])}
+
+
+def default_session_baseline(model: Path, steps: int) -> dict:
+    """Our ONNX file with onnxruntime's default session options."""
+    session = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"])
+    policy = OnnxPolicy(model)
+    feeds = {spec.input: np.zeros(spec.shape, np.float32) for spec in policy.metadata.state}
+    frames = list(synthetic_frames(SPEC, 8, seed=4))
+    times = []
+    for index in range(steps):
+        rgb, depth = frames[index % len(frames)]
+        feeds["rgb"] = rgb[None]
+        if policy.uses_depth:
+            feeds["depth"] = depth[None]
+        start = time.perf_counter()
+        session.run(None, feeds)
+        times.append((time.perf_counter() - start) * 1e3)
+    return {"step_ms": percentiles(times[min(5, steps // 10) :])}
+
+
+def int8_variant(model: Path, frames: int) -> tuple[Path, float]:
+    """A QDQ int8 copy calibrated on synthetic frames; its steering error against fp32."""
+    from export.quantize import quantize_model
+
+    calibration = model.with_suffix(".calibration.npz")
+    pairs = list(synthetic_frames(SPEC, frames, seed=6))
+    np.savez(calibration, rgb=np.stack([p[0] for p in pairs]), depth=np.stack([p[1] for p in pairs]))
+    int8 = model.with_suffix(".int8.onnx")
+    report = quantize_model(model, int8, calibration)
+    return int8, report.steering_max_abs_error_rad
+
+
+def markdown(records: list[dict], cpu: str) -> str:
+    lines = [
+        f"Loop latency on {cpu}, {len(os.sched_getaffinity(0))} cores, mocked camera and VESC "
+        "(ms; `infer` = preprocessing + inference in one onnxruntime call; `e2e` = frameset ready "
+        "→ command bytes written; `frame→cmd` = frameset handed to librealsense → bytes written).",
+        "",
+        "| model | setting | MMAC | infer p50 | e2e p50 | e2e p99 | e2e max | fps (unthrottled) | "
+        "GFLOP/s | paper-style p50 | × paper | ORT default p50 | × default | drops @30 | drops @60 "
+        "| frame→cmd p99 @30 |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in records:
+        loop = r["memory"]
+        cells = [
+            r["model"],
+            r["setting"],
+            f"{r['macs'] / 1e6:.0f}",
+            f"{loop['infer_ms']['p50']:.2f}",
+            f"{loop['total_ms']['p50']:.2f}",
+            f"{loop['total_ms']['p99']:.2f}",
+            f"{loop['total_ms']['max']:.2f}",
+            f"{loop['fps']:.0f}",
+            f"{2 * r['macs'] / (loop['infer_ms']['p50'] * 1e6):.1f}",
+        ]
+        for key in ("paper", "ort_default"):
+            if key in r:
+                baseline = r[key]["step_ms"]["p50"]
+                cells += [f"{baseline:.2f}", f"{baseline / loop['total_ms']['p50']:.2f}"]
+            else:
+                cells += ["", ""]
+        for key in ("paced_30", "paced_60"):
+            cells.append(str(r[key]["drops"]) if key in r else "")
+        cells.append(f"{r['paced_30']['frame_to_command_ms']['p99']:.2f}" if "paced_30" in r else "")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(latencies: dict[str, np.ndarray], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = list(latencies)
+    figure, axis = plt.subplots(figsize=(max(6, 0.55 * len(labels) + 2), 4.5))
+    axis.boxplot([latencies[label] for label in labels], showfliers=True, whis=(1, 99))
+    axis.set_xticks(range(1, len(labels) + 1), labels, rotation=60, ha="right", fontsize=8)
+    axis.axhline(1000 / 30, color="tab:red", linestyle="--", linewidth=1, label="33.3 ms (30 fps)")
+    axis.axhline(1000 / 60, color="tab:orange", linestyle=":", linewidth=1, label="16.7 ms (60 fps)")
+    axis.set_ylabel("end-to-end latency per step (ms)")
+    axis.set_title("edge-run loop, mocked devices (whiskers p1–p99)")
+    axis.legend(loc="upper left", fontsize=8)
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="edge-bench", description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--models", nargs="*", default=list(ARCHITECTURES), help="architectures (default: all 20)"
+    )
+    parser.add_argument("--steps", type=int, default=1000, help="loop steps per model (unthrottled)")
+    parser.add_argument("--paced-frames", type=int, default=300, help="frames offered at 30 and at 60 fps")
+    parser.add_argument("--baseline-steps", type=int, default=100, help="steps for each baseline")
+    parser.add_argument("--explore", nargs="*", default=["early-lstm"], help="models for the settings sweep")
+    parser.add_argument("--cores", default="0,1", help="CPU cores to pin to (default 0,1)")
+    parser.add_argument("--out", type=Path, default=Path("out/bench"), help="output directory")
+    parser.add_argument("--quick", action="store_true", help="CI smoke: EARLY-LSTM, few steps, < 1 minute")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.models, args.explore = ["early-lstm"], []
+        args.steps, args.paced_frames, args.baseline_steps = 100, 60, 20
+    unknown = sorted(set(args.models + args.explore) - set(ARCHITECTURES))
+    if unknown:
+        parser.error(f"unknown architectures {', '.join(unknown)}; choose from {', '.join(ARCHITECTURES)}")
+    cores = {int(core) for core in args.cores.split(",")}
+    os.sched_setaffinity(0, cores & set(range(os.cpu_count() or 1)) or cores)
+    warnings.simplefilter("ignore")
+
+    from benchmarks.macs import count_macs
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    paths = export_models(
+        sorted(set(args.models + args.explore)), args.out / "models", 2 if args.quick else 32
+    )
+    cpu = cpu_name()
+    environment = {
+        "cpu": cpu,
+        "cores": sorted(os.sched_getaffinity(0)),
+        "python": platform.python_version(),
+        "onnxruntime": ort.__version__,
+        "numpy": np.__version__,
+        "edge": edge.__version__,
+    }
+    try:
+        import torch
+
+        environment["torch"] = torch.__version__
+    except ImportError:
+        pass
+    records, latencies = [], {}
+    plan = [(m, "1 thread, no spin (edge-run)", 1, False, False) for m in args.models]
+    for m in args.explore:
+        plan += [(m, "2 threads, no spin", 2, False, False), (m, "2 threads, spin", 2, True, False)]
+        plan += [(m, "1 thread, spin", 1, True, False), (m, "int8, 1 thread", 1, False, True)]
+    for architecture, setting, threads, spinning, int8 in tqdm(plan, desc="bench", unit="run"):
+        model = paths[architecture]
+        record = {"model": architecture, "setting": setting, **environment}
+        if int8:
+            model, record["int8_steering_max_abs_error_rad"] = int8_variant(model, 16)
+        record["macs"] = count_macs(paths[architecture])
+        record["memory"], totals = run_loop(model, args.steps, None, threads, spinning)
+        if setting.endswith("(edge-run)"):
+            record["paced_30"], _ = run_loop(model, args.paced_frames, 30, threads, spinning)
+            record["paced_60"], _ = run_loop(model, args.paced_frames, 60, threads, spinning)
+            record["paper"] = paper_baseline(architecture, args.baseline_steps)
+            record["ort_default"] = default_session_baseline(model, args.baseline_steps)
+            latencies[architecture] = totals
+        records.append(record)
+    (args.out / "results.json").write_text(json.dumps(records, indent=2))
+    table = markdown(records, cpu)
+    (args.out / "results.md").write_text(table)
+    plot(latencies, args.out / "latency.png")
+    print(table)
+    print(f"wrote {args.out / 'results.json'}, {args.out / 'results.md'}, {args.out / 'latency.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

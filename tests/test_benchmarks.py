@@ -1,0 +1,53 @@
+"""edge-bench: the MAC counter on a graph counted by hand, and the quick run end to end."""
+
+from __future__ import annotations
+
+import json
+
+import onnx
+from onnx import TensorProto, helper, numpy_helper
+
+from benchmarks.bench import main as bench_main
+from benchmarks.macs import count_macs
+
+
+def test_macs_are_counted_per_conv_matmul_and_gemm(tmp_path):
+    import numpy as np
+
+    weight = numpy_helper.from_array(np.zeros((8, 3, 5, 5), np.float32), "w")
+    matrix = numpy_helper.from_array(np.zeros((14, 6), np.float32), "m")
+    gemm_w = numpy_helper.from_array(np.zeros((2, 8 * 6 * 6), np.float32), "g")
+    nodes = [
+        helper.make_node("Conv", ["x", "w"], ["c"], strides=[2, 2]),  # 8×6×14 out, 3·5·5 each
+        helper.make_node("MatMul", ["c", "m"], ["mm"]),  # [1, 8, 6, 14] @ [14, 6]
+        helper.make_node("Flatten", ["mm"], ["f"]),
+        helper.make_node("Gemm", ["f", "g"], ["y"], transB=1),  # [1, 288] @ [288, 2]
+    ]
+    graph = helper.make_graph(
+        nodes,
+        "g",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 3, 15, 31])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 2])],
+        [weight, matrix, gemm_w],
+    )
+    path = tmp_path / "tiny.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 19)]), path)
+    expected = 8 * 6 * 14 * 3 * 25 + 8 * 6 * 6 * 14 + 2 * 288
+    assert count_macs(path) == expected
+
+
+def test_quick_run_writes_json_table_and_plot(tmp_path, capsys):
+    assert bench_main(["--quick", "--out", str(tmp_path)]) == 0
+    (record,) = json.loads((tmp_path / "results.json").read_text())
+    assert record["model"] == "early-lstm" and record["cpu"]
+    loop = record["memory"]
+    assert (
+        loop["steps"] == 100
+        and 0 < loop["total_ms"]["p50"] <= loop["total_ms"]["p99"] <= loop["total_ms"]["max"]
+    )
+    assert loop["fps"] > 0 and record["macs"] > 100e6
+    assert record["paced_30"]["offered_fps"] == 30 and record["paced_30"]["drops"] >= 0
+    assert record["paced_30"]["frame_to_command_ms"]["p50"] >= record["paced_30"]["total_ms"]["p50"]
+    assert record["paper"]["step_ms"]["p50"] > 0 and record["ort_default"]["step_ms"]["p50"] > 0
+    assert (tmp_path / "latency.png").stat().st_size > 1000
+    assert "| early-lstm |" in (tmp_path / "results.md").read_text()
