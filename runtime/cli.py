@@ -25,7 +25,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--config", help="TOML file with every setting (see runtime/deploy/car.toml)")
     parser.add_argument("--model", help="exported ONNX model (overrides model.path)")
     parser.add_argument("--port", help="VESC serial port (overrides vesc.port)")
-    parser.add_argument("--source", choices=("realsense", "bag", "synthetic"), help="frame source")
+    parser.add_argument("--source", choices=("realsense", "bag", "synthetic", "sim"), help="frame source")
+    parser.add_argument(
+        "--sim", metavar="TRACK", help="drive the simulated car on TRACK; implies --source sim"
+    )
+    parser.add_argument("--laps", type=float, help="simulated laps before the run ends (sim.laps)")
     parser.add_argument("--bag", help="replay a RealSense recording (.bag/.db3); implies --source bag")
     parser.add_argument("--fps", type=int, help="camera frame rate (30 or 60)")
     parser.add_argument("--duty", type=float, help="constant duty cycle while armed (speed.mode duty)")
@@ -48,6 +52,8 @@ def make_source(config: RunConfig, frame: FrameSpec) -> FrameSource:
         from runtime.synthetic import SyntheticSource
 
         return SyntheticSource(frame, fps=config.camera.fps)
+    if kind == "sim":
+        return make_simulation(config, frame)
     from runtime.realsense import RealSenseSource
 
     return RealSenseSource(
@@ -56,6 +62,30 @@ def make_source(config: RunConfig, frame: FrameSpec) -> FrameSource:
         config.camera.fps,
         align_depth_to_color=frame.depth_aligned_to_color,
         serial=config.camera.serial,
+    )
+
+
+def make_simulation(config: RunConfig, frame: FrameSpec):
+    """The simulated car (its VESC on a pseudo-terminal) rendering the model's raw resolution."""
+    try:
+        from edge.sim.car import CarParameters
+        from edge.sim.devices import Simulation
+        from edge.sim.track import Track, TrackError
+        from edge.sim.world import CameraModel
+    except ImportError as error:
+        raise ConfigError(f"the simulator needs its extra: pip install 'edge-drive[sim]' ({error})") from None
+    try:
+        track = Track.load(config.sim.track)
+    except TrackError as error:
+        raise ConfigError(f"sim.track: {error}") from None
+    return Simulation(
+        track,
+        CameraModel(width=frame.raw_width, height=frame.raw_height),
+        fps=config.camera.fps,
+        laps=config.sim.laps,
+        steering=config.steering,
+        speed=config.speed,
+        car=CarParameters(actuation_delay_s=config.sim.actuation_delay_ms / 1000.0),
     )
 
 
@@ -80,7 +110,8 @@ def run(config: RunConfig, max_steps: int | None = None) -> int:
         stop = StopRequest()
         telemetry = Telemetry(config.output.telemetry or None)
         recorder = None
-        vesc = Vesc(config.vesc.port, config.steering, config.speed, config.vesc.baud)
+        port = getattr(source, "port", config.vesc.port)  # the simulator brings its own VESC
+        vesc = Vesc(port, config.steering, config.speed, config.vesc.baud)
         with vesc:
             install_signal_handlers(stop, vesc)
             if config.output.record:
@@ -95,8 +126,7 @@ def run(config: RunConfig, max_steps: int | None = None) -> int:
             who = "teleop " + config.teleop.device if human else driver.metadata.architecture
             info = source.info
             print(
-                f"edge-run: {who} on {info.name} {info.width}x{info.height}@{info.fps:g}, "
-                f"VESC {config.vesc.port}",
+                f"edge-run: {who} on {info.name} {info.width}x{info.height}@{info.fps:g}, VESC {port}",
                 flush=True,
             )
             loop = DriveLoop(source, driver, vesc, config, telemetry, recorder, stop)
@@ -107,6 +137,8 @@ def run(config: RunConfig, max_steps: int | None = None) -> int:
                 if recorder is not None:
                     recorder.close()
                     print(f"edge-run: recorded {recorder.frames} frames to {recorder.directory}", flush=True)
+        if hasattr(source, "report"):
+            print(source.report.summary(), flush=True)
     counts = f"{result.steps} steps, {result.drops} dropped frames, {result.stalls} stalls"
     print(f"edge-run: stopped ({result.reason}) after {counts}")
     return 0
@@ -117,7 +149,9 @@ def main(argv: list[str] | None = None) -> int:
     overrides = {
         "model.path": args.model,
         "vesc.port": args.port,
-        "camera.source": "bag" if args.bag else args.source,
+        "camera.source": "bag" if args.bag else "sim" if args.sim else args.source,
+        "sim.track": args.sim,
+        "sim.laps": args.laps,
         "camera.bag": args.bag,
         "camera.fps": args.fps,
         "speed.duty": args.duty,

@@ -22,7 +22,7 @@ class ModelSettings:
 
 @dataclass
 class CameraSettings:
-    source: str = "realsense"  # realsense | bag | synthetic
+    source: str = "realsense"  # realsense | bag | synthetic | sim
     bag: str = ""  # recording to replay when source = "bag" (.bag or .db3)
     fps: int = 30
     serial: str = ""  # RealSense serial number; empty = the first camera found
@@ -64,6 +64,15 @@ class SafetySettings:
 
 
 @dataclass
+class SimSettings:
+    """The simulated car and track (camera.source = "sim"; needs the `sim` extra)."""
+
+    track: str = "test-hall"  # a shipped layout or a track file
+    laps: float = 2.0  # end the run after this many laps (or at a crash)
+    actuation_delay_ms: float = 0.0  # model latency injected as actuation delay
+
+
+@dataclass
 class TeleopSettings:
     """A human driver on a gamepad or wheel instead of the model (for recording drives)."""
 
@@ -91,10 +100,11 @@ class RunConfig:
     speed: SpeedSettings = field(default_factory=SpeedSettings)
     safety: SafetySettings = field(default_factory=SafetySettings)
     teleop: TeleopSettings = field(default_factory=TeleopSettings)
+    sim: SimSettings = field(default_factory=SimSettings)
     output: OutputSettings = field(default_factory=OutputSettings)
 
     def validate(self) -> RunConfig:
-        _choice("camera.source", self.camera.source, ("realsense", "bag", "synthetic"))
+        _choice("camera.source", self.camera.source, ("realsense", "bag", "synthetic", "sim"))
         _choice("camera.fps", self.camera.fps, (6, 15, 30, 60, 90))
         _range("camera.timeout_ms", self.camera.timeout_ms, 10, 5000)
         if self.camera.source == "bag" and not self.camera.bag:
@@ -116,6 +126,8 @@ class RunConfig:
         _range("safety.arm_frames", self.safety.arm_frames, 1, 1000)
         _range("output.summary_s", self.output.summary_s, 0.0, 3600.0)
         _range("teleop.max_steering_rad", self.teleop.max_steering_rad, 0.0, 1.0)
+        _range("sim.laps", self.sim.laps, 0.01, 1000.0)
+        _range("sim.actuation_delay_ms", self.sim.actuation_delay_ms, 0.0, 1000.0)
         return self
 
 

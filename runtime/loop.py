@@ -125,8 +125,8 @@ class DriveLoop:
                     self.source.reopen()
                     stalled_since_s = 0.0
                 continue
-            except SourceEnded:
-                result.reason = "end of recording"
+            except SourceEnded as ended:
+                result.reason = str(ended) or "end of recording"
                 return
             ready_s = clock()
             stalled_since_s = 0.0

@@ -16,7 +16,8 @@ class PtyVesc:
     device; this side decodes every frame with pyvesc's own decoder and keeps
     (arrival time, message) in `messages`. Used by the demo, the benchmarks and the tests."""
 
-    def __init__(self):
+    def __init__(self, on_message=None):
+        self.on_message = on_message  # called from the reader thread with each decoded message
         self.master, slave = os.openpty()
         self.port = os.ttyname(slave)
         self._slave = slave  # kept open so the master never sees EOF between openings
@@ -44,6 +45,8 @@ class PtyVesc:
                 if message is not None:
                     with self._lock:
                         self.messages.append((now, message))
+                    if self.on_message is not None:
+                        self.on_message(message)
 
     def close(self) -> None:
         self._running = False

@@ -223,7 +223,7 @@ class RecordingSource:
         while True:
             ok, frames = self._pipeline.try_wait_for_frames(max(int(timeout_s * 1000), 1000))
             if not ok:
-                raise SourceEnded(f"{self.path}: end of recording")
+                raise SourceEnded("end of recording")
             frameset = _to_frameset(frames, self._align)
             if frameset is not None:
                 return frameset

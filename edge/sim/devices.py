@@ -1,0 +1,157 @@
+"""The simulator as runtime devices: a camera source and a VESC on a pseudo-terminal.
+
+`edge-run --sim TRACK` drives the exact loop, model and serial encoding used on the car: the
+simulated VESC decodes the real bytes (pyvesc) and turns servo and duty into commands for the
+simulated car. The simulation runs in lockstep with the camera rate in simulated time: each
+frame waits for the loop's command on the previous frame, so results do not depend on how
+fast the host renders.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from edge.sim.car import Car, CarParameters
+from edge.sim.drive import start_state
+from edge.sim.track import Track
+from edge.sim.world import CameraModel, World
+from runtime.config import SpeedSettings, SteeringSettings
+from runtime.errors import SourceEnded
+from runtime.frames import Frameset, SourceInfo
+from runtime.pty_vesc import PtyVesc
+from runtime.vesc import SetServoPosition
+
+COMMAND_WAIT_S = 1.0  # wall-clock wait for the loop's command before the next frame
+
+
+@dataclass
+class SimReport:
+    track: str
+    laps: float = 0.0
+    crashed: bool = False
+    crash_position: tuple[float, float] | None = None
+    crash_fraction: float | None = None  # where along the lap, 0 … 1
+    lap_times_s: list[float] = field(default_factory=list)
+    frames: int = 0
+    steering: list[float] = field(default_factory=list)
+    trajectory: list[tuple[float, float]] = field(default_factory=list)
+
+    def summary(self) -> str:
+        steering = np.asarray(self.steering)
+        changes = np.abs(np.diff(steering)) if len(steering) > 1 else np.zeros(1)
+        crash = (
+            f"crashed at ({self.crash_position[0]:.2f}, {self.crash_position[1]:.2f}) m, "
+            f"{100 * self.crash_fraction:.0f}% into the lap"
+            if self.crashed
+            else "no crash"
+        )
+        laps = ", ".join(f"{t:.1f} s" for t in self.lap_times_s) or "none complete"
+        return (
+            f"sim {self.track}: {self.laps:.2f} laps, {crash}; lap times {laps}; "
+            f"mean |Δ steering| {changes.mean():.4f} rad, max {changes.max():.4f} rad "
+            f"over {self.frames} frames"
+        )
+
+
+class Simulation:
+    """One car on one track: `source` (a FrameSource) and `vesc.port` (for edge-run)."""
+
+    def __init__(
+        self,
+        track: Track,
+        camera: CameraModel,
+        fps: float = 30.0,
+        laps: float = 1.0,
+        steering: SteeringSettings | None = None,
+        speed: SpeedSettings | None = None,
+        car: CarParameters | None = None,
+        seed: int = 0,
+    ):
+        self.track, self.camera, self.fps, self.target_laps = track, camera, fps, laps
+        self.steering_settings = steering or SteeringSettings()
+        self.car = Car(
+            start_state(track), car or CarParameters(), self.steering_settings, speed or SpeedSettings()
+        )
+        self.world = World(track, camera, seed=seed)
+        self.report = SimReport(track.name)
+        self._commanded = threading.Event()
+        self.vesc = PtyVesc(on_message=self._on_message)
+        self.port = self.vesc.port
+        self._previous_s = track.project((self.car.state.x, self.car.state.y))[0]
+        self._unwrapped = 0.0
+        self._lap_started_s = 0.0
+
+    def _on_message(self, message) -> None:
+        name = type(message).__name__
+        if isinstance(message, SetServoPosition):
+            self.car.command(servo=message.servo_pos)
+            self._commanded.set()  # the loop answers each frame with duty, then servo
+        elif name == "SetDutyCycle":
+            self.car.command(duty=message.duty_cycle / 100_000)
+        elif name == "SetRPM":
+            self.car.command(erpm=float(message.rpm))
+
+    def close(self) -> None:
+        self.world.close()
+        self.vesc.close()
+
+    # FrameSource interface
+    @property
+    def info(self) -> SourceInfo:
+        cam = self.camera
+        return SourceInfo(
+            name=f"simulator ({self.track.name})",
+            width=cam.width,
+            height=cam.height,
+            fps=self.fps,
+            has_depth=True,
+            depth_aligned_to_color=True,
+            depth_units_m=0.001,
+            intrinsics=cam.intrinsics,
+            realtime=False,
+        )
+
+    def __enter__(self) -> Simulation:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def reopen(self) -> bool:
+        return True
+
+    def read(self, timeout_s: float) -> Frameset:
+        report = self.report
+        if report.frames > 0:
+            self._commanded.wait(COMMAND_WAIT_S)  # lockstep: the command for the last frame
+            self._commanded.clear()
+            self._advance(1.0 / self.fps)
+        if report.crashed:
+            raise SourceEnded(f"crashed after {report.laps:.2f} laps")
+        if report.laps >= self.target_laps:
+            raise SourceEnded(f"completed {report.laps:.2f} laps")
+        rgb, depth = self.world.render(self.car.state)
+        report.frames += 1
+        return Frameset.of(rgb, depth, report.frames, 1000.0 * self.car.time_s)
+
+    def _advance(self, dt: float) -> None:
+        car, track, report = self.car, self.track, self.report
+        car.advance(dt)
+        s, lateral, _ = track.project((car.state.x, car.state.y))
+        step = (s - self._previous_s + track.length_m / 2) % track.length_m - track.length_m / 2
+        self._previous_s = s
+        self._unwrapped += step
+        laps = self._unwrapped / track.length_m
+        if int(laps) > int(report.laps) and laps > 0:
+            report.lap_times_s.append(car.time_s - self._lap_started_s)
+            self._lap_started_s = car.time_s
+        report.laps = laps
+        report.steering.append(car.state.steering_rad)
+        report.trajectory.append((car.state.x, car.state.y))
+        if abs(lateral) > track.width_m / 2 - car.parameters.half_width_m:
+            report.crashed = True
+            report.crash_position = (car.state.x, car.state.y)
+            report.crash_fraction = s / track.length_m
