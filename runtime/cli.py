@@ -30,6 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--sim", metavar="TRACK", help="drive the simulated car on TRACK; implies --source sim"
     )
     parser.add_argument("--laps", type=float, help="simulated laps before the run ends (sim.laps)")
+    parser.add_argument("--plot", metavar="PNG", help="with --sim: the trajectory over the track map")
     parser.add_argument("--bag", help="replay a RealSense recording (.bag/.db3); implies --source bag")
     parser.add_argument("--fps", type=int, help="camera frame rate (30 or 60)")
     parser.add_argument("--duty", type=float, help="constant duty cycle while armed (speed.mode duty)")
@@ -139,6 +140,9 @@ def run(config: RunConfig, max_steps: int | None = None) -> int:
                     print(f"edge-run: recorded {recorder.frames} frames to {recorder.directory}", flush=True)
         if hasattr(source, "report"):
             print(source.report.summary(), flush=True)
+            if config.sim.plot:
+                source.report.plot(source.track, config.sim.plot)
+                print(f"edge-run: wrote {config.sim.plot}", flush=True)
     counts = f"{result.steps} steps, {result.drops} dropped frames, {result.stalls} stalls"
     print(f"edge-run: stopped ({result.reason}) after {counts}")
     return 0
@@ -152,6 +156,7 @@ def main(argv: list[str] | None = None) -> int:
         "camera.source": "bag" if args.bag else "sim" if args.sim else args.source,
         "sim.track": args.sim,
         "sim.laps": args.laps,
+        "sim.plot": args.plot,
         "camera.bag": args.bag,
         "camera.fps": args.fps,
         "speed.duty": args.duty,

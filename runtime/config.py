@@ -70,6 +70,7 @@ class SimSettings:
     track: str = "test-hall"  # a shipped layout or a track file
     laps: float = 2.0  # end the run after this many laps (or at a crash)
     actuation_delay_ms: float = 0.0  # model latency injected as actuation delay
+    plot: str = ""  # PNG of the trajectory over the track map; empty = none
 
 
 @dataclass

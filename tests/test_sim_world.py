@@ -74,3 +74,33 @@ def test_the_real_loop_drives_the_simulated_car_through_the_pty(exported_model, 
     # 40 frames at 30 fps, armed after 5, accelerating towards 0.8 m/s: a few decimetres.
     assert 0.003 < laps < 0.05
     assert "over 40 frames" in summary
+
+
+def test_expert_episodes_are_written_in_the_recording_format(tmp_path):
+    from edge.episodes import iter_chunks, read_episode_meta
+    from edge.sim.generate import expert_episode
+
+    track = Track.load("oval")
+    camera = CameraModel(width=212, height=120)
+    episode = expert_episode(track, tmp_path, camera, laps=0.02, seed=3)
+    meta = read_episode_meta(episode)
+    assert (
+        meta["driver"] == "expert"
+        and meta["track"] == "oval"
+        and (meta["width"], meta["height"]) == (212, 120)
+    )
+    chunks = list(iter_chunks(episode))
+    frames = sum(len(chunk["frame_number"]) for chunk in chunks)
+    assert frames == meta["frames"] > 0
+    steering = np.concatenate([chunk["steering_rad"] for chunk in chunks])
+    servo = np.concatenate([chunk["servo"] for chunk in chunks])
+    assert np.allclose(servo, np.clip(-1.2135 * steering + 0.5304, 0.15, 0.85), atol=1e-6)
+    assert chunks[0]["rgb"].shape[1:] == (120, 212, 3) and chunks[0]["depth"].dtype == np.uint16
+
+
+def test_trajectory_plot_is_written(exported_model, tmp_path, capsys):
+    plot = tmp_path / "run.png"
+    code = run_main(
+        ["--model", str(exported_model), "--sim", "oval", "--max-steps", "10", "--plot", str(plot)]
+    )
+    assert code == 0 and plot.stat().st_size > 5000

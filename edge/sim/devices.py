@@ -39,6 +39,35 @@ class SimReport:
     steering: list[float] = field(default_factory=list)
     trajectory: list[tuple[float, float]] = field(default_factory=list)
 
+    def plot(self, track: Track, path) -> None:
+        """The trajectory over the track map, top-down, as a PNG."""
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        normal = np.stack((-track.tangent[:, 1], track.tangent[:, 0]), axis=1)
+        figure, axis = plt.subplots(figsize=(7, 5))
+        for side in (1, -1):
+            edge = track.centreline + side * track.width_m / 2 * normal
+            edge = np.vstack((edge, edge[:1]))
+            axis.plot(edge[:, 0], edge[:, 1], color="0.3", linewidth=1.5)
+        centre = np.vstack((track.centreline, track.centreline[:1]))
+        axis.plot(centre[:, 0], centre[:, 1], color="0.7", linewidth=0.8, linestyle="--")
+        if self.trajectory:
+            path_xy = np.asarray(self.trajectory)
+            axis.plot(path_xy[:, 0], path_xy[:, 1], color="tab:blue", linewidth=1.5, label="car")
+        if self.crashed:
+            axis.plot(*self.crash_position, marker="x", color="tab:red", markersize=12, mew=3, label="crash")
+        axis.set_aspect("equal")
+        axis.set_title(self.summary().split(";")[0])
+        axis.set_xlabel("x (m)")
+        axis.set_ylabel("y (m)")
+        axis.legend(loc="best", fontsize=8)
+        figure.tight_layout()
+        figure.savefig(path, dpi=110)
+        plt.close(figure)
+
     def summary(self) -> str:
         steering = np.asarray(self.steering)
         changes = np.abs(np.diff(steering)) if len(steering) > 1 else np.zeros(1)

@@ -1,0 +1,47 @@
+"""`python -m edge.sim`: list the tracks, or generate expert episodes for training.
+
+    python -m edge.sim tracks
+    python -m edge.sim generate --out data/sim --laps 1 [--tracks oval kidney …] [--width 424 --height 240]
+
+Closed-loop driving of a model is `edge-run --model M.onnx --sim TRACK --laps 2 --plot run.png`.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from edge.sim.track import Track, available
+from edge.sim.world import CameraModel
+
+TRAINING = ["oval", "kidney", "hairpin", "chicane", "technical"]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m edge.sim", description=__doc__.splitlines()[0])
+    commands = parser.add_subparsers(dest="command", required=True)
+    commands.add_parser("tracks", help="list the shipped tracks")
+    generate = commands.add_parser("generate", help="expert drives → episodes")
+    generate.add_argument("--out", type=Path, required=True)
+    generate.add_argument("--tracks", nargs="+", default=TRAINING)
+    generate.add_argument("--laps", type=float, default=1.0)
+    generate.add_argument("--width", type=int, default=424)
+    generate.add_argument("--height", type=int, default=240)
+    generate.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    if args.command == "tracks":
+        for name in available():
+            track = Track.load(name)
+            description = track.extras.get("description", "")
+            print(f"{name:<12} {track.length_m:5.1f} m, {track.width_m:.1f} m wide  {description}")
+        return 0
+    from edge.sim.generate import generate as run_generate
+
+    camera = CameraModel(width=args.width, height=args.height)
+    for episode in run_generate(args.tracks, args.out, camera, laps=args.laps, seed=args.seed):
+        print(episode)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
