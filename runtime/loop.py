@@ -43,7 +43,7 @@ class StopRequest:
         self.reason = self.reason or reason
         self.event.set()
 
-    def __bool__(self) -> bool:
+    def is_set(self) -> bool:
         return self.event.is_set()
 
 
@@ -87,7 +87,7 @@ class DriveLoop:
                 self._steps(watchdog, max_steps, result)
             finally:
                 self.vesc.stop()  # first thing on every way out, exceptions included
-        if self.stop:
+        if self.stop.is_set():
             result.reason = self.stop.reason
         return result
 
@@ -109,7 +109,7 @@ class DriveLoop:
         watchdog_seen = reconnects_seen = 0
         next_summary_s, summary_from = clock() + summary_s, 0
         stalled_since_s = 0.0
-        while not self.stop and (max_steps is None or result.steps < max_steps):
+        while not self.stop.is_set() and (max_steps is None or result.steps < max_steps):
             start_s = clock()
             try:
                 frameset = self.source.read(timeout_s)
