@@ -95,6 +95,7 @@ def record(path, spec: FrameSpec, count: int) -> list[tuple[np.ndarray, np.ndarr
     for stream in (rs.stream.depth, rs.stream.color):
         camera.sensors[stream].open(camera.profiles[stream])
         camera.sensors[stream].start(queue)
+    time.sleep(0.1)  # let the recorder settle: the first frameset was lost now and then without
     for index in range(count):
         camera.send(index)
         time.sleep(0.005)

@@ -85,7 +85,6 @@ def make_simulation(config: RunConfig, frame: FrameSpec):
         fps=config.camera.fps,
         laps=config.sim.laps,
         steering=config.steering,
-        speed=config.speed,
         car=CarParameters(actuation_delay_s=config.sim.actuation_delay_ms / 1000.0),
     )
 

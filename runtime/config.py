@@ -44,9 +44,13 @@ class SteeringSettings:
     servo_max: float = 0.85
     max_rate_rad_s: float = 0.0  # 0 = no steering rate limit
 
+    def servo_for(self, steering_rad: float) -> float:
+        """The servo position for a steering angle: gain · angle + offset, clamped."""
+        return min(max(self.servo_gain * steering_rad + self.servo_offset, self.servo_min), self.servo_max)
+
     @property
     def neutral_servo(self) -> float:
-        return min(max(self.servo_offset, self.servo_min), self.servo_max)
+        return self.servo_for(0.0)
 
 
 @dataclass

@@ -115,14 +115,10 @@ class Vesc:
     def _open(self) -> serial.Serial:
         return serial.Serial(self.port_name, self.baud, timeout=0, write_timeout=0.05)
 
-    def servo_for(self, steering_rad: float) -> float:
-        s = self.steering
-        return min(max(s.servo_gain * steering_rad + s.servo_offset, s.servo_min), s.servo_max)
-
     def drive(self, steering_rad: float, moving: bool, throttle: float = 1.0) -> Command | None:
         """Servo from the steering angle; when `moving`, duty/ERPM from the speed settings
         scaled by `throttle` in [0, 1] (a human driver's trigger; 1 for the model)."""
-        servo = self.servo_for(steering_rad)
+        servo = self.steering.servo_for(steering_rad)
         speed = self.speed
         duty = speed.duty * throttle if moving and speed.mode == "duty" else 0.0
         erpm = speed.speed_m_s * speed.erpm_per_m_s * throttle if moving and speed.mode == "erpm" else 0.0

@@ -54,9 +54,10 @@ def test_signal_stops_the_car_within_150_ms(wire, exported_model, signum):
     finally:
         process.kill()
     assert process.returncode == 0, err
+    assert wire.wait_for(lambda w: w.first_stop_after(sent_at, NEUTRAL) is not None, 2.0)
     stop_at = wire.first_stop_after(sent_at, NEUTRAL)
     assert stop_at is not None and stop_at - sent_at <= 0.150
-    assert wire.ends_stopped(NEUTRAL)
+    assert wire.wait_for(lambda w: w.ends_stopped(NEUTRAL), 2.0)
     assert f"stopped (signal {signal.Signals(signum).name})" in out
 
 

@@ -53,7 +53,7 @@ def test_commands_follow_the_mapping_clamps_and_arming(wire):
     assert [s for _, s in commands] == pytest.approx(expected_servo, abs=1e-3)
     assert expected_servo[4] == 0.85 and expected_servo[5] == 0.15  # both clamps exercised
     assert [d for d, _ in commands] == [0.0] * 3 + [0.1] * (len(steering) - 3)  # armed after 3
-    assert wire.ends_stopped(NEUTRAL)
+    assert wire.wait_for(lambda w: w.ends_stopped(NEUTRAL), 2.0)
 
 
 def test_commands_arrive_at_the_frame_rate(wire):
@@ -108,7 +108,7 @@ def test_exception_in_the_policy_stops_the_car(wire):
     assert errors and "injected policy failure" in str(errors[0])
     last_drive = max(when for when, duty in wire.of("duty") if duty > 0)
     assert stop_delay(wire, last_drive) <= STOP_WITHIN_S
-    assert wire.ends_stopped(NEUTRAL)
+    assert wire.wait_for(lambda w: w.ends_stopped(NEUTRAL), 2.0)
 
 
 def test_nan_steering_stops_the_car_and_raises(wire):
@@ -119,7 +119,7 @@ def test_nan_steering_stops_the_car_and_raises(wire):
     assert policy.resets >= 1
     last_drive = max(when for when, duty in wire.of("duty") if duty > 0)
     assert stop_delay(wire, last_drive) <= STOP_WITHIN_S
-    assert wire.ends_stopped(NEUTRAL)
+    assert wire.wait_for(lambda w: w.ends_stopped(NEUTRAL), 2.0)
 
 
 def test_stalled_source_stops_the_car_resets_and_keeps_waiting(wire):
@@ -136,7 +136,7 @@ def test_stalled_source_stops_the_car_resets_and_keeps_waiting(wire):
     last_drive = max(when for when, duty in wire.of("duty") if duty > 0)
     assert stop_delay(wire, last_drive) <= STOP_WITHIN_S  # 100 ms frame timeout, then stop
     assert policy.resets >= 1 and source.reopened >= 2
-    assert wire.ends_stopped(NEUTRAL)
+    assert wire.wait_for(lambda w: w.ends_stopped(NEUTRAL), 2.0)
 
 
 def test_watchdog_stops_a_hung_loop_and_the_loop_rearms(wire):

@@ -69,9 +69,10 @@ def test_teleop_drives_the_loop_with_the_trigger_as_speed():
             DriveLoop(FakeSource(spec), teleop, vesc, config, Telemetry(), stop=StopRequest()).run(
                 max_steps=6
             )
-        assert wire.wait_for(lambda w: len(w.of("duty")) >= 7)
+        assert wire.wait_for(lambda w: len(w.of("duty")) >= 8)  # opening stop, 6 steps, closing stop
+        assert wire.wait_for(lambda w: w.ends_stopped(config.steering.neutral_servo), 2.0)
         duty = [d for _, d in wire.of("duty")]
-        assert 0.2 in duty and duty[-1] == 0.0
+        assert 0.2 in duty
         servo = [s for _, s in wire.of("servo")]
         # Full left: +0.34 rad, servo −1.2135 · 0.34 + 0.5304 = 0.118, clamped to 0.15.
         assert min(servo) == pytest.approx(0.15)

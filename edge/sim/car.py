@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.config import SpeedSettings, SteeringSettings
+from runtime.config import SteeringSettings
 
 
 @dataclass
@@ -35,11 +35,9 @@ class Car:
     """`command(servo, duty=None, erpm=None)` queues what the VESC received; `advance(dt)`
     moves the car. Commands take effect after `actuation_delay_s`."""
 
-    def __init__(
-        self, state: CarState, parameters: CarParameters, steering: SteeringSettings, speed: SpeedSettings
-    ):
+    def __init__(self, state: CarState, parameters: CarParameters, steering: SteeringSettings):
         self.state, self.parameters = state, parameters
-        self.steering_settings, self.speed_settings = steering, speed
+        self.steering_settings = steering
         self._pending: deque = deque()
         self._servo = steering.neutral_servo
         self._target_speed = 0.0

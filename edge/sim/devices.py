@@ -15,10 +15,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from edge.sim.car import Car, CarParameters
-from edge.sim.drive import start_state
+from edge.sim.drive import Progress, start_state
 from edge.sim.track import Track
 from edge.sim.world import CameraModel, World
-from runtime.config import SpeedSettings, SteeringSettings
+from runtime.config import SteeringSettings
 from runtime.errors import SourceEnded
 from runtime.frames import Frameset, SourceInfo
 from runtime.pty_vesc import PtyVesc
@@ -95,23 +95,18 @@ class Simulation:
         fps: float = 30.0,
         laps: float = 1.0,
         steering: SteeringSettings | None = None,
-        speed: SpeedSettings | None = None,
         car: CarParameters | None = None,
         seed: int = 0,
     ):
         self.track, self.camera, self.fps, self.target_laps = track, camera, fps, laps
         self.steering_settings = steering or SteeringSettings()
-        self.car = Car(
-            start_state(track), car or CarParameters(), self.steering_settings, speed or SpeedSettings()
-        )
+        self.car = Car(start_state(track), car or CarParameters(), self.steering_settings)
         self.world = World(track, camera, seed=seed)
         self.report = SimReport(track.name)
         self._commanded = threading.Event()
         self.vesc = PtyVesc(on_message=self._on_message)
         self.port = self.vesc.port
-        self._previous_s = track.project((self.car.state.x, self.car.state.y))[0]
-        self._unwrapped = 0.0
-        self._lap_started_s = 0.0
+        self.progress = Progress(track, self.car.state, self.car.parameters.half_width_m)
 
     def _on_message(self, message) -> None:
         name = type(message).__name__
@@ -167,20 +162,12 @@ class Simulation:
         return Frameset.of(rgb, depth, report.frames, 1000.0 * self.car.time_s)
 
     def _advance(self, dt: float) -> None:
-        car, track, report = self.car, self.track, self.report
+        car, report, progress = self.car, self.report, self.progress
         car.advance(dt)
-        s, lateral, _ = track.project((car.state.x, car.state.y))
-        step = (s - self._previous_s + track.length_m / 2) % track.length_m - track.length_m / 2
-        self._previous_s = s
-        self._unwrapped += step
-        laps = self._unwrapped / track.length_m
-        if int(laps) > int(report.laps) and laps > 0:
-            report.lap_times_s.append(car.time_s - self._lap_started_s)
-            self._lap_started_s = car.time_s
-        report.laps = laps
+        progress.update(car.state, car.time_s)
+        report.laps, report.lap_times_s = progress.laps, progress.lap_times_s
         report.steering.append(car.state.steering_rad)
         report.trajectory.append((car.state.x, car.state.y))
-        if abs(lateral) > track.width_m / 2 - car.parameters.half_width_m:
-            report.crashed = True
-            report.crash_position = (car.state.x, car.state.y)
-            report.crash_fraction = s / track.length_m
+        if progress.crashed and not report.crashed:
+            report.crashed, report.crash_position = True, progress.crash_position
+            report.crash_fraction = progress.crash_s / self.track.length_m

@@ -13,7 +13,7 @@ from edge.sim.drive import start_state
 from edge.sim.expert import PurePursuit
 from edge.sim.track import Track
 from edge.sim.world import CameraModel, World
-from runtime.config import SpeedSettings, SteeringSettings
+from runtime.config import SteeringSettings
 from runtime.frames import Frameset, SourceInfo
 from runtime.record import EpisodeRecorder
 from runtime.vesc import Command
@@ -30,8 +30,7 @@ def expert_episode(
 ) -> Path:
     """Renders the expert's drive frame by frame and records it; returns the episode dir."""
     steering = SteeringSettings()
-    speed = SpeedSettings(duty=duty)
-    car = Car(start_state(track), CarParameters(), steering, speed)
+    car = Car(start_state(track), CarParameters(), steering)
     expert = PurePursuit(track, seed=seed)
     info = SourceInfo(
         f"simulator ({track.name})",
@@ -51,10 +50,7 @@ def expert_episode(
         for index in tqdm(range(frames), desc=track.name, unit="frame", leave=False):
             rgb, depth = world.render(car.state)
             angle = expert.steering(car.state, dt)
-            servo = min(
-                max(steering.servo_gain * angle + steering.servo_offset, steering.servo_min),
-                steering.servo_max,
-            )
+            servo = steering.servo_for(angle)
             frameset = Frameset.of(rgb, depth, index + 1, 1000.0 * car.time_s)
             recorder.write(frameset, angle, Command(servo=servo, duty=duty, time_s=car.time_s))
             car.command(servo=servo, duty=duty)
