@@ -86,6 +86,8 @@ def make_simulation(config: RunConfig, frame: FrameSpec):
         laps=config.sim.laps,
         steering=config.steering,
         car=CarParameters(actuation_delay_s=config.sim.actuation_delay_ms / 1000.0),
+        noise_variance=config.sim.noise_variance,
+        delivered_fps=config.sim.delivered_fps,
     )
 
 

@@ -75,6 +75,8 @@ class SimSettings:
     laps: float = 2.0  # end the run after this many laps (or at a crash)
     actuation_delay_ms: float = 0.0  # model latency injected as actuation delay
     plot: str = ""  # PNG of the trajectory over the track map; empty = none
+    noise_variance: float = 0.0  # Gaussian noise on the RGB input, variance in [0, 1] units (paper: 0.1-0.3)
+    delivered_fps: float = 0.0  # frames the car gets per second (e.g. 7 of 30); 0 = every frame
 
 
 @dataclass
@@ -133,6 +135,8 @@ class RunConfig:
         _range("teleop.max_steering_rad", self.teleop.max_steering_rad, 0.0, 1.0)
         _range("sim.laps", self.sim.laps, 0.01, 1000.0)
         _range("sim.actuation_delay_ms", self.sim.actuation_delay_ms, 0.0, 1000.0)
+        _range("sim.noise_variance", self.sim.noise_variance, 0.0, 1.0)
+        _range("sim.delivered_fps", self.sim.delivered_fps, 0.0, float(self.camera.fps))
         return self
 
 

@@ -104,3 +104,79 @@ def test_trajectory_plot_is_written(exported_model, tmp_path, capsys):
         ["--model", str(exported_model), "--sim", "oval", "--max-steps", "10", "--plot", str(plot)]
     )
     assert code == 0 and plot.stat().st_size > 5000
+
+
+def straight_hall(**extras) -> Track:
+    from edge.sim.track import _catmull_rom_closed
+
+    points = np.array([[0, 0], [5, 0], [10, 0], [15, 0], [20, 0], [22, 5], [20, 10], [0, 10], [-2, 5]], float)
+    return Track("straight", _catmull_rom_closed(points, 0.05), width_m=1.2, extras=extras)
+
+
+def beam(angles_deg, ranges, angle_deg):
+    return ranges[int(np.argmin(np.abs(angles_deg - angle_deg)))]
+
+
+def test_lidar_sees_both_walls_at_their_distance():
+    from edge.sim.world import LidarModel
+
+    with World(straight_hall(), CameraModel(width=64, height=36)) as world:
+        ranges = world.lidar(CarState(8.0, 0.0, 0.0))
+    model = LidarModel()
+    angles = np.degrees(np.linspace(-model.fov_rad / 2, model.fov_rad / 2, model.beams))
+    assert len(ranges) == 1081
+    assert beam(angles, ranges, 90) == pytest.approx(0.6, abs=0.02)  # left wall, inner face
+    assert beam(angles, ranges, -90) == pytest.approx(0.6, abs=0.02)
+    assert np.isinf(beam(angles, ranges, 0)) or beam(angles, ranges, 0) > 9  # down the straight
+
+
+def test_foil_corrupts_the_lidar_but_not_the_depth_camera():
+    camera = CameraModel(width=64, height=36, pitch_down_deg=0.0)
+    state = CarState(8.0, 0.0, math.radians(60))  # looking at the left wall
+    with World(straight_hall(), camera, seed=5) as plain:
+        clean_depth = plain.render(state)[1]
+    with World(straight_hall(foil=[[4.0, 14.0, "left"]]), camera, seed=5) as foiled:
+        foil_depth = foiled.render(state)[1]
+        scans = np.stack([foiled.lidar(CarState(8.0, 0.0, 0.0)) for _ in range(20)])
+    assert np.array_equal(clean_depth, foil_depth)  # depth is geometry: foil does not change it
+    angles = np.linspace(-135, 135, 1081)
+    left = scans[:, np.abs(angles - 90) < 10]
+    right = scans[:, np.abs(angles + 90) < 10]
+    assert np.isfinite(right).all()
+    wrong_left = ~np.isfinite(left) | (left < 0.9 * np.nanmin(right))
+    assert wrong_left.mean() > 0.6  # most foil returns are missing or spurious
+
+
+def test_obstacles_block_the_car():
+    with World(
+        straight_hall(obstacles=[{"position": [10.0, 0.0], "size": [0.4, 0.4, 0.3]}]), CameraModel(64, 36)
+    ) as world:
+        assert world.hits_obstacle(9.7, 0.0, 0.15)  # 0.1 m from the box face, car half width 0.15
+        assert not world.hits_obstacle(9.5, 0.0, 0.15)
+        assert world.hits_obstacle(10.0, 0.3, 0.15) and not world.hits_obstacle(10.0, 0.4, 0.15)
+
+
+def test_perturbations_drop_frames_and_add_input_noise():
+    from edge.sim.devices import Simulation
+    from runtime.config import load_config
+    from runtime.loop import DriveLoop, StopRequest
+    from runtime.telemetry import Telemetry
+    from runtime.vesc import Vesc
+    from tests.fakes import ScriptedPolicy
+
+    config = load_config(None, {"output.summary_s": 0.0})
+    camera = CameraModel(width=64, height=36, depth_noise_at_1m_m=0.0, hole_fraction=0.0)
+    clean = Simulation(Track.load("oval"), camera, fps=30, delivered_fps=10)
+    with clean, Vesc(clean.port, config.steering, config.speed) as vesc:
+        loop = DriveLoop(clean, ScriptedPolicy([0.0]), vesc, config, Telemetry(), stop=StopRequest())
+        result = loop.run(max_steps=10)
+        frame_numbers = list(loop.telemetry.recent(10)["frame_number"])
+    assert frame_numbers == list(range(1, 31, 3))  # 10 of 30 fps: two frames missed each time
+    assert result.drops == 18
+    noisy = Simulation(Track.load("oval"), camera, noise_variance=0.1)
+    with noisy:
+        rgb_noisy = noisy.read(1.0).rgb.astype(float)
+    with Simulation(Track.load("oval"), camera) as plain:
+        rgb_plain = plain.read(1.0).rgb.astype(float)
+    spread = np.std(rgb_noisy - rgb_plain) / 255.0
+    assert 0.2 < spread < 0.32  # √0.1 = 0.316 before clipping at 0 and 255

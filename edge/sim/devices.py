@@ -97,12 +97,21 @@ class Simulation:
         steering: SteeringSettings | None = None,
         car: CarParameters | None = None,
         seed: int = 0,
+        noise_variance: float = 0.0,
+        delivered_fps: float = 0.0,
     ):
         self.track, self.camera, self.fps, self.target_laps = track, camera, fps, laps
         self.steering_settings = steering or SteeringSettings()
         self.car = Car(start_state(track), car or CarParameters(), self.steering_settings)
         self.world = World(track, camera, seed=seed)
         self.report = SimReport(track.name)
+        # The paper's perturbations: Gaussian noise on the RGB input (variance in [0, 1] pixel
+        # units) and frames the car never gets (only `delivered_fps` of the camera's `fps`).
+        self.noise_std = float(np.sqrt(noise_variance)) * 255.0
+        self.frames_per_delivery = fps / delivered_fps if delivered_fps else 1.0
+        self._rng = np.random.default_rng(seed + 1)
+        self._camera_frames = 0
+        self._due = 0.0
         self._commanded = threading.Event()
         self.vesc = PtyVesc(on_message=self._on_message)
         self.port = self.vesc.port
@@ -152,19 +161,27 @@ class Simulation:
         if report.frames > 0:
             self._commanded.wait(COMMAND_WAIT_S)  # lockstep: the command for the last frame
             self._commanded.clear()
-            self._advance(1.0 / self.fps)
+            # Advance camera frame by camera frame to the next one the car gets.
+            self._due += self.frames_per_delivery
+            while self._camera_frames < round(self._due) and not report.crashed:
+                self._advance(1.0 / self.fps)
+                self._camera_frames += 1
         if report.crashed:
             raise SourceEnded(f"crashed after {report.laps:.2f} laps")
         if report.laps >= self.target_laps:
             raise SourceEnded(f"completed {report.laps:.2f} laps")
         rgb, depth = self.world.render(self.car.state)
+        if self.noise_std:
+            noisy = rgb + self._rng.normal(0.0, self.noise_std, rgb.shape)
+            rgb = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
         report.frames += 1
-        return Frameset.of(rgb, depth, report.frames, 1000.0 * self.car.time_s)
+        return Frameset.of(rgb, depth, self._camera_frames + 1, 1000.0 * self.car.time_s)
 
     def _advance(self, dt: float) -> None:
         car, report, progress = self.car, self.report, self.progress
         car.advance(dt)
-        progress.update(car.state, car.time_s)
+        blocked = self.world.hits_obstacle(car.state.x, car.state.y, car.parameters.half_width_m)
+        progress.update(car.state, car.time_s, blocked)
         report.laps, report.lap_times_s = progress.laps, progress.lap_times_s
         report.steering.append(car.state.steering_rad)
         report.trajectory.append((car.state.x, car.state.y))

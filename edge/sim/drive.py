@@ -47,7 +47,8 @@ class Progress:
     def crashed(self) -> bool:
         return self.crash_position is not None
 
-    def update(self, state: CarState, time_s: float) -> None:
+    def update(self, state: CarState, time_s: float, blocked: bool = False) -> None:
+        """After each step; `blocked`: the car touched an obstacle (a crash as well)."""
         track = self.track
         s, lateral, _ = track.project((state.x, state.y))
         self._unwrapped += (s - self._previous_s + track.length_m / 2) % track.length_m - track.length_m / 2
@@ -57,7 +58,7 @@ class Progress:
             self.lap_times_s.append(time_s - self._lap_started_s)
             self._lap_started_s = time_s
         self.laps = laps
-        if abs(lateral) > self.limit_m:
+        if (blocked or abs(lateral) > self.limit_m) and not self.crashed:
             self.crash_position, self.crash_s = (state.x, state.y), s
 
 

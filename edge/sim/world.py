@@ -34,6 +34,18 @@ class CameraModel:
         return Intrinsics(self.width, self.height, fy, fy, (self.width - 1) / 2, (self.height - 1) / 2)
 
 
+@dataclass(frozen=True)
+class LidarModel:
+    """A Hokuyo-like 2-D scanner: 270°, 1081 beams, 10 m, on the car at `height_m`."""
+
+    beams: int = 1081
+    fov_rad: float = math.radians(270)
+    range_m: float = 10.0
+    height_m: float = 0.12
+    foil_missing: float = 0.6  # share of beams on foil that return nothing
+    foil_spurious: float = 0.3  # share that return a wrong, shorter range
+
+
 class World:
     """A pybullet scene of one track. `render(state) -> (rgb uint8 [H, W, 3], depth uint16
     [H, W] in mm, 0 = no return)`."""
@@ -72,38 +84,79 @@ class World:
         wall = self.track.wall or {}
         radius, height = float(wall.get("radius_m", 0.05)), float(wall.get("height_m", 0.25))
         normal = np.stack((-self.track.tangent[:, 1], self.track.tangent[:, 0]), axis=1)
+        # Reflective foil: [[s_start, s_end, "left" | "right" | "both"], …] along the centreline.
+        foil = self.track.extras.get("foil", [])
+        self.foil_bodies: set[int] = set()
         step = max(int(0.2 / 0.05), 1)  # a pipe segment every ~20 cm
-        for side, color in ((1, [0.15, 0.2, 0.7, 1]), (-1, [0.7, 0.15, 0.15, 1])):
+        for side, name, color in ((1, "left", [0.15, 0.2, 0.7, 1]), (-1, "right", [0.7, 0.15, 0.15, 1])):
             edge = self.track.centreline + side * (self.track.width_m / 2 + radius) * normal
             for index in range(0, len(edge), step):
                 start, end = edge[index], edge[(index + step) % len(edge)]
-                length = float(np.linalg.norm(end - start)) + 0.02
+                s = self.track.s[index]
+                foiled = any(a <= s <= b and where in (name, "both") for a, b, where in foil)
+                half = [float(np.linalg.norm(end - start)) / 2 + 0.01, radius, height / 2]
                 yaw = math.atan2(end[1] - start[1], end[0] - start[0])
-                shape = p.createVisualShape(
-                    p.GEOM_BOX,
-                    halfExtents=[length / 2, radius, height / 2],
-                    rgbaColor=color,
-                    physicsClientId=c,
-                )
                 middle = (start + end) / 2
-                orientation = p.getQuaternionFromEuler([0, 0, yaw])
-                p.createMultiBody(
-                    baseVisualShapeIndex=shape,
-                    basePosition=[middle[0], middle[1], height / 2],
-                    baseOrientation=orientation,
-                    physicsClientId=c,
+                body = self._body(
+                    half, (middle[0], middle[1], height / 2), yaw, [0.85, 0.85, 0.9, 1] if foiled else color
                 )
+                if foiled:
+                    self.foil_bodies.add(body)
+        self.obstacles: list[tuple[np.ndarray, np.ndarray]] = []
         for box in self.track.extras.get("obstacles", []):
             self.add_box(box["position"], box["size"], box.get("color", [0.9, 0.6, 0.1, 1]))
 
+    def _body(self, half_extents, position, yaw: float, color) -> int:
+        """A static box that is seen (camera) and hit (LiDAR rays)."""
+        p, c = self.p, self.client
+        visual = p.createVisualShape(p.GEOM_BOX, halfExtents=half_extents, rgbaColor=color, physicsClientId=c)
+        collision = p.createCollisionShape(p.GEOM_BOX, halfExtents=half_extents, physicsClientId=c)
+        return p.createMultiBody(
+            baseMass=0,
+            baseCollisionShapeIndex=collision,
+            baseVisualShapeIndex=visual,
+            basePosition=list(position),
+            baseOrientation=p.getQuaternionFromEuler([0, 0, yaw]),
+            physicsClientId=c,
+        )
+
     def add_box(self, position, size, color=(0.9, 0.6, 0.1, 1)) -> None:
         """A box resting on the floor: centre (x, y), size (x, y, z) in metres."""
-        p, c = self.p, self.client
-        half = [s / 2 for s in size]
-        shape = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=list(color), physicsClientId=c)
-        p.createMultiBody(
-            baseVisualShapeIndex=shape, basePosition=[position[0], position[1], half[2]], physicsClientId=c
-        )
+        half = [float(v) / 2 for v in size]
+        self._body(half, (position[0], position[1], half[2]), 0.0, list(color))
+        self.obstacles.append((np.asarray(position[:2], float), np.asarray(half[:2])))
+
+    def hits_obstacle(self, x: float, y: float, radius_m: float) -> bool:
+        """Whether a circle of `radius_m` around (x, y) touches a box obstacle."""
+        for centre, half in self.obstacles:
+            nearest = np.clip((x, y), centre - half, centre + half)
+            if np.hypot(x - nearest[0], y - nearest[1]) < radius_m:
+                return True
+        return False
+
+    def lidar(self, state: CarState, lidar: LidarModel | None = None) -> np.ndarray:
+        """Ranges [beams] in metres (inf = no return) of a 2-D LiDAR on the car. Beams that hit
+        reflective foil come back wrong: missing, or a spurious short range."""
+        lidar = lidar or LidarModel()
+        p = self.p
+        angles = state.yaw + np.linspace(-lidar.fov_rad / 2, lidar.fov_rad / 2, lidar.beams)
+        origin = np.array([state.x, state.y, lidar.height_m])
+        directions = np.stack((np.cos(angles), np.sin(angles), np.zeros_like(angles)), axis=1)
+        ends = origin + lidar.range_m * directions
+        hits = p.rayTestBatch([origin.tolist()] * lidar.beams, ends.tolist(), physicsClientId=self.client)
+        ranges = np.full(lidar.beams, np.inf)
+        for index, (body, _, fraction, _, _) in enumerate(hits):
+            if body < 0:
+                continue
+            if body in self.foil_bodies:
+                draw = self.rng.random()
+                if draw < lidar.foil_missing:
+                    continue  # the beam is reflected away: no return
+                if draw < lidar.foil_missing + lidar.foil_spurious:
+                    ranges[index] = fraction * lidar.range_m * self.rng.uniform(0.1, 0.9)
+                    continue
+            ranges[index] = fraction * lidar.range_m
+        return ranges
 
     def render(self, state: CarState) -> tuple[np.ndarray, np.ndarray]:
         p, cam = self.p, self.camera
