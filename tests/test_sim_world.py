@@ -180,3 +180,24 @@ def test_perturbations_drop_frames_and_add_input_noise():
         rgb_plain = plain.read(1.0).rgb.astype(float)
     spread = np.std(rgb_noisy - rgb_plain) / 255.0
     assert 0.2 < spread < 0.32  # √0.1 = 0.316 before clipping at 0 and 255
+
+
+def test_ood_hall_has_an_intersection_boxes_another_car_and_foil():
+    from edge.sim.drive import start_state
+
+    track = Track.load("ood-hall")
+    assert {"openings", "branches", "obstacles", "dynamic_obstacles", "foil"} <= set(track.extras)
+    with World(track, CameraModel(width=64, height=36)) as world:
+        assert len(world.obstacles) == 3 and len(world.movers) == 1
+        world.update(0.0)
+        other_at_start = world._mover_poses[0][0].copy()
+        world.update(10.0)
+        moved = np.linalg.norm(world._mover_poses[0][0] - other_at_start)
+        assert moved == pytest.approx(4.0, abs=0.3)  # 0.4 m/s for 10 s, along the track
+        # A wall opening: no wall body where the intersection crosses.
+        state = start_state(track, 9.6)
+        heading = track.heading_at(9.6)
+        left = world.lidar(CarState(state.x, state.y, heading + math.pi / 2))
+        assert np.isinf(left[540]) or left[540] > 2.0  # looking down the crossing corridor
+        assert not world.hits_obstacle(*track.point_at(2.0), 0.15)
+        assert world.hits_obstacle(*world.obstacles[0][0], 0.15)

@@ -180,6 +180,7 @@ class Simulation:
     def _advance(self, dt: float) -> None:
         car, report, progress = self.car, self.report, self.progress
         car.advance(dt)
+        self.world.update(car.time_s)
         blocked = self.world.hits_obstacle(car.state.x, car.state.y, car.parameters.half_width_m)
         progress.update(car.state, car.time_s, blocked)
         report.laps, report.lap_times_s = progress.laps, progress.lap_times_s

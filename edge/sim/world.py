@@ -86,6 +86,9 @@ class World:
         normal = np.stack((-self.track.tangent[:, 1], self.track.tangent[:, 0]), axis=1)
         # Reflective foil: [[s_start, s_end, "left" | "right" | "both"], …] along the centreline.
         foil = self.track.extras.get("foil", [])
+        # Intersections and roundabout exits: [[s_start, s_end, side], …] with no wall, and
+        # `branches`: corridors leaving there, as wall polylines [[x, y], …].
+        openings = self.track.extras.get("openings", [])
         self.foil_bodies: set[int] = set()
         step = max(int(0.2 / 0.05), 1)  # a pipe segment every ~20 cm
         for side, name, color in ((1, "left", [0.15, 0.2, 0.7, 1]), (-1, "right", [0.7, 0.15, 0.15, 1])):
@@ -93,6 +96,8 @@ class World:
             for index in range(0, len(edge), step):
                 start, end = edge[index], edge[(index + step) % len(edge)]
                 s = self.track.s[index]
+                if any(a <= s <= b and where in (name, "both") for a, b, where in openings):
+                    continue  # a branch leaves the track here: no wall
                 foiled = any(a <= s <= b and where in (name, "both") for a, b, where in foil)
                 half = [float(np.linalg.norm(end - start)) / 2 + 0.01, radius, height / 2]
                 yaw = math.atan2(end[1] - start[1], end[0] - start[0])
@@ -102,9 +107,23 @@ class World:
                 )
                 if foiled:
                     self.foil_bodies.add(body)
+        for polyline in self.track.extras.get("branches", []):
+            points = np.asarray(polyline, float)
+            for start, end in zip(points[:-1], points[1:], strict=True):
+                half = [float(np.linalg.norm(end - start)) / 2 + 0.01, radius, height / 2]
+                middle = (start + end) / 2
+                yaw = math.atan2(end[1] - start[1], end[0] - start[0])
+                self._body(half, (middle[0], middle[1], height / 2), yaw, [0.3, 0.5, 0.3, 1])
         self.obstacles: list[tuple[np.ndarray, np.ndarray]] = []
         for box in self.track.extras.get("obstacles", []):
             self.add_box(box["position"], box["size"], box.get("color", [0.9, 0.6, 0.1, 1]))
+        # Another car: a box driving along the centreline at a lateral offset and a speed.
+        self.movers = []
+        for mover in self.track.extras.get("dynamic_obstacles", []):
+            half = [float(v) / 2 for v in mover.get("size", [0.5, 0.3, 0.2])]
+            body = self._body(half, (0, 0, half[2]), 0.0, mover.get("color", [0.1, 0.7, 0.7, 1]))
+            self.movers.append((body, mover, np.asarray(half[:2])))
+        self.update(0.0)
 
     def _body(self, half_extents, position, yaw: float, color) -> int:
         """A static box that is seen (camera) and hit (LiDAR rays)."""
@@ -126,11 +145,33 @@ class World:
         self._body(half, (position[0], position[1], half[2]), 0.0, list(color))
         self.obstacles.append((np.asarray(position[:2], float), np.asarray(half[:2])))
 
+    def update(self, time_s: float) -> None:
+        """Moves the dynamic obstacles to where they are at `time_s`."""
+        self._mover_poses = []
+        for body, mover, half in self.movers:
+            s = float(mover.get("start_s", 0.0)) + float(mover.get("speed_m_s", 0.5)) * time_s
+            heading = self.track.heading_at(s)
+            lateral = float(mover.get("lateral_m", 0.0))
+            centre = self.track.point_at(s) + lateral * np.array([-math.sin(heading), math.cos(heading)])
+            self.p.resetBasePositionAndOrientation(
+                body, [centre[0], centre[1], 0.1], self.p.getQuaternionFromEuler([0, 0, heading]),
+                physicsClientId=self.client,
+            )  # fmt: skip
+            self._mover_poses.append((centre, heading, half))
+
     def hits_obstacle(self, x: float, y: float, radius_m: float) -> bool:
-        """Whether a circle of `radius_m` around (x, y) touches a box obstacle."""
-        for centre, half in self.obstacles:
-            nearest = np.clip((x, y), centre - half, centre + half)
-            if np.hypot(x - nearest[0], y - nearest[1]) < radius_m:
+        """Whether a circle of `radius_m` around (x, y) touches a box obstacle, still or moving."""
+        boxes = [(centre, 0.0, half) for centre, half in self.obstacles] + self._mover_poses
+        for centre, heading, half in boxes:
+            dx, dy = x - centre[0], y - centre[1]
+            local = np.array(
+                [
+                    dx * math.cos(heading) + dy * math.sin(heading),
+                    -dx * math.sin(heading) + dy * math.cos(heading),
+                ]
+            )
+            nearest = np.clip(local, -half, half)
+            if np.hypot(*(local - nearest)) < radius_m:
                 return True
         return False
 
