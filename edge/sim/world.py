@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -77,10 +78,23 @@ class World:
 
     def _build(self) -> None:
         p, c = self.p, self.client
+        # The hall floor: the track's extent plus a margin (a texture covers it once).
+        low, high = self.track.centreline.min(axis=0) - 4.0, self.track.centreline.max(axis=0) + 4.0
+        centre, half = (low + high) / 2, (high - low) / 2
         floor = p.createVisualShape(
-            p.GEOM_BOX, halfExtents=[40, 40, 0.01], rgbaColor=[0.45, 0.45, 0.43, 1], physicsClientId=c
+            p.GEOM_BOX, halfExtents=[half[0], half[1], 0.01], rgbaColor=[1, 1, 1, 1], physicsClientId=c
         )
-        p.createMultiBody(baseVisualShapeIndex=floor, basePosition=[0, 0, -0.01], physicsClientId=c)
+        floor_body = p.createMultiBody(
+            baseVisualShapeIndex=floor, basePosition=[centre[0], centre[1], -0.01], physicsClientId=c
+        )
+        texture = self.track.extras.get("floor", {}).get("texture", "concrete")
+        if texture != "plain":
+            p.changeVisualShape(
+                floor_body, -1, textureUniqueId=self._floor_texture(texture), physicsClientId=c
+            )
+        lights = self.track.extras.get("lights", [])
+        position = np.asarray(lights[0]["position"], float) if lights else np.array([3.0, 2.0, 3.0])
+        self.light_direction = (position / np.linalg.norm(position)).tolist()
         wall = self.track.wall or {}
         radius, height = float(wall.get("radius_m", 0.05)), float(wall.get("height_m", 0.25))
         normal = np.stack((-self.track.tangent[:, 1], self.track.tangent[:, 0]), axis=1)
@@ -124,6 +138,24 @@ class World:
             body = self._body(half, (0, 0, half[2]), 0.0, mover.get("color", [0.1, 0.7, 0.7, 1]))
             self.movers.append((body, mover, np.asarray(half[:2])))
         self.update(0.0)
+
+    def _floor_texture(self, kind: str) -> int:
+        """A procedural floor (mottled concrete, or tiles), written once as a PNG and loaded."""
+        import tempfile
+
+        from PIL import Image
+
+        rng = np.random.default_rng(7)
+        size = 1024
+        if kind == "tiles":
+            rows, cols = np.mgrid[0:size, 0:size] // 32
+            image = np.where((rows + cols) % 2 == 0, 150, 95)[..., None].repeat(3, axis=2).astype(float)
+        else:  # concrete: low-frequency blotches plus grain
+            blotches = np.kron(rng.normal(0, 1, (64, 64)), np.ones((size // 64, size // 64)))
+            image = (150 + 15 * blotches + rng.normal(0, 12, (size, size)))[..., None].repeat(3, axis=2)
+        path = Path(tempfile.gettempdir()) / f"edge-sim-floor-{kind}.png"
+        Image.fromarray(np.clip(image, 0, 255).astype(np.uint8)).save(path)
+        return self.p.loadTexture(str(path), physicsClientId=self.client)
 
     def _body(self, half_extents, position, yaw: float, color) -> int:
         """A static box that is seen (camera) and hit (LiDAR rays)."""
@@ -214,6 +246,7 @@ class World:
             view,
             self._projection,
             renderer=p.ER_TINY_RENDERER,
+            lightDirection=self.light_direction,
             physicsClientId=self.client,
         )
         rgb = np.ascontiguousarray(np.reshape(rgba, (cam.height, cam.width, 4))[:, :, :3], dtype=np.uint8)
