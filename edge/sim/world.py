@@ -4,6 +4,7 @@ edges, boxes, and an RGB-D camera modelled on the D435i mounted on the car."""
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -145,6 +146,9 @@ class World:
 
         from PIL import Image
 
+        path = Path(tempfile.gettempdir()) / f"edge-sim-floor-{kind}-v1.png"
+        if path.exists():  # the same seed makes the same picture: make it once per machine
+            return self.p.loadTexture(str(path), physicsClientId=self.client)
         rng = np.random.default_rng(7)
         size = 1024
         if kind == "tiles":
@@ -153,8 +157,9 @@ class World:
         else:  # concrete: low-frequency blotches plus grain
             blotches = np.kron(rng.normal(0, 1, (64, 64)), np.ones((size // 64, size // 64)))
             image = (150 + 15 * blotches + rng.normal(0, 12, (size, size)))[..., None].repeat(3, axis=2)
-        path = Path(tempfile.gettempdir()) / f"edge-sim-floor-{kind}.png"
-        Image.fromarray(np.clip(image, 0, 255).astype(np.uint8)).save(path)
+        partial = path.with_suffix(f".{os.getpid()}.png")
+        Image.fromarray(np.clip(image, 0, 255).astype(np.uint8)).save(partial)
+        partial.replace(path)
         return self.p.loadTexture(str(path), physicsClientId=self.client)
 
     def _body(self, half_extents, position, yaw: float, color) -> int:
