@@ -16,9 +16,9 @@ from runtime.frames import Frameset, SourceInfo
 def session_options(threads: int, spinning: bool = False) -> ort.SessionOptions:
     """Options for a small graph on 2 cores, next to the camera's and the watchdog's threads.
 
-    One intra-op thread (measured faster than two for these graphs, see benchmarks/), no
-    spinning (a spinning pool would take the core the camera driver needs), full graph
-    optimization, sequential execution.
+    One intra-op thread and no spinning: in edge-bench on 2 cores neither 2 threads nor
+    spinning won consistently (README, Benchmarks), and one thread leaves the other core to
+    the camera driver and the watchdog. Full graph optimization, sequential execution.
     """
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads

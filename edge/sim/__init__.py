@@ -1,4 +1,2 @@
-"""The simulator (in progress): track files, the car's motion, and an expert driver.
-
-Pure numpy so far; rendering (pybullet) and the runtime devices come next.
-"""
+"""The simulator: track files, the car's motion, an expert driver, a pybullet world with an
+RGB-D camera and a 2-D LiDAR, and the runtime devices for `edge-run --sim` (numpy, pybullet)."""

@@ -22,7 +22,7 @@ class CameraModel:
     width: int = 848
     height: int = 480
     vertical_fov_deg: float = 42.0  # 69° horizontal at 848×480
-    mount_forward_m: float = 0.10  # ahead of the rear axle... of the car's reference point
+    mount_forward_m: float = 0.10  # ahead of the pose the car model integrates
     mount_height_m: float = 0.15
     pitch_down_deg: float = 5.0
     near_m: float = 0.1
