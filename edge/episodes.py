@@ -12,6 +12,7 @@ them. An episode is a directory:
 from __future__ import annotations
 
 import json
+import zipfile
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -47,5 +48,5 @@ def iter_chunks(directory: str | Path) -> Iterator[dict[str, np.ndarray]]:
         try:
             with np.load(path) as data:
                 yield {key: data[key] for key in data.files}
-        except (OSError, ValueError, EOFError) as error:
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as error:
             raise EpisodeError(f"{path}: corrupt chunk: {error}") from None

@@ -1,0 +1,1 @@
+"""Datasets (in progress): recorded episodes → downscaled, labelled shards with a manifest."""

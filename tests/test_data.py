@@ -1,0 +1,81 @@
+"""Dataset building from recorded episodes, and the 16-frame loader split by recording."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from edge.data.build import DatasetError, build_dataset
+from edge.data.loader import SequenceDataset, split_recordings
+from edge.preprocess import FrameSpec, downscale_depth, downscale_rgb
+from edge.synthetic import synthetic_frames
+from runtime.frames import Frameset, SourceInfo
+from runtime.record import EpisodeRecorder
+from runtime.vesc import Command
+
+SPEC = FrameSpec(raw_width=424, raw_height=240, downscale=2)
+
+
+def record_episode(root, frames: int, seed: int, steering_offset: float = 0.0):
+    info = SourceInfo("synthetic camera", 424, 240, 30.0, True, True, 0.001)
+    recorder = EpisodeRecorder(root, info, driver="expert", extra={"track": f"t{seed}"})
+    pairs = list(synthetic_frames(SPEC, frames, seed=seed))
+    for index, (rgb, depth) in enumerate(pairs):
+        steering = steering_offset + 0.01 * index
+        recorder.write(
+            Frameset.of(rgb, depth, index + 1, index * 33.3), steering, Command(servo=0.5, duty=0.05)
+        )
+    recorder.close()
+    return recorder.directory, pairs
+
+
+def test_episodes_become_downscaled_labelled_shards_with_a_manifest(tmp_path):
+    episode, pairs = record_episode(tmp_path / "episodes", 40, seed=1)
+    report = build_dataset([episode], tmp_path / "dataset", downscale=2)
+    assert (report.recordings, report.frames) == (1, 40)
+    manifest = json.loads((tmp_path / "dataset" / "manifest.json").read_text())
+    (recording,) = manifest["recordings"]
+    assert recording["frames"] == 40 and recording["track"] == "t1" and recording["driver"] == "expert"
+    with np.load(tmp_path / "dataset" / manifest["shards"][0]["file"]) as shard:
+        assert shard["rgb"].shape == (40, 120, 212, 3)
+        assert np.array_equal(shard["rgb"][7], downscale_rgb(pairs[7][0], 2))  # the graph's downscale
+        assert np.array_equal(shard["depth"][7], downscale_depth(pairs[7][1], 2))
+        assert shard["steering_rad"] == pytest.approx(0.01 * np.arange(40), abs=1e-6)
+
+
+def test_a_corrupt_chunk_is_named_and_earlier_recordings_are_kept(tmp_path):
+    good, _ = record_episode(tmp_path / "episodes", 20, seed=1)
+    bad, _ = record_episode(tmp_path / "episodes", 40, seed=2)
+    chunk = sorted(bad.glob("chunk-*.npz"))[1]
+    chunk.write_bytes(chunk.read_bytes()[:1000])
+    with pytest.raises(DatasetError, match="chunk-00001.npz: corrupt chunk"):
+        build_dataset([good, bad], tmp_path / "dataset", downscale=2)
+    manifest = json.loads((tmp_path / "dataset" / "manifest.json").read_text())
+    assert [r["frames"] for r in manifest["recordings"]] == [20]
+    assert (tmp_path / "dataset" / manifest["shards"][0]["file"]).exists()
+
+
+def test_split_by_recording_is_seeded_disjoint_and_60_20_20():
+    split = split_recordings(10, seed=3)
+    assert [len(split[k]) for k in ("train", "val", "test")] == [6, 2, 2]
+    assert sorted(split["train"] + split["val"] + split["test"]) == list(range(10))
+    assert split == split_recordings(10, seed=3) and split != split_recordings(10, seed=4)
+    assert all(len(part) == 1 for part in split_recordings(3, seed=0).values())
+
+
+def test_windows_are_16_frames_of_one_recording_in_model_units(tmp_path):
+    first, _ = record_episode(tmp_path / "episodes", 40, seed=1)
+    second, _ = record_episode(tmp_path / "episodes", 20, seed=2, steering_offset=5.0)
+    build_dataset([first, second], tmp_path / "dataset", downscale=2)
+    dataset = SequenceDataset(tmp_path / "dataset", recordings=[0, 1])
+    assert len(dataset) == 2 + 1  # 40 → two windows, 20 → one
+    for index in range(len(dataset)):
+        frames, steering = dataset[index]
+        assert frames.shape == (16, 4, 120, 212) and steering.shape == (16,)
+        assert 0.0 <= frames[:, :3].min() and frames[:, :3].max() <= 1.0
+        assert (steering >= 5.0).all() or (steering < 5.0).all()  # never two recordings mixed
+    assert 0.3 < float(dataset[0][0][:, 3].max()) < 4.5  # depth in metres
+    only_second = SequenceDataset(tmp_path / "dataset", recordings=[1], with_depth=False)
+    assert len(only_second) == 1 and only_second[0][0].shape == (16, 3, 120, 212)
