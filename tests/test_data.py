@@ -79,3 +79,17 @@ def test_windows_are_16_frames_of_one_recording_in_model_units(tmp_path):
     assert 0.3 < float(dataset[0][0][:, 3].max()) < 4.5  # depth in metres
     only_second = SequenceDataset(tmp_path / "dataset", recordings=[1], with_depth=False)
     assert len(only_second) == 1 and only_second[0][0].shape == (16, 3, 120, 212)
+
+
+def test_cli_builds_every_episode_of_a_record_directory(tmp_path, capsys):
+    from edge.data.__main__ import main
+
+    record_episode(tmp_path / "episodes", 16, seed=1)
+    record_episode(tmp_path / "episodes", 16, seed=2)
+    assert (
+        main(["build", str(tmp_path / "episodes"), "--out", str(tmp_path / "dataset"), "--downscale", "2"])
+        == 0
+    )
+    assert "2 recordings, 32 frames" in capsys.readouterr().out
+    assert main(["build", str(tmp_path / "nowhere"), "--out", str(tmp_path / "d2")]) == 2
+    assert "not an episode or a directory of episodes" in capsys.readouterr().err
