@@ -57,23 +57,12 @@ def cpu_name() -> str:
 
 def export_models(architectures, directory: Path, parity_steps: int) -> dict[str, Path]:
     """Untrained, seeded models (latency does not depend on the weights), cached on disk."""
-    import torch
+    from export.onnx_export import export_untrained
 
-    from edge.camera import Intrinsics
-    from edge.models import build_model, save_checkpoint
-    from export.onnx_export import export_checkpoint
-
-    directory.mkdir(parents=True, exist_ok=True)
-    paths = {}
-    for architecture in tqdm(architectures, desc="export", unit="model"):
-        path = directory / f"{architecture}.onnx"
-        if not path.exists():
-            torch.manual_seed(0)
-            model = build_model(architecture, intrinsics=Intrinsics.from_fov(848, 480, 69.0, 42.0))
-            checkpoint = save_checkpoint(directory / f"{architecture}.pt", model)
-            export_checkpoint(checkpoint, path, parity_steps=parity_steps)
-        paths[architecture] = path
-    return paths
+    return {
+        architecture: export_untrained(architecture, directory, parity_steps)
+        for architecture in tqdm(architectures, desc="export", unit="model")
+    }
 
 
 def run_loop(
@@ -130,11 +119,11 @@ def paper_baseline(architecture: str, steps: int) -> dict:
     import torch
     from PIL import Image
 
-    from edge.camera import Intrinsics
+    from edge.camera import D435I_NOMINAL
     from edge.models import build_model
 
     torch.manual_seed(0)
-    model = build_model(architecture, intrinsics=Intrinsics.from_fov(848, 480, 69.0, 42.0)).eval()
+    model = build_model(architecture, intrinsics=D435I_NOMINAL).eval()
     state = model.initial_state(1)
     frames = list(synthetic_frames(SPEC, 8, seed=4))
     size = (SPEC.model_width, SPEC.model_height)

@@ -51,3 +51,8 @@ class Intrinsics:
             return cls(**{key: data[key] for key in ("width", "height", "fx", "fy", "cx", "cy")})
         except KeyError as missing:
             raise ValueError(f"intrinsics: missing key {missing}") from None
+
+
+# The D435i color camera at 848×480 from its nominal field of view (69°×42°): for examples,
+# tests and untrained models. Trained models take the intrinsics of their own camera.
+D435I_NOMINAL = Intrinsics.from_fov(848, 480, 69.0, 42.0)

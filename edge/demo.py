@@ -11,24 +11,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import torch
-
-from edge.models import build_model, save_checkpoint
-from export.onnx_export import export_checkpoint
+from export.onnx_export import export_untrained
 from runtime.cli import run
 from runtime.config import load_config
 from runtime.pty_vesc import PtyVesc
-
-
-def demo_model(directory: Path) -> Path:
-    model_path = directory / "early-lstm-untrained.onnx"
-    if not model_path.exists():
-        directory.mkdir(parents=True, exist_ok=True)
-        torch.manual_seed(0)
-        checkpoint = save_checkpoint(directory / "early-lstm-untrained.pt", build_model("early-lstm"))
-        print(f"exporting {model_path} ...", flush=True)
-        print(export_checkpoint(checkpoint, model_path), flush=True)
-    return model_path
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -36,7 +22,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=150, help="loop steps (30 per second)")
     parser.add_argument("--out", type=Path, default=Path("out/demo"), help="where the demo model goes")
     args = parser.parse_args(argv)
-    model = demo_model(args.out)
+    print("exporting the demo model (once) ...", flush=True)
+    model = export_untrained("early-lstm", args.out)
     vesc = PtyVesc()
     try:
         config = load_config(

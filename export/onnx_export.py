@@ -14,8 +14,9 @@ import onnxruntime as ort
 import torch
 
 import edge
+from edge.camera import D435I_NOMINAL
 from edge.metadata import METADATA_KEY, ModelMetadata, StateSpec, TensorSpec
-from edge.models import load_checkpoint
+from edge.models import build_model, load_checkpoint, save_checkpoint
 from edge.preprocess import FrameSpec
 from edge.synthetic import synthetic_frames
 from export.graph import StepGraph
@@ -100,6 +101,20 @@ def export_checkpoint(
     temporary.write_bytes(serialized)
     temporary.replace(output_path)
     return report
+
+
+def export_untrained(architecture: str, directory: Path, parity_steps: int = 32) -> Path:
+    """`directory/<architecture>.onnx` of a seeded, untrained model (cached): for demos and
+    latency figures, which do not depend on the weights."""
+    path = directory / f"{architecture}.onnx"
+    if not path.exists():
+        directory.mkdir(parents=True, exist_ok=True)
+        torch.manual_seed(0)
+        model = build_model(architecture, intrinsics=D435I_NOMINAL)
+        export_checkpoint(
+            save_checkpoint(directory / f"{architecture}.pt", model), path, parity_steps=parity_steps
+        )
+    return path
 
 
 def _io_names(model) -> dict:

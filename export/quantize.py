@@ -7,6 +7,7 @@ driving order (the recurrent state is carried from frame to frame, as on the car
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import tempfile
@@ -122,12 +123,13 @@ def quantize_model(fp32_path: str | Path, output_path: str | Path, calibration: 
     return QuantizeReport(len(frames), float(error.max()), float(error.mean()))
 
 
-class _quiet_root_logger:
+@contextlib.contextmanager
+def _quiet_root_logger():
     """quantize_static logs advice to the root logger at WARNING on every call."""
-
-    def __enter__(self):
-        self._level = logging.getLogger().level
-        logging.getLogger().setLevel(logging.ERROR)
-
-    def __exit__(self, *exc):
-        logging.getLogger().setLevel(self._level)
+    root = logging.getLogger()
+    level = root.level
+    root.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        root.setLevel(level)

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import pytest
 
-from edge.camera import Intrinsics
+from edge.camera import D435I_NOMINAL, Intrinsics
 
 
 @pytest.fixture
 def intrinsics() -> Intrinsics:
     """A D435i-like color camera at 848×480 (69°×42° field of view)."""
-    return Intrinsics.from_fov(848, 480, 69.0, 42.0)
+    return D435I_NOMINAL
 
 
 @pytest.fixture(scope="session")

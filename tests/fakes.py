@@ -1,5 +1,5 @@
 """Shared fakes for runtime tests: a frame source and a scripted policy (the VESC end of a
-pseudo-terminal is runtime.pty_vesc, re-exported here as VescWire)."""
+pseudo-terminal is runtime.pty_vesc.PtyVesc)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,6 @@ from edge.preprocess import FrameSpec
 from edge.synthetic import synthetic_frames
 from runtime.errors import SourceStalled
 from runtime.frames import Frameset, SourceInfo
-from runtime.pty_vesc import PtyVesc as VescWire  # noqa: F401  (the tests call it a wire)
 
 
 class FakeSource:

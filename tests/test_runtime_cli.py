@@ -14,8 +14,8 @@ from benchmarks.devices import record
 from edge.episodes import iter_chunks, read_episode_meta
 from edge.preprocess import FrameSpec
 from runtime.cli import main as run_main
+from runtime.pty_vesc import PtyVesc
 from runtime.telemetry import read_telemetry
-from tests.fakes import VescWire
 
 NEUTRAL = 0.5304
 SPEC = FrameSpec(raw_width=424, raw_height=240, downscale=2)
@@ -23,7 +23,7 @@ SPEC = FrameSpec(raw_width=424, raw_height=240, downscale=2)
 
 @pytest.fixture
 def wire():
-    wire = VescWire()
+    wire = PtyVesc()
     yield wire
     wire.close()
 

@@ -9,10 +9,11 @@ from edge.preprocess import FrameSpec
 from runtime.config import TeleopSettings, load_config
 from runtime.errors import SourceError
 from runtime.loop import DriveLoop, StopRequest
+from runtime.pty_vesc import PtyVesc
 from runtime.telemetry import Telemetry
 from runtime.teleop import GamepadTeleop
 from runtime.vesc import Vesc
-from tests.fakes import FakeSource, VescWire
+from tests.fakes import FakeSource
 
 
 class FakePad:
@@ -55,7 +56,7 @@ def test_unknown_axis_name_is_refused():
 
 
 def test_teleop_drives_the_loop_with_the_trigger_as_speed():
-    wire = VescWire()
+    wire = PtyVesc()
     try:
         pad = FakePad()
         pad.push(ecodes.EV_KEY, ecodes.BTN_TR, 1)

@@ -8,8 +8,8 @@ import pytest
 
 from runtime.config import SpeedSettings, SteeringSettings
 from runtime.errors import ActuatorError
+from runtime.pty_vesc import PtyVesc
 from runtime.vesc import Vesc, encode_duty, encode_erpm, encode_servo
-from tests.fakes import VescWire
 
 
 def test_encoding_matches_the_vesc_protocol_examples():
@@ -20,7 +20,7 @@ def test_encoding_matches_the_vesc_protocol_examples():
 
 @pytest.fixture
 def wire():
-    wire = VescWire()
+    wire = PtyVesc()
     yield wire
     wire.close()
 

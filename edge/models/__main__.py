@@ -11,12 +11,12 @@ import time
 
 import torch
 
-from edge.camera import Intrinsics
+from edge.camera import D435I_NOMINAL
 from edge.models.config import ARCHITECTURES, CORES, EXTRACTORS, ModelConfig
 from edge.models.policy import Policy, parameter_count
 
 # Parameter counts do not depend on the intrinsics; ZACN needs some to build.
-_EXAMPLE_INTRINSICS = Intrinsics.from_fov(848, 480, 69.0, 42.0)
+_EXAMPLE_INTRINSICS = D435I_NOMINAL
 
 
 def build(architecture: str, padded: bool) -> Policy:
