@@ -48,6 +48,11 @@ class SteeringSettings:
         """The servo position for a steering angle: gain · angle + offset, clamped."""
         return min(max(self.servo_gain * steering_rad + self.servo_offset, self.servo_min), self.servo_max)
 
+    def angle_for(self, servo: float) -> float:
+        """The steering angle a servo position stands for (inverse of the unclamped mapping);
+        for recorded servo commands, e.g. a ROS bag's vesc_driver topic."""
+        return (servo - self.servo_offset) / self.servo_gain
+
     @property
     def neutral_servo(self) -> float:
         return self.servo_for(0.0)

@@ -9,6 +9,7 @@ import pytest
 
 from edge.data.build import DatasetError, build_dataset
 from edge.data.loader import SequenceDataset, split_recordings
+from edge.data.sources import episode_recording
 from edge.preprocess import FrameSpec, downscale_depth, downscale_rgb
 from edge.synthetic import synthetic_frames
 from runtime.frames import Frameset, SourceInfo
@@ -33,7 +34,7 @@ def record_episode(root, frames: int, seed: int, steering_offset: float = 0.0):
 
 def test_episodes_become_downscaled_labelled_shards_with_a_manifest(tmp_path):
     episode, pairs = record_episode(tmp_path / "episodes", 40, seed=1)
-    report = build_dataset([episode], tmp_path / "dataset", downscale=2)
+    report = build_dataset([episode_recording(episode)], tmp_path / "dataset", downscale=2)
     assert (report.recordings, report.frames) == (1, 40)
     manifest = json.loads((tmp_path / "dataset" / "manifest.json").read_text())
     (recording,) = manifest["recordings"]
@@ -51,7 +52,7 @@ def test_a_corrupt_chunk_is_named_and_earlier_recordings_are_kept(tmp_path):
     chunk = sorted(bad.glob("chunk-*.npz"))[1]
     chunk.write_bytes(chunk.read_bytes()[:1000])
     with pytest.raises(DatasetError, match="chunk-00001.npz: corrupt chunk"):
-        build_dataset([good, bad], tmp_path / "dataset", downscale=2)
+        build_dataset([episode_recording(good), episode_recording(bad)], tmp_path / "dataset", downscale=2)
     manifest = json.loads((tmp_path / "dataset" / "manifest.json").read_text())
     assert [r["frames"] for r in manifest["recordings"]] == [20]
     assert (tmp_path / "dataset" / manifest["shards"][0]["file"]).exists()
@@ -68,7 +69,7 @@ def test_split_by_recording_is_seeded_disjoint_and_60_20_20():
 def test_windows_are_16_frames_of_one_recording_in_model_units(tmp_path):
     first, _ = record_episode(tmp_path / "episodes", 40, seed=1)
     second, _ = record_episode(tmp_path / "episodes", 20, seed=2, steering_offset=5.0)
-    build_dataset([first, second], tmp_path / "dataset", downscale=2)
+    build_dataset([episode_recording(first), episode_recording(second)], tmp_path / "dataset", downscale=2)
     dataset = SequenceDataset(tmp_path / "dataset", recordings=[0, 1])
     assert len(dataset) == 2 + 1  # 40 → two windows, 20 → one
     for index in range(len(dataset)):
@@ -92,4 +93,4 @@ def test_cli_builds_every_episode_of_a_record_directory(tmp_path, capsys):
     )
     assert "2 recordings, 32 frames" in capsys.readouterr().out
     assert main(["build", str(tmp_path / "nowhere"), "--out", str(tmp_path / "d2")]) == 2
-    assert "not an episode or a directory of episodes" in capsys.readouterr().err
+    assert "nowhere: not an episode, a directory of episodes, a recording or a bag" in capsys.readouterr().err

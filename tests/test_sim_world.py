@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -82,8 +83,10 @@ def test_expert_episodes_are_written_in_the_recording_format(tmp_path):
 
     track = Track.load("oval")
     camera = CameraModel(width=212, height=120)
-    episode = expert_episode(track, tmp_path, camera, laps=0.02, seed=3)
+    episode = expert_episode(track, tmp_path, camera, laps=0.02, seed=3, perturbation_rad=0.0)
     meta = read_episode_meta(episode)
+    assert meta["laps_ms"] == [[0.0, pytest.approx(1000 * meta["frames"] / 30)]]  # one lap begun
+    assert meta["direction"] == "forward"
     assert (
         meta["driver"] == "expert"
         and meta["track"] == "oval"
@@ -96,6 +99,21 @@ def test_expert_episodes_are_written_in_the_recording_format(tmp_path):
     servo = np.concatenate([chunk["servo"] for chunk in chunks])
     assert np.allclose(servo, np.clip(-1.2135 * steering + 0.5304, 0.15, 0.85), atol=1e-6)
     assert chunks[0]["rgb"].shape[1:] == (120, 212, 3) and chunks[0]["depth"].dtype == np.uint16
+
+
+def test_the_expert_labels_its_own_command_while_a_perturbation_moves_the_car(tmp_path):
+    from edge.episodes import iter_chunks
+    from edge.sim.generate import expert_episode
+
+    camera = CameraModel(width=64, height=48)
+    track = Track.load("oval").reversed()
+    episode = expert_episode(track, tmp_path, camera, laps=0.1, seed=1, perturbation_rad=0.06)
+    chunks = list(iter_chunks(episode))
+    steering = np.concatenate([chunk["steering_rad"] for chunk in chunks])
+    servo = np.concatenate([chunk["servo"] for chunk in chunks])
+    executed = (servo - 0.5304) / -1.2135
+    assert 0.02 < np.std(executed - steering) < 0.1  # the car drove the perturbed command
+    assert json.loads((episode / "episode.json").read_text())["direction"] == "reversed"
 
 
 def test_trajectory_plot_is_written(exported_model, tmp_path, capsys):

@@ -1,7 +1,10 @@
-"""`python -m edge.data build EPISODE… --out DIR [--downscale 4]`: episodes → dataset shards.
+"""`edge-data build INPUT… --out DIR [--downscale 4]`: recordings → a training dataset.
 
-An argument that is a directory of episodes (e.g. the `--record` directory) stands for every
-episode in it.
+INPUT is one of:
+- an episode directory (`edge-run --record`, `python -m edge.sim generate`), or a directory of them;
+- a RealSense recording (`.bag`/`.db3`) with `--steering-log LOG.csv` (timestamp_ms,steering_rad);
+- a ROS 1 `.bag` or ROS 2 bag directory with `--color-topic`, `--depth-topic`, `--steering-topic`.
+A sidecar `INPUT.laps.csv` (start_s,end_s per lap) marks the laps to keep in bags and logs.
 """
 
 from __future__ import annotations
@@ -11,32 +14,83 @@ import sys
 from pathlib import Path
 
 from edge.data.build import DatasetError, build_dataset
+from edge.data.sources import (
+    SourceDataError,
+    episode_recording,
+    realsense_recording,
+    ros_recording,
+    with_laps,
+)
+
+
+def _recordings(args: argparse.Namespace) -> list:
+    """The recordings named on the command line; SourceDataError names a bad one."""
+    steering = None
+    if args.car_config:
+        from runtime.config import ConfigError, load_config
+
+        try:
+            steering = load_config(args.car_config).steering
+        except ConfigError as error:
+            raise SourceDataError(str(error)) from None
+    recordings = []
+    for path in args.inputs:
+        if (path / "episode.json").is_file():
+            recordings.append(episode_recording(path))
+        elif args.color_topic:
+            if not path.exists():
+                raise SourceDataError(f"{path}: no such ROS bag")
+            recording = ros_recording(
+                path,
+                args.color_topic,
+                args.depth_topic,
+                args.steering_topic,
+                args.camera_info_topic,
+                steering,
+            )
+            recordings.append(with_laps(recording, path))
+        elif path.suffix in (".bag", ".db3"):
+            if args.steering_log is None:
+                raise SourceDataError(
+                    f"{path}: a RealSense recording needs --steering-log LOG.csv (or --color-topic etc. "
+                    "for a ROS bag)"
+                )
+            recordings.append(with_laps(realsense_recording(path, args.steering_log, steering), path))
+        elif path.is_dir():
+            episodes = sorted(p.parent for p in path.glob("*/episode.json"))
+            if not episodes:
+                raise SourceDataError(f"{path}: no episodes in this directory")
+            recordings.extend(episode_recording(episode) for episode in episodes)
+        else:
+            raise SourceDataError(f"{path}: not an episode, a directory of episodes, a recording or a bag")
+    return recordings
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m edge.data", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="edge-data", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True)
-    build = commands.add_parser("build", help="episodes → downscaled, labelled shards + manifest")
-    build.add_argument("episodes", nargs="+", type=Path)
+    build = commands.add_parser("build", help="recordings → downscaled, labelled shards + manifest")
+    build.add_argument("inputs", nargs="+", type=Path)
     build.add_argument("--out", type=Path, required=True)
     build.add_argument("--downscale", type=int, default=4)
+    build.add_argument("--steering-log", type=Path, help="for a RealSense recording: CSV of commands")
+    build.add_argument("--color-topic", help="ROS bag: sensor_msgs/Image color topic")
+    build.add_argument("--depth-topic", help="ROS bag: aligned depth topic (16UC1 mm or 32FC1 m)")
+    build.add_argument("--steering-topic", help="ROS bag: AckermannDriveStamped or Float64 servo topic")
+    build.add_argument("--camera-info-topic", help="ROS bag: sensor_msgs/CameraInfo (intrinsics)")
+    build.add_argument("--car-config", type=Path, help="car.toml whose [steering] maps servo → angle")
     args = parser.parse_args(argv)
-    episodes = []
-    for path in args.episodes:
-        if (path / "episode.json").is_file():
-            episodes.append(path)
-        elif path.is_dir():
-            episodes.extend(sorted(p.parent for p in path.glob("*/episode.json")))
-        else:
-            print(f"edge.data: error: {path}: not an episode or a directory of episodes", file=sys.stderr)
-            return 2
-    if not episodes:
-        print("edge.data: error: no episodes found", file=sys.stderr)
+    if args.color_topic and not args.steering_topic:
+        parser.error("a ROS bag needs --steering-topic as well as --color-topic")
+    try:
+        recordings = _recordings(args)
+    except SourceDataError as error:
+        print(f"edge-data: error: {error}", file=sys.stderr)
         return 2
     try:
-        report = build_dataset(episodes, args.out, args.downscale)
-    except (DatasetError, ValueError) as error:
-        print(f"edge.data: error: {error}", file=sys.stderr)
+        report = build_dataset(recordings, args.out, args.downscale)
+    except (DatasetError, SourceDataError, ValueError) as error:
+        print(f"edge-data: error: {error}", file=sys.stderr)
         return 1
     print(f"{report.recordings} recordings, {report.frames} frames, {report.shards} shards in {args.out}")
     return 0

@@ -1,11 +1,14 @@
-"""`python -m edge.data build`: episodes (from `edge-run --record` or the simulator) →
-compressed `.npz` shards of downscaled frames with steering labels, and a manifest.
+"""`edge-data build`: recordings (edge.data.sources: episodes, RealSense recordings with a
+steering log, ROS bags) → compressed `.npz` shards of downscaled frames with steering labels,
+and a manifest.
 
 The downscale is `edge.preprocess` (the same coefficients the exported graph runs). Each shard
 holds one recording's consecutive frames: `rgb` uint8 [n, h, w, 3], `depth` uint16 [n, h, w]
 (when recorded), `steering_rad` float32 [n] (the command sent at that frame: the model's, the
-human's or the expert's), `frame_number`, `timestamp_ms`. `manifest.json` lists recordings
-(source, driver, track, frames, intrinsics) and shards (file, recording, frames, SHA-256).
+human's or the expert's), `frame_number`, `timestamp_ms`, `lap`. Only frames inside the
+recording's lap intervals are kept, and a shard never spans two laps. `manifest.json` lists
+recordings (source, driver, track, direction, frames per lap, intrinsics, notes such as
+unlabelled frames) and shards (file, recording, frames, SHA-256).
 Shards are written atomically and the manifest after each recording, so an interrupted build
 keeps what it finished.
 """
@@ -20,12 +23,13 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from edge.episodes import EpisodeError, iter_chunks, read_episode_meta
+from edge.data.sources import Recording, SourceDataError
 from edge.preprocess import FrameSpec, downscale_depth, downscale_rgb
 
 SHARD_FRAMES = 256
 FORMAT = "edge-dataset"
 FORMAT_VERSION = 1
+SHARD_KEYS = ("rgb", "depth", "steering_rad", "frame_number", "timestamp_ms", "lap")
 
 
 class DatasetError(Exception):
@@ -63,50 +67,79 @@ def _flush(out: Path, manifest: dict, pending: dict[str, list], recording: int) 
         values.clear()
 
 
-def build_dataset(episodes: list[Path], out: Path, downscale: int = 4) -> BuildReport:
+def _lap_of(timestamps_ms: np.ndarray, laps_ms: list[list[float]] | None) -> np.ndarray:
+    """Index of the lap interval [start, end) holding each frame, -1 outside every lap."""
+    lap = np.full(len(timestamps_ms), -1 if laps_ms is not None else 0, np.int16)
+    for index, (start, end) in enumerate(laps_ms or []):
+        lap[(timestamps_ms >= start) & (timestamps_ms < end)] = index
+    return lap
+
+
+def _laps_ms(meta: dict, first_frame_ms: float) -> list[list[float]] | None:
+    if "laps_ms" in meta:
+        return meta["laps_ms"]
+    if "laps_s" in meta:
+        first = meta.get("first_frame_ms", first_frame_ms)
+        return [[first + 1000 * start, first + 1000 * end] for start, end in meta["laps_s"]]
+    return None
+
+
+def build_dataset(recordings: list[Recording], out: Path, downscale: int = 4) -> BuildReport:
+    """Writes every recording's frames inside its lap intervals as shards (each shard: one
+    lap's consecutive frames) and the manifest; returns what was written."""
     out.mkdir(parents=True, exist_ok=True)
     manifest_path = out / "manifest.json"
     manifest = {"format": FORMAT, "format_version": FORMAT_VERSION, "recordings": [], "shards": []}
     frames_total = 0
-    for recording_index, episode in enumerate(tqdm(episodes, desc="recordings", unit="rec")):
-        try:
-            meta = read_episode_meta(episode)
-        except EpisodeError as error:
-            raise DatasetError(str(error)) from None
+    for recording_index, recording in enumerate(tqdm(recordings, desc="recordings", unit="rec")):
+        meta = recording.meta
         spec = FrameSpec(
             meta["width"], meta["height"], downscale, meta["depth_units_m"], meta["depth_aligned_to_color"]
         )
-        pending: dict[str, list] = {
-            key: [] for key in ("rgb", "depth", "steering_rad", "frame_number", "timestamp_ms")
-        }
+        pending: dict[str, list] = {key: [] for key in SHARD_KEYS}
         shards_before = len(manifest["shards"])
-        frames = 0
-
+        frames_per_lap: dict[int, int] = {}
+        current_lap = None
         try:
-            for chunk in iter_chunks(episode):
-                pending["rgb"].append(np.stack([downscale_rgb(frame, downscale) for frame in chunk["rgb"]]))
-                if "depth" in chunk:
-                    pending["depth"].append(
-                        np.stack([downscale_depth(frame, downscale) for frame in chunk["depth"]])
-                    )
-                for key in ("steering_rad", "frame_number", "timestamp_ms"):
-                    pending[key].append(chunk[key])
-                frames += len(chunk["rgb"])
-                if sum(len(part) for part in pending["rgb"]) >= SHARD_FRAMES:
-                    _flush(out, manifest, pending, recording_index)
-        except EpisodeError as error:
-            raise DatasetError(f"{error} (recording {episode}); shards written so far are kept") from None
+            for number, chunk in enumerate(recording.chunks()):
+                if number == 0:  # lap times in seconds count from the first frame
+                    laps_ms = _laps_ms(meta, float(chunk["timestamp_ms"][0]))
+                lap = _lap_of(chunk["timestamp_ms"], laps_ms)
+                for value in np.unique(lap[lap >= 0]):
+                    keep = lap == value
+                    if current_lap is not None and value != current_lap:
+                        _flush(out, manifest, pending, recording_index)  # a shard never spans two laps
+                    current_lap = int(value)
+                    pending["rgb"].append(np.stack([downscale_rgb(f, downscale) for f in chunk["rgb"][keep]]))
+                    if "depth" in chunk:
+                        pending["depth"].append(
+                            np.stack([downscale_depth(f, downscale) for f in chunk["depth"][keep]])
+                        )
+                    for key in ("steering_rad", "frame_number", "timestamp_ms"):
+                        pending[key].append(chunk[key][keep])
+                    pending["lap"].append(lap[keep])
+                    frames_per_lap[current_lap] = frames_per_lap.get(current_lap, 0) + int(keep.sum())
+                    if sum(len(part) for part in pending["rgb"]) >= SHARD_FRAMES:
+                        _flush(out, manifest, pending, recording_index)
+        except SourceDataError as error:
+            raise DatasetError(
+                f"{error} (recording {recording.source}); shards written so far are kept"
+            ) from None
         _flush(out, manifest, pending, recording_index)
+        frames = sum(frames_per_lap.values())
         manifest["recordings"].append(
             {
                 "index": recording_index,
-                "source": str(episode),
+                "source": recording.source,
                 "driver": meta.get("driver"),
                 "track": meta.get("track"),
+                "direction": meta.get("direction"),
                 "frames": frames,
+                "laps": [{"lap": lap, "frames": count} for lap, count in sorted(frames_per_lap.items())],
                 "shards": list(range(shards_before, len(manifest["shards"]))),
                 "frame_spec": spec.to_dict(),
                 "intrinsics": meta.get("intrinsics"),
+                "notes": recording.notes,
             }
         )
         frames_total += frames

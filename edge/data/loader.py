@@ -39,8 +39,14 @@ def split_recordings(count: int, seed: int, fractions=(0.6, 0.2, 0.2)) -> dict[s
 
 class SequenceDataset(torch.utils.data.Dataset):
     """Windows of `sequence` consecutive frames of one recording: `(frames [T, C, h, w],
-    steering [T])`, RGB in [0, 1] then depth in metres (`with_depth`). Shards are read on
-    demand and a few kept (memory stays bounded for any dataset size)."""
+    steering [T])`, RGB in [0, 1] then depth in metres (`with_depth`).
+
+    Memory stays bounded for any dataset size: each compressed shard is unpacked once into
+    uncompressed `.npy` files under `cache_dir` (default `DATASET/.cache`, keyed by the shard's
+    SHA-256) and read memory-mapped, so only the pages in use are in RAM. `set_offset(k)`
+    shifts every window by k frames (the trainer draws one per epoch, so every frame starts a
+    window sometime without overlapping windows within an epoch).
+    """
 
     def __init__(
         self,
@@ -49,51 +55,86 @@ class SequenceDataset(torch.utils.data.Dataset):
         sequence: int = 16,
         stride: int | None = None,
         with_depth: bool = True,
-        cached_shards: int = 4,
+        cache_dir: str | Path | None = None,
+        open_shards: int = 64,
     ):
         self.root = Path(root)
         manifest = read_manifest(root)
-        self.sequence, self.with_depth, self.cached_shards = sequence, with_depth, cached_shards
-        self.depth_units = {}
-        self.windows: list[tuple[int, int]] = []  # (shard index, first frame)
+        self.sequence, self.stride, self.with_depth = sequence, stride or sequence, with_depth
+        self.cache_dir = Path(cache_dir) if cache_dir else self.root / ".cache"
+        self.open_shards = open_shards
         self.shards = manifest["shards"]
+        self.depth_units = {}
+        self.shard_indices: list[int] = []
         for recording in manifest["recordings"]:
-            if recording["index"] not in recordings:
-                continue
-            self.depth_units[recording["index"]] = recording["frame_spec"]["depth_units_m"]
-            for shard_index in recording["shards"]:
-                frames = self.shards[shard_index]["frames"]
-                for first in range(0, frames - sequence + 1, stride or sequence):
-                    self.windows.append((shard_index, first))
-        self._cache: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
+            if recording["index"] in recordings:
+                self.depth_units[recording["index"]] = recording["frame_spec"]["depth_units_m"]
+                self.shard_indices.extend(recording["shards"])
+        self._open: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
+        self.set_offset(0)
+
+    def set_offset(self, offset: int) -> None:
+        self.windows: list[tuple[int, int]] = []  # (shard index, first frame)
+        for shard_index in self.shard_indices:
+            frames = self.shards[shard_index]["frames"]
+            start = offset % self.stride if frames - offset % self.stride >= self.sequence else 0
+            for first in range(start, frames - self.sequence + 1, self.stride):
+                self.windows.append((shard_index, first))
 
     def __len__(self) -> int:
         return len(self.windows)
 
-    def _shard(self, index: int) -> dict[str, np.ndarray]:
-        if index in self._cache:
-            self._cache.move_to_end(index)
-            return self._cache[index]
+    def _unpack(self, index: int) -> None:
+        """Shard → one uncompressed .npy per array in the cache (atomic per file)."""
         path = self.root / self.shards[index]["file"]
         try:
             with np.load(path) as data:
                 arrays = {key: data[key] for key in data.files}
         except (OSError, ValueError, EOFError, zipfile.BadZipFile) as error:
             raise DatasetError(f"{path}: corrupt shard ({error}); rebuild the dataset") from None
-        if self.with_depth and "depth" not in arrays:
-            raise DatasetError(f"{path}: no depth in this shard, but the model needs depth")
-        self._cache[index] = arrays
-        if len(self._cache) > self.cached_shards:
-            self._cache.popitem(last=False)
+        self.cache_dir.mkdir(parents=True, exist_ok=True)
+        for key, array in arrays.items():
+            target = self._cached(index, key)
+            partial = target.with_name(target.name + ".partial.npy")
+            np.save(partial, array)
+            partial.replace(target)
+        self._cached(index, "done").touch()
+
+    def _cached(self, index: int, key: str) -> Path:
+        return self.cache_dir / f"{self.shards[index]['sha256'][:20]}-{key}.npy"
+
+    def _shard(self, index: int) -> dict[str, np.ndarray]:
+        if index in self._open:
+            self._open.move_to_end(index)
+            return self._open[index]
+        if not self._cached(index, "done").exists():
+            self._unpack(index)
+        keys = ["rgb", "steering_rad"] + (["depth"] if self.with_depth else [])
+        arrays = {}
+        for key in keys:
+            path = self._cached(index, key)
+            if not path.exists():
+                if key == "depth":
+                    raise DatasetError(
+                        f"{self.root / self.shards[index]['file']}: no depth in this shard, "
+                        "but the model needs depth"
+                    )
+                raise DatasetError(f"{path}: missing from the cache; delete {self.cache_dir} and retry")
+            arrays[key] = np.load(path, mmap_mode="r")
+        self._open[index] = arrays
+        if len(self._open) > self.open_shards:
+            self._open.popitem(last=False)
         return arrays
 
     def __getitem__(self, item: int) -> tuple[torch.Tensor, torch.Tensor]:
         shard_index, first = self.windows[item]
         arrays = self._shard(shard_index)
         window = slice(first, first + self.sequence)
-        rgb = torch.from_numpy(arrays["rgb"][window]).permute(0, 3, 1, 2).float() / 255.0
-        channels = [rgb]
+        rgb = torch.from_numpy(np.array(arrays["rgb"][window])).permute(0, 3, 1, 2).float()
+        channels = [rgb / 255.0]
         if self.with_depth:
             units = self.depth_units[self.shards[shard_index]["recording"]]
-            channels.append(torch.from_numpy(arrays["depth"][window].astype(np.float32))[:, None] * units)
-        return torch.cat(channels, dim=1), torch.from_numpy(arrays["steering_rad"][window].astype(np.float32))
+            depth = np.asarray(arrays["depth"][window], dtype=np.float32)
+            channels.append(torch.from_numpy(depth)[:, None] * units)
+        steering = np.array(arrays["steering_rad"][window], dtype=np.float32)
+        return torch.cat(channels, dim=1), torch.from_numpy(steering)

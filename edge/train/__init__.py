@@ -1,0 +1,1 @@
+"""Training (torch): `edge-train` for one run, `edge-sweep` for the architecture × seed grid."""

@@ -1,0 +1,76 @@
+"""`edge-train DATASET --out RUN [--arch early-lstm] [--lr 1e-3] [--seed 0] …`: one training run.
+
+Interrupted? Run the same command with `--resume`: it continues after the last finished epoch.
+Curves: `tensorboard --logdir RUN/tensorboard`. Export the result: `edge-export RUN/best.pt -o M.onnx`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import fields
+from pathlib import Path
+
+import torch
+
+from edge.models.config import ARCHITECTURES, NORMALIZATIONS, ConfigError
+from edge.train.trainer import TrainingError, TrainSettings, train
+
+
+def add_training_options(parser: argparse.ArgumentParser) -> None:
+    defaults = TrainSettings()
+    parser.add_argument("--lr", type=float, default=defaults.learning_rate, help="Adam learning rate")
+    parser.add_argument("--normalization", choices=NORMALIZATIONS, default=defaults.normalization)
+    parser.add_argument("--padded", action="store_true", help="TF-'same' padded convolutions")
+    parser.add_argument("--split-seed", type=int, default=defaults.split_seed, help="train/val/test split")
+    parser.add_argument("--epochs", type=int, default=defaults.epochs)
+    parser.add_argument("--patience", type=int, default=defaults.patience)
+    parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
+    parser.add_argument("--sequence", type=int, default=defaults.sequence)
+    parser.add_argument("--device", default=defaults.device, help="auto | cpu | cuda | cuda:N")
+    parser.add_argument(
+        "--max-train-windows", type=int, default=None, help="train on a random subset per epoch (quick runs)"
+    )
+
+
+def settings_from(
+    args: argparse.Namespace, architecture: str, seed: int, learning_rate: float
+) -> TrainSettings:
+    values = {
+        field.name: getattr(args, field.name) for field in fields(TrainSettings) if hasattr(args, field.name)
+    }
+    values.update(architecture=architecture, seed=seed, learning_rate=learning_rate)
+    return TrainSettings(**values)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="edge-train", description=__doc__.splitlines()[0])
+    parser.add_argument("dataset", type=Path, help="a dataset built with edge-data build")
+    parser.add_argument("--out", type=Path, required=True, help="the run directory")
+    parser.add_argument("--arch", choices=ARCHITECTURES, default="early-lstm")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--resume", action="store_true", help="continue the run in --out")
+    add_training_options(parser)
+    args = parser.parse_args(argv)
+    # Deterministic kernels where torch has them; a warning (not a failure) for the others.
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    try:
+        result = train(
+            args.dataset, args.out, settings_from(args, args.arch, args.seed, args.lr), args.resume
+        )
+    except (TrainingError, ConfigError) as error:
+        print(f"edge-train: error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("edge-train: interrupted; continue with the same command and --resume", file=sys.stderr)
+        return 130
+    test = f", test MSE {result.test_loss:.3e}" if result.test_loss is not None else ""
+    print(
+        f"{result.epochs_run} epochs ({'stopped early' if result.stopped_early else 'epoch limit'}); "
+        f"best epoch {result.best_epoch}: val MSE {result.best_val_loss:.3e}{test} → {result.best_checkpoint}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

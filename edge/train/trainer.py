@@ -1,0 +1,291 @@
+"""Training one architecture on a built dataset: the paper's recipe, resumable.
+
+Adam (eps 1e-7), MSE over all 16 outputs of each window (zero initial state per window),
+batch 20, at most 100 epochs, early stop after `patience` epochs without a better validation
+loss. The run directory holds:
+- `best.pt`: the best model so far, in the zoo's checkpoint format, with the facts export
+  needs (`frame_spec`) and how it was trained (dataset, split, seed, losses);
+- `last.pt`: everything needed to resume after an interruption (weights, optimizer, epoch,
+  early-stop counters, random state), written atomically after every epoch;
+- `history.json` (one row per epoch) and `tensorboard/` (the same curves).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from edge.camera import Intrinsics
+from edge.data.build import DatasetError
+from edge.data.loader import SequenceDataset, read_manifest, split_recordings
+from edge.models import build_model
+from edge.models.checkpoint import save_checkpoint
+from edge.models.config import ModelConfig
+
+RUN_FORMAT = "edge-training-run"
+
+
+class TrainingError(Exception):
+    """Training cannot start or continue; the message says why and what to do."""
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    architecture: str = "early-lstm"
+    learning_rate: float = 1e-3
+    normalization: str = "none"
+    padded: bool = False
+    seed: int = 0
+    split_seed: int = 0  # which recordings are train/val/test; the same for every model compared
+    epochs: int = 100
+    patience: int = 3
+    batch_size: int = 20
+    sequence: int = 16
+    device: str = "auto"  # auto: cuda when available, else cpu
+    max_train_windows: int | None = None  # a random subset per epoch (quick runs); None: all
+
+
+@dataclass
+class TrainResult:
+    run_dir: Path
+    best_checkpoint: Path
+    epochs_run: int
+    best_epoch: int
+    best_val_loss: float
+    test_loss: float | None
+    stopped_early: bool
+
+
+def _device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise TrainingError(f"device {name!r}: no CUDA device is available here; use --device cpu")
+    return torch.device(name)
+
+
+def _seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def _dataset_facts(manifest: dict, dataset: Path) -> tuple[dict, Intrinsics | None]:
+    """The one frame spec every recording shares (the model's input), and its intrinsics."""
+    recordings = manifest["recordings"]
+    if len(recordings) < 3:
+        raise TrainingError(
+            f"{dataset}: {len(recordings)} recording(s); a train/val/test split by recording needs at least 3"
+        )
+    specs = {json.dumps(r["frame_spec"], sort_keys=True) for r in recordings}
+    if len(specs) != 1:
+        raise TrainingError(
+            f"{dataset}: recordings have different frame specs ({'; '.join(sorted(specs))}); "
+            "build one dataset per camera setting"
+        )
+    intrinsics = recordings[0].get("intrinsics")
+    return recordings[0]["frame_spec"], Intrinsics.from_dict(intrinsics) if intrinsics else None
+
+
+def _evaluate(model, loader, device) -> float:
+    model.eval()
+    total, count = 0.0, 0
+    with torch.no_grad():
+        for frames, steering in loader:
+            predicted, _ = model(frames.to(device))
+            total += float(((predicted - steering.to(device)) ** 2).sum())
+            count += steering.numel()
+    model.train()
+    return total / max(count, 1)
+
+
+def _save_state(path: Path, payload: dict) -> None:
+    partial = path.with_name(path.name + ".partial")
+    torch.save(payload, partial)
+    partial.replace(path)
+
+
+def train(
+    dataset: str | Path,
+    run_dir: str | Path,
+    settings: TrainSettings,
+    resume: bool = False,
+    progress: bool = True,
+) -> TrainResult:
+    """Trains (or resumes) one run in `run_dir`; returns where the best checkpoint is and its
+    losses. Raises TrainingError for unusable data or run directories."""
+    dataset, run_dir = Path(dataset), Path(run_dir)
+    try:
+        manifest = read_manifest(dataset)
+    except DatasetError as error:
+        raise TrainingError(str(error)) from None
+    frame_spec, intrinsics = _dataset_facts(manifest, dataset)
+    downscale = frame_spec["downscale"]
+    config = ModelConfig(
+        settings.architecture,
+        normalization=settings.normalization,
+        padded=settings.padded,
+        input_height=frame_spec["raw_height"] // downscale,
+        input_width=frame_spec["raw_width"] // downscale,
+        intrinsics=intrinsics,
+    )
+    split = split_recordings(len(manifest["recordings"]), settings.split_seed)
+    device = _device(settings.device)
+
+    last_path, best_path = run_dir / "last.pt", run_dir / "best.pt"
+    if run_dir.exists() and any(run_dir.iterdir()) and not resume:
+        raise TrainingError(
+            f"{run_dir}: already holds a run; pass --resume to continue it or choose another --out"
+        )
+    if resume and not last_path.exists():
+        raise TrainingError(f"{run_dir}: nothing to resume (no last.pt); start without --resume")
+    run_dir.mkdir(parents=True, exist_ok=True)
+
+    _seed_everything(settings.seed)
+    try:
+        model = build_model(config).to(device)
+    except ValueError as error:
+        raise TrainingError(
+            f"{settings.architecture} on {config.input_width}×{config.input_height} frames: {error}; "
+            "train with --padded or build the dataset with a smaller --downscale"
+        ) from None
+    # NHWC convolutions: ~1.6× faster training on CPU here (oneDNN), no change in results.
+    model = model.to(memory_format=torch.channels_last)
+    optimizer = torch.optim.Adam(model.parameters(), lr=settings.learning_rate, eps=1e-7)
+    state = {"epoch": 0, "best_val_loss": math.inf, "best_epoch": 0, "bad_epochs": 0, "history": []}
+    if resume:
+        saved = torch.load(last_path, map_location=device, weights_only=True)
+        if saved.get("format") != RUN_FORMAT:
+            raise TrainingError(f"{last_path}: not a training state file")
+        extendable = ("epochs", "patience")  # a finished run may be continued for longer
+        same = {k: v for k, v in saved["settings"].items() if k not in extendable}
+        if same != {k: v for k, v in asdict(settings).items() if k not in extendable} or saved[
+            "dataset"
+        ] != str(dataset):
+            raise TrainingError(
+                f"{run_dir}: was trained with other settings or data "
+                f"({saved['settings']} on {saved['dataset']}); resume with the same ones"
+            )
+        model.load_state_dict(saved["model"])
+        optimizer.load_state_dict(saved["optimizer"])
+        state = json.loads(saved["state"])
+        torch.set_rng_state(saved["torch_rng"])
+
+    with_depth = config.uses_depth
+    train_set = SequenceDataset(dataset, split["train"], settings.sequence, with_depth=with_depth)
+    val_set = SequenceDataset(dataset, split["val"], settings.sequence, with_depth=with_depth)
+    test_set = SequenceDataset(dataset, split["test"], settings.sequence, with_depth=with_depth)
+    for name, part in (("training", train_set), ("validation", val_set)):
+        if len(part) == 0:
+            raise TrainingError(f"{dataset}: no {settings.sequence}-frame window in the {name} recordings")
+    pin = device.type == "cuda"
+    val_loader = torch.utils.data.DataLoader(val_set, batch_size=settings.batch_size, pin_memory=pin)
+
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(str(run_dir / "tensorboard"))
+    facts = {
+        "frame_spec": frame_spec,
+        "dataset": str(dataset),
+        "split": split,
+        "training": asdict(settings),
+        "device": str(device),
+    }
+    stopped_early = False
+    try:
+        while state["epoch"] < settings.epochs:
+            epoch = state["epoch"] + 1
+            generator = torch.Generator().manual_seed(settings.seed * 1000 + epoch)
+            train_set.set_offset(int(torch.randint(settings.sequence, (1,), generator=generator)))
+            order = torch.randperm(len(train_set), generator=generator)
+            if settings.max_train_windows:
+                order = order[: settings.max_train_windows]
+            loader = torch.utils.data.DataLoader(
+                torch.utils.data.Subset(train_set, order.tolist()),
+                batch_size=settings.batch_size,
+                pin_memory=pin,
+            )
+            started, total, count = time.perf_counter(), 0.0, 0
+            bar = tqdm(loader, desc=f"epoch {epoch}", unit="batch", leave=False, disable=not progress)
+            for frames, steering in bar:
+                predicted, _ = model(frames.to(device, non_blocking=pin))
+                loss = torch.nn.functional.mse_loss(predicted, steering.to(device, non_blocking=pin))
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                total, count = total + loss.item() * len(steering), count + len(steering)
+                bar.set_postfix(loss=f"{total / count:.2e}")
+            train_loss = total / max(count, 1)
+            val_loss = _evaluate(model, val_loader, device)
+            improved = val_loss < state["best_val_loss"]
+            if improved:
+                state.update(best_val_loss=val_loss, best_epoch=epoch, bad_epochs=0)
+                save_checkpoint(
+                    best_path,
+                    model,
+                    {**facts, "epoch": epoch, "val_loss": val_loss, "train_loss": train_loss},
+                )
+            else:
+                state["bad_epochs"] += 1
+            row = {
+                "epoch": epoch,
+                "train_loss": train_loss,
+                "val_loss": val_loss,
+                "seconds": time.perf_counter() - started,
+                "best": improved,
+            }
+            state["history"].append(row)
+            state["epoch"] = epoch
+            writer.add_scalar("loss/train", train_loss, epoch)
+            writer.add_scalar("loss/val", val_loss, epoch)
+            writer.flush()
+            _save_state(
+                last_path,
+                {
+                    "format": RUN_FORMAT,
+                    "settings": asdict(settings),
+                    "dataset": str(dataset),
+                    "model": model.state_dict(),
+                    "optimizer": optimizer.state_dict(),
+                    "state": json.dumps(state),
+                    "torch_rng": torch.get_rng_state(),
+                },
+            )
+            (run_dir / "history.json").write_text(json.dumps(state["history"], indent=2))
+            if progress:
+                print(
+                    f"epoch {epoch}: train {train_loss:.3e}  val {val_loss:.3e}"
+                    f"{'  (best)' if improved else ''}  {row['seconds']:.0f} s",
+                    flush=True,
+                )
+            if state["bad_epochs"] >= settings.patience:
+                stopped_early = True
+                break
+    finally:
+        writer.close()
+
+    test_loss = None
+    if len(test_set):
+        from edge.models.checkpoint import load_checkpoint
+
+        best = load_checkpoint(best_path)
+        test_loader = torch.utils.data.DataLoader(test_set, batch_size=settings.batch_size)
+        test_loss = _evaluate(best.model.to(device), test_loader, device)
+        save_checkpoint(best_path, best.model, {**best.facts, "test_loss": test_loss})
+    return TrainResult(
+        run_dir,
+        best_path,
+        state["epoch"],
+        state["best_epoch"],
+        state["best_val_loss"],
+        test_loss,
+        stopped_early or state["bad_epochs"] >= settings.patience,
+    )

@@ -1,0 +1,88 @@
+"""edge-train on a tiny simulator dataset: the loss falls, resume continues where it stopped,
+early stopping triggers, the best checkpoint exports, and bad input is refused plainly."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+pytest.importorskip("pybullet")
+
+from edge.data.build import build_dataset  # noqa: E402
+from edge.data.sources import episode_recording  # noqa: E402
+from edge.models.checkpoint import load_checkpoint  # noqa: E402
+from edge.train.trainer import TrainingError, TrainSettings, train  # noqa: E402
+
+# 128×96 camera, 2× downscale → 64×48 model input (padded convolutions fit it).
+TINY = dict(architecture="early-lstm", padded=True, epochs=3, patience=3, learning_rate=3e-3)
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory):
+    from edge.sim.generate import expert_episode
+    from edge.sim.track import Track
+    from edge.sim.world import CameraModel
+
+    root = tmp_path_factory.mktemp("train")
+    camera = CameraModel(width=128, height=96)
+    episodes = []
+    for index, name in enumerate(["oval", "kidney", "hairpin", "chicane"]):
+        track = Track.load(name)
+        episodes.append(
+            expert_episode(track if index % 2 else track.reversed(), root / "ep", camera, 0.12, seed=index)
+        )
+    build_dataset([episode_recording(e) for e in episodes], root / "dataset", downscale=2)
+    return root / "dataset"
+
+
+def test_validation_loss_falls_and_the_best_checkpoint_exports(tiny_dataset, tmp_path):
+    from export.onnx_export import export_checkpoint
+
+    result = train(tiny_dataset, tmp_path / "run", TrainSettings(**TINY), progress=False)
+    history = json.loads((tmp_path / "run" / "history.json").read_text())
+    assert [row["epoch"] for row in history] == [1, 2, 3]
+    assert result.best_val_loss < history[0]["val_loss"]
+    checkpoint = load_checkpoint(result.best_checkpoint)
+    facts = checkpoint.facts
+    assert facts["frame_spec"]["raw_width"] == 128 and facts["frame_spec"]["downscale"] == 2
+    assert facts["epoch"] == result.best_epoch and facts["test_loss"] == pytest.approx(result.test_loss)
+    assert sorted(facts["split"]["train"] + facts["split"]["val"] + facts["split"]["test"]) == [0, 1, 2, 3]
+    assert (checkpoint.model.config.input_height, checkpoint.model.config.input_width) == (48, 64)
+    assert list((tmp_path / "run" / "tensorboard").glob("events.out.tfevents.*"))
+    report = export_checkpoint(result.best_checkpoint, tmp_path / "model.onnx", parity_steps=4)
+    assert report.ok and report.steps == 4
+
+
+def test_resume_continues_from_the_saved_epoch_as_if_never_stopped(tiny_dataset, tmp_path):
+    whole = train(tiny_dataset, tmp_path / "whole", TrainSettings(**TINY), progress=False)
+    train(tiny_dataset, tmp_path / "parts", TrainSettings(**{**TINY, "epochs": 2}), progress=False)
+    with pytest.raises(TrainingError, match="already holds a run; pass --resume"):
+        train(tiny_dataset, tmp_path / "parts", TrainSettings(**TINY), progress=False)
+    resumed = train(tiny_dataset, tmp_path / "parts", TrainSettings(**TINY), resume=True, progress=False)
+    rows = json.loads((tmp_path / "parts" / "history.json").read_text())
+    reference = json.loads((tmp_path / "whole" / "history.json").read_text())
+    assert [row["epoch"] for row in rows] == [1, 2, 3]
+    assert [row["val_loss"] for row in rows] == pytest.approx(
+        [row["val_loss"] for row in reference], rel=1e-4
+    )
+    assert resumed.best_val_loss == pytest.approx(whole.best_val_loss, rel=1e-4)
+
+
+def test_early_stopping_after_patience_epochs_without_improvement(tiny_dataset, tmp_path):
+    # A zero learning rate never improves on the first epoch's validation loss.
+    settings = TrainSettings(**{**TINY, "learning_rate": 0.0, "epochs": 10, "patience": 2})
+    result = train(tiny_dataset, tmp_path / "run", settings, progress=False)
+    assert result.stopped_early and result.epochs_run == 3 and result.best_epoch == 1
+
+
+def test_bad_input_is_refused_with_what_to_do(tiny_dataset, tmp_path, capsys):
+    from edge.train.__main__ import main
+
+    with pytest.raises(TrainingError, match="nothing to resume"):
+        train(tiny_dataset, tmp_path / "new", TrainSettings(**TINY), resume=True, progress=False)
+    assert main([str(tmp_path / "nowhere"), "--out", str(tmp_path / "run")]) == 2
+    assert "no manifest.json; build the dataset first" in capsys.readouterr().err
+    # 64×48 frames are too small for the unpadded head: the config error says so.
+    assert main([str(tiny_dataset), "--out", str(tmp_path / "run2")]) == 2
+    assert "too small" in capsys.readouterr().err
