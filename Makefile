@@ -7,7 +7,7 @@ PYTHON := $(VENV)/bin/python
 .PHONY: setup run test lint
 
 setup:
-	@VENV=$(VENV) scripts/setup.sh train,sim,teleop,dev
+	@VENV=$(VENV) scripts/setup.sh train,sim,sweep,teleop,dev
 
 run: setup
 	$(PYTHON) -m edge.models

@@ -14,6 +14,7 @@ coefficients (`lanczos_taps`) as strided convolutions, and a test holds the two 
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -100,10 +101,17 @@ class FrameSpec:
         return cls(**data)
 
 
+@lru_cache(maxsize=16)
+def _weights_float32(in_size: int, out_size: int) -> np.ndarray:
+    weights = lanczos_weights(in_size, out_size).astype(np.float32)
+    weights.flags.writeable = False
+    return weights
+
+
 def _resample(image: np.ndarray, factor: int, axis: int) -> np.ndarray:
     """Lanczos downscale of a float32 image [H, W, ...] by `factor` along `axis` (0 or 1)."""
     size = image.shape[axis]
-    weights = lanczos_weights(size, size // factor).astype(np.float32)
+    weights = _weights_float32(size, size // factor)
     return np.moveaxis(np.tensordot(weights, image, axes=([1], [axis])), 0, axis)
 
 

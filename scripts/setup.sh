@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
 # Creates or updates the virtual environment with everything this project needs:
 # the system's libusb (pyrealsense2 loads it), the CPU build of torch, the project and extras.
-# Usage: scripts/setup.sh [extras]   (default: train,sim,teleop,dev; the car: "car" or "teleop")
+# Usage: scripts/setup.sh [extras]   (default: train,sim,sweep,teleop,dev; the car: "car" or "teleop")
 set -euo pipefail
 cd "$(dirname "$0")/.."
 venv=${VENV:-.venv}
-extras=${1:-train,sim,teleop,dev}
+extras=${1:-train,sim,sweep,teleop,dev}
 
 if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
     echo "setup: installing the Debian package libusb-1.0-0 (needed by pyrealsense2)"

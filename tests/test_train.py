@@ -86,3 +86,36 @@ def test_bad_input_is_refused_with_what_to_do(tiny_dataset, tmp_path, capsys):
     # 64×48 frames are too small for the unpadded head: the config error says so.
     assert main([str(tiny_dataset), "--out", str(tmp_path / "run2")]) == 2
     assert "too small" in capsys.readouterr().err
+
+
+def test_sweep_writes_the_open_loop_table_and_skips_finished_cells(tiny_dataset, tmp_path, capsys):
+    from edge.train.sweep import main
+
+    argv = [str(tiny_dataset), "--out", str(tmp_path / "sweep"), "--archs", "early-lstm", "rgb-lstm"]
+    argv += ["--seeds", "0", "1", "--padded", "--epochs", "1", "--lrs", "3e-3"]
+    assert main(argv) == 0
+    result = json.loads((tmp_path / "sweep" / "open-loop.json").read_text())
+    assert len(result["runs"]) == 4 and set(result["table"]) == {"early-lstm", "rgb-lstm"}
+    early = result["table"]["early-lstm"]
+    tests = [1e3 * run["test_loss"] for run in result["runs"] if run["architecture"] == "early-lstm"]
+    assert early["test_mse_e3_mean"] == pytest.approx(sum(tests) / 2) and early["test_mse_e3_std"] > 0
+    assert early["paper_test_mse_e3"] == [7.53, 0.49]
+    table = (tmp_path / "sweep" / "open-loop.md").read_text()
+    assert "| EARLY-LSTM | 0.003 | 2 |" in table and "7.53 ± 0.49" in table
+    history = tmp_path / "sweep" / "early-lstm-lr0.003-s0" / "history.json"
+    before = history.stat().st_mtime_ns
+    capsys.readouterr()
+    assert main(argv) == 0  # every cell finished: nothing is trained again
+    assert history.stat().st_mtime_ns == before
+
+
+def test_sweep_cells_run_as_ray_tasks(tiny_dataset, tmp_path):
+    pytest.importorskip("ray")
+    from edge.train.sweep import main
+
+    argv = [str(tiny_dataset), "--out", str(tmp_path / "sweep"), "--archs", "early-lstm", "--seeds", "0", "1"]
+    argv += ["--padded", "--epochs", "1", "--lrs", "3e-3", "--ray", "local"]
+    assert main(argv) == 0
+    runs = json.loads((tmp_path / "sweep" / "open-loop.json").read_text())["runs"]
+    assert sorted(run["seed"] for run in runs) == [0, 1]
+    assert all((tmp_path / "sweep" / f"early-lstm-lr0.003-s{seed}" / "best.pt").exists() for seed in (0, 1))

@@ -1,0 +1,173 @@
+"""`edge-sweep`: the architecture × seed (× learning rate) grid, and the open-loop table.
+
+Every cell is one `edge-train` run in `OUT/<architecture>-lr<rate>-s<seed>/`; a finished cell
+(its best checkpoint has a test loss) is skipped and an unfinished one resumed, so the sweep
+itself can be interrupted and rerun. With several learning rates, each architecture keeps the
+rate with the lowest mean validation loss (the paper picked one from {1e-3, 1e-4, 1e-5}).
+Cells run one after another here, or as Ray tasks with `--ray ADDRESS` (`auto` joins the
+cluster this machine belongs to; `local` starts one on this machine): the run directories
+must then be on storage every node sees.
+
+Output: `OUT/open-loop.md` and `OUT/open-loop.json`: test MSE ×10⁻³ (rad²), mean ± std over
+seeds, beside the paper's table (DESIGN §3; the paper's units are its own steering scale, so
+compare the ranking, not the absolute numbers).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+from dataclasses import asdict, replace
+from pathlib import Path
+
+from edge.models.config import ARCHITECTURES, CORES
+from edge.train.trainer import TrainingError, TrainSettings, train
+
+# The paper's open-loop table: test MSE ×10⁻³, mean ± std over 3 seeds (DESIGN §3), by core.
+_PAPER_ROWS = {
+    "early": ((7.53, 0.49), (11.73, 3.82), (12.60, 4.42), (8.23, 1.71)),
+    "late": ((5.93, 0.77), (9.93, 1.02), (8.97, 1.63), (7.80, 0.92)),
+    "zacn": ((8.27, 1.22), (10.27, 0.90), (9.53, 1.17), (8.07, 1.10)),
+    "dcn": ((8.77, 1.63), (22.50, 9.75), (11.65, 1.85), (9.37, 1.88)),
+    "rgb": ((9.57, 2.37), (13.30, 1.91), (11.87, 1.74), (12.00, 2.14)),
+}
+PAPER_OPEN_LOOP = {
+    f"{extractor}-{core}": value
+    for extractor, row in _PAPER_ROWS.items()
+    for core, value in zip(CORES, row, strict=True)
+}
+
+
+def cell_name(settings: TrainSettings) -> str:
+    return f"{settings.architecture}-lr{settings.learning_rate:g}-s{settings.seed}"
+
+
+def run_cell(dataset: str, out: str, settings: TrainSettings) -> dict:
+    """One grid cell, resumed or skipped when already there; a plain-data result row."""
+    from edge.models.checkpoint import CheckpointError, load_checkpoint
+
+    run_dir = Path(out) / cell_name(settings)
+    best = run_dir / "best.pt"
+    try:
+        facts = load_checkpoint(best).facts if best.exists() else {}
+    except CheckpointError:
+        facts = {}
+    if "test_loss" not in facts:
+        resume = (run_dir / "last.pt").exists()
+        train(dataset, run_dir, settings, resume=resume, progress=False)
+        facts = load_checkpoint(best).facts
+    history = json.loads((run_dir / "history.json").read_text())
+    return {
+        **asdict(settings),
+        "run": str(run_dir),
+        "val_loss": facts["val_loss"],
+        "test_loss": facts["test_loss"],
+        "best_epoch": facts["epoch"],
+        "epochs_run": len(history),
+        "seconds": sum(row["seconds"] for row in history),
+    }
+
+
+def summarize(rows: list[dict]) -> dict[str, dict]:
+    """Per architecture: the learning rate with the lowest mean validation loss, and the test
+    MSE (×10⁻³) mean ± std over the seeds at that rate."""
+    table = {}
+    for architecture in dict.fromkeys(row["architecture"] for row in rows):
+        by_rate: dict[float, list[dict]] = {}
+        for row in rows:
+            if row["architecture"] == architecture:
+                by_rate.setdefault(row["learning_rate"], []).append(row)
+        rate = min(by_rate, key=lambda r: statistics.fmean(row["val_loss"] for row in by_rate[r]))
+        tests = [1e3 * row["test_loss"] for row in by_rate[rate]]
+        table[architecture] = {
+            "learning_rate": rate,
+            "seeds": sorted(row["seed"] for row in by_rate[rate]),
+            "test_mse_e3_mean": statistics.fmean(tests),
+            "test_mse_e3_std": statistics.stdev(tests) if len(tests) > 1 else 0.0,
+            "mean_epochs": statistics.fmean(row["epochs_run"] for row in by_rate[rate]),
+            "paper_test_mse_e3": PAPER_OPEN_LOOP.get(architecture),
+        }
+    return table
+
+
+def markdown(table: dict[str, dict], note: str = "") -> str:
+    lines = [
+        "| model | lr | seeds | test MSE ×10⁻³ (ours) | rank | paper | paper rank | epochs |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    ours = sorted(table, key=lambda a: table[a]["test_mse_e3_mean"])
+    paper = sorted(table, key=lambda a: PAPER_OPEN_LOOP[a][0])
+    for architecture in table:
+        row = table[architecture]
+        mean, std = PAPER_OPEN_LOOP[architecture]
+        lines.append(
+            f"| {architecture.upper()} | {row['learning_rate']:g} | {len(row['seeds'])} | "
+            f"{row['test_mse_e3_mean']:.2f} ± {row['test_mse_e3_std']:.2f} | "
+            f"{ours.index(architecture) + 1} | {mean:.2f} ± {std:.2f} | {paper.index(architecture) + 1} | "
+            f"{row['mean_epochs']:.1f} |"
+        )
+    return "\n".join(lines) + ("\n\n" + note if note else "") + "\n"
+
+
+def run_grid(dataset: str, out: Path, cells: list[TrainSettings], ray_address: str | None) -> list[dict]:
+    out.mkdir(parents=True, exist_ok=True)
+    if ray_address is None:
+        from tqdm import tqdm
+
+        return [run_cell(dataset, str(out), cell) for cell in tqdm(cells, desc="sweep", unit="run")]
+    try:
+        import ray
+    except ImportError:
+        raise TrainingError("--ray needs Ray: pip install -e '.[sweep]'") from None
+    if ray_address == "local":
+        ray.init(include_dashboard=False, log_to_driver=False)
+    else:
+        ray.init(address=ray_address, log_to_driver=False)
+    try:
+        # One CPU per run (each trains with torch's own threads), a GPU where the cluster has one.
+        gpus = 1 if ray.cluster_resources().get("GPU", 0) >= 1 else 0
+        remote = ray.remote(num_cpus=1, num_gpus=gpus)(run_cell)
+        return ray.get([remote.remote(dataset, str(out.resolve()), cell) for cell in cells])
+    finally:
+        ray.shutdown()
+
+
+def main(argv: list[str] | None = None) -> int:
+    from edge.train.__main__ import add_training_options, settings_from
+
+    parser = argparse.ArgumentParser(prog="edge-sweep", description=__doc__.splitlines()[0])
+    parser.add_argument("dataset", type=Path)
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--archs", nargs="+", choices=ARCHITECTURES, default=list(ARCHITECTURES))
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--lrs", nargs="+", type=float, default=[1e-3])
+    parser.add_argument(
+        "--ray", metavar="ADDRESS", help="run the cells as Ray tasks (auto | local | host:port)"
+    )
+    parser.add_argument("--note", default="", help="a line under the table (e.g. the data it was trained on)")
+    add_training_options(parser)
+    args = parser.parse_args(argv)
+    base = settings_from(args, args.archs[0], args.seeds[0], args.lrs[0])
+    cells = [
+        replace(base, architecture=a, seed=s, learning_rate=r)
+        for a in args.archs
+        for r in args.lrs
+        for s in args.seeds
+    ]
+    try:
+        rows = run_grid(str(args.dataset), args.out, cells, args.ray)
+    except TrainingError as error:
+        print(f"edge-sweep: error: {error}", file=sys.stderr)
+        return 2
+    table = summarize(rows)
+    (args.out / "open-loop.json").write_text(json.dumps({"table": table, "runs": rows}, indent=2))
+    text = markdown(table, args.note)
+    (args.out / "open-loop.md").write_text(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
