@@ -14,8 +14,8 @@ coefficients (`lanczos_taps`) as strided convolutions, and a test holds the two 
 from __future__ import annotations
 
 import math
-from functools import lru_cache
 from dataclasses import asdict, dataclass
+from functools import lru_cache
 
 import numpy as np
 

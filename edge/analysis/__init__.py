@@ -1,0 +1,1 @@
+"""Analysis of trained models (torch): attention maps, noise robustness, smoothness."""

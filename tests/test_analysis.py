@@ -1,0 +1,100 @@
+"""VisualBackProp, SSIM noise robustness and steering smoothness."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from edge.analysis.visualbackprop import backprop_mask, trace_stack, visual_backprop
+from edge.camera import D435I_NOMINAL
+from edge.models import build_model
+from edge.models.extractors import ConvStack
+
+
+def test_visual_backprop_of_a_two_layer_net_is_the_mask_computed_by_hand():
+    # 4×4 input → conv 2×2 stride 2 (→ 2×2) → conv 2×2 stride 1 (→ 1×1), ReLU after each.
+    stack = ConvStack(1, ((1, 2, 2), (1, 2, 1)), (4, 4), padded=False)
+    first, second = stack.layers[0], stack.layers[2]
+    with torch.no_grad():
+        first.weight.copy_(torch.tensor([[[[1.0, 0.0], [0.0, 0.0]]]]))  # picks the top-left pixel
+        first.bias.zero_()
+        second.weight.fill_(1.0)
+        second.bias.fill_(-1.0)
+    image = torch.tensor([[1.0, 9, 2, 9], [9, 9, 9, 9], [3, 9, 0, 9], [9, 9, 9, 9]])
+    _, stages = trace_stack(stack, image[None, None])
+    mask = backprop_mask(stages)[0]
+    # Layer 1 maps: [[1, 2], [3, 0]]; layer 2: relu(1 + 2 + 3 + 0 - 1) = 5.
+    # Back through layer 2 (ones 2×2, stride 1): 5 everywhere on 2×2, times layer 1's map:
+    # [[5, 10], [15, 0]]; back through layer 1 (ones 2×2, stride 2): each value fills its
+    # 2×2 block; normalized by the maximum 15.
+    expected = np.kron(np.array([[5.0, 10.0], [15.0, 0.0]]), np.ones((2, 2))) / 15.0
+    assert mask.numpy() == pytest.approx(expected)
+
+
+def test_padded_layers_map_back_to_the_input_size():
+    stack = ConvStack(1, ((2, 3, 2), (2, 3, 1)), (9, 10), padded=True)
+    with torch.no_grad():
+        for parameter in stack.parameters():
+            parameter.abs_()  # no dead ReLU: a mask that is not all zeros
+    _, stages = trace_stack(stack, torch.rand(2, 1, 9, 10))
+    mask = backprop_mask(stages)
+    assert mask.shape == (2, 9, 10) and float(mask.min()) == 0.0 and float(mask.max()) == 1.0
+
+
+@pytest.mark.parametrize("extractor", ["rgb", "early", "late", "dcn", "zacn"])
+def test_every_extractor_gets_masks_of_the_frame_size(extractor):
+    torch.manual_seed(0)
+    model = build_model(f"{extractor}-lstm", intrinsics=D435I_NOMINAL).eval()
+    frames = torch.rand(2, model.config.in_channels, 120, 212)
+    if model.config.uses_depth:
+        frames[:, 3] = 0.5 + 3 * frames[:, 3]
+    masks = visual_backprop(model, frames)
+    expected = {"rgb": ["frame"], "early": ["frame"], "late": ["rgb", "depth"]}.get(extractor, ["rgb"])
+    assert sorted(masks) == sorted(expected)
+    for mask in masks.values():
+        assert mask.shape == (2, 120, 212) and 0.0 <= float(mask.min()) and float(mask.max()) == 1.0
+
+
+def test_the_deformable_layer_moves_the_mask_with_its_offsets():
+    torch.manual_seed(1)
+    model = build_model("zacn-lstm", intrinsics=D435I_NOMINAL).eval()
+    flat = torch.rand(1, 4, 120, 212)
+    flat[:, 3] = 2.0  # constant depth: ZACN offsets are exactly zero
+    tilted = flat.clone()
+    tilted[:, 3] = torch.linspace(0.5, 4.0, 120)[:, None]  # a floor: non-zero offsets
+    plain, shifted = visual_backprop(model, flat)["rgb"], visual_backprop(model, tilted)["rgb"]
+    assert float((plain - shifted).abs().max()) > 1e-3
+
+
+def test_ssim_of_identical_maps_is_one_and_of_unrelated_maps_is_low():
+    from edge.analysis.robustness import ssim
+
+    rng = np.random.default_rng(0)
+    first, second = rng.random((60, 106)), rng.random((60, 106))
+    assert ssim(first, first) == pytest.approx(1.0)
+    assert ssim(first, second) < 0.1
+
+
+def test_attention_ssim_falls_as_the_noise_grows():
+    from edge.analysis.robustness import attention_ssim
+
+    torch.manual_seed(0)
+    model = build_model("early-lstm").eval()
+    frames = torch.rand(4, 4, 120, 212) * 0.2 + 0.4
+    frames[:, 3] = 2.0
+    result = attention_ssim(model, frames, variances=(0.0, 0.3))
+    assert result[0.0]["frame"] == pytest.approx([1.0] * 4)
+    assert max(result[0.3]["frame"]) < 0.99
+
+
+def test_smoothness_counts_consecutive_changes_and_plots(tmp_path):
+    from edge.analysis.smoothness import plot_histograms, steering_changes, summary
+
+    changes = steering_changes(np.array([0.0, 0.1, np.nan, 0.05, 0.05]))
+    assert changes == pytest.approx([0.1, 0.05, 0.0])
+    assert summary(changes)["max_rad"] == pytest.approx(0.1)
+    path = plot_histograms(
+        {"model": np.sin(np.arange(100) / 10), "expert": np.zeros(100)}, tmp_path / "s.png"
+    )
+    assert path.stat().st_size > 1000
