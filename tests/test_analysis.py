@@ -98,3 +98,54 @@ def test_smoothness_counts_consecutive_changes_and_plots(tmp_path):
         {"model": np.sin(np.arange(100) / 10), "expert": np.zeros(100)}, tmp_path / "s.png"
     )
     assert path.stat().st_size > 1000
+
+
+def test_the_analysis_commands_write_overlays_tables_and_plots(tmp_path, exported_model, capsys):
+    from edge.analysis.__main__ import main
+    from tests.test_data import record_episode
+
+    checkpoint = exported_model.with_suffix(".pt")  # its checkpoint, frames 424×240 ÷ 2
+    episode, _ = record_episode(tmp_path / "episodes", 20, seed=1)
+    out = tmp_path / "attention"
+    assert (
+        main(
+            [
+                "attention",
+                str(checkpoint),
+                "--frames",
+                str(episode),
+                "--out",
+                str(out),
+                "--count",
+                "3",
+                "--every",
+                "2",
+                "--mp4",
+            ]
+        )
+        == 0
+    )
+    assert len(list(out.glob("attention-*.png"))) == 3 and (out / "attention.mp4").stat().st_size > 0
+    assert (
+        main(
+            [
+                "noise",
+                str(checkpoint),
+                "--frames",
+                str(episode),
+                "--out",
+                str(tmp_path / "noise"),
+                "--count",
+                "2",
+            ]
+        )
+        == 0
+    )
+    assert "| EARLY-LSTM | frame |" in (tmp_path / "noise" / "noise.md").read_text()
+    assert (tmp_path / "noise" / "noise.png").exists()
+    plot = tmp_path / "smooth.png"
+    assert main(["smoothness", str(episode), "--posthoc", str(exported_model), "--out", str(plot)]) == 0
+    printed = capsys.readouterr().out
+    assert "(recorded): 20 commands" in printed and "every frame): 20 commands" in printed and plot.exists()
+    assert main(["attention", str(checkpoint), "--frames", str(tmp_path), "--out", str(out)]) == 2
+    assert "not a dataset, an episode or a RealSense recording" in capsys.readouterr().err
