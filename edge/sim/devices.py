@@ -164,7 +164,7 @@ class Simulation:
             # Advance camera frame by camera frame to the next one the car gets.
             self._due += self.frames_per_delivery
             while self._camera_frames < round(self._due) and not report.crashed:
-                self._advance(1.0 / self.fps)
+                self.advance(1.0 / self.fps)
                 self._camera_frames += 1
         if report.crashed:
             raise SourceEnded(f"crashed after {report.laps:.2f} laps")
@@ -177,7 +177,8 @@ class Simulation:
         report.frames += 1
         return Frameset.of(rgb, depth, self._camera_frames + 1, 1000.0 * self.car.time_s)
 
-    def _advance(self, dt: float) -> None:
+    def advance(self, dt: float) -> None:
+        """Moves the car and the world on by `dt` and updates laps, crash and the report."""
         car, report, progress = self.car, self.report, self.progress
         car.advance(dt)
         self.world.update(car.time_s)

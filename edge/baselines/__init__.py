@@ -1,0 +1,1 @@
+"""Baselines the paper compares against (torch for training; the exported models run in onnxruntime)."""
