@@ -9,12 +9,15 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import dataclass
+
+import numpy as np
 
 from edge.preprocess import FrameSpec
 from runtime.config import RunConfig, load_config
 from runtime.errors import ConfigError, RuntimeFault
 from runtime.frames import FrameSource
-from runtime.loop import DriveLoop, StopRequest, install_signal_handlers
+from runtime.loop import DriveLoop, LoopResult, StopRequest, install_signal_handlers
 from runtime.policy import OnnxPolicy
 from runtime.telemetry import Telemetry
 from runtime.vesc import Vesc
@@ -103,7 +106,23 @@ def make_driver(config: RunConfig):
     return policy, policy.metadata.frame
 
 
+@dataclass
+class DriveOutcome:
+    result: LoopResult
+    report: object | None  # the simulator's SimReport with --sim
+    telemetry: np.ndarray  # the last rows of telemetry (up to the ring buffer's size)
+
+
 def run(config: RunConfig, max_steps: int | None = None) -> int:
+    outcome = drive(config, max_steps)
+    result = outcome.result
+    counts = f"{result.steps} steps, {result.drops} dropped frames, {result.stalls} stalls"
+    print(f"edge-run: stopped ({result.reason}) after {counts}")
+    return 0
+
+
+def drive(config: RunConfig, max_steps: int | None = None) -> DriveOutcome:
+    """The whole run: source, driver, VESC, loop; raises the errors `main` reports."""
     driver, frame = make_driver(config)
     human = not isinstance(driver, OnnxPolicy)
     with make_source(config, frame) as source:
@@ -139,14 +158,13 @@ def run(config: RunConfig, max_steps: int | None = None) -> int:
                 if recorder is not None:
                     recorder.close()
                     print(f"edge-run: recorded {recorder.frames} frames to {recorder.directory}", flush=True)
-        if hasattr(source, "report"):
-            print(source.report.summary(), flush=True)
+        report = getattr(source, "report", None)
+        if report is not None:
+            print(report.summary(), flush=True)
             if config.sim.plot:
-                source.report.plot(source.track, config.sim.plot)
+                report.plot(source.track, config.sim.plot)
                 print(f"edge-run: wrote {config.sim.plot}", flush=True)
-    counts = f"{result.steps} steps, {result.drops} dropped frames, {result.stalls} stalls"
-    print(f"edge-run: stopped ({result.reason}) after {counts}")
-    return 0
+    return DriveOutcome(result, report, telemetry.recent(len(telemetry.rows)).copy())
 
 
 def main(argv: list[str] | None = None) -> int:

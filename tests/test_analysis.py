@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -149,3 +151,41 @@ def test_the_analysis_commands_write_overlays_tables_and_plots(tmp_path, exporte
     assert "(recorded): 20 commands" in printed and "every frame): 20 commands" in printed and plot.exists()
     assert main(["attention", str(checkpoint), "--frames", str(tmp_path), "--out", str(out)]) == 2
     assert "not a dataset, an episode or a RealSense recording" in capsys.readouterr().err
+
+
+def test_double_grouping_picks_the_best_cores_per_extractor_and_extractors_per_core():
+    from edge.analysis.experiments import select_models
+
+    scores = {"early-lstm": 1, "early-cfc": 2, "early-ltc": 3, "rgb-lstm": 4, "rgb-cfc": 6, "rgb-ltc": 5}
+    table = {name: {"test_mse_e3_mean": value} for name, value in scores.items()}
+    # Best core of each extractor: early-lstm, rgb-lstm; best extractor of each core: early-*.
+    assert select_models(table, per_group=1) == ["early-lstm", "early-cfc", "early-ltc", "rgb-lstm"]
+    assert len(select_models(table, per_group=2)) == 6
+
+
+def test_the_closed_loop_report_builds_on_a_tiny_configuration(tmp_path):
+    pytest.importorskip("pybullet")
+    from edge.analysis.__main__ import main
+    from edge.baselines.tinylidarnet import TinyLidarNet, export_tinylidarnet
+    from edge.models.checkpoint import save_checkpoint
+    from edge.preprocess import FrameSpec
+
+    torch.manual_seed(0)
+    spec = FrameSpec(raw_width=128, raw_height=96, downscale=2)
+    model = build_model("early-lstm", padded=True, input_height=48, input_width=64)
+    checkpoint = save_checkpoint(tmp_path / "tiny.pt", model, facts={"frame_spec": spec.to_dict()})
+    lidar = export_tinylidarnet(TinyLidarNet().eval(), tmp_path / "lidar.onnx")
+    out = tmp_path / "study"
+    argv = [str(checkpoint), "--out", str(out), "--laps", "0.01", "--lidar", str(lidar)]
+    assert main(["closed-loop", *argv, "--conditions", "clean", "out of distribution"]) == 0
+    report = (out / "report.md").read_text()
+    assert "| model | clean | out of distribution |" in report
+    assert "| tiny |" in report and "| tinylidarnet |" in report
+    assert (out / "tiny-clean.png").exists() and (out / "tinylidarnet-out-of-distribution.png").exists()
+    assert (out / "attention-early-lstm.png").exists()
+    runs = json.loads((out / "study.json").read_text())
+    assert {(r["model"], r["condition"]) for r in runs} == {
+        ("tiny", "clean"), ("tiny", "out of distribution"),
+        ("tinylidarnet", "clean"), ("tinylidarnet", "out of distribution"),
+    }  # fmt: skip
+    assert main(["closed-loop", "--out", str(out), "--sweep", str(tmp_path)]) == 2

@@ -3,6 +3,7 @@
     python -m edge.analysis attention RUN/best.pt --frames SOURCE --out DIR [--count 32] [--mp4]
     python -m edge.analysis noise RUN/best.pt [MORE.pt …] --frames SOURCE --out DIR
     python -m edge.analysis smoothness RECORDING… [--posthoc M.onnx] --out smoothness.png
+    python -m edge.analysis closed-loop [RUN/best.pt …] [--sweep SWEEP] [--lidar L.onnx] --out DIR [--laps 5]
 
 SOURCE: a dataset (edge-data build), an episode directory (edge-run --record, the simulator's
 generate) or a RealSense recording (.bag/.db3). RECORDING: a telemetry file (edge-run
@@ -227,6 +228,31 @@ def smoothness(args) -> int:
     return 0
 
 
+def closed_loop(args) -> int:
+    from edge.analysis.experiments import CONDITIONS, run_study, sweep_checkpoints
+
+    checkpoints = list(args.checkpoints)
+    if args.sweep:
+        if not (args.sweep / "open-loop.json").is_file():
+            raise AnalysisError(f"{args.sweep}: no open-loop.json; run edge-sweep first")
+        checkpoints += sweep_checkpoints(args.sweep)
+    if not checkpoints:
+        raise AnalysisError("give checkpoints or --sweep")
+    for path in checkpoints + ([args.lidar] if args.lidar else []):
+        if not path.is_file():
+            raise AnalysisError(f"{path}: no such file")
+    conditions = CONDITIONS
+    if args.conditions:
+        known = {c[0]: c for c in CONDITIONS}
+        unknown = [c for c in args.conditions if c not in known]
+        if unknown:
+            raise AnalysisError(f"unknown conditions {unknown}; choose from {list(known)}")
+        conditions = tuple(known[c] for c in args.conditions)
+    report = run_study(checkpoints, args.out, args.laps, args.duty, args.lidar, conditions)
+    print(f"wrote {report}")
+    return 0
+
+
 def _posthoc(model_path: Path, chunks: list[dict]) -> np.ndarray:
     from runtime.frames import Frameset
     from runtime.policy import OnnxPolicy
@@ -262,9 +288,23 @@ def main(argv: list[str] | None = None) -> int:
     command.add_argument("recordings", type=Path, nargs="+")
     command.add_argument("--posthoc", type=Path, help="an ONNX model to run on every frame of each episode")
     command.add_argument("--out", type=Path, required=True)
+    command = commands.add_parser("closed-loop", help="the paper's closed-loop study in the simulator")
+    command.add_argument("checkpoints", type=Path, nargs="*")
+    command.add_argument("--sweep", type=Path, help="pick models from this sweep by the double grouping")
+    command.add_argument("--lidar", type=Path, help="an exported TinyLidarNet to drive beside them")
+    command.add_argument("--out", type=Path, required=True)
+    command.add_argument("--laps", type=float, default=5.0)
+    command.add_argument("--duty", type=float, default=0.09, help="the speed the models were trained at")
+    command.add_argument("--conditions", nargs="+", help="a subset, e.g. clean 'noise 0.1'")
     args = parser.parse_args(argv)
+    commands_by_name = {
+        "attention": attention,
+        "noise": noise,
+        "smoothness": smoothness,
+        "closed-loop": closed_loop,
+    }
     try:
-        return {"attention": attention, "noise": noise, "smoothness": smoothness}[args.command](args)
+        return commands_by_name[args.command](args)
     except AnalysisError as error:
         print(f"edge.analysis: error: {error}", file=sys.stderr)
         return 2

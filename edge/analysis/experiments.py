@@ -1,0 +1,248 @@
+"""The paper's closed-loop study, in the simulator: `python -m edge.analysis closed-loop`.
+
+Models: given as checkpoints, or picked from a sweep's open-loop table by the paper's double
+grouping (the best two cores of each extractor and the best two extractors of each core, by
+test MSE). Each is exported (parity-checked) and driven through `edge-run --sim` — the real
+loop, model file and serial bytes — on the test layout clean, with Gaussian RGB noise of
+variance 0.1/0.2/0.3, with frame drops, and in the out-of-distribution hall (intersection,
+roundabout exit, static and moving obstacles, reflective foil). TinyLidarNet, when given,
+drives the clean test layout and the foil hall beside them. Output: `report.md` with the
+tables, one crash map per run and attention figures (VisualBackProp, clean and noisy).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+CONDITIONS = (
+    ("clean", "test-hall", {}),
+    ("noise 0.1", "test-hall", {"sim.noise_variance": 0.1}),
+    ("noise 0.2", "test-hall", {"sim.noise_variance": 0.2}),
+    ("noise 0.3", "test-hall", {"sim.noise_variance": 0.3}),
+    ("drops (20 of 30 fps)", "test-hall", {"sim.delivered_fps": 20.0}),
+    ("out of distribution", "ood-hall", {}),
+)
+
+
+def select_models(table: dict[str, dict], per_group: int = 2) -> list[str]:
+    """The paper's double grouping over an open-loop table {architecture: {test_mse_e3_mean}}:
+    the best `per_group` cores of each extractor ∪ the best `per_group` extractors of each core,
+    best first."""
+    score = {name: row["test_mse_e3_mean"] for name, row in table.items()}
+    chosen = set()
+    for position in (0, 1):  # 0: group by extractor (pick cores), 1: group by core (pick extractors)
+        groups: dict[str, list[str]] = {}
+        for name in score:
+            groups.setdefault(name.split("-")[position], []).append(name)
+        for members in groups.values():
+            chosen.update(sorted(members, key=score.get)[:per_group])
+    return sorted(chosen, key=score.get)
+
+
+@dataclass
+class Run:
+    model: str
+    condition: str
+    track: str
+    laps: float
+    crashed: bool
+    crash_fraction: float | None
+    lap_times_s: list[float]
+    mean_change_rad: float
+    e2e_p50_ms: float | None
+    e2e_p99_ms: float | None
+    plot: str
+
+
+def _run_row(model: str, condition: str, track: str, report, plot: Path, telemetry=None) -> Run:
+    steering = np.asarray(report.steering)
+    changes = np.abs(np.diff(steering)) if len(steering) > 1 else np.zeros(1)
+    total = telemetry["total_ms"] if telemetry is not None and len(telemetry) else None
+    return Run(
+        model,
+        condition,
+        track,
+        round(report.laps, 3),
+        report.crashed,
+        report.crash_fraction,
+        [round(t, 2) for t in report.lap_times_s],
+        float(changes.mean()),
+        float(np.percentile(total, 50)) if total is not None else None,
+        float(np.percentile(total, 99)) if total is not None else None,
+        plot.name,
+    )
+
+
+def drive_model(onnx: Path, track: str, laps: float, duty: float, overrides: dict, plot: Path):
+    """One closed-loop run of an exported model through edge-run's own code path."""
+    from runtime.cli import drive
+    from runtime.config import load_config
+
+    config = load_config(
+        None,
+        {
+            "model.path": str(onnx),
+            "camera.source": "sim",
+            "sim.track": track,
+            "sim.laps": laps,
+            "sim.plot": str(plot),
+            "speed.duty": duty,
+            **overrides,
+        },
+    )
+    return drive(config)
+
+
+def attention_figure(checkpoint: Path, out: Path, positions=(0.1, 0.35, 0.6, 0.85)) -> Path:
+    """VisualBackProp on test-layout frames rendered at a few places along the lap, clean and
+    with noise of variance 0.2: one PNG, a row per place."""
+    import cv2
+    import torch
+
+    from edge.analysis.__main__ import _depth_view, _load_model, overlay
+    from edge.analysis.robustness import add_rgb_noise
+    from edge.analysis.visualbackprop import visual_backprop
+    from edge.preprocess import downscale_depth, downscale_rgb, model_input
+    from edge.sim.drive import start_state
+    from edge.sim.track import Track
+    from edge.sim.world import CameraModel, World
+
+    model, spec = _load_model(checkpoint)
+    track = Track.load("test-hall")
+    rows = []
+    with World(track, CameraModel(width=spec.raw_width, height=spec.raw_height)) as world:
+        for fraction in positions:
+            rgb, depth = world.render(start_state(track, fraction * track.length_m))
+            small_rgb, small_depth = (
+                downscale_rgb(rgb, spec.downscale),
+                downscale_depth(depth, spec.downscale),
+            )
+            frame = torch.from_numpy(
+                model_input(small_rgb, small_depth if model.config.uses_depth else None, spec.depth_units_m)
+            )[None]
+            noisy = add_rgb_noise(frame, 0.2, torch.Generator().manual_seed(0))
+            panels = [small_rgb]
+            for inputs in (frame, noisy):
+                shown = (inputs[0, :3].permute(1, 2, 0).numpy() * 255).astype(np.uint8)
+                for key, mask in visual_backprop(model, inputs).items():
+                    base = _depth_view(inputs[0, 3].numpy()) if key == "depth" else shown
+                    panels.append(overlay(base, mask[0].numpy()))
+            rows.append(np.concatenate(panels, axis=1))
+    path = out / f"attention-{model.config.architecture}.png"
+    cv2.imwrite(str(path), np.concatenate(rows, axis=0)[..., ::-1])
+    return path
+
+
+def run_study(
+    checkpoints: list[Path],
+    out: Path,
+    laps: float = 5.0,
+    duty: float = 0.09,
+    lidar: Path | None = None,
+    conditions=CONDITIONS,
+) -> Path:
+    from edge.baselines.tinylidarnet import OnnxLidarPolicy, drive_lidar
+    from edge.sim.track import Track
+    from export.onnx_export import export_checkpoint
+
+    out.mkdir(parents=True, exist_ok=True)
+    runs: list[Run] = []
+    figures: list[Path] = []
+    names = []
+    for checkpoint in checkpoints:
+        name = checkpoint.parent.name if checkpoint.name == "best.pt" else checkpoint.stem
+        if name in names:
+            raise ValueError(f"{checkpoint}: two models named {name}; rename one run directory")
+        names.append(name)
+        onnx = out / f"{name}.onnx"
+        if not onnx.exists():
+            export_checkpoint(checkpoint, onnx)
+        for condition, track, overrides in conditions:
+            plot = out / f"{name}-{_slug(condition)}.png"
+            outcome = drive_model(onnx, track, laps, duty, dict(overrides), plot)
+            runs.append(_run_row(name, condition, track, outcome.report, plot, outcome.telemetry))
+        figures.append(attention_figure(checkpoint, out))
+    if lidar is not None:
+        policy = OnnxLidarPolicy(lidar)
+        for condition, track in (("clean", "test-hall"), ("out of distribution", "ood-hall")):
+            if not any(c == condition for c, _, _ in conditions):
+                continue
+            plot = out / f"tinylidarnet-{_slug(condition)}.png"
+            report = drive_lidar(Track.load(track), policy, laps, duty)
+            report.plot(Track.load(track), plot)
+            runs.append(_run_row("tinylidarnet", condition, track, report, plot))
+        names.append("tinylidarnet")
+    (out / "study.json").write_text(json.dumps([run.__dict__ for run in runs], indent=2))
+    report = out / "report.md"
+    report.write_text(_markdown(runs, names, [c for c, _, _ in conditions], laps, figures))
+    return report
+
+
+def _slug(text: str) -> str:
+    return "-".join("".join(c if c.isalnum() else " " for c in text.lower()).split())
+
+
+def sweep_checkpoints(sweep: Path) -> list[Path]:
+    """The models the double grouping picks from a sweep's open-loop table: for each, the run
+    of the seed with the lowest test loss at the chosen learning rate."""
+    data = json.loads((sweep / "open-loop.json").read_text())
+    picked = []
+    for architecture in select_models(data["table"]):
+        rate = data["table"][architecture]["learning_rate"]
+        runs = [r for r in data["runs"] if r["architecture"] == architecture and r["learning_rate"] == rate]
+        picked.append(Path(min(runs, key=lambda r: r["test_loss"])["run"]) / "best.pt")
+    return picked
+
+
+def _cell(run: Run, laps: float) -> str:
+    if run.crashed:
+        return f"crash at {run.laps:.2f} laps ({100 * (run.crash_fraction or 0):.0f}% into the lap)"
+    return f"**{run.laps:.2f} laps**" if run.laps >= laps - 1e-6 else f"{run.laps:.2f} laps (time out)"
+
+
+def _markdown(
+    runs: list[Run], names: list[str], conditions: list[str], laps: float, figures: list[Path]
+) -> str:
+    by = {(run.model, run.condition): run for run in runs}
+    lines = [
+        "# Closed-loop study in the simulator",
+        "",
+        f"Each model drives {laps:g} laps of the test layout (and of the out-of-distribution hall) "
+        "through `edge-run --sim`: the exported model, the real loop and serial bytes. A cell is the "
+        "laps completed, or where the car crashed.",
+        "",
+        "| model | " + " | ".join(conditions) + " |",
+        "|---|" + "---|" * len(conditions),
+    ]
+    for name in names:
+        cells = [_cell(by[(name, c)], laps) if (name, c) in by else "—" for c in conditions]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "## Smoothness and latency (clean test layout)",
+        "",
+        "| model | mean \\|Δ steering\\| (rad) | e2e p50 (ms) | e2e p99 (ms) | lap times (s) |",
+        "|---|---|---|---|---|",
+    ]
+    for name in names:
+        run = by.get((name, "clean"))
+        if run is not None:
+            p50 = f"{run.e2e_p50_ms:.1f}" if run.e2e_p50_ms is not None else "—"
+            p99 = f"{run.e2e_p99_ms:.1f}" if run.e2e_p99_ms is not None else "—"
+            times = ", ".join(f"{t:.1f}" for t in run.lap_times_s) or "—"
+            lines.append(f"| {name} | {run.mean_change_rad:.4f} | {p50} | {p99} | {times} |")
+    lines += ["", "## Crash maps", ""]
+    for run in runs:
+        lines.append(f"- {run.model}, {run.condition}: ![{run.model} {run.condition}]({run.plot})")
+    if figures:
+        lines += [
+            "",
+            "## Attention (VisualBackProp): frame | clean | noise 0.2, at four places on the lap",
+            "",
+        ]
+        lines += [f"![{figure.stem}]({figure.name})" for figure in figures]
+    return "\n".join(lines) + "\n"
