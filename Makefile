@@ -11,7 +11,8 @@ setup:
 
 run: setup
 	$(PYTHON) -m edge.models
-	$(PYTHON) -m edge.demo
+	$(VENV)/bin/edge-run --model edge/sim/models/early-lstm.onnx --sim test-hall --laps 2 --duty 0.09 \
+		--plot out/test-hall-early-lstm.png
 
 test: setup
 	$(VENV)/bin/ruff check .

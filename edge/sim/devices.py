@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import threading
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -65,6 +66,7 @@ class SimReport:
         axis.set_ylabel("y (m)")
         axis.legend(loc="best", fontsize=8)
         figure.tight_layout()
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
         figure.savefig(path, dpi=110)
         plt.close(figure)
 
