@@ -219,3 +219,17 @@ def test_ood_hall_has_an_intersection_boxes_another_car_and_foil():
         assert np.isinf(left[540]) or left[540] > 2.0  # looking down the crossing corridor
         assert not world.hits_obstacle(*track.point_at(2.0), 0.15)
         assert world.hits_obstacle(*world.obstacles[0][0], 0.15)
+
+
+def test_the_bundled_model_drives_the_unseen_test_layout(capsys):
+    from pathlib import Path
+
+    import edge.sim
+
+    model = Path(edge.sim.__file__).parent / "models" / "early-lstm.onnx"
+    # A quarter lap with two bends (the whole 2 laps: `make run`, about 3 minutes here).
+    code = run_main(["--model", str(model), "--sim", "test-hall", "--laps", "0.25", "--duty", "0.09"])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    summary = next(line for line in out.splitlines() if line.startswith("sim test-hall:"))
+    assert "no crash" in summary and float(summary.split()[2]) >= 0.25
