@@ -188,4 +188,7 @@ def test_the_closed_loop_report_builds_on_a_tiny_configuration(tmp_path):
         ("tiny", "clean"), ("tiny", "out of distribution"),
         ("tinylidarnet", "clean"), ("tinylidarnet", "out of distribution"),
     }  # fmt: skip
+    before = (out / "tiny-clean.png").stat().st_mtime_ns
+    assert main(["closed-loop", *argv, "--conditions", "clean", "out of distribution"]) == 0
+    assert (out / "tiny-clean.png").stat().st_mtime_ns == before  # finished runs are not driven again
     assert main(["closed-loop", "--out", str(out), "--sweep", str(tmp_path)]) == 2

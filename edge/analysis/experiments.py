@@ -56,9 +56,12 @@ class Run:
     e2e_p50_ms: float | None
     e2e_p99_ms: float | None
     plot: str
+    laps_target: float
 
 
-def _run_row(model: str, condition: str, track: str, report, plot: Path, telemetry=None) -> Run:
+def _run_row(
+    model: str, condition: str, track: str, report, plot: Path, laps_target: float, telemetry=None
+) -> Run:
     steering = np.asarray(report.steering)
     changes = np.abs(np.diff(steering)) if len(steering) > 1 else np.zeros(1)
     total = telemetry["total_ms"] if telemetry is not None and len(telemetry) else None
@@ -74,6 +77,7 @@ def _run_row(model: str, condition: str, track: str, report, plot: Path, telemet
         float(np.percentile(total, 50)) if total is not None else None,
         float(np.percentile(total, 99)) if total is not None else None,
         plot.name,
+        laps_target,
     )
 
 
@@ -150,9 +154,20 @@ def run_study(
     from export.onnx_export import export_checkpoint
 
     out.mkdir(parents=True, exist_ok=True)
+    # Runs already in the study (same model, condition and laps) are kept, not driven again:
+    # a study can be interrupted, or extended by more models, and rerun.
+    done = {}
+    if (out / "study.json").is_file():
+        for row in json.loads((out / "study.json").read_text()):
+            if row.get("laps_target") == laps and (out / row["plot"]).exists():
+                done[(row["model"], row["condition"])] = Run(**row)
     runs: list[Run] = []
     figures: list[Path] = []
     names = []
+
+    def save() -> None:
+        (out / "study.json").write_text(json.dumps([run.__dict__ for run in runs], indent=2))
+
     for checkpoint in checkpoints:
         name = checkpoint.parent.name if checkpoint.name == "best.pt" else checkpoint.stem
         if name in names:
@@ -163,8 +178,12 @@ def run_study(
             export_checkpoint(checkpoint, onnx)
         for condition, track, overrides in conditions:
             plot = out / f"{name}-{_slug(condition)}.png"
+            if (name, condition) in done:
+                runs.append(done[(name, condition)])
+                continue
             outcome = drive_model(onnx, track, laps, duty, dict(overrides), plot)
-            runs.append(_run_row(name, condition, track, outcome.report, plot, outcome.telemetry))
+            runs.append(_run_row(name, condition, track, outcome.report, plot, laps, outcome.telemetry))
+            save()
         figures.append(attention_figure(checkpoint, out))
     if lidar is not None:
         policy = OnnxLidarPolicy(lidar)
@@ -172,11 +191,15 @@ def run_study(
             if not any(c == condition for c, _, _ in conditions):
                 continue
             plot = out / f"tinylidarnet-{_slug(condition)}.png"
+            if ("tinylidarnet", condition) in done:
+                runs.append(done[("tinylidarnet", condition)])
+                continue
             report = drive_lidar(Track.load(track), policy, laps, duty)
             report.plot(Track.load(track), plot)
-            runs.append(_run_row("tinylidarnet", condition, track, report, plot))
+            runs.append(_run_row("tinylidarnet", condition, track, report, plot, laps))
+            save()
         names.append("tinylidarnet")
-    (out / "study.json").write_text(json.dumps([run.__dict__ for run in runs], indent=2))
+    save()
     report = out / "report.md"
     report.write_text(_markdown(runs, names, [c for c, _, _ in conditions], laps, figures))
     return report
