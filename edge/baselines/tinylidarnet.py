@@ -63,28 +63,26 @@ def expert_scans(track, laps: float = 1.0, seed: int = 0, every: int = 2, duty: 
     of frames: (ranges [n, 1081] float32, steering labels [n] rad, speed [n] m/s)."""
     from edge.sim.car import Car, CarParameters
     from edge.sim.drive import start_state
-    from edge.sim.expert import PurePursuit
+    from edge.sim.generate import PerturbedExpert
     from edge.sim.world import CameraModel, World
     from runtime.config import SteeringSettings
 
     steering = SteeringSettings()
     car = Car(start_state(track), CarParameters(), steering)
-    expert = PurePursuit(track, seed=seed)
-    rng = np.random.default_rng(seed + 1000)
-    dt, decay, perturbation = 1 / 30, np.exp(-1 / 30 / 0.6), 0.0
-    steps = int(laps * track.length_m / (duty * car.parameters.speed_per_duty_m_s) * 30)
-    scans, labels, speeds = [], [], []
+    dt = 1 / 30
+    expert = PerturbedExpert(track, seed, dt, perturbation_rad=0.06, perturbation_time_s=0.6)
+    steps = int(laps * track.length_m / (duty * car.parameters.speed_per_duty_m_s) / dt)
+    speed = duty * car.parameters.speed_per_duty_m_s
+    scans, labels = [], []
     with World(track, CameraModel(width=64, height=48), seed=seed) as world:
         for index in range(steps):
-            angle = expert.steering(car.state, dt)
+            angle, executed = expert.commands(car)
             if index % every == 0:
                 scans.append(world.lidar(car.state).astype(np.float32))
                 labels.append(angle)
-                speeds.append(duty * car.parameters.speed_per_duty_m_s)
-            perturbation = decay * perturbation + np.sqrt(1 - decay**2) * rng.normal(0, 0.06)
-            car.command(servo=steering.servo_for(angle + perturbation), duty=duty)
+            car.command(servo=steering.servo_for(executed), duty=duty)
             car.advance(dt)
-    return np.stack(scans), np.array(labels, np.float32), np.array(speeds, np.float32)
+    return np.stack(scans), np.array(labels, np.float32), np.full(len(labels), speed, np.float32)
 
 
 @dataclass

@@ -29,6 +29,28 @@ from runtime.record import EpisodeRecorder
 from runtime.vesc import Command
 
 
+class PerturbedExpert:
+    """The expert's command (the label) and what reaches the servo: the command plus an
+    Ornstein-Uhlenbeck perturbation of standard deviation `perturbation_rad`."""
+
+    def __init__(
+        self, track: Track, seed: int, dt: float, perturbation_rad: float, perturbation_time_s: float
+    ):
+        self.expert = PurePursuit(track, seed=seed)
+        self.rng = np.random.default_rng(seed + 1000)
+        self.dt, self.sigma = dt, perturbation_rad
+        self.decay = np.exp(-dt / perturbation_time_s)
+        self.perturbation = 0.0
+
+    def commands(self, car: Car) -> tuple[float, float]:
+        """(label, executed) wheel angles in rad for the car where it is now."""
+        angle = self.expert.steering(car.state, self.dt)
+        self.perturbation = self.decay * self.perturbation + np.sqrt(1 - self.decay**2) * self.rng.normal(
+            0, self.sigma
+        )
+        return angle, angle + self.perturbation
+
+
 def expert_episode(
     track: Track,
     out: Path,
@@ -43,7 +65,8 @@ def expert_episode(
     """Renders the expert's drive frame by frame and records it; returns the episode dir."""
     steering = SteeringSettings()
     car = Car(start_state(track), CarParameters(), steering)
-    expert = PurePursuit(track, seed=seed)
+    dt = 1.0 / fps
+    expert = PerturbedExpert(track, seed, dt, perturbation_rad, perturbation_time_s)
     info = SourceInfo(
         f"simulator ({track.name})",
         camera.width,
@@ -58,20 +81,15 @@ def expert_episode(
     direction = "reversed" if track.name.endswith("-reversed") else "forward"
     extra = {"track": track.name, "direction": direction, "seed": seed, "perturbation_rad": perturbation_rad}
     recorder = EpisodeRecorder(out, info, driver="expert", extra=extra)
-    dt = 1.0 / fps
     frames = int(laps * track.length_m / (duty * car.parameters.speed_per_duty_m_s) * fps * 1.1)
-    rng = np.random.default_rng(seed + 1000)
-    decay = np.exp(-dt / perturbation_time_s)
-    perturbation = 0.0
     progress = Progress(track, car.state, car.parameters.half_width_m)
     lap_starts_ms = [0.0]
     try:
         with World(track, camera, seed=seed) as world:
             for index in tqdm(range(frames), desc=track.name, unit="frame", leave=False):
                 rgb, depth = world.render(car.state)
-                angle = expert.steering(car.state, dt)
-                perturbation = decay * perturbation + np.sqrt(1 - decay**2) * rng.normal(0, perturbation_rad)
-                servo = steering.servo_for(angle + perturbation)
+                angle, executed = expert.commands(car)
+                servo = steering.servo_for(executed)
                 frameset = Frameset.of(rgb, depth, index + 1, 1000.0 * car.time_s)
                 recorder.write(frameset, angle, Command(servo=servo, duty=duty, time_s=car.time_s))
                 car.command(servo=servo, duty=duty)
