@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 
 import numpy as np
 import pytest
@@ -75,6 +76,27 @@ def test_the_real_loop_drives_the_simulated_car_through_the_pty(exported_model, 
     # 40 frames at 30 fps, armed after 5, accelerating towards 0.8 m/s: a few decimetres.
     assert 0.003 < laps < 0.05
     assert "over 40 frames" in summary
+
+
+def test_a_slow_host_does_not_change_the_simulated_drive(exported_model, monkeypatch):
+    """Lockstep in simulated time: frames that take longer to render than the watchdog's
+    wall-clock limit (100 ms) must not stop the simulated car."""
+    from runtime.cli import drive
+    from runtime.config import load_config
+
+    overrides = {"model.path": str(exported_model), "camera.source": "sim", "sim.track": "oval"}
+    overrides["speed.duty"] = 0.08
+    fast = drive(load_config(None, overrides), max_steps=25)
+    render = World.render
+
+    def slow_render(self, state):
+        time.sleep(0.15)
+        return render(self, state)
+
+    monkeypatch.setattr(World, "render", slow_render)
+    slow = drive(load_config(None, overrides), max_steps=25)
+    assert slow.report.laps == pytest.approx(fast.report.laps, rel=1e-6)
+    assert slow.telemetry["armed"][-15:].all() and slow.telemetry["duty"][-1] == pytest.approx(0.08)
 
 
 def test_expert_episodes_are_written_in_the_recording_format(tmp_path):
