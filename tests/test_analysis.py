@@ -192,3 +192,47 @@ def test_the_closed_loop_report_builds_on_a_tiny_configuration(tmp_path):
     assert main(["closed-loop", *argv, "--conditions", "clean", "out of distribution"]) == 0
     assert (out / "tiny-clean.png").stat().st_mtime_ns == before  # finished runs are not driven again
     assert main(["closed-loop", "--out", str(out), "--sweep", str(tmp_path)]) == 2
+
+
+def test_the_car_is_tracked_in_an_overhead_video_where_the_true_path_is_known(tmp_path, capsys):
+    pytest.importorskip("pybullet")
+    import cv2
+
+    from edge.analysis.__main__ import main
+    from edge.sim.drive import start_state
+    from edge.sim.track import Track
+    from edge.sim.world import CameraModel, World
+
+    track = Track.load("test-hall")
+    truth = [start_state(track, s) for s in np.linspace(0.0, 30.0, 40)]  # 40 frames along the lap
+    video = tmp_path / "overhead.mp4"
+    with World(track, CameraModel(width=64, height=48)) as world:
+        writer = None
+        for state in truth:
+            image, to_pixel = world.overhead(state)
+            if writer is None:
+                writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 10, image.shape[1::-1])
+            writer.write(image[..., ::-1])
+        writer.release()
+    corners = np.array([[0.0, 0.0], [15.0, 0.0], [15.0, 9.0], [0.0, 9.0]])  # known floor points
+    calibration = tmp_path / "calibration.json"
+    calibration.write_text(json.dumps({"pixels": to_pixel(corners).tolist(), "world_m": corners.tolist()}))
+    out = tmp_path / "tracked"
+    argv = [
+        "overhead",
+        str(video),
+        "--calibration",
+        str(calibration),
+        "--out",
+        str(out),
+        "--track",
+        "test-hall",
+    ]
+    assert main(argv) == 0
+    assert "car found in 40 of 40 frames" in capsys.readouterr().out
+    rows = np.loadtxt(out / "path.csv", delimiter=",", skiprows=1)
+    error = np.hypot(rows[:, 3] - [s.x for s in truth], rows[:, 4] - [s.y for s in truth])
+    assert error.mean() < 0.05 and error.max() < 0.12  # metres; the hall is 19 m across 640 px
+    assert (out / "path-over-video.png").exists() and (out / "path-over-track.png").exists()
+    calibration.write_text("{}")
+    assert main(argv) == 2 and "not a calibration file" in capsys.readouterr().err

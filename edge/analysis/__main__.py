@@ -4,6 +4,7 @@
     python -m edge.analysis noise RUN/best.pt [MORE.pt …] --frames SOURCE --out DIR
     python -m edge.analysis smoothness RECORDING… [--posthoc M.onnx] --out smoothness.png
     python -m edge.analysis closed-loop [RUN/best.pt …] [--sweep SWEEP] [--lidar L.onnx] --out DIR [--laps 5]
+    python -m edge.analysis overhead VIDEO --calibration points.json --out DIR [--track test-hall]
 
 SOURCE: a dataset (edge-data build), an episode directory (edge-run --record, the simulator's
 generate) or a RealSense recording (.bag/.db3). RECORDING: a telemetry file (edge-run
@@ -253,6 +254,37 @@ def closed_loop(args) -> int:
     return 0
 
 
+def overhead(args) -> int:
+    from edge.analysis import overhead as tracking
+
+    try:
+        homography = tracking.read_calibration(args.calibration)
+        pixels = tracking.track_pixels(args.video)
+        first = next(tracking._frames(args.video))
+    except tracking.TrackingError as error:
+        raise AnalysisError(str(error)) from None
+    world = tracking.to_world(pixels, homography)
+    args.out.mkdir(parents=True, exist_ok=True)
+    rows = ["frame,u_px,v_px,x_m,y_m"] + [
+        f"{i},{u:.2f},{v:.2f},{x:.4f},{y:.4f}"
+        for i, ((u, v), (x, y)) in enumerate(zip(pixels, world, strict=True))
+    ]
+    (args.out / "path.csv").write_text("\n".join(rows) + "\n")
+    tracking.plot_path(first, pixels, args.out / "path-over-video.png")
+    found = int(np.isfinite(pixels).all(axis=1).sum())
+    if args.track:
+        from edge.sim.devices import SimReport
+        from edge.sim.track import Track
+
+        track = Track.load(args.track)
+        report = SimReport(f"{args.track} (overhead video)")
+        report.trajectory = [tuple(point) for point in world if np.isfinite(point).all()]
+        report.frames = found
+        report.plot(track, args.out / "path-over-track.png")
+    print(f"car found in {found} of {len(pixels)} frames; path in {args.out / 'path.csv'}")
+    return 0
+
+
 def _posthoc(model_path: Path, chunks: list[dict]) -> np.ndarray:
     from runtime.frames import Frameset
     from runtime.policy import OnnxPolicy
@@ -296,12 +328,18 @@ def main(argv: list[str] | None = None) -> int:
     command.add_argument("--laps", type=float, default=5.0)
     command.add_argument("--duty", type=float, default=0.09, help="the speed the models were trained at")
     command.add_argument("--conditions", nargs="+", help="a subset, e.g. clean 'noise 0.1'")
+    command = commands.add_parser("overhead", help="the car's path from an overhead camera video")
+    command.add_argument("video", type=Path)
+    command.add_argument("--calibration", type=Path, required=True, help="JSON: pixels ↔ world_m points")
+    command.add_argument("--out", type=Path, required=True)
+    command.add_argument("--track", help="also draw the path over this track's map")
     args = parser.parse_args(argv)
     commands_by_name = {
         "attention": attention,
         "noise": noise,
         "smoothness": smoothness,
         "closed-loop": closed_loop,
+        "overhead": overhead,
     }
     try:
         return commands_by_name[args.command](args)

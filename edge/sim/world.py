@@ -236,6 +236,46 @@ class World:
             ranges[index] = fraction * lidar.range_m
         return ranges
 
+    def overhead(self, state: CarState, width: int = 640, height: int = 480, height_m: float = 30.0):
+        """A ceiling camera looking straight down on the whole hall, with the car drawn as a
+        red 0.45 × 0.25 m box: (rgb uint8 [height, width, 3], world→pixel function). For
+        testing trajectory tracking from an overhead video, where the true path is known."""
+        p, c = self.p, self.client
+        if not hasattr(self, "_marker"):
+            self._marker = self._body([0.225, 0.125, 0.06], (0, 0, -5), 0.0, [0.95, 0.05, 0.05, 1])
+        low, high = self.track.centreline.min(axis=0) - 1.0, self.track.centreline.max(axis=0) + 1.0
+        centre = (low + high) / 2
+        extent = max((high - low)[1], (high - low)[0] * height / width)
+        fov_deg = math.degrees(2 * math.atan(extent / 2 / height_m))
+        view = p.computeViewMatrix(
+            [centre[0], centre[1], height_m], [centre[0], centre[1], 0], [0, 1, 0], physicsClientId=c
+        )
+        projection = p.computeProjectionMatrixFOV(
+            fov_deg, width / height, 1.0, 2 * height_m, physicsClientId=c
+        )
+        p.resetBasePositionAndOrientation(
+            self._marker,
+            [state.x, state.y, 0.06],
+            p.getQuaternionFromEuler([0, 0, state.yaw]),
+            physicsClientId=c,
+        )
+        try:
+            _, _, rgba, _, _ = p.getCameraImage(
+                width, height, view, projection, renderer=p.ER_TINY_RENDERER, physicsClientId=c
+            )
+        finally:  # the car camera must never see the marker
+            p.resetBasePositionAndOrientation(self._marker, [0, 0, -5], [0, 0, 0, 1], physicsClientId=c)
+        rgb = np.ascontiguousarray(np.reshape(rgba, (height, width, 4))[:, :, :3], dtype=np.uint8)
+        matrix = np.asarray(projection).reshape(4, 4).T @ np.asarray(view).reshape(4, 4).T
+
+        def to_pixel(points_xy: np.ndarray) -> np.ndarray:
+            points = np.asarray(points_xy, float).reshape(-1, 2)
+            homogeneous = np.c_[points, np.zeros(len(points)), np.ones(len(points))] @ matrix.T
+            ndc = homogeneous[:, :2] / homogeneous[:, 3:4]
+            return np.c_[(ndc[:, 0] + 1) / 2 * width - 0.5, (1 - ndc[:, 1]) / 2 * height - 0.5]
+
+        return rgb, to_pixel
+
     def render(self, state: CarState) -> tuple[np.ndarray, np.ndarray]:
         p, cam = self.p, self.camera
         forward = np.array([math.cos(state.yaw), math.sin(state.yaw)])
