@@ -57,11 +57,16 @@ class Run:
     e2e_p99_ms: float | None
     plot: str
     laps_target: float
+    # Loop steps without throttle (arming at the start, after a stall, a watchdog stop or a
+    # reconnect) and stalls: where the car lost time other than by steering.
+    unarmed_steps: int | None = None
+    stalls: int | None = None
 
 
 def _run_row(
-    model: str, condition: str, track: str, report, plot: Path, laps_target: float, telemetry=None
+    model: str, condition: str, track: str, report, plot: Path, laps_target: float, outcome=None
 ) -> Run:
+    telemetry = outcome.telemetry if outcome is not None else None
     steering = np.asarray(report.steering)
     changes = np.abs(np.diff(steering)) if len(steering) > 1 else np.zeros(1)
     total = telemetry["total_ms"] if telemetry is not None and len(telemetry) else None
@@ -78,13 +83,19 @@ def _run_row(
         float(np.percentile(total, 99)) if total is not None else None,
         plot.name,
         laps_target,
+        int((telemetry["armed"] == 0).sum()) if telemetry is not None else None,
+        outcome.result.stalls if outcome is not None else None,
     )
 
 
 def drive_model(onnx: Path, track: str, laps: float, duty: float, overrides: dict, plot: Path):
-    """One closed-loop run of an exported model through edge-run's own code path."""
+    """One closed-loop run of an exported model through edge-run's own code path; the whole
+    run's telemetry is written beside the plot and returned in the outcome."""
     from runtime.cli import drive
     from runtime.config import load_config
+    from runtime.telemetry import read_telemetry
+
+    telemetry = plot.with_suffix(".telemetry")
 
     config = load_config(
         None,
@@ -95,10 +106,13 @@ def drive_model(onnx: Path, track: str, laps: float, duty: float, overrides: dic
             "sim.laps": laps,
             "sim.plot": str(plot),
             "speed.duty": duty,
+            "output.telemetry": str(telemetry),
             **overrides,
         },
     )
-    return drive(config)
+    outcome = drive(config)
+    outcome.telemetry = read_telemetry(telemetry)
+    return outcome
 
 
 def attention_figure(checkpoint: Path, out: Path, positions=(0.1, 0.35, 0.6, 0.85)) -> Path:
@@ -182,7 +196,7 @@ def run_study(
                 runs.append(done[(name, condition)])
                 continue
             outcome = drive_model(onnx, track, laps, duty, dict(overrides), plot)
-            runs.append(_run_row(name, condition, track, outcome.report, plot, laps, outcome.telemetry))
+            runs.append(_run_row(name, condition, track, outcome.report, plot, laps, outcome))
             save()
         figures.append(attention_figure(checkpoint, out))
     if lidar is not None:
@@ -246,18 +260,22 @@ def _markdown(
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     lines += [
         "",
-        "## Smoothness and latency (clean test layout)",
+        "## Smoothness, latency and lost time (every run)",
         "",
-        "| model | mean \\|Δ steering\\| (rad) | e2e p50 (ms) | e2e p99 (ms) | lap times (s) |",
-        "|---|---|---|---|---|",
+        "| model | condition | mean \\|Δ steering\\| (rad) | e2e p50 (ms) | e2e p99 (ms) | lap times (s) "
+        "| steps without throttle | stalls |",
+        "|---|---|---|---|---|---|---|---|",
     ]
-    for name in names:
-        run = by.get((name, "clean"))
-        if run is not None:
-            p50 = f"{run.e2e_p50_ms:.1f}" if run.e2e_p50_ms is not None else "—"
-            p99 = f"{run.e2e_p99_ms:.1f}" if run.e2e_p99_ms is not None else "—"
-            times = ", ".join(f"{t:.1f}" for t in run.lap_times_s) or "—"
-            lines.append(f"| {name} | {run.mean_change_rad:.4f} | {p50} | {p99} | {times} |")
+    for run in runs:
+        p50 = f"{run.e2e_p50_ms:.1f}" if run.e2e_p50_ms is not None else "—"
+        p99 = f"{run.e2e_p99_ms:.1f}" if run.e2e_p99_ms is not None else "—"
+        times = ", ".join(f"{t:.1f}" for t in run.lap_times_s) or "—"
+        unarmed = "—" if run.unarmed_steps is None else str(run.unarmed_steps)
+        stalls = "—" if run.stalls is None else str(run.stalls)
+        lines.append(
+            f"| {run.model} | {run.condition} | {run.mean_change_rad:.4f} | {p50} | {p99} | {times} "
+            f"| {unarmed} | {stalls} |"
+        )
     lines += ["", "## Crash maps", ""]
     for run in runs:
         lines.append(f"- {run.model}, {run.condition}: ![{run.model} {run.condition}]({run.plot})")
