@@ -52,6 +52,10 @@ def test_validation_loss_falls_and_the_best_checkpoint_exports(tiny_dataset, tmp
     assert list((tmp_path / "run" / "tensorboard").glob("events.out.tfevents.*"))
     report = export_checkpoint(result.best_checkpoint, tmp_path / "model.onnx", parity_steps=4)
     assert report.ok and report.steps == 4
+    from edge.train.plot import main as plot
+
+    assert plot([str(tmp_path / "run"), "--out", str(tmp_path / "curves.png")]) == 0
+    assert (tmp_path / "curves.png").stat().st_size > 5000
 
 
 def test_resume_continues_from_the_saved_epoch_as_if_never_stopped(tiny_dataset, tmp_path):
