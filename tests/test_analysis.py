@@ -106,7 +106,11 @@ def test_the_analysis_commands_write_overlays_tables_and_plots(tmp_path, exporte
     from edge.analysis.__main__ import main
     from tests.test_data import record_episode
 
+    from edge.models.checkpoint import save_checkpoint
+
     checkpoint = exported_model.with_suffix(".pt")  # its checkpoint, frames 424×240 ÷ 2
+    facts = {"frame_spec": {"raw_width": 424, "raw_height": 240, "downscale": 2}}
+    rgb_checkpoint = save_checkpoint(tmp_path / "rgb-lstm.pt", build_model("rgb-lstm"), facts)
     episode, _ = record_episode(tmp_path / "episodes", 20, seed=1)
     out = tmp_path / "attention"
     assert (
@@ -133,6 +137,7 @@ def test_the_analysis_commands_write_overlays_tables_and_plots(tmp_path, exporte
             [
                 "noise",
                 str(checkpoint),
+                str(rgb_checkpoint),
                 "--frames",
                 str(episode),
                 "--out",
@@ -143,7 +148,8 @@ def test_the_analysis_commands_write_overlays_tables_and_plots(tmp_path, exporte
         )
         == 0
     )
-    assert "| EARLY-LSTM | frame |" in (tmp_path / "noise" / "noise.md").read_text()
+    table = (tmp_path / "noise" / "noise.md").read_text()
+    assert "| EARLY-LSTM | frame |" in table and "| RGB-LSTM | frame |" in table  # RGB: no depth fed
     assert (tmp_path / "noise" / "noise.png").exists()
     plot = tmp_path / "smooth.png"
     assert main(["smoothness", str(episode), "--posthoc", str(exported_model), "--out", str(plot)]) == 0

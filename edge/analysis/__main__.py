@@ -135,6 +135,7 @@ def attention(args) -> int:
 
     model, spec = _load_model(args.checkpoint)
     display, frames = load_frames(args.frames, spec, args.count, args.every)
+    frames = frames[:, : model.config.in_channels]  # RGB models take no depth
     masks = visual_backprop(model, frames)
     args.out.mkdir(parents=True, exist_ok=True)
     images = []
@@ -170,6 +171,7 @@ def noise(args) -> int:
     for path in args.checkpoints:
         model, spec = _load_model(path)
         _, frames = load_frames(args.frames, spec, args.count, args.every)
+        frames = frames[:, : model.config.in_channels]  # RGB models take no depth
         scores = attention_ssim(model, frames, PAPER_VARIANCES)
         name = model.config.architecture
         rows[name] = {
