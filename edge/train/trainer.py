@@ -162,7 +162,7 @@ def train(
     optimizer = torch.optim.Adam(model.parameters(), lr=settings.learning_rate, eps=1e-7)
     state = {"epoch": 0, "best_val_loss": math.inf, "best_epoch": 0, "bad_epochs": 0, "history": []}
     if resume:
-        saved = torch.load(last_path, map_location=device, weights_only=True)
+        saved = torch.load(last_path, map_location="cpu", weights_only=True)  # RNG state stays on the CPU
         if saved.get("format") != RUN_FORMAT:
             raise TrainingError(f"{last_path}: not a training state file")
         extendable = ("epochs", "patience")  # a finished run may be continued for longer
