@@ -3,7 +3,9 @@
 # layouts (both directions, 424×240 camera, DART-style perturbations), a dataset downscaled 2×
 # to the paper's 212×120 input, EARLY-LSTM and RGB-LSTM trained with the paper's recipe
 # (seed 0, lr 1e-3, early stop), exported with the parity check, then each drives the test
-# layout. About an hour of CPU on 2 cores (rendering ~12 min, each training 15-25 min).
+# layout. About an hour of CPU on 2 cores (rendering ~12 min, each training 15-30 min).
+# The committed models saw 14,190 frames: the completed laps only. The generator now also marks
+# the partial lap at the end of each drive, so a rerun trains on ~10 % more frames.
 # Usage: scripts/bundled-models.sh [WORK_DIR]   (default out/bundled)
 set -euo pipefail
 cd "$(dirname "$0")/.."

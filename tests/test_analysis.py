@@ -104,9 +104,8 @@ def test_smoothness_counts_consecutive_changes_and_plots(tmp_path):
 
 def test_the_analysis_commands_write_overlays_tables_and_plots(tmp_path, exported_model, capsys):
     from edge.analysis.__main__ import main
-    from tests.test_data import record_episode
-
     from edge.models.checkpoint import save_checkpoint
+    from tests.test_data import record_episode
 
     checkpoint = exported_model.with_suffix(".pt")  # its checkpoint, frames 424×240 ÷ 2
     facts = {"frame_spec": {"raw_width": 424, "raw_height": 240, "downscale": 2}}
