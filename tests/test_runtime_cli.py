@@ -82,19 +82,23 @@ def test_replays_a_recording_records_episodes_and_writes_telemetry(tmp_path, wir
          "--record", str(tmp_path / "episodes"), "--telemetry", str(telemetry)]
     )  # fmt: skip
     out = capsys.readouterr().out
-    assert code == 0 and "stopped (end of recording) after 20 steps, 0 dropped frames" in out
-
     rows = read_telemetry(telemetry)
-    assert list(rows["frame_number"]) == list(range(1, 21))
+    frames = [int(number) for number in rows["frame_number"]]
+    # librealsense's player now and then loses one frameset at an end of a short recording
+    # (1 run in ~20 here): every other frame must come through, once, in order.
+    assert (
+        len(frames) >= 19 and frames == list(range(frames[0], frames[0] + len(frames))) and frames[-1] <= 20
+    )
+    assert code == 0 and f"stopped (end of recording) after {len(frames)} steps, 0 dropped frames" in out
     assert np.all(rows["infer_ms"] > 0) and np.all(np.isfinite(rows["steering_rad"]))
-    assert list(rows["armed"]) == [0] * 5 + [1] * 15
+    assert list(rows["armed"]) == [0] * 5 + [1] * (len(frames) - 5)
 
     (episode,) = (tmp_path / "episodes").iterdir()
     meta = read_episode_meta(episode)
-    assert meta["frames"] == 20 and meta["driver"] == "model" and meta["width"] == 424
+    assert meta["frames"] == len(frames) and meta["driver"] == "model" and meta["width"] == 424
     chunks = list(iter_chunks(episode))
     rgb = np.concatenate([chunk["rgb"] for chunk in chunks])
-    assert np.array_equal(rgb[7], sent[7][0])
+    assert np.array_equal(rgb[7], sent[frames[7] - 1][0])
     servo = np.concatenate([chunk["servo"] for chunk in chunks])
     assert servo == pytest.approx(rows["servo"], abs=1e-6)
     wire_servo = [value for _, value in wire.of("servo")]

@@ -262,7 +262,7 @@ def overhead(args) -> int:
     try:
         homography = tracking.read_calibration(args.calibration)
         pixels = tracking.track_pixels(args.video)
-        first = next(tracking._frames(args.video))
+        first = next(tracking.read_frames(args.video))
     except tracking.TrackingError as error:
         raise AnalysisError(str(error)) from None
     world = tracking.to_world(pixels, homography)

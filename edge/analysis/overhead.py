@@ -20,7 +20,7 @@ class TrackingError(Exception):
     pass
 
 
-def _frames(video: Path):
+def read_frames(video: Path):
     capture = cv2.VideoCapture(str(video))
     if not capture.isOpened():
         raise TrackingError(f"{video}: OpenCV cannot open this video")
@@ -38,7 +38,7 @@ def background(video: Path, samples: int = 25) -> np.ndarray:
     """The per-pixel median of `samples` frames spread over the video (BGR uint8)."""
     count = int(cv2.VideoCapture(str(video)).get(cv2.CAP_PROP_FRAME_COUNT)) or 1
     wanted = set(np.linspace(0, count - 1, min(samples, count)).astype(int).tolist())
-    picked = [frame for index, frame in enumerate(_frames(video)) if index in wanted]
+    picked = [frame for index, frame in enumerate(read_frames(video)) if index in wanted]
     if not picked:
         raise TrackingError(f"{video}: no frames")
     return np.median(np.stack(picked), axis=0).astype(np.uint8)
@@ -49,7 +49,7 @@ def track_pixels(video: Path, threshold: int = 40, min_area_px: int = 20) -> np.
     reference = cv2.cvtColor(background(video), cv2.COLOR_BGR2LAB).astype(np.int16)
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
     path = []
-    for frame in _frames(video):
+    for frame in read_frames(video):
         difference = np.abs(cv2.cvtColor(frame, cv2.COLOR_BGR2LAB).astype(np.int16) - reference).sum(axis=2)
         moving = cv2.morphologyEx((difference > threshold).astype(np.uint8), cv2.MORPH_OPEN, kernel)
         count, _, stats, centroids = cv2.connectedComponentsWithStats(moving)
