@@ -223,7 +223,9 @@ def test_realsense_recording_with_a_steering_log(tmp_path):
     log.write_text("timestamp_ms,steering_rad\n" + "".join(f"{t},{0.001 * (t - stamps[0])}\n" for t in times))
     recording = realsense_recording(recording_path, log)
     report = build_dataset([recording], tmp_path / "dataset", downscale=2)
-    assert report.frames == len(stamps) >= 10
+    # librealsense playback now and then loses one frameset of a short recording, differently
+    # on each play: the log covers a frame beyond each end, so every frame played is labelled.
+    assert abs(report.frames - len(stamps)) <= 1 and report.frames >= 10
     manifest = json.loads((tmp_path / "dataset" / "manifest.json").read_text())
     with np.load(tmp_path / "dataset" / manifest["shards"][0]["file"]) as shard:
         assert shard["steering_rad"] == pytest.approx(0.001 * (shard["timestamp_ms"] - stamps[0]), abs=1e-5)
