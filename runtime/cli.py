@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -106,9 +106,6 @@ def make_driver(config: RunConfig):
     return policy, policy.metadata.frame
 
 
-SIM_STALE_MS = 5000  # the watchdog's limit with the simulator (see drive())
-
-
 @dataclass
 class DriveOutcome:
     result: LoopResult
@@ -126,13 +123,6 @@ def run(config: RunConfig, max_steps: int | None = None) -> int:
 
 def drive(config: RunConfig, max_steps: int | None = None) -> DriveOutcome:
     """The whole run: source, driver, VESC, loop; raises the errors `main` reports."""
-    if config.camera.source == "sim" and config.safety.stale_ms < SIM_STALE_MS:
-        # The simulator runs in simulated time, in lockstep with the loop. The wall-clock
-        # watchdog would fire whenever the host takes longer than stale_ms to render a frame
-        # (848×480 always does; a busy host at any size) and its stop would reach the
-        # simulated car as commands: slower laps, neutral steering, results that depend on
-        # the host. It stays on, with a limit that still catches a hung loop.
-        config = replace(config, safety=replace(config.safety, stale_ms=SIM_STALE_MS))
     driver, frame = make_driver(config)
     human = not isinstance(driver, OnnxPolicy)
     with make_source(config, frame) as source:

@@ -22,6 +22,7 @@ from runtime.telemetry import Telemetry, summary_line
 from runtime.vesc import Vesc
 
 REOPEN_AFTER_S = 1.0  # a camera silent this long is closed and opened again
+NON_REALTIME_STALE_MS = 5000  # the watchdog with recordings and the simulator (see DriveLoop.run)
 
 
 @dataclass
@@ -82,7 +83,11 @@ class DriveLoop:
         """Steps until `max_steps`, a stop request or the end of a recording. Exceptions
         (UnsafeOutput from a NaN steering, any bug) propagate after the car was stopped."""
         result = LoopResult(steps=0, stalls=0, drops=0, reason="max_steps")
-        with Watchdog(self.vesc, self.config.safety.stale_ms) as watchdog:
+        # A source played frame by frame (a recording, the simulator in lockstep) is not bound
+        # to the wall clock: a frame slow to render or decode is not a hung loop, and a stop
+        # there would reach the simulated car. A hung loop is still caught, later.
+        stale_ms = self.config.safety.stale_ms if self.source.info.realtime else NON_REALTIME_STALE_MS
+        with Watchdog(self.vesc, stale_ms) as watchdog:
             try:
                 self._steps(watchdog, max_steps, result)
             finally:
