@@ -8,12 +8,11 @@ convolution over valid pixels only (0 = no data stays out of the average), round
 camera's units, and becomes 0 where less than half of the filter weight saw valid depth.
 
 The dataset builder uses the numpy functions here; the exported ONNX graph runs the same
-coefficients (`lanczos_taps`) as strided convolutions, and a test holds the two together.
+weight matrices (`lanczos_weights`), and a test holds the two together.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass
 from functools import lru_cache
 
@@ -42,22 +41,6 @@ def lanczos_weights(in_size: int, out_size: int) -> np.ndarray:
         taps = _lanczos((np.arange(first, last) - center + 0.5) / filter_scale)
         weights[i, first:last] = taps / taps.sum()
     return weights
-
-
-def lanczos_taps(factor: int) -> tuple[np.ndarray, int]:
-    """The interior filter of an integer `factor` downscale as (taps, left padding).
-
-    Output pixel i reads input pixels i·factor − padding … i·factor − padding + len(taps) − 1
-    (Pillow's window: from ⌊(i + ½)·f − 3f + ½⌋ to ⌊(i + ½)·f + 3f + ½⌋, end excluded). At the
-    borders Pillow renormalizes over the pixels inside the image; a zero-padded convolution
-    divided by the same convolution of ones gives exactly that.
-    """
-    padding = -math.floor(0.5 - (LANCZOS_LOBES - 0.5) * factor)
-    width = math.floor((LANCZOS_LOBES + 0.5) * factor + 0.5) + padding
-    middle = 2 * LANCZOS_LOBES + 1  # an output pixel whose window lies inside the image
-    row = lanczos_weights((2 * middle + 1) * factor, 2 * middle + 1)[middle]
-    start = middle * factor - padding
-    return row[start : start + width].copy(), padding
 
 
 @dataclass(frozen=True)
@@ -134,8 +117,9 @@ def downscale_depth(depth: np.ndarray, factor: int) -> np.ndarray:
     _check(depth, np.uint16, 2, "depth")
     depth = depth.astype(np.float32)
     valid = (depth > 0).astype(np.float32)
-    weight = _resample(_resample(valid, factor, axis=1), factor, axis=0)
-    total = _resample(_resample(depth * valid, factor, axis=1), factor, axis=0)
+    # Linear, so the order of the passes does not matter; the graph runs the vertical first.
+    weight = _resample(_resample(valid, factor, axis=0), factor, axis=1)
+    total = _resample(_resample(depth * valid, factor, axis=0), factor, axis=1)
     usable = weight >= DEPTH_VALID_WEIGHT
     out = np.where(usable, total / np.where(usable, weight, 1.0), 0.0)
     return np.clip(np.rint(out), 0, 65535).astype(np.uint16)

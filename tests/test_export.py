@@ -17,10 +17,10 @@ import torch
 
 from edge.metadata import MetadataError, read_metadata
 from edge.models import ARCHITECTURES, build_model, save_checkpoint
-from edge.preprocess import FrameSpec, downscale_depth, downscale_rgb
+from edge.preprocess import FrameSpec, downscale_depth, downscale_rgb, lanczos_weights
 from edge.synthetic import synthetic_frames
 from export.cli import main as export_main
-from export.graph import Preprocess
+from export.graph import LanczosColumnsUint8, Preprocess, lanczos_windows
 from export.onnx_export import ExportError, export_checkpoint
 from export.verify import verify_model
 from tests.test_preprocess import hard_edges_image, pillow_lanczos
@@ -113,6 +113,29 @@ def test_graph_preprocessing_matches_the_reference_and_pillow(spec):
         assert np.abs(graph_depth[0, 0] - downscale_depth(depth, spec.downscale)).max() <= 1
         pillow = pillow_lanczos(rgb, spec.downscale).astype(np.float32)
         assert (np.abs(graph_rgb - pillow) <= 1).mean() >= 0.999
+
+
+@pytest.mark.parametrize(("size", "factor", "group"), [(848, 4, 16), (240, 2, 20), (480, 3, 7)])
+def test_lanczos_windows_hold_every_weight(size, factor, group):
+    rebuilt = np.zeros((size // factor, size))
+    for index, (first, end, weights) in enumerate(lanczos_windows(size, factor, group)):
+        rebuilt[index * group : index * group + len(weights), first:end] = weights
+    assert np.array_equal(rebuilt, lanczos_weights(size, size // factor))
+
+
+def test_integer_horizontal_pass_is_the_float_filter_rounded():
+    """The int8 hi/lo split of the weights (exported as MatMulInteger) loses < 0.02 levels:
+    the 8-bit result is the float filter's, rounded, except within 0.02 of a half level."""
+    rgb = np.concatenate([hard_edges_image(), next(synthetic_frames(FrameSpec(), 1, seed=2))[0]])
+    rows = rgb.reshape(rgb.shape[0], -1)
+    exact = np.tensordot(rgb.astype(np.float64), lanczos_weights(848, 212), axes=([1], [1]))
+    exact = exact.transpose(0, 2, 1).reshape(rows.shape[0], -1)  # [rows, 212·3], channels last
+    with torch.no_grad():
+        ours = LanczosColumnsUint8(848, 4, 3)(torch.from_numpy(rows)).numpy().astype(int)
+    expected = np.clip(np.rint(exact), 0, 255).astype(int)
+    near_half = np.abs(np.abs(exact - np.floor(exact)) - 0.5) < 0.02
+    assert np.array_equal(ours[~near_half], expected[~near_half])
+    assert np.abs(ours - expected).max() <= 1
 
 
 def test_metadata_reader_and_a_step_do_not_import_torch(tmp_path, intrinsics):
