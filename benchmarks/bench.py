@@ -65,18 +65,21 @@ def export_models(architectures, directory: Path, parity_steps: int) -> dict[str
     }
 
 
-def run_loop(
-    model: Path, steps: int, fps: float | None, threads: int = 1, spinning: bool = False
-) -> tuple[dict, np.ndarray]:
+WARMUP_STEPS = 5  # left out of each chunk: the session's first calls are slower
+
+
+def run_loop(model: Path, steps: int, fps: float | None, threads: int = 1, spinning: bool = False) -> dict:
     """The edge-run loop for `steps` steps. fps None: frames from memory as fast as the loop
     takes them (throughput); otherwise frames pushed through a librealsense software_device
-    at `fps` (drops, and latency from the moment a frameset was handed to librealsense)."""
+    at `fps` (drops, and latency from the moment a frameset was handed to librealsense).
+    Returns a chunk for `loop_record`: telemetry rows, drops, frame→command latencies."""
     from benchmarks.devices import DrainedPort, SoftwareCamera
     from runtime.realsense import RealSenseSource
 
     config = load_config(None, {"output.summary_s": 0.0, "model.threads": threads, "camera.timeout_ms": 1000})
     policy = OnnxPolicy(model, options=session_options(threads, spinning))
     port = DrainedPort()
+    steps += WARMUP_STEPS
     telemetry = Telemetry(capacity=max(steps, 256))
     sent_at: dict[int, float] = {}
     halt = None
@@ -97,25 +100,31 @@ def run_loop(
         if halt is not None:
             halt.set()
         port.close()
-    rows = telemetry.recent(steps)
+    rows = telemetry.recent(steps)[WARMUP_STEPS:].copy()
+    frame_to_command = [
+        1e3 * (row["host_s"] - sent_at[row["frame_number"]]) for row in rows if row["frame_number"] in sent_at
+    ]
+    return {"rows": rows, "drops": int(result.drops), "frame_to_command_ms": frame_to_command, "fps": fps}
+
+
+def loop_record(chunks: list[dict]) -> dict:
+    """One record from the chunks of one setting, taken in turns with the other settings."""
+    rows = np.concatenate([chunk["rows"] for chunk in chunks])
     record = {stage: percentiles(rows[stage]) for stage in STAGES}
-    span_s = rows["host_s"][-1] - rows["host_s"][0]
-    record["fps"] = float((len(rows) - 1) / span_s) if span_s > 0 else 0.0
+    spans = [chunk["rows"]["host_s"][-1] - chunk["rows"]["host_s"][0] for chunk in chunks]
+    intervals = sum(len(chunk["rows"]) - 1 for chunk in chunks)
+    record["fps"] = float(intervals / sum(spans)) if sum(spans) > 0 else 0.0
     record["steps"] = int(len(rows))
-    record["drops"] = int(result.drops)
-    if fps is not None:
-        e2e = [
-            1e3 * (row["host_s"] - sent_at[row["frame_number"]])
-            for row in rows
-            if row["frame_number"] in sent_at
-        ]
-        record["frame_to_command_ms"] = percentiles(e2e)
-        record["offered_fps"] = fps
-    return record, rows["total_ms"].copy()
+    record["drops"] = sum(chunk["drops"] for chunk in chunks)
+    if chunks[0]["fps"] is not None:
+        record["frame_to_command_ms"] = percentiles(sum((c["frame_to_command_ms"] for c in chunks), []))
+        record["offered_fps"] = chunks[0]["fps"]
+    return record
 
 
-def paper_baseline(architecture: str, steps: int) -> dict:
-    """The paper's way on the car: Pillow Lanczos resize, then a torch eager step."""
+def paper_baseline(architecture: str, steps: int) -> list[float]:
+    """The paper's way on the car: Pillow Lanczos resize, then a torch eager step (ms per step,
+    the first few left out)."""
     import torch
     from PIL import Image
 
@@ -142,11 +151,11 @@ def paper_baseline(architecture: str, steps: int) -> dict:
             steering, state = model.step(torch.cat(channels)[None], state)
             float(steering[0])
             times.append((time.perf_counter() - start) * 1e3)
-    return {"step_ms": percentiles(times[min(5, steps // 10) :])}
+    return times[min(WARMUP_STEPS, steps // 10) :]
 
 
-def default_session_baseline(model: Path, steps: int) -> dict:
-    """Our ONNX file with onnxruntime's default session options."""
+def default_session_baseline(model: Path, steps: int) -> list[float]:
+    """Our ONNX file with onnxruntime's default session options (ms per step)."""
     session = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"])
     policy = OnnxPolicy(model)
     feeds = {spec.input: np.zeros(spec.shape, np.float32) for spec in policy.metadata.state}
@@ -160,7 +169,7 @@ def default_session_baseline(model: Path, steps: int) -> dict:
         start = time.perf_counter()
         session.run(None, feeds)
         times.append((time.perf_counter() - start) * 1e3)
-    return {"step_ms": percentiles(times[min(5, steps // 10) :])}
+    return times[min(WARMUP_STEPS, steps // 10) :]
 
 
 def int8_variant(model: Path, frames: int) -> tuple[Path, float]:
@@ -181,8 +190,8 @@ def markdown(records: list[dict], cpu: str) -> str:
         "(ms; `infer` = preprocessing + inference in one onnxruntime call; `e2e` = frameset ready "
         "→ command bytes written; `frame→cmd` = frameset handed to librealsense → bytes written).",
         "",
-        "| model | setting | MMAC | infer p50 | e2e p50 | e2e p99 | e2e max | fps (unthrottled) | "
-        "GFLOP/s | paper-style p50 | × paper | ORT default p50 | × default | drops @30 | drops @60 "
+        "| model | setting | MMAC (int8) | infer p50 | e2e p50 | e2e p99 | e2e max | fps (unthrottled) | "
+        "GOP/s | paper-style p50 | × paper | ORT default p50 | × default | drops @30 | drops @60 "
         "| frame→cmd p99 @30 |",
         "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
@@ -191,7 +200,7 @@ def markdown(records: list[dict], cpu: str) -> str:
         cells = [
             r["model"],
             r["setting"],
-            f"{r['macs'] / 1e6:.0f}",
+            f"{r['macs'] / 1e6:.0f} ({r['macs_int8'] / 1e6:.0f})",
             f"{loop['infer_ms']['p50']:.2f}",
             f"{loop['total_ms']['p50']:.2f}",
             f"{loop['total_ms']['p99']:.2f}",
@@ -232,6 +241,52 @@ def plot(latencies: dict[str, np.ndarray], path: Path) -> None:
     plt.close(figure)
 
 
+# (name, onnxruntime threads, spinning, int8)
+EDGE_RUN = ("1 thread, no spin (edge-run)", 1, False, False)
+EXPLORE = [
+    ("2 threads, no spin", 2, False, False),
+    ("2 threads, spin", 2, True, False),
+    ("1 thread, spin", 1, True, False),
+    ("int8, 1 thread", 1, False, True),
+]
+
+
+def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> list[dict]:
+    """One record per setting. The settings and both baselines take turns, `args.rounds`
+    times, so that a slow spell of this shared machine falls on all of them alike and the
+    ratios between them hold; the paced runs, which count drops, follow once."""
+    from benchmarks.macs import count_macs
+
+    macs = count_macs(path)
+    models, int8_errors = {}, {}
+    for name, _, _, int8 in settings:
+        models[name] = path
+        if int8:
+            models[name], int8_errors[name] = int8_variant(path, 16)
+    chunks = {name: [] for name, *_ in settings}
+    paper, default = [], []
+    steps, baseline_steps = max(1, args.steps // args.rounds), max(2, args.baseline_steps // args.rounds)
+    for _ in range(args.rounds):
+        for name, threads, spinning, _ in settings:
+            chunks[name].append(run_loop(models[name], steps, None, threads, spinning))
+        paper += paper_baseline(architecture, baseline_steps)
+        default += default_session_baseline(path, baseline_steps)
+    records = []
+    for name, *_ in settings:
+        record = {"setting": name, "macs": macs["total"], "macs_int8": macs["int8"]}
+        record["memory"] = loop_record(chunks[name])
+        if name in int8_errors:
+            record["int8_steering_max_abs_error_rad"] = int8_errors[name]
+        records.append(record)
+    edge_run = records[0]
+    edge_run["paced_30"] = loop_record([run_loop(path, args.paced_frames, 30)])
+    edge_run["paced_60"] = loop_record([run_loop(path, args.paced_frames, 60)])
+    edge_run["paper"] = {"step_ms": percentiles(paper)}
+    edge_run["ort_default"] = {"step_ms": percentiles(default)}
+    edge_run["totals"] = np.concatenate([chunk["rows"]["total_ms"] for chunk in chunks[EDGE_RUN[0]]])
+    return records
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="edge-bench", description=__doc__.splitlines()[0])
     parser.add_argument(
@@ -241,22 +296,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--paced-frames", type=int, default=300, help="frames offered at 30 and at 60 fps")
     parser.add_argument("--baseline-steps", type=int, default=100, help="steps for each baseline")
     parser.add_argument("--explore", nargs="*", default=["early-lstm"], help="models for the settings sweep")
+    parser.add_argument(
+        "--rounds", type=int, default=4, help="turns a model's settings and baselines take (against noise)"
+    )
     parser.add_argument("--cores", default="0,1", help="CPU cores to pin to (default 0,1)")
     parser.add_argument("--out", type=Path, default=Path("out/bench"), help="output directory")
     parser.add_argument("--quick", action="store_true", help="CI smoke: EARLY-LSTM, few steps, < 1 minute")
     args = parser.parse_args(argv)
     if args.quick:
         args.models, args.explore = ["early-lstm"], []
-        args.steps, args.paced_frames, args.baseline_steps = 100, 60, 20
+        args.steps, args.paced_frames, args.baseline_steps, args.rounds = 100, 60, 20, 2
     unknown = sorted(set(args.models + args.explore) - set(ARCHITECTURES))
     if unknown:
         parser.error(f"unknown architectures {', '.join(unknown)}; choose from {', '.join(ARCHITECTURES)}")
     cores = {int(core) for core in args.cores.split(",")}
     os.sched_setaffinity(0, cores & set(range(os.cpu_count() or 1)) or cores)
     warnings.simplefilter("ignore")
-
-    from benchmarks.macs import count_macs
-
     args.out.mkdir(parents=True, exist_ok=True)
     paths = export_models(
         sorted(set(args.models + args.explore)), args.out / "models", 2 if args.quick else 32
@@ -277,24 +332,11 @@ def main(argv: list[str] | None = None) -> int:
     except ImportError:
         pass
     records, latencies = [], {}
-    plan = [(m, "1 thread, no spin (edge-run)", 1, False, False) for m in args.models]
-    for m in args.explore:
-        plan += [(m, "2 threads, no spin", 2, False, False), (m, "2 threads, spin", 2, True, False)]
-        plan += [(m, "1 thread, spin", 1, True, False), (m, "int8, 1 thread", 1, False, True)]
-    for architecture, setting, threads, spinning, int8 in tqdm(plan, desc="bench", unit="run"):
-        model = paths[architecture]
-        record = {"model": architecture, "setting": setting, **environment}
-        if int8:
-            model, record["int8_steering_max_abs_error_rad"] = int8_variant(model, 16)
-        record["macs"] = count_macs(paths[architecture])
-        record["memory"], totals = run_loop(model, args.steps, None, threads, spinning)
-        if setting.endswith("(edge-run)"):
-            record["paced_30"], _ = run_loop(model, args.paced_frames, 30, threads, spinning)
-            record["paced_60"], _ = run_loop(model, args.paced_frames, 60, threads, spinning)
-            record["paper"] = paper_baseline(architecture, args.baseline_steps)
-            record["ort_default"] = default_session_baseline(model, args.baseline_steps)
-            latencies[architecture] = totals
-        records.append(record)
+    for architecture in tqdm(list(dict.fromkeys(args.models + args.explore)), desc="bench", unit="model"):
+        settings = [EDGE_RUN] + (EXPLORE if architecture in args.explore else [])
+        measured = bench_model(architecture, paths[architecture], settings, args)
+        latencies[architecture] = measured[0].pop("totals")
+        records += [{"model": architecture, **record, **environment} for record in measured]
     (args.out / "results.json").write_text(json.dumps(records, indent=2))
     table = markdown(records, cpu)
     (args.out / "results.md").write_text(table)

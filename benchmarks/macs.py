@@ -1,5 +1,6 @@
 """Multiply-accumulates per step, counted from the ONNX graph itself (so preprocessing counts
-too): Conv, DeformConv, MatMul and Gemm; element-wise work is left out."""
+too): Conv, DeformConv, MatMul, Gemm and the integer MatMulInteger of the RGB downscale;
+element-wise work is left out."""
 
 from __future__ import annotations
 
@@ -21,10 +22,11 @@ def _shapes(model: onnx.ModelProto) -> dict[str, list[int]]:
     return shapes
 
 
-def count_macs(path) -> int:
+def count_macs(path) -> dict[str, int]:
+    """{"total": all multiply-accumulates, "int8": those of them in integer matmuls}."""
     model = onnx.load(str(path))
     shapes = _shapes(model)
-    total = 0
+    total = integer = 0
     for node in model.graph.node:
         out = shapes.get(node.output[0])
         if out is None:
@@ -32,10 +34,12 @@ def count_macs(path) -> int:
         if node.op_type in ("Conv", "DeformConv"):
             weight = shapes[node.input[1]]  # [O, C/group, kh, kw]
             total += math.prod(out) * math.prod(weight[1:])
-        elif node.op_type == "MatMul":
-            total += math.prod(out) * shapes[node.input[0]][-1]
+        elif node.op_type in ("MatMul", "MatMulInteger"):
+            macs = math.prod(out) * shapes[node.input[0]][-1]
+            total += macs
+            integer += macs if node.op_type == "MatMulInteger" else 0
         elif node.op_type == "Gemm":
             a = shapes[node.input[0]]
             transposed = any(attr.name == "transA" and attr.i for attr in node.attribute)
             total += math.prod(out) * (a[0] if transposed else a[-1])
-    return total
+    return {"total": total, "int8": integer}

@@ -14,6 +14,8 @@ from benchmarks.macs import count_macs
 def test_macs_are_counted_per_conv_matmul_and_gemm(tmp_path):
     import numpy as np
 
+    pixels = numpy_helper.from_array(np.zeros((5, 12), np.uint8), "p")
+    taps = numpy_helper.from_array(np.zeros((12, 4), np.int8), "t")
     weight = numpy_helper.from_array(np.zeros((8, 3, 5, 5), np.float32), "w")
     matrix = numpy_helper.from_array(np.zeros((14, 6), np.float32), "m")
     gemm_w = numpy_helper.from_array(np.zeros((2, 8 * 6 * 6), np.float32), "g")
@@ -22,18 +24,23 @@ def test_macs_are_counted_per_conv_matmul_and_gemm(tmp_path):
         helper.make_node("MatMul", ["c", "m"], ["mm"]),  # [1, 8, 6, 14] @ [14, 6]
         helper.make_node("Flatten", ["mm"], ["f"]),
         helper.make_node("Gemm", ["f", "g"], ["y"], transB=1),  # [1, 288] @ [288, 2]
+        helper.make_node("MatMulInteger", ["p", "t"], ["i"]),  # [5, 12] @ [12, 4], int8
     ]
     graph = helper.make_graph(
         nodes,
         "g",
         [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 3, 15, 31])],
-        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 2])],
-        [weight, matrix, gemm_w],
+        [
+            helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 2]),
+            helper.make_tensor_value_info("i", TensorProto.INT32, [5, 4]),
+        ],
+        [weight, matrix, gemm_w, pixels, taps],
     )
     path = tmp_path / "tiny.onnx"
     onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 19)]), path)
-    expected = 8 * 6 * 14 * 3 * 25 + 8 * 6 * 6 * 14 + 2 * 288
-    assert count_macs(path) == expected
+    integer = 5 * 4 * 12
+    expected = 8 * 6 * 14 * 3 * 25 + 8 * 6 * 6 * 14 + 2 * 288 + integer
+    assert count_macs(path) == {"total": expected, "int8": integer}
 
 
 def test_quick_run_writes_json_table_and_plot(tmp_path, capsys):
@@ -45,7 +52,7 @@ def test_quick_run_writes_json_table_and_plot(tmp_path, capsys):
         loop["steps"] == 100
         and 0 < loop["total_ms"]["p50"] <= loop["total_ms"]["p99"] <= loop["total_ms"]["max"]
     )
-    assert loop["fps"] > 0 and record["macs"] > 100e6
+    assert loop["fps"] > 0 and record["macs"] > record["macs_int8"] > 10e6
     assert record["paced_30"]["offered_fps"] == 30 and record["paced_30"]["drops"] >= 0
     assert record["paced_30"]["frame_to_command_ms"]["p50"] >= record["paced_30"]["total_ms"]["p50"]
     assert record["paper"]["step_ms"]["p50"] > 0 and record["ort_default"]["step_ms"]["p50"] > 0
