@@ -24,7 +24,7 @@ import edge
 from edge.models import ARCHITECTURES
 from edge.preprocess import FrameSpec
 from edge.synthetic import synthetic_frames
-from runtime.config import load_config
+from runtime.config import ModelSettings, load_config
 from runtime.loop import DriveLoop, StopRequest
 from runtime.policy import OnnxPolicy, session_options
 from runtime.synthetic import SyntheticSource
@@ -33,6 +33,21 @@ from runtime.vesc import Vesc
 
 SPEC = FrameSpec()  # the car's camera: 848×480, 4× down to 212×120
 STAGES = ("wait_ms", "infer_ms", "write_ms", "total_ms")
+
+
+def setting_name(threads: int, spinning: bool) -> str:
+    return f"{threads} thread{'s' if threads > 1 else ''}, {'spin' if spinning else 'no spin'}"
+
+
+# (name, onnxruntime threads, spinning, int8); edge-run's own first
+_THREADS = ModelSettings.threads
+EDGE_RUN = (setting_name(_THREADS, False) + " (edge-run)", _THREADS, False, False)
+EXPLORE = [
+    (setting_name(threads, spinning), threads, spinning, False)
+    for threads in (1, 2)
+    for spinning in (False, True)
+    if (threads, spinning) != (_THREADS, False)
+] + [(f"int8, {setting_name(_THREADS, False)}", _THREADS, False, True)]
 
 
 def percentiles(values: np.ndarray) -> dict[str, float]:
@@ -68,7 +83,9 @@ def export_models(architectures, directory: Path, parity_steps: int) -> dict[str
 WARMUP_STEPS = 5  # left out of each chunk: the session's first calls are slower
 
 
-def run_loop(model: Path, steps: int, fps: float | None, threads: int = 1, spinning: bool = False) -> dict:
+def run_loop(
+    model: Path, steps: int, fps: float | None, threads: int = _THREADS, spinning: bool = False
+) -> dict:
     """The edge-run loop for `steps` steps. fps None: frames from memory as fast as the loop
     takes them (throughput); otherwise frames pushed through a librealsense software_device
     at `fps` (drops, and latency from the moment a frameset was handed to librealsense).
@@ -192,7 +209,7 @@ def markdown(records: list[dict], cpu: str) -> str:
         "",
         "| model | setting | MMAC (int8) | infer p50 | e2e p50 | e2e p99 | e2e max | fps (unthrottled) | "
         "GOP/s | paper-style p50 | × paper | ORT default p50 | × default | drops @30 | drops @60 "
-        "| frame→cmd p99 @30 |",
+        "| frame→cmd p50 / p99 @30 |",
         "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in records:
@@ -216,7 +233,8 @@ def markdown(records: list[dict], cpu: str) -> str:
                 cells += ["", ""]
         for key in ("paced_30", "paced_60"):
             cells.append(str(r[key]["drops"]) if key in r else "")
-        cells.append(f"{r['paced_30']['frame_to_command_ms']['p99']:.2f}" if "paced_30" in r else "")
+        paced = r.get("paced_30", {}).get("frame_to_command_ms")
+        cells.append(f"{paced['p50']:.2f} / {paced['p99']:.2f}" if paced else "")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -241,16 +259,6 @@ def plot(latencies: dict[str, np.ndarray], path: Path) -> None:
     plt.close(figure)
 
 
-# (name, onnxruntime threads, spinning, int8)
-EDGE_RUN = ("1 thread, no spin (edge-run)", 1, False, False)
-EXPLORE = [
-    ("2 threads, no spin", 2, False, False),
-    ("2 threads, spin", 2, True, False),
-    ("1 thread, spin", 1, True, False),
-    ("int8, 1 thread", 1, False, True),
-]
-
-
 def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> list[dict]:
     """One record per setting. The settings and both baselines take turns, `args.rounds`
     times, so that a slow spell of this shared machine falls on all of them alike and the
@@ -272,14 +280,15 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> l
         paper += paper_baseline(architecture, baseline_steps)
         default += default_session_baseline(path, baseline_steps)
     records = []
-    for name, *_ in settings:
+    for name, threads, spinning, _ in settings:
         record = {"setting": name, "macs": macs["total"], "macs_int8": macs["int8"]}
         record["memory"] = loop_record(chunks[name])
+        # At the camera's pace, where a spinning thread competes with the camera's own.
+        record["paced_30"] = loop_record([run_loop(models[name], args.paced_frames, 30, threads, spinning)])
         if name in int8_errors:
             record["int8_steering_max_abs_error_rad"] = int8_errors[name]
         records.append(record)
     edge_run = records[0]
-    edge_run["paced_30"] = loop_record([run_loop(path, args.paced_frames, 30)])
     edge_run["paced_60"] = loop_record([run_loop(path, args.paced_frames, 60)])
     edge_run["paper"] = {"step_ms": percentiles(paper)}
     edge_run["ort_default"] = {"step_ms": percentiles(default)}

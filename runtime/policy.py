@@ -9,6 +9,7 @@ import numpy as np
 import onnxruntime as ort
 
 from edge.metadata import MetadataError, ModelMetadata, read_metadata
+from runtime.config import ModelSettings
 from runtime.errors import ModelMismatch, SourceError
 from runtime.frames import Frameset, SourceInfo
 
@@ -16,9 +17,10 @@ from runtime.frames import Frameset, SourceInfo
 def session_options(threads: int, spinning: bool = False) -> ort.SessionOptions:
     """Options for a small graph on 2 cores, next to the camera's and the watchdog's threads.
 
-    One intra-op thread and no spinning: in edge-bench on 2 cores neither 2 threads nor
-    spinning won consistently (README, Benchmarks), and one thread leaves the other core to
-    the camera driver and the watchdog. Full graph optimization, sequential execution.
+    edge-run uses 2 intra-op threads without spinning (`model.threads`): in edge-bench on
+    2 cores that beat 1 thread both unthrottled and at the camera's 30 fps (README,
+    Benchmarks), and a thread that does not spin leaves its core to the camera driver and the
+    watchdog between steps. Full graph optimization, sequential execution.
     """
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
@@ -38,7 +40,12 @@ class OnnxPolicy:
 
     throttle = 1.0  # the model steers; the speed comes from the config
 
-    def __init__(self, path: str | Path, threads: int = 1, options: ort.SessionOptions | None = None):
+    def __init__(
+        self,
+        path: str | Path,
+        threads: int = ModelSettings.threads,
+        options: ort.SessionOptions | None = None,
+    ):
         path = Path(path)
         try:
             self.metadata: ModelMetadata = read_metadata(path)
