@@ -33,6 +33,7 @@ from runtime.vesc import Vesc
 
 SPEC = FrameSpec()  # the car's camera: 848×480, 4× down to 212×120
 STAGES = ("wait_ms", "infer_ms", "write_ms", "total_ms")
+WARMUP_STEPS = 5  # left out of each measurement: a session's first calls are slower
 
 
 def setting_name(threads: int, spinning: bool) -> str:
@@ -80,9 +81,6 @@ def export_models(architectures, directory: Path, parity_steps: int) -> dict[str
     }
 
 
-WARMUP_STEPS = 5  # left out of each chunk: the session's first calls are slower
-
-
 def run_loop(
     model: Path, steps: int, fps: float | None, threads: int = _THREADS, spinning: bool = False
 ) -> dict:
@@ -121,7 +119,12 @@ def run_loop(
     frame_to_command = [
         1e3 * (row["host_s"] - sent_at[row["frame_number"]]) for row in rows if row["frame_number"] in sent_at
     ]
-    return {"rows": rows, "drops": int(result.drops), "frame_to_command_ms": frame_to_command, "fps": fps}
+    return {
+        "rows": rows,
+        "drops": int(result.drops),
+        "frame_to_command_ms": frame_to_command,
+        "offered_fps": fps,
+    }
 
 
 def loop_record(chunks: list[dict]) -> dict:
@@ -133,9 +136,9 @@ def loop_record(chunks: list[dict]) -> dict:
     record["fps"] = float(intervals / sum(spans)) if sum(spans) > 0 else 0.0
     record["steps"] = int(len(rows))
     record["drops"] = sum(chunk["drops"] for chunk in chunks)
-    if chunks[0]["fps"] is not None:
+    if chunks[0]["offered_fps"] is not None:
         record["frame_to_command_ms"] = percentiles(sum((c["frame_to_command_ms"] for c in chunks), []))
-        record["offered_fps"] = chunks[0]["fps"]
+        record["offered_fps"] = chunks[0]["offered_fps"]
     return record
 
 
@@ -259,10 +262,12 @@ def plot(latencies: dict[str, np.ndarray], path: Path) -> None:
     plt.close(figure)
 
 
-def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> list[dict]:
-    """One record per setting. The settings and both baselines take turns, `args.rounds`
-    times, so that a slow spell of this shared machine falls on all of them alike and the
-    ratios between them hold; the paced runs, which count drops, follow once."""
+def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> tuple[list[dict], np.ndarray]:
+    """One record per setting, and edge-run's e2e latencies for the plot.
+
+    The settings and both baselines take turns, `args.rounds` times, so that a slow spell of
+    this shared machine falls on all of them alike and the ratios between them hold; the paced
+    runs, which count drops, follow once."""
     from benchmarks.macs import count_macs
 
     macs = count_macs(path)
@@ -292,8 +297,7 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> l
     edge_run["paced_60"] = loop_record([run_loop(path, args.paced_frames, 60)])
     edge_run["paper"] = {"step_ms": percentiles(paper)}
     edge_run["ort_default"] = {"step_ms": percentiles(default)}
-    edge_run["totals"] = np.concatenate([chunk["rows"]["total_ms"] for chunk in chunks[EDGE_RUN[0]]])
-    return records
+    return records, np.concatenate([chunk["rows"]["total_ms"] for chunk in chunks[EDGE_RUN[0]]])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -343,8 +347,7 @@ def main(argv: list[str] | None = None) -> int:
     records, latencies = [], {}
     for architecture in tqdm(list(dict.fromkeys(args.models + args.explore)), desc="bench", unit="model"):
         settings = [EDGE_RUN] + (EXPLORE if architecture in args.explore else [])
-        measured = bench_model(architecture, paths[architecture], settings, args)
-        latencies[architecture] = measured[0].pop("totals")
+        measured, latencies[architecture] = bench_model(architecture, paths[architecture], settings, args)
         records += [{"model": architecture, **record, **environment} for record in measured]
     (args.out / "results.json").write_text(json.dumps(records, indent=2))
     table = markdown(records, cpu)
