@@ -23,4 +23,4 @@ for arch in early-lstm rgb-lstm; do
     "$bin/edge-run" --model "edge/sim/models/$arch.onnx" --sim test-hall --laps 2 --duty 0.09 \
         --plot "$work/$arch-test-hall.png" || true  # a crash is a result, not a failure
 done
-"$bin/python" -m edge.train.plot "$work/runs/early-lstm" "$work/runs/rgb-lstm" --out edge/sim/models/training.png
+"$bin/python" -m edge.train.plot "$work/runs/early-lstm" "$work/runs/rgb-lstm" --out results/training.png
