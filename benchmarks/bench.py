@@ -23,11 +23,11 @@ from tqdm import tqdm
 import edge
 from edge.models import ARCHITECTURES
 from edge.preprocess import FrameSpec
-from edge.synthetic import synthetic_frames
+from edge.synthetic_frames import synthetic_frames
 from runtime.config import ModelSettings, load_config
+from runtime.inference import OnnxPolicy, session_options
 from runtime.loop import DriveLoop, StopRequest
-from runtime.policy import OnnxPolicy, session_options
-from runtime.synthetic import SyntheticSource
+from runtime.synthetic_camera import SyntheticCamera
 from runtime.telemetry import Telemetry
 from runtime.vesc import Vesc
 
@@ -88,23 +88,22 @@ def run_loop(
     takes them (throughput); otherwise frames pushed through a librealsense software_device
     at `fps` (drops, and latency from the moment a frameset was handed to librealsense).
     Returns a chunk for `loop_record`: telemetry rows, drops, frame→command latencies."""
-    from benchmarks.devices import DrainedPort, SoftwareCamera
+    from benchmarks.mock_devices import DrainedPort, SoftwareCamera
     from runtime.realsense import RealSenseSource
 
     config = load_config(None, {"output.summary_s": 0.0, "model.threads": threads, "camera.timeout_ms": 1000})
     policy = OnnxPolicy(model, options=session_options(threads, spinning))
-    port = DrainedPort()
     steps += WARMUP_STEPS
     telemetry = Telemetry(capacity=max(steps, 256))
     sent_at: dict[int, float] = {}
     halt = None
     if fps is None:
-        source = SyntheticSource(SPEC, paced=False)
+        source = SyntheticCamera(SPEC, paced=False)
     else:
         camera = SoftwareCamera(SPEC, fps=int(fps))
         source = RealSenseSource(848, 480, int(fps), align_depth_to_color=False, device=camera.device)
     try:
-        with source, Vesc(port.port, config.steering, config.speed) as vesc:
+        with DrainedPort() as port, source, Vesc(port.port, config.steering, config.speed) as vesc:
             if fps is not None:
                 halt = camera.stream(sent_at=sent_at)
             loop = DriveLoop(
@@ -114,7 +113,6 @@ def run_loop(
     finally:
         if halt is not None:
             halt.set()
-        port.close()
     rows = telemetry.recent(steps)[WARMUP_STEPS:].copy()
     frame_to_command = [
         1e3 * (row["host_s"] - sent_at[row["frame_number"]]) for row in rows if row["frame_number"] in sent_at

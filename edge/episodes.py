@@ -18,12 +18,14 @@ from pathlib import Path
 
 import numpy as np
 
+from edge.errors import EdgeError
+
 FORMAT = "edge-episode"
 FORMAT_VERSION = 1
 FIELDS = ("frame_number", "timestamp_ms", "steering_rad", "servo", "duty", "erpm")
 
 
-class EpisodeError(Exception):
+class EpisodeError(EdgeError):
     pass
 
 

@@ -10,6 +10,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from edge.camera import Intrinsics
+from edge.errors import EdgeError
 from edge.preprocess import FrameSpec
 
 METADATA_KEY = "edge"
@@ -17,7 +18,7 @@ FORMAT = "edge-onnx"
 FORMAT_VERSION = 1
 
 
-class MetadataError(Exception):
+class MetadataError(EdgeError):
     """An ONNX file has no usable edge metadata; the message names the file and the problem."""
 
 

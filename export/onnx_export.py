@@ -15,10 +15,11 @@ import torch
 
 import edge
 from edge.camera import D435I_NOMINAL
+from edge.errors import EdgeError
 from edge.metadata import METADATA_KEY, ModelMetadata, StateSpec, TensorSpec
-from edge.models import build_model, load_checkpoint, save_checkpoint
+from edge.models import CheckpointError, build_model, load_checkpoint, save_checkpoint
 from edge.preprocess import FrameSpec
-from edge.synthetic import synthetic_frames
+from edge.synthetic_frames import synthetic_frames
 from export.graph import StepGraph
 
 MIN_OPSET = 17
@@ -27,7 +28,7 @@ TOLERANCE = 1e-4
 DEFAULT_STEERING_LIMITS_RAD = (-0.4, 0.4)
 
 
-class ExportError(Exception):
+class ExportError(EdgeError):
     """Export cannot go on; the message says what is wrong and what to do."""
 
 
@@ -49,16 +50,6 @@ class ParityReport:
         )
 
 
-def frame_spec_from_facts(facts: dict, input_height: int, input_width: int) -> FrameSpec:
-    """The checkpoint's frame facts, or a D435i-style 4× downscale to the model's input size."""
-    if "frame_spec" in facts:
-        try:
-            return FrameSpec.from_dict(facts["frame_spec"])
-        except (TypeError, ValueError) as error:
-            raise ExportError(f"checkpoint facts: frame_spec: {error}") from None
-    return FrameSpec(raw_width=input_width * 4, raw_height=input_height * 4, downscale=4)
-
-
 def export_checkpoint(
     checkpoint_path: str | Path,
     output_path: str | Path,
@@ -78,7 +69,10 @@ def export_checkpoint(
     if opset < needs:
         reason = "DeformConv" if needs == DEFORM_CONV_OPSET else "this exporter"
         raise ExportError(f"opset {opset} is too low for {reason}: {config.architecture} needs ≥ {needs}")
-    spec = frame_spec_from_facts(checkpoint.facts, config.input_height, config.input_width)
+    try:
+        spec = checkpoint.frame_spec
+    except CheckpointError as error:
+        raise ExportError(str(error)) from None
     try:
         graph = StepGraph(model, spec).eval()
     except ValueError as error:

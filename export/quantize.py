@@ -19,10 +19,11 @@ import onnx
 import onnxruntime as ort
 from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
 
+from edge.errors import EdgeError
 from edge.metadata import METADATA_KEY, ModelMetadata, read_metadata
 
 
-class QuantizeError(Exception):
+class QuantizeError(EdgeError):
     pass
 
 

@@ -8,13 +8,14 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
+from edge.errors import EdgeError
 from edge.metadata import MetadataError, ModelMetadata, read_metadata
-from edge.synthetic import synthetic_frames
+from edge.synthetic_frames import synthetic_frames
 
 _ONNX_TYPES = {"uint8": "tensor(uint8)", "uint16": "tensor(uint16)", "float32": "tensor(float)"}
 
 
-class VerifyError(Exception):
+class VerifyError(EdgeError):
     """The file is not a usable edge model; the message says why."""
 
 

@@ -9,18 +9,19 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import dataclass
-
-import numpy as np
+from importlib.metadata import entry_points
 
 from edge.preprocess import FrameSpec
 from runtime.config import RunConfig, load_config
 from runtime.errors import ConfigError, RuntimeFault
 from runtime.frames import FrameSource
-from runtime.loop import DriveLoop, LoopResult, StopRequest, install_signal_handlers
-from runtime.policy import OnnxPolicy
-from runtime.telemetry import Telemetry
+from runtime.session import open_driver, run_session
 from runtime.vesc import Vesc
+
+# Sources that bring their own actuator (the simulator, in edge.sim) are found by name in this
+# entry-point group: each is `run(config, max_steps) -> SessionOutcome`. The car's runtime
+# names none of them.
+RIGS = "edge_drive.rigs"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -53,11 +54,9 @@ def make_source(config: RunConfig, frame: FrameSpec) -> FrameSource:
 
         return RecordingSource(config.camera.bag, align_depth_to_color=frame.depth_aligned_to_color)
     if kind == "synthetic":
-        from runtime.synthetic import SyntheticSource
+        from runtime.synthetic_camera import SyntheticCamera
 
-        return SyntheticSource(frame, fps=config.camera.fps)
-    if kind == "sim":
-        return make_simulation(config, frame)
+        return SyntheticCamera(frame, fps=config.camera.fps)
     from runtime.realsense import RealSenseSource
 
     return RealSenseSource(
@@ -69,102 +68,25 @@ def make_source(config: RunConfig, frame: FrameSpec) -> FrameSource:
     )
 
 
-def make_simulation(config: RunConfig, frame: FrameSpec):
-    """The simulated car (its VESC on a pseudo-terminal) rendering the model's raw resolution."""
-    try:
-        from edge.sim.car import CarParameters
-        from edge.sim.devices import Simulation
-        from edge.sim.track import Track, TrackError
-        from edge.sim.world import CameraModel
-    except ImportError as error:
-        raise ConfigError(f"the simulator needs its extra: pip install 'edge-drive[sim]' ({error})") from None
-    try:
-        track = Track.load(config.sim.track)
-    except TrackError as error:
-        raise ConfigError(f"sim.track: {error}") from None
-    return Simulation(
-        track,
-        CameraModel(width=frame.raw_width, height=frame.raw_height),
-        fps=config.camera.fps,
-        laps=config.sim.laps,
-        steering=config.steering,
-        car=CarParameters(actuation_delay_s=config.sim.actuation_delay_ms / 1000.0),
-        noise_variance=config.sim.noise_variance,
-        delivered_fps=config.sim.delivered_fps,
-    )
-
-
-def make_driver(config: RunConfig):
-    """The model, or a human on a gamepad; and the frame spec the source must deliver."""
-    if config.teleop.device:
-        from runtime.teleop import GamepadTeleop
-
-        return GamepadTeleop(config.teleop), FrameSpec()
-    if not config.model.path:
-        raise ConfigError("model.path: give the exported model (--model model.onnx), or --teleop DEVICE")
-    policy = OnnxPolicy(config.model.path, threads=config.model.threads)
-    return policy, policy.metadata.frame
-
-
-@dataclass
-class DriveOutcome:
-    result: LoopResult
-    report: object | None  # the simulator's SimReport with --sim
-    telemetry: np.ndarray  # the last rows of telemetry (up to the ring buffer's size)
+def rig(name: str):
+    """The run function of the rig `name` (entry-point group RIGS)."""
+    found = entry_points(group=RIGS, name=name)
+    if not found:
+        raise ConfigError(f"camera.source = {name!r}: not installed; pip install 'edge-drive[{name}]'")
+    return next(iter(found)).load()
 
 
 def run(config: RunConfig, max_steps: int | None = None) -> int:
-    outcome = drive(config, max_steps)
+    if config.camera.source == "sim":
+        outcome = rig("sim")(config, max_steps)
+    else:
+        driver, frame = open_driver(config)
+        vesc = Vesc(config.vesc.port, config.steering, config.speed, config.vesc.baud)
+        outcome = run_session(config, driver, make_source(config, frame), vesc, max_steps)
     result = outcome.result
     counts = f"{result.steps} steps, {result.drops} dropped frames, {result.stalls} stalls"
     print(f"edge-run: stopped ({result.reason}) after {counts}")
     return 0
-
-
-def drive(config: RunConfig, max_steps: int | None = None) -> DriveOutcome:
-    """The whole run: source, driver, VESC, loop; raises the errors `main` reports."""
-    driver, frame = make_driver(config)
-    human = not isinstance(driver, OnnxPolicy)
-    with make_source(config, frame) as source:
-        if not human:
-            driver.check_source(source.info)  # refuse before the VESC is even opened
-        stop = StopRequest()
-        telemetry = Telemetry(config.output.telemetry or None)
-        recorder = None
-        port = getattr(source, "port", config.vesc.port)  # the simulator brings its own VESC
-        vesc = Vesc(port, config.steering, config.speed, config.vesc.baud)
-        with vesc:
-            install_signal_handlers(stop, vesc)
-            if config.output.record:
-                from runtime.record import EpisodeRecorder
-
-                extra = (
-                    {} if human else {"model": str(driver.path), "architecture": driver.metadata.architecture}
-                )
-                recorder = EpisodeRecorder(
-                    config.output.record, source.info, driver="human" if human else "model", extra=extra
-                )
-            who = "teleop " + config.teleop.device if human else driver.metadata.architecture
-            info = source.info
-            print(
-                f"edge-run: {who} on {info.name} {info.width}x{info.height}@{info.fps:g}, VESC {port}",
-                flush=True,
-            )
-            loop = DriveLoop(source, driver, vesc, config, telemetry, recorder, stop)
-            try:
-                result = loop.run(max_steps)
-            finally:
-                telemetry.close()
-                if recorder is not None:
-                    recorder.close()
-                    print(f"edge-run: recorded {recorder.frames} frames to {recorder.directory}", flush=True)
-        report = getattr(source, "report", None)
-        if report is not None:
-            print(report.summary(), flush=True)
-            if config.sim.plot:
-                report.plot(source.track, config.sim.plot)
-                print(f"edge-run: wrote {config.sim.plot}", flush=True)
-    return DriveOutcome(result, report, telemetry.recent(len(telemetry.rows)).copy())
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -17,7 +17,7 @@ from runtime.errors import ConfigError
 @dataclass
 class ModelSettings:
     path: str = ""
-    threads: int = 2  # onnxruntime intra-op threads (see runtime.policy.session_options)
+    threads: int = 2  # onnxruntime intra-op threads (see runtime.inference.session_options)
 
 
 @dataclass

@@ -1,9 +1,10 @@
-"""Errors the runtime reports to people: each message says what is wrong and what to do."""
+"""The runtime's errors: each message says what is wrong and what to do; `exit_code` is what
+edge-run exits with (2: bad input, the motor was never commanded; 1: driving failed)."""
+
+from edge.errors import EdgeError
 
 
-class RuntimeFault(Exception):
-    """Base class; `exit_code` is what edge-run exits with."""
-
+class RuntimeFault(EdgeError):
     exit_code = 1
 
 
@@ -17,22 +18,34 @@ class SourceError(RuntimeFault):
     exit_code = 2
 
 
+class ModelError(RuntimeFault):
+    """The model file cannot be used (missing, corrupt, no edge metadata)."""
+
+    exit_code = 2
+
+
+class ModelMismatch(ModelError):
+    """The model's metadata does not fit what the source delivers."""
+
+
+class GamepadError(RuntimeFault):
+    """The gamepad (a human driver) cannot be opened or read."""
+
+    exit_code = 2
+
+
+class ActuatorError(RuntimeFault):
+    """The VESC port cannot be opened."""
+
+    exit_code = 2
+
+
 class SourceStalled(RuntimeFault):
     """No fresh frameset within the timeout."""
 
 
 class SourceEnded(RuntimeFault):
     """A recording played to its end."""
-
-
-class ModelMismatch(RuntimeFault):
-    """The model's metadata does not fit what the source delivers."""
-
-    exit_code = 2
-
-
-class ActuatorError(RuntimeFault):
-    exit_code = 2
 
 
 class UnsafeOutput(RuntimeFault):

@@ -1,4 +1,5 @@
-"""A virtual VESC on a pseudo-terminal, for runs without a car."""
+"""A virtual VESC on a pseudo-terminal: the simulator's motor controller, and the far end of the
+serial port in the benchmarks and the tests."""
 
 from __future__ import annotations
 
@@ -6,26 +7,35 @@ import os
 import threading
 import time
 
-import pyvesc
-
-from runtime.vesc import SetServoPosition
+from runtime.vesc_protocol import SetDuty, SetServo, decode
 
 
 class PtyVesc:
-    """The VESC's end of a pseudo-terminal: the runtime opens `port` like the real serial
-    device; this side decodes every frame with pyvesc's own decoder and keeps
-    (arrival time, message) in `messages`. Used by the demo, the benchmarks and the tests."""
+    """The VESC's end of a pseudo-terminal. The runtime opens `port` like the real serial
+    device; this side decodes every packet (`runtime.vesc_protocol`) and keeps
+    (arrival time, message) in `messages`; `on_message` is called with each message from the
+    reader thread. As a context manager: the pty opens and the reader starts on entry, both
+    close on exit."""
 
     def __init__(self, on_message=None):
-        self.on_message = on_message  # called from the reader thread with each decoded message
-        self.master, slave = os.openpty()
-        self.port = os.ttyname(slave)
-        self._slave = slave  # kept open so the master never sees EOF between openings
+        self.on_message = on_message
         self.messages: list[tuple[float, object]] = []
         self._lock = threading.Lock()
+        self._running = False
+        self.port = ""
+
+    def __enter__(self) -> PtyVesc:
+        self.master, self._slave = os.openpty()  # the slave stays open: no EOF between openings
+        self.port = os.ttyname(self._slave)
         self._running = True
-        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread = threading.Thread(target=self._read, name="pty-vesc", daemon=True)
         self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._running = False
+        os.close(self._slave)
+        os.close(self.master)
 
     def _read(self) -> None:
         buffer = b""
@@ -36,36 +46,23 @@ class PtyVesc:
                 time.sleep(0.005)
                 continue
             now = time.monotonic()
-            buffer += chunk
-            while True:
-                message, consumed = pyvesc.decode(buffer)
-                if consumed == 0:
-                    break
-                buffer = buffer[consumed:]
-                if message is not None:
-                    with self._lock:
-                        self.messages.append((now, message))
-                    if self.on_message is not None:
-                        self.on_message(message)
-
-    def close(self) -> None:
-        self._running = False
-        os.close(self._slave)
-        os.close(self.master)
+            messages, used = decode(buffer + chunk)
+            buffer = (buffer + chunk)[used:]
+            for message in messages:
+                with self._lock:
+                    self.messages.append((now, message))
+                if self.on_message is not None:
+                    self.on_message(message)
 
     def snapshot(self) -> list[tuple[float, object]]:
         with self._lock:
             return list(self.messages)
 
     def of(self, kind: str) -> list[tuple[float, float]]:
-        """(time, value) of every duty (as a fraction) or servo message."""
-        out = []
-        for when, message in self.snapshot():
-            if kind == "duty" and type(message).__name__ == "SetDutyCycle":
-                out.append((when, message.duty_cycle / 100_000))
-            elif kind == "servo" and isinstance(message, SetServoPosition):
-                out.append((when, message.servo_pos))
-        return out
+        """(time, value) of every duty (a fraction) or servo message."""
+        if kind == "duty":
+            return [(when, m.duty) for when, m in self.snapshot() if isinstance(m, SetDuty)]
+        return [(when, m.position) for when, m in self.snapshot() if isinstance(m, SetServo)]
 
     def wait_for(self, predicate, timeout_s: float = 10.0) -> bool:
         deadline = time.monotonic() + timeout_s
@@ -81,11 +78,10 @@ class PtyVesc:
         for when, message in self.snapshot():
             if when < since:
                 continue
-            name = type(message).__name__
-            if name == "SetDutyCycle":
-                zero_duty_at = when if message.duty_cycle == 0 else None
-            elif isinstance(message, SetServoPosition) and zero_duty_at is not None:
-                if abs(message.servo_pos - neutral) < 1e-3:
+            if isinstance(message, SetDuty):
+                zero_duty_at = when if message.duty == 0 else None
+            elif isinstance(message, SetServo) and zero_duty_at is not None:
+                if abs(message.position - neutral) < 1e-3:
                     return zero_duty_at
         return None
 

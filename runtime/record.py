@@ -20,13 +20,13 @@ CHUNK_FRAMES = 32
 
 
 class EpisodeRecorder:
+    """Entering the context creates the episode directory (`directory`) and the writer
+    thread; `write()` takes each frameset with the command sent; leaving writes the last
+    chunk and `episode.json` (with `meta`, which may be added to before then)."""
+
     def __init__(self, root: str | Path, info: SourceInfo, driver: str, extra: dict | None = None):
-        self.directory = Path(root) / time.strftime("episode-%Y%m%d-%H%M%S")
-        suffix = 1
-        while self.directory.exists():
-            suffix += 1
-            self.directory = Path(root) / time.strftime(f"episode-%Y%m%d-%H%M%S-{suffix}")
-        self.directory.mkdir(parents=True)
+        self.root = Path(root)
+        self.directory: Path | None = None
         self.meta = {
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
@@ -39,15 +39,24 @@ class EpisodeRecorder:
             "depth_aligned_to_color": info.depth_aligned_to_color,
             "intrinsics": info.intrinsics.to_dict() if info.intrinsics else None,
             "driver": driver,
-            "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
             **(extra or {}),
         }
         self.frames = self.chunks = self.dropped = 0
         self._pending: list = []
+
+    def __enter__(self) -> EpisodeRecorder:
+        self.directory = self.root / time.strftime("episode-%Y%m%d-%H%M%S")
+        suffix = 1
+        while self.directory.exists():
+            suffix += 1
+            self.directory = self.root / time.strftime(f"episode-%Y%m%d-%H%M%S-{suffix}")
+        self.directory.mkdir(parents=True)
+        self.meta["started"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
         self._queue: queue.Queue = queue.Queue(maxsize=4)
         self._thread = threading.Thread(target=self._write, name="recorder", daemon=True)
         self._thread.start()
         self._write_meta()
+        return self
 
     def write(self, frameset: Frameset, steering_rad: float, command: Command | None) -> None:
         servo = command.servo if command else np.nan
@@ -64,7 +73,7 @@ class EpisodeRecorder:
         except queue.Full:
             self.dropped += len(batch)
 
-    def close(self) -> None:
+    def __exit__(self, *exc) -> None:
         if self._pending:
             self._hand_over()
         self._queue.put(None)

@@ -32,8 +32,10 @@ CHUNK_ROWS = 256
 class Telemetry:
     """`row()` hands out the next row to fill; `commit()` closes it.
 
-    With a `path`, full chunks are appended to `<path>` (raw rows, dtype in `<path>.json`) by a
-    background thread; `read_telemetry(path)` gives them back as a structured array.
+    With a `path`, entering the context creates `<path>` (raw rows, dtype in `<path>.json`) and
+    a background thread that appends full chunks; leaving it writes the rest. Without a path
+    the ring buffer alone keeps the last `capacity` rows. `read_telemetry(path)` gives the
+    file back as a structured array.
     """
 
     def __init__(self, path: str | Path | None = None, capacity: int = 8 * CHUNK_ROWS):
@@ -41,6 +43,8 @@ class Telemetry:
         self.count = 0
         self.path = Path(path) if path else None
         self._queue: queue.Queue | None = None
+
+    def __enter__(self) -> Telemetry:
         if self.path:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self.path.write_bytes(b"")
@@ -48,6 +52,7 @@ class Telemetry:
             self._queue = queue.Queue()
             self._writer = threading.Thread(target=self._write_chunks, name="telemetry", daemon=True)
             self._writer.start()
+        return self
 
     def row(self):
         return self.rows[self.count % len(self.rows)]
@@ -66,7 +71,7 @@ class Telemetry:
             return self.rows[end - count : end]
         return np.concatenate((self.rows[len(self.rows) - (count - end) :], self.rows[:end]))
 
-    def close(self) -> None:
+    def __exit__(self, *exc) -> None:
         if self._queue is None:
             return
         tail = self.count % CHUNK_ROWS

@@ -1,7 +1,6 @@
 """The VESC over USB serial: servo and duty/ERPM commands, always able to stop the car.
 
-pyvesc 1.0.5 (the release on the package index) has no servo or alive message; they are
-declared here with its own message metaclass, so encoding stays pyvesc's.
+The bytes are `runtime.vesc_protocol`'s (pyvesc's encoding).
 """
 
 from __future__ import annotations
@@ -10,42 +9,11 @@ import threading
 import time
 from dataclasses import dataclass
 
-import pyvesc
 import serial
-from pyvesc.messages.base import VESCMessage
-from pyvesc.messages.setters import SetDutyCycle, SetRPM
 
 from runtime.config import SpeedSettings, SteeringSettings
 from runtime.errors import ActuatorError
-
-
-class SetServoPosition(metaclass=VESCMessage):
-    """COMM_SET_SERVO_POS: position in [0, 1], sent as int16 position × 1000."""
-
-    id = 12
-    fields = [("servo_pos", "h", 1000)]
-
-
-class Alive(metaclass=VESCMessage):
-    """COMM_ALIVE: resets the VESC's app timeout without changing the command."""
-
-    id = 30
-    fields = []
-
-
-DUTY_SCALE = 100_000  # COMM_SET_DUTY carries duty × 100000 as int32
-
-
-def encode_duty(duty: float) -> bytes:
-    return pyvesc.encode(SetDutyCycle(int(round(duty * DUTY_SCALE))))
-
-
-def encode_erpm(erpm: float) -> bytes:
-    return pyvesc.encode(SetRPM(int(round(erpm))))
-
-
-def encode_servo(position: float) -> bytes:
-    return pyvesc.encode(SetServoPosition(position))
+from runtime.vesc_protocol import encode_duty, encode_erpm, encode_servo
 
 
 @dataclass(frozen=True, slots=True)

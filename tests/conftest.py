@@ -1,16 +1,24 @@
-"""Shared fixtures: the camera of the tests and synthetic RGB-D frames."""
+"""Shared fixtures: the camera of the tests, a virtual VESC on a pseudo-terminal, an exported model."""
 
 from __future__ import annotations
 
 import pytest
 
 from edge.camera import D435I_NOMINAL, Intrinsics
+from runtime.pty_vesc import PtyVesc
 
 
 @pytest.fixture
 def intrinsics() -> Intrinsics:
     """A D435i-like color camera at 848×480 (69°×42° field of view)."""
     return D435I_NOMINAL
+
+
+@pytest.fixture
+def wire():
+    """The VESC's end of a pseudo-terminal: `wire.port` is what the runtime opens."""
+    with PtyVesc() as wire:
+        yield wire
 
 
 @pytest.fixture(scope="session")

@@ -105,7 +105,7 @@ def test_smoothness_counts_consecutive_changes_and_plots(tmp_path):
 def test_the_analysis_commands_write_overlays_tables_and_plots(tmp_path, exported_model, capsys):
     from edge.analysis.__main__ import main
     from edge.models.checkpoint import save_checkpoint
-    from tests.test_data import record_episode
+    from tests.support import record_episode
 
     checkpoint = exported_model.with_suffix(".pt")  # its checkpoint, frames 424×240 ÷ 2
     facts = {"frame_spec": {"raw_width": 424, "raw_height": 240, "downscale": 2}}
@@ -204,7 +204,7 @@ def test_the_car_is_tracked_in_an_overhead_video_where_the_true_path_is_known(tm
     import cv2
 
     from edge.analysis.__main__ import main
-    from edge.sim.drive import start_state
+    from edge.sim.progress import start_state
     from edge.sim.track import Track
     from edge.sim.world import CameraModel, World
 

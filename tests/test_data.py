@@ -8,28 +8,12 @@ import numpy as np
 import pytest
 
 from edge.data.build import DatasetError, build_dataset
+from edge.data.formats.episode import episode_recording
 from edge.data.loader import SequenceDataset, split_recordings
-from edge.data.sources import episode_recording
 from edge.preprocess import FrameSpec, downscale_depth, downscale_rgb
-from edge.synthetic import synthetic_frames
-from runtime.frames import Frameset, SourceInfo
-from runtime.record import EpisodeRecorder
-from runtime.vesc import Command
+from tests.support import record_episode
 
 SPEC = FrameSpec(raw_width=424, raw_height=240, downscale=2)
-
-
-def record_episode(root, frames: int, seed: int, steering_offset: float = 0.0):
-    info = SourceInfo("synthetic camera", 424, 240, 30.0, True, True, 0.001)
-    recorder = EpisodeRecorder(root, info, driver="expert", extra={"track": f"t{seed}"})
-    pairs = list(synthetic_frames(SPEC, frames, seed=seed))
-    for index, (rgb, depth) in enumerate(pairs):
-        steering = steering_offset + 0.01 * index
-        recorder.write(
-            Frameset.of(rgb, depth, index + 1, index * 33.3), steering, Command(servo=0.5, duty=0.05)
-        )
-    recorder.close()
-    return recorder.directory, pairs
 
 
 def test_episodes_become_downscaled_labelled_shards_with_a_manifest(tmp_path):

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from edge.data.build import build_dataset
-from edge.data.sources import SourceDataError, label_frames, ros_recording
+from edge.data.formats.ros import ros_recording
+from edge.data.recording import SourceDataError, label_frames
 from runtime.config import SteeringSettings
 
 WIDTH, HEIGHT = 96, 64
@@ -41,20 +42,20 @@ def write_bag(path, version, frames=60, steering="ackermann", depth_offset_ms=3.
     """Color at 30 fps, depth at 30 fps a few ms later, steering at 50 Hz (other times)."""
     from rosbags.typesys import Stores, get_typestore
 
-    from edge.data.sources import _ros_typestore
+    from edge.data.formats.ros import ros_typestore
 
     if version == 1:
         from rosbags.rosbag1 import Writer
 
         typestore = get_typestore(Stores.ROS1_NOETIC)
         typestore.register(
-            {k: v for k, v in _ros_typestore().fielddefs.items() if k.startswith("ackermann_msgs")}
+            {k: v for k, v in ros_typestore().fielddefs.items() if k.startswith("ackermann_msgs")}
         )
         writer, serialize = Writer(path), typestore.serialize_ros1
     else:
         from rosbags.rosbag2 import Writer
 
-        typestore = _ros_typestore()
+        typestore = ros_typestore()
         writer, serialize = Writer(path, version=9), typestore.serialize_cdr
     types = typestore.types
     header_fields = types["std_msgs/msg/Header"].__dataclass_fields__
@@ -203,8 +204,8 @@ def test_a_laps_file_keeps_only_frames_inside_the_laps(tmp_path):
 
 
 def test_realsense_recording_with_a_steering_log(tmp_path):
-    from benchmarks.devices import record
-    from edge.data.sources import realsense_recording
+    from benchmarks.mock_devices import record
+    from edge.data.formats.realsense import realsense_recording
     from edge.preprocess import FrameSpec
     from runtime.errors import SourceEnded
     from runtime.realsense import RecordingSource

@@ -18,12 +18,12 @@ import torch
 from edge.metadata import MetadataError, read_metadata
 from edge.models import ARCHITECTURES, build_model, save_checkpoint
 from edge.preprocess import FrameSpec, downscale_depth, downscale_rgb, lanczos_weights
-from edge.synthetic import synthetic_frames
+from edge.synthetic_frames import synthetic_frames
 from export.cli import main as export_main
 from export.graph import LanczosColumnsUint8, Preprocess, lanczos_windows
 from export.onnx_export import ExportError, export_checkpoint
 from export.verify import verify_model
-from tests.test_preprocess import hard_edges_image, pillow_lanczos
+from tests.support import hard_edges_image, pillow_lanczos
 
 # Half the camera's resolution, downscaled 2× to the same 212×120 model input: the full
 # preprocessing path at a quarter of the pixels, so that all 20 exports stay quick.

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from edge.models import ARCHITECTURES, ConfigError, ModelConfig, build_model, parameter_count
+from edge.models import ARCHITECTURES, ModelConfig, ModelConfigError, build_model, parameter_count
 
 STEPS = 16
 
@@ -85,12 +85,12 @@ def test_early_lstm_parameter_count_is_the_authors():
 
 
 def test_unknown_architecture_names_the_choices():
-    with pytest.raises(ConfigError, match="unknown 'early-gru'.*early-lstm"):
+    with pytest.raises(ModelConfigError, match="unknown 'early-gru'.*early-lstm"):
         ModelConfig("early-gru")
 
 
 def test_zacn_without_intrinsics_is_refused():
-    with pytest.raises(ConfigError, match="intrinsics"):
+    with pytest.raises(ModelConfigError, match="intrinsics"):
         build_model("zacn-lstm")
 
 

@@ -4,30 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from PIL import Image
 
 from edge.preprocess import FrameSpec, downscale_depth, downscale_rgb, lanczos_weights, preprocess
-from edge.synthetic import synthetic_frames
-
-
-def hard_edges_image(seed: int = 0) -> np.ndarray:
-    """Saturated stripes and a checkerboard with noise: Lanczos ringing clips at 0 and 255."""
-    rng = np.random.default_rng(seed)
-    rows, cols = np.mgrid[0:480, 0:848]
-    image = np.stack(
-        (
-            (cols * 0.3 + 40 * np.sin(rows / 17.0)) % 256,
-            (rows * 0.5 + (cols // 64) * 20) % 256,
-            ((cols + rows) // 8 % 2) * 200 + 20,
-        ),
-        axis=-1,
-    )
-    return np.clip(image + rng.normal(0, 12, image.shape), 0, 255).astype(np.uint8)
-
-
-def pillow_lanczos(rgb: np.ndarray, factor: int) -> np.ndarray:
-    height, width = rgb.shape[:2]
-    return np.asarray(Image.fromarray(rgb).resize((width // factor, height // factor), Image.LANCZOS))
+from edge.synthetic_frames import synthetic_frames
+from tests.support import hard_edges_image, pillow_lanczos
 
 
 @pytest.mark.parametrize("factor", [2, 3, 4])

@@ -10,22 +10,14 @@ import time
 import numpy as np
 import pytest
 
-from benchmarks.devices import record
+from benchmarks.mock_devices import record
 from edge.episodes import iter_chunks, read_episode_meta
 from edge.preprocess import FrameSpec
 from runtime.cli import main as run_main
-from runtime.pty_vesc import PtyVesc
 from runtime.telemetry import read_telemetry
 
 NEUTRAL = 0.5304
 SPEC = FrameSpec(raw_width=424, raw_height=240, downscale=2)
-
-
-@pytest.fixture
-def wire():
-    wire = PtyVesc()
-    yield wire
-    wire.close()
 
 
 def edge_run(*args: str) -> subprocess.Popen:

@@ -11,21 +11,13 @@ from edge.preprocess import FrameSpec
 from runtime.config import load_config
 from runtime.errors import UnsafeOutput
 from runtime.loop import DriveLoop, StopRequest
-from runtime.pty_vesc import PtyVesc
 from runtime.telemetry import Telemetry
 from runtime.vesc import Vesc
-from tests.fakes import FakeSource, ScriptedPolicy
+from tests.support import FakeSource, ScriptedPolicy
 
 SPEC = FrameSpec(raw_width=424, raw_height=240, downscale=2)
 NEUTRAL = 0.5304
 STOP_WITHIN_S = 0.150
-
-
-@pytest.fixture
-def wire():
-    wire = PtyVesc()
-    yield wire
-    wire.close()
 
 
 def make_loop(wire, source, policy, **overrides):

@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from benchmarks.devices import SoftwareCamera, record
+from benchmarks.mock_devices import SoftwareCamera, record
 from edge.preprocess import FrameSpec
 from runtime.errors import SourceEnded, SourceError, SourceStalled
 from runtime.realsense import RealSenseSource, RecordingSource

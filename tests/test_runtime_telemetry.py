@@ -20,10 +20,9 @@ def fill(telemetry: Telemetry, count: int) -> None:
 
 def test_rows_reach_the_file_in_order_across_ring_wraps(tmp_path):
     path = tmp_path / "telemetry.bin"
-    telemetry = Telemetry(path, capacity=2 * CHUNK_ROWS)
     count = 5 * CHUNK_ROWS + 17
-    fill(telemetry, count)
-    telemetry.close()
+    with Telemetry(path, capacity=2 * CHUNK_ROWS) as telemetry:
+        fill(telemetry, count)
     rows = read_telemetry(path)
     assert list(rows["frame_number"]) == list(range(1, count + 1))
 

@@ -8,21 +8,14 @@ import pytest
 
 from runtime.config import SpeedSettings, SteeringSettings
 from runtime.errors import ActuatorError
-from runtime.pty_vesc import PtyVesc
-from runtime.vesc import Vesc, encode_duty, encode_erpm, encode_servo
+from runtime.vesc import Vesc
+from runtime.vesc_protocol import SetDuty, SetRpm, encode_duty, encode_erpm, encode_servo
 
 
 def test_encoding_matches_the_vesc_protocol_examples():
     assert encode_servo(0.5).hex() == "02030c01f4e9cb03"
     assert encode_duty(0.1).hex() == "02050500002710ae1703"
     assert encode_erpm(4614 * 0.5)[2] == 8  # COMM_SET_RPM
-
-
-@pytest.fixture
-def wire():
-    wire = PtyVesc()
-    yield wire
-    wire.close()
 
 
 def test_drive_returns_what_was_sent_after_clamping(wire):
@@ -42,8 +35,8 @@ def test_erpm_mode_sends_rpm_while_moving(wire):
     with vesc:
         command = vesc.drive(0.0, moving=True)
     assert command.erpm == pytest.approx(2307.0) and command.duty == 0.0
-    assert wire.wait_for(lambda w: any(type(m).__name__ == "SetRPM" for _, m in w.snapshot()))
-    rpm = [m.rpm for _, m in wire.snapshot() if type(m).__name__ == "SetRPM"]
+    assert wire.wait_for(lambda w: any(isinstance(m, SetRpm) for _, m in w.snapshot()))
+    rpm = [m.erpm for _, m in wire.snapshot() if isinstance(m, SetRpm)]
     assert rpm == [2307]
 
 
@@ -59,9 +52,8 @@ def test_lost_port_reconnects_and_sends_zero_duty_first(wire):
         command = vesc.drive(0.0, moving=True)
         assert command is not None and vesc.reconnects == 1
     assert wire.wait_for(lambda w: len(w.snapshot()) >= before + 4)  # stop pair, then drive pair
-    after = [type(m).__name__ for _, m in wire.snapshot()[before:]]
-    duty_values = [m.duty_cycle for _, m in wire.snapshot()[before:] if type(m).__name__ == "SetDutyCycle"]
-    assert after[0] == "SetDutyCycle" and duty_values[0] == 0  # stop first, then drive
+    after = [m for _, m in wire.snapshot()[before:]]
+    assert isinstance(after[0], SetDuty) and after[0].duty == 0  # stop first, then drive
 
 
 def test_missing_port_is_an_actuator_error_naming_it():

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from edge.sim.car import CarState
-from edge.sim.drive import drive, start_state
 from edge.sim.expert import PurePursuit
+from edge.sim.progress import drive, start_state
 from edge.sim.track import Track, TrackError, _catmull_rom_closed, available
 
 SHIPPED = available()

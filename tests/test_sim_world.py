@@ -81,7 +81,7 @@ def test_the_real_loop_drives_the_simulated_car_through_the_pty(exported_model, 
 def test_a_slow_host_does_not_change_the_simulated_drive(exported_model, monkeypatch):
     """Lockstep in simulated time: frames that take longer to render than the watchdog's
     wall-clock limit (100 ms) must not stop the simulated car."""
-    from runtime.cli import drive
+    from edge.sim.closed_loop import drive
     from runtime.config import load_config
 
     overrides = {"model.path": str(exported_model), "camera.source": "sim", "sim.track": "oval"}
@@ -199,33 +199,34 @@ def test_obstacles_block_the_car():
 
 
 def test_perturbations_drop_frames_and_add_input_noise():
-    from edge.sim.devices import Simulation
+    from edge.sim.simulation import Simulation
     from runtime.config import load_config
     from runtime.loop import DriveLoop, StopRequest
     from runtime.telemetry import Telemetry
     from runtime.vesc import Vesc
-    from tests.fakes import ScriptedPolicy
+    from tests.support import ScriptedPolicy
 
     config = load_config(None, {"output.summary_s": 0.0})
     camera = CameraModel(width=64, height=36, depth_noise_at_1m_m=0.0, hole_fraction=0.0)
-    clean = Simulation(Track.load("oval"), camera, fps=30, delivered_fps=10)
-    with clean, Vesc(clean.port, config.steering, config.speed) as vesc:
-        loop = DriveLoop(clean, ScriptedPolicy([0.0]), vesc, config, Telemetry(), stop=StopRequest())
-        result = loop.run(max_steps=10)
-        frame_numbers = list(loop.telemetry.recent(10)["frame_number"])
+    with Simulation(Track.load("oval"), camera, fps=30, delivered_fps=10) as clean:
+        with Vesc(clean.port, config.steering, config.speed) as vesc:
+            loop = DriveLoop(
+                clean.source, ScriptedPolicy([0.0]), vesc, config, Telemetry(), stop=StopRequest()
+            )
+            result = loop.run(max_steps=10)
+            frame_numbers = list(loop.telemetry.recent(10)["frame_number"])
     assert frame_numbers == list(range(1, 31, 3))  # 10 of 30 fps: two frames missed each time
     assert result.drops == 18
-    noisy = Simulation(Track.load("oval"), camera, noise_variance=0.1)
-    with noisy:
-        rgb_noisy = noisy.read(1.0).rgb.astype(float)
+    with Simulation(Track.load("oval"), camera, noise_variance=0.1) as noisy:
+        rgb_noisy = noisy.source.read(1.0).rgb.astype(float)
     with Simulation(Track.load("oval"), camera) as plain:
-        rgb_plain = plain.read(1.0).rgb.astype(float)
+        rgb_plain = plain.source.read(1.0).rgb.astype(float)
     spread = np.std(rgb_noisy - rgb_plain) / 255.0
     assert 0.2 < spread < 0.32  # √0.1 = 0.316 before clipping at 0 and 255
 
 
 def test_ood_hall_has_an_intersection_boxes_another_car_and_foil():
-    from edge.sim.drive import start_state
+    from edge.sim.progress import start_state
 
     track = Track.load("ood-hall")
     assert {"openings", "branches", "obstacles", "dynamic_obstacles", "foil"} <= set(track.extras)

@@ -10,7 +10,7 @@ import pytest
 pytest.importorskip("pybullet")
 
 from edge.data.build import build_dataset  # noqa: E402
-from edge.data.sources import episode_recording  # noqa: E402
+from edge.data.formats.episode import episode_recording  # noqa: E402
 from edge.models.checkpoint import load_checkpoint  # noqa: E402
 from edge.train.trainer import TrainingError, TrainSettings, train  # noqa: E402
 

@@ -15,194 +15,47 @@ each episode, to compare real-time commands (with drops) with post-hoc inference
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from edge.preprocess import FrameSpec, downscale_depth, downscale_rgb, model_input
-
-
-class AnalysisError(Exception):
-    pass
-
-
-def load_frames(source: Path, spec: FrameSpec, count: int, every: int) -> tuple[np.ndarray, torch.Tensor]:
-    """Up to `count` frames, every `every`-th, as (display RGB uint8 [N, h, w, 3], model input
-    [N, C, h, w]) at the model's resolution."""
-    rgb_small, depth_small, units = [], [], spec.depth_units_m
-    if (source / "manifest.json").is_file():
-        from edge.data.loader import read_manifest
-
-        manifest = read_manifest(source)
-        units = manifest["recordings"][0]["frame_spec"]["depth_units_m"]
-        for shard in manifest["shards"]:
-            with np.load(source / shard["file"]) as data:
-                rgb_small.extend(data["rgb"][::every])
-                depth_small.extend(
-                    data["depth"][::every] if "depth" in data else [None] * len(data["rgb"][::every])
-                )
-            if len(rgb_small) >= count:
-                break
-    else:
-        for rgb, depth in _raw_frames(source, every, count):
-            if rgb.shape[:2] != (spec.raw_height, spec.raw_width):
-                raise AnalysisError(
-                    f"{source}: frames are {rgb.shape[1]}×{rgb.shape[0]}, the model was trained on "
-                    f"{spec.raw_width}×{spec.raw_height}"
-                )
-            rgb_small.append(downscale_rgb(rgb, spec.downscale))
-            depth_small.append(None if depth is None else downscale_depth(depth, spec.downscale))
-    if not rgb_small:
-        raise AnalysisError(f"{source}: no frames")
-    rgb_small, depth_small = rgb_small[:count], depth_small[:count]
-    if rgb_small[0].shape[:2] != (spec.model_height, spec.model_width):
-        raise AnalysisError(
-            f"{source}: frames are {rgb_small[0].shape[1]}×{rgb_small[0].shape[0]}, the model takes "
-            f"{spec.model_width}×{spec.model_height}"
-        )
-    inputs = [model_input(r, d, units) for r, d in zip(rgb_small, depth_small, strict=True)]
-    return np.stack(rgb_small), torch.from_numpy(np.stack(inputs))
-
-
-def _raw_frames(source: Path, every: int, count: int):
-    if (source / "episode.json").is_file():
-        from edge.episodes import iter_chunks
-
-        index = 0
-        for chunk in iter_chunks(source):
-            for row in range(len(chunk["rgb"])):
-                if index % every == 0:
-                    yield chunk["rgb"][row], chunk["depth"][row] if "depth" in chunk else None
-                    count -= 1
-                    if count == 0:
-                        return
-                index += 1
-        return
-    if source.suffix in (".bag", ".db3"):
-        from runtime.errors import SourceEnded
-        from runtime.realsense import RecordingSource
-
-        with RecordingSource(source) as recording:
-            index = 0
-            while count > 0:
-                try:
-                    frameset = recording.read(1.0)
-                except SourceEnded:
-                    return
-                if index % every == 0:
-                    yield frameset.rgb, frameset.depth
-                    count -= 1
-                index += 1
-        return
-    raise AnalysisError(f"{source}: not a dataset, an episode or a RealSense recording")
-
-
-def overlay(rgb: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """The mask as a heat map over the frame (RGB uint8)."""
-    import cv2
-
-    heat = cv2.applyColorMap((255 * mask).astype(np.uint8), cv2.COLORMAP_JET)[..., ::-1]
-    return (0.5 * rgb + 0.5 * heat).astype(np.uint8)
-
-
-def _depth_view(depth_m: np.ndarray) -> np.ndarray:
-    gray = (255 * np.clip(depth_m / 5.0, 0, 1)).astype(np.uint8)
-    return np.repeat(gray[..., None], 3, axis=2)
-
-
-def _load_model(path: Path):
-    from edge.models.checkpoint import CheckpointError, load_checkpoint
-
-    try:
-        checkpoint = load_checkpoint(path)
-    except CheckpointError as error:
-        raise AnalysisError(str(error)) from None
-    spec = checkpoint.facts.get("frame_spec")
-    config = checkpoint.model.config
-    spec = (
-        FrameSpec.from_dict(spec) if spec else FrameSpec(config.input_width * 4, config.input_height * 4, 4)
-    )
-    return checkpoint.model.eval(), spec
+from edge.analysis.inputs import AnalysisError, load_frames, load_model
 
 
 def attention(args) -> int:
-    import cv2
-
+    from edge.analysis.figures import write_attention
     from edge.analysis.visualbackprop import visual_backprop
 
-    model, spec = _load_model(args.checkpoint)
+    model, spec = load_model(args.checkpoint)
     display, frames = load_frames(args.frames, spec, args.count, args.every)
     frames = frames[:, : model.config.in_channels]  # RGB models take no depth
     masks = visual_backprop(model, frames)
-    args.out.mkdir(parents=True, exist_ok=True)
-    images = []
-    for index in range(len(frames)):
-        panels = []
-        for key, mask in masks.items():
-            base = _depth_view(frames[index, 3].numpy()) if key == "depth" else display[index]
-            panels.append(overlay(base, mask[index].numpy()))
-        image = np.concatenate([display[index]] + panels, axis=1)
-        cv2.imwrite(str(args.out / f"attention-{index:04d}.png"), image[..., ::-1])
-        images.append(image)
-    if args.mp4:
-        height, width = images[0].shape[:2]
-        writer = cv2.VideoWriter(
-            str(args.out / "attention.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 10, (width, height)
-        )
-        for image in images:
-            writer.write(image[..., ::-1])
-        writer.release()
-    print(f"{len(images)} attention images ({', '.join(masks)}) in {args.out}")
+    count = write_attention(display, frames, masks, args.out, args.mp4)
+    print(f"{count} attention images ({', '.join(masks)}) in {args.out}")
     return 0
 
 
 def noise(args) -> int:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    from edge.analysis.figures import write_noise_report
     from edge.analysis.robustness import PAPER_VARIANCES, attention_ssim
 
     rows = {}
     for path in args.checkpoints:
-        model, spec = _load_model(path)
+        model, spec = load_model(path)
         _, frames = load_frames(args.frames, spec, args.count, args.every)
         frames = frames[:, : model.config.in_channels]  # RGB models take no depth
         scores = attention_ssim(model, frames, PAPER_VARIANCES)
-        name = model.config.architecture
-        rows[name] = {
+        rows[model.config.architecture] = {
             str(v): {key: float(np.mean(values)) for key, values in maps.items()}
             for v, maps in scores.items()
         }
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "noise.json").write_text(json.dumps(rows, indent=2))
-    lines = ["| model | map | SSIM @0.1 | @0.2 | @0.3 |", "|---|---|---|---|---|"]
-    lines.append("| paper EARLY-LSTM (real car) | frame | 0.86 | 0.75 | 0.67 |")
-    figure, axis = plt.subplots(figsize=(6, 4))
-    for name, by_variance in rows.items():
-        for key in by_variance[str(PAPER_VARIANCES[0])]:
-            values = [by_variance[str(v)][key] for v in PAPER_VARIANCES]
-            lines.append(f"| {name.upper()} | {key} | " + " | ".join(f"{v:.2f}" for v in values) + " |")
-            axis.plot(PAPER_VARIANCES, values, marker="o", label=f"{name} ({key})")
-    axis.plot(PAPER_VARIANCES, [0.86, 0.75, 0.67], "k--", label="paper EARLY-LSTM")
-    axis.set_xlabel("Gaussian noise variance on RGB")
-    axis.set_ylabel("SSIM of attention (noisy vs clean)")
-    axis.legend(fontsize=8)
-    figure.tight_layout()
-    figure.savefig(args.out / "noise.png", dpi=120)
-    plt.close(figure)
-    table = "\n".join(lines) + "\n"
-    (args.out / "noise.md").write_text(table)
-    print(table)
+    print(write_noise_report(rows, PAPER_VARIANCES, args.out))
     return 0
 
 
 def smoothness(args) -> int:
-    from edge.analysis.smoothness import plot_histograms, steering_changes, summary
+    from edge.analysis.smoothness import plot_histograms, posthoc_steering, steering_changes, summary
 
     series = {}
     for path in args.recordings:
@@ -212,7 +65,9 @@ def smoothness(args) -> int:
             chunks = list(iter_chunks(path))
             series[f"{path.name} (recorded)"] = np.concatenate([c["steering_rad"] for c in chunks])
             if args.posthoc:
-                series[f"{path.name} ({args.posthoc.name}, every frame)"] = _posthoc(args.posthoc, chunks)
+                series[f"{path.name} ({args.posthoc.name}, every frame)"] = posthoc_steering(
+                    args.posthoc, chunks
+                )
         elif path.with_name(path.name + ".json").is_file():
             from runtime.telemetry import read_telemetry
 
@@ -275,7 +130,7 @@ def overhead(args) -> int:
     tracking.plot_path(first, pixels, args.out / "path-over-video.png")
     found = int(np.isfinite(pixels).all(axis=1).sum())
     if args.track:
-        from edge.sim.devices import SimReport
+        from edge.sim.simulation import SimReport
         from edge.sim.track import Track
 
         track = Track.load(args.track)
@@ -285,23 +140,6 @@ def overhead(args) -> int:
         report.plot(track, args.out / "path-over-track.png")
     print(f"car found in {found} of {len(pixels)} frames; path in {args.out / 'path.csv'}")
     return 0
-
-
-def _posthoc(model_path: Path, chunks: list[dict]) -> np.ndarray:
-    from runtime.frames import Frameset
-    from runtime.policy import OnnxPolicy
-
-    policy = OnnxPolicy(model_path)
-    steering = []
-    for chunk in chunks:
-        for row in range(len(chunk["rgb"])):
-            depth = chunk["depth"][row] if "depth" in chunk else None
-            steering.append(
-                policy.step(
-                    Frameset.of(chunk["rgb"][row].copy(), None if depth is None else depth.copy(), row, 0.0)
-                )
-            )
-    return np.array(steering)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -64,9 +64,15 @@ class Run:
 
 
 def _run_row(
-    model: str, condition: str, track: str, report, plot: Path, laps_target: float, outcome=None
+    model: str,
+    condition: str,
+    track: str,
+    report,
+    plot: Path,
+    laps_target: float,
+    outcome=None,
+    telemetry=None,
 ) -> Run:
-    telemetry = outcome.telemetry if outcome is not None else None
     steering = np.asarray(report.steering)
     changes = np.abs(np.diff(steering)) if len(steering) > 1 else np.zeros(1)
     total = telemetry["total_ms"] if telemetry is not None and len(telemetry) else None
@@ -89,9 +95,9 @@ def _run_row(
 
 
 def drive_model(onnx: Path, track: str, laps: float, duty: float, overrides: dict, plot: Path):
-    """One closed-loop run of an exported model through edge-run's own code path; the whole
-    run's telemetry is written beside the plot and returned in the outcome."""
-    from runtime.cli import drive
+    """One closed-loop run of an exported model through edge-run's own session (the simulator
+    rig); the whole run's telemetry is written beside the plot. Returns (outcome, telemetry)."""
+    from edge.sim.closed_loop import drive
     from runtime.config import load_config
     from runtime.telemetry import read_telemetry
 
@@ -111,8 +117,7 @@ def drive_model(onnx: Path, track: str, laps: float, duty: float, overrides: dic
         },
     )
     outcome = drive(config)
-    outcome.telemetry = read_telemetry(telemetry)
-    return outcome
+    return outcome, read_telemetry(telemetry)
 
 
 def attention_figure(checkpoint: Path, out: Path, positions=(0.1, 0.35, 0.6, 0.85)) -> Path:
@@ -121,15 +126,16 @@ def attention_figure(checkpoint: Path, out: Path, positions=(0.1, 0.35, 0.6, 0.8
     import cv2
     import torch
 
-    from edge.analysis.__main__ import _depth_view, _load_model, overlay
+    from edge.analysis.figures import depth_view, overlay
+    from edge.analysis.inputs import load_model
     from edge.analysis.robustness import add_rgb_noise
     from edge.analysis.visualbackprop import visual_backprop
     from edge.preprocess import downscale_depth, downscale_rgb, model_input
-    from edge.sim.drive import start_state
+    from edge.sim.progress import start_state
     from edge.sim.track import Track
     from edge.sim.world import CameraModel, World
 
-    model, spec = _load_model(checkpoint)
+    model, spec = load_model(checkpoint)
     track = Track.load("test-hall")
     rows = []
     with World(track, CameraModel(width=spec.raw_width, height=spec.raw_height)) as world:
@@ -147,7 +153,7 @@ def attention_figure(checkpoint: Path, out: Path, positions=(0.1, 0.35, 0.6, 0.8
             for inputs in (frame, noisy):
                 shown = (inputs[0, :3].permute(1, 2, 0).numpy() * 255).astype(np.uint8)
                 for key, mask in visual_backprop(model, inputs).items():
-                    base = _depth_view(inputs[0, 3].numpy()) if key == "depth" else shown
+                    base = depth_view(inputs[0, 3].numpy()) if key == "depth" else shown
                     panels.append(overlay(base, mask[0].numpy()))
             rows.append(np.concatenate(panels, axis=1))
     path = out / f"attention-{model.config.architecture}.png"
@@ -195,8 +201,8 @@ def run_study(
             if (name, condition) in done:
                 runs.append(done[(name, condition)])
                 continue
-            outcome = drive_model(onnx, track, laps, duty, dict(overrides), plot)
-            runs.append(_run_row(name, condition, track, outcome.report, plot, laps, outcome))
+            outcome, telemetry = drive_model(onnx, track, laps, duty, dict(overrides), plot)
+            runs.append(_run_row(name, condition, track, outcome.report, plot, laps, outcome, telemetry))
             save()
         figures.append(attention_figure(checkpoint, out))
     if lidar is not None:

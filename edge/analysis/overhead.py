@@ -15,8 +15,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from edge.errors import EdgeError
 
-class TrackingError(Exception):
+
+class TrackingError(EdgeError):
     pass
 
 

@@ -14,6 +14,21 @@ def steering_changes(steering_rad: np.ndarray) -> np.ndarray:
     return np.abs(np.diff(steering))
 
 
+def posthoc_steering(model_path: Path, chunks: list[dict]) -> np.ndarray:
+    """The exported model run again on every recorded frame of an episode's chunks, in order
+    (the post-hoc inference the paper compares real-time commands with)."""
+    from runtime.frames import Frameset
+    from runtime.inference import OnnxPolicy
+
+    policy = OnnxPolicy(model_path)
+    steering = []
+    for chunk in chunks:
+        for row in range(len(chunk["rgb"])):
+            depth = chunk["depth"][row].copy() if "depth" in chunk else None
+            steering.append(policy.step(Frameset.of(chunk["rgb"][row].copy(), depth, row, 0.0)))
+    return np.array(steering)
+
+
 def summary(changes: np.ndarray) -> dict[str, float]:
     return {
         "commands": int(len(changes) + 1),

@@ -59,30 +59,21 @@ class TinyLidarNet(nn.Module):
 
 
 def expert_scans(track, laps: float = 1.0, seed: int = 0, every: int = 2, duty: float = 0.09):
-    """The expert's perturbed drive (as `edge.sim.generate`), recording LiDAR scans instead
-    of frames: (ranges [n, 1081] float32, steering labels [n] rad, speed [n] m/s)."""
-    from edge.sim.car import Car, CarParameters
-    from edge.sim.drive import start_state
-    from edge.sim.generate import PerturbedExpert
+    """The expert's perturbed drive (the one behind `edge.sim.generate`'s episodes), recording
+    LiDAR scans instead of frames: (ranges [n, 1081] float32, steering labels [n] rad, speed [n]
+    m/s)."""
+    from edge.sim.expert import ExpertDrive
     from edge.sim.world import CameraModel, World
-    from runtime.config import SteeringSettings
 
-    steering = SteeringSettings()
-    car = Car(start_state(track), CarParameters(), steering)
-    dt = 1 / 30
-    expert = PerturbedExpert(track, seed, dt, perturbation_rad=0.06, perturbation_time_s=0.6)
-    steps = int(laps * track.length_m / (duty * car.parameters.speed_per_duty_m_s) / dt)
-    speed = duty * car.parameters.speed_per_duty_m_s
+    drive = ExpertDrive(track, duty, 1 / 30, seed, perturbation_rad=0.06, perturbation_time_s=0.6)
     scans, labels = [], []
     with World(track, CameraModel(width=64, height=48), seed=seed) as world:
-        for index in range(steps):
-            angle, executed = expert.commands(car)
+        for index, (label, _) in enumerate(drive.steps(drive.steps_for(laps))):
             if index % every == 0:
-                scans.append(world.lidar(car.state).astype(np.float32))
-                labels.append(angle)
-            car.command(servo=steering.servo_for(executed), duty=duty)
-            car.advance(dt)
-    return np.stack(scans), np.array(labels, np.float32), np.full(len(labels), speed, np.float32)
+                scans.append(world.lidar(drive.car.state).astype(np.float32))
+                labels.append(label)
+    speeds = np.full(len(labels), drive.speed_m_s, np.float32)
+    return np.stack(scans), np.array(labels, np.float32), speeds
 
 
 @dataclass
@@ -161,7 +152,7 @@ class OnnxLidarPolicy:
     def __init__(self, path: Path):
         import onnxruntime as ort
 
-        from runtime.policy import session_options
+        from runtime.inference import session_options
 
         self.session = ort.InferenceSession(str(path), session_options(1), providers=["CPUExecutionProvider"])
 
@@ -180,7 +171,7 @@ def drive_lidar(
 ):
     """Closed loop in the simulator harness of `edge-run --sim` (same car, world, obstacles,
     crash and lap accounting): scan → policy → servo at 30 Hz. Returns the SimReport."""
-    from edge.sim.devices import Simulation
+    from edge.sim.simulation import Simulation
     from edge.sim.world import CameraModel
 
     timeout_s = timeout_s or 3 * laps * track.length_m / 0.9 + 30

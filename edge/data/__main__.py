@@ -14,13 +14,8 @@ import sys
 from pathlib import Path
 
 from edge.data.build import DatasetError, build_dataset
-from edge.data.sources import (
-    SourceDataError,
-    episode_recording,
-    realsense_recording,
-    ros_recording,
-    with_laps,
-)
+from edge.data.formats.episode import episode_recording
+from edge.data.recording import SourceDataError, with_laps
 
 
 def _recordings(args: argparse.Namespace) -> list:
@@ -38,6 +33,8 @@ def _recordings(args: argparse.Namespace) -> list:
         if (path / "episode.json").is_file():
             recordings.append(episode_recording(path))
         elif args.color_topic:
+            from edge.data.formats.ros import ros_recording
+
             if not path.exists():
                 raise SourceDataError(f"{path}: no such ROS bag")
             recording = ros_recording(
@@ -55,6 +52,8 @@ def _recordings(args: argparse.Namespace) -> list:
                     f"{path}: a RealSense recording needs --steering-log LOG.csv (or --color-topic etc. "
                     "for a ROS bag)"
                 )
+            from edge.data.formats.realsense import realsense_recording
+
             recordings.append(with_laps(realsense_recording(path, args.steering_log, steering), path))
         elif path.is_dir():
             episodes = sorted(p.parent for p in path.glob("*/episode.json"))

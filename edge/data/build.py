@@ -1,4 +1,4 @@
-"""`edge-data build`: recordings (edge.data.sources: episodes, RealSense recordings with a
+"""`edge-data build`: recordings (edge.data.formats: episodes, RealSense recordings with a
 steering log, ROS bags) → compressed `.npz` shards of downscaled frames with steering labels,
 and a manifest.
 
@@ -23,7 +23,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from edge.data.sources import Recording, SourceDataError
+from edge.data.recording import Recording, SourceDataError
+from edge.errors import EdgeError
 from edge.preprocess import FrameSpec, downscale_depth, downscale_rgb
 
 SHARD_FRAMES = 256
@@ -32,7 +33,7 @@ FORMAT_VERSION = 1
 SHARD_KEYS = ("rgb", "depth", "steering_rad", "frame_number", "timestamp_ms", "lap")
 
 
-class DatasetError(Exception):
+class DatasetError(EdgeError):
     pass
 
 

@@ -1,7 +1,7 @@
 """The model zoo (torch): 5 feature extractors × 4 recurrent cores."""
 
 from edge.models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from edge.models.config import ARCHITECTURES, CORES, EXTRACTORS, ConfigError, ModelConfig
+from edge.models.config import ARCHITECTURES, CORES, EXTRACTORS, ModelConfig, ModelConfigError
 from edge.models.policy import Policy, build_model, parameter_count
 
 __all__ = [
@@ -9,7 +9,7 @@ __all__ = [
     "CORES",
     "EXTRACTORS",
     "CheckpointError",
-    "ConfigError",
+    "ModelConfigError",
     "ModelConfig",
     "Policy",
     "build_model",

@@ -14,14 +14,16 @@ from pathlib import Path
 
 import torch
 
-from edge.models.config import ConfigError, ModelConfig
+from edge.errors import EdgeError
+from edge.models.config import ModelConfig, ModelConfigError
 from edge.models.policy import Policy
+from edge.preprocess import FrameSpec
 
 FORMAT = "edge-checkpoint"
 FORMAT_VERSION = 1
 
 
-class CheckpointError(Exception):
+class CheckpointError(EdgeError):
     """A checkpoint cannot be used; the message names the file and the problem."""
 
 
@@ -30,6 +32,20 @@ class Checkpoint:
     model: Policy
     facts: dict = field(default_factory=dict)
     path: Path | None = None
+
+    @property
+    def frame_spec(self) -> FrameSpec:
+        """The camera frames the model was trained on: the `frame_spec` fact, or a D435i-style
+        4× downscale to the model's input size."""
+        config = self.model.config
+        if "frame_spec" not in self.facts:
+            return FrameSpec(
+                raw_width=config.input_width * 4, raw_height=config.input_height * 4, downscale=4
+            )
+        try:
+            return FrameSpec.from_dict(self.facts["frame_spec"])
+        except (TypeError, ValueError) as error:
+            raise CheckpointError(f"{self.path}: facts: frame_spec: {error}") from None
 
 
 def save_checkpoint(path: str | Path, model: Policy, facts: dict | None = None) -> Path:
@@ -76,7 +92,7 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> Checkpoint:
         state_dict = payload["state_dict"]
     except (KeyError, TypeError, json.JSONDecodeError) as error:
         raise CheckpointError(f"{path}: checkpoint is missing or has a malformed entry: {error}") from None
-    except (ConfigError, ValueError) as error:
+    except (ModelConfigError, ValueError) as error:
         raise CheckpointError(f"{path}: invalid model config: {error}") from None
     model = Policy(config)
     try:

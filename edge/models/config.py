@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields
 
 from edge.camera import Intrinsics
+from edge.errors import EdgeError
 
 EXTRACTORS = ("rgb", "early", "late", "dcn", "zacn")
 CORES = ("lstm", "ltc", "cfc", "lrc")
@@ -13,7 +14,7 @@ NORMALIZATIONS = ("none", "minmax", "zscore", "both")
 ELASTANCES = ("asymmetric", "symmetric")
 
 
-class ConfigError(ValueError):
+class ModelConfigError(EdgeError, ValueError):
     """A model configuration value is not allowed; the message names the key and the choices."""
 
 
@@ -40,20 +41,20 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         if self.architecture not in ARCHITECTURES:
-            raise ConfigError(
+            raise ModelConfigError(
                 f"architecture: unknown {self.architecture!r}; choose one of {', '.join(ARCHITECTURES)}"
             )
         _choice("normalization", self.normalization, NORMALIZATIONS)
         _choice("lrc_elastance", self.lrc_elastance, ELASTANCES)
         if self.input_height < 40 or self.input_width < 40:
-            raise ConfigError(
+            raise ModelConfigError(
                 f"input size: {self.input_height}x{self.input_width} is too small for the "
                 "convolutional head; at least 40x40 is needed"
             )
         if self.ltc_ode_unfolds < 1:
-            raise ConfigError(f"ltc_ode_unfolds: must be ≥ 1, got {self.ltc_ode_unfolds}")
+            raise ModelConfigError(f"ltc_ode_unfolds: must be ≥ 1, got {self.ltc_ode_unfolds}")
         if self.extractor == "zacn" and self.intrinsics is None:
-            raise ConfigError(
+            raise ModelConfigError(
                 "intrinsics: ZACN computes its offsets from camera geometry and needs the camera "
                 "intrinsics (from the camera or the dataset's metadata)"
             )
@@ -85,7 +86,7 @@ class ModelConfig:
         known = {field.name for field in fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
-            raise ConfigError(f"unknown model config keys: {', '.join(unknown)}")
+            raise ModelConfigError(f"unknown model config keys: {', '.join(unknown)}")
         values = dict(data)
         if values.get("intrinsics") is not None:
             values["intrinsics"] = Intrinsics.from_dict(values["intrinsics"])
@@ -94,4 +95,4 @@ class ModelConfig:
 
 def _choice(key: str, value: str, allowed: tuple[str, ...]) -> None:
     if value not in allowed:
-        raise ConfigError(f"{key}: unknown {value!r}; choose one of {', '.join(allowed)}")
+        raise ModelConfigError(f"{key}: unknown {value!r}; choose one of {', '.join(allowed)}")

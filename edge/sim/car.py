@@ -1,5 +1,6 @@
-"""A 1/10-scale car: kinematic bicycle, first-order motor lag, servo through the inverse of
-the configured mapping, and an actuation delay."""
+"""A 1/10-scale car: kinematic bicycle, first-order motor lag, servo and ERPM read through the
+car's configured mapping (`runtime.config`'s steering and speed settings, the one owner), and
+an actuation delay."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.config import SteeringSettings
+from runtime.config import SpeedSettings, SteeringSettings
 
 
 @dataclass
@@ -17,7 +18,6 @@ class CarParameters:
     max_steering_rad: float = 0.4
     motor_time_constant_s: float = 0.2
     speed_per_duty_m_s: float = 10.0  # steady-state speed at duty 1.0 (0.05 → 0.5 m/s)
-    erpm_per_m_s: float = 4614.0
     actuation_delay_s: float = 0.0
     half_width_m: float = 0.15  # for collisions with the walls
 
@@ -33,20 +33,27 @@ class CarState:
 
 class Car:
     """`command(servo, duty=None, erpm=None)` queues what the VESC received; `advance(dt)`
-    moves the car. Commands take effect after `actuation_delay_s`."""
+    moves the car. Commands take effect after `actuation_delay_s`. The servo and ERPM mean
+    what the car's settings say they mean (the runtime maps with the same settings)."""
 
-    def __init__(self, state: CarState, parameters: CarParameters, steering: SteeringSettings):
+    def __init__(
+        self,
+        state: CarState,
+        parameters: CarParameters,
+        steering: SteeringSettings,
+        speed: SpeedSettings | None = None,
+    ):
         self.state, self.parameters = state, parameters
         self.steering_settings = steering
+        self.speed_settings = speed or SpeedSettings()
         self._pending: deque = deque()
         self._servo = steering.neutral_servo
         self._target_speed = 0.0
         self.time_s = 0.0
 
     def steering_for(self, servo: float) -> float:
-        """The wheel angle a servo position gives: the inverse of servo = gain · angle + offset."""
-        s = self.steering_settings
-        angle = (servo - s.servo_offset) / s.servo_gain
+        """The wheel angle a servo position gives, within the car's mechanical limit."""
+        angle = self.steering_settings.angle_for(servo)
         limit = self.parameters.max_steering_rad
         return float(np.clip(angle, -limit, limit))
 
@@ -65,7 +72,7 @@ class Car:
             if duty is not None:
                 self._target_speed = duty * p.speed_per_duty_m_s
             if erpm is not None:
-                self._target_speed = erpm / p.erpm_per_m_s
+                self._target_speed = erpm / self.speed_settings.erpm_per_m_s
         state.steering_rad = self.steering_for(self._servo)
         state.speed_m_s += (self._target_speed - state.speed_m_s) * (
             1 - np.exp(-dt / p.motor_time_constant_s)

@@ -1,11 +1,24 @@
-"""The expert driver: pure pursuit on the centreline, with a human-like lag and noise."""
+"""The expert driver: pure pursuit on the centreline, with a human-like lag and noise; and its
+perturbed drives, the one generator behind the camera episodes (`edge.sim.generate`) and the
+LiDAR scans (`edge.baselines`).
+
+The car does not drive the expert's command exactly: a slow random perturbation (an
+Ornstein-Uhlenbeck process, `perturbation_rad` standard deviation) is added to what reaches the
+servo, while the label stays the expert's own command. The car then wanders off the centreline
+and the data shows how the expert steers back (noise injection as in DART, Laskey et al. 2017);
+a model trained on perfect centreline drives alone never sees a recovery.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import numpy as np
 
-from edge.sim.car import CarState
+from edge.sim.car import Car, CarParameters, CarState
+from edge.sim.progress import Progress, start_state
 from edge.sim.track import Track
+from runtime.config import SteeringSettings
 
 
 class PurePursuit:
@@ -42,3 +55,71 @@ class PurePursuit:
         blend = 1 - np.exp(-dt / self.lag_s) if self.lag_s > 0 else 1.0
         self._output += (wanted - self._output) * blend
         return self._output
+
+
+class PerturbedExpert:
+    """The expert's command (the label) and what reaches the servo: the command plus an
+    Ornstein-Uhlenbeck perturbation of standard deviation `perturbation_rad`."""
+
+    def __init__(
+        self, track: Track, seed: int, dt: float, perturbation_rad: float, perturbation_time_s: float
+    ):
+        self.expert = PurePursuit(track, seed=seed)
+        self.rng = np.random.default_rng(seed + 1000)
+        self.dt, self.sigma = dt, perturbation_rad
+        self.decay = np.exp(-dt / perturbation_time_s)
+        self.perturbation = 0.0
+
+    def commands(self, car: Car) -> tuple[float, float]:
+        """(label, executed) wheel angles in rad for the car where it is now."""
+        angle = self.expert.steering(car.state, self.dt)
+        self.perturbation = self.decay * self.perturbation + np.sqrt(1 - self.decay**2) * self.rng.normal(
+            0, self.sigma
+        )
+        return angle, angle + self.perturbation
+
+
+class ExpertDrive:
+    """The perturbed expert driving `track` at a constant `duty`, step by step (`steps`); the
+    car, its progress and the times laps began (`lap_starts_s`) are there to read."""
+
+    def __init__(
+        self,
+        track: Track,
+        duty: float = 0.09,
+        dt: float = 1 / 30,
+        seed: int = 0,
+        perturbation_rad: float = 0.06,
+        perturbation_time_s: float = 0.6,
+    ):
+        self.track, self.duty, self.dt = track, duty, dt
+        self.steering = SteeringSettings()
+        self.car = Car(start_state(track), CarParameters(), self.steering)
+        self.expert = PerturbedExpert(track, seed, dt, perturbation_rad, perturbation_time_s)
+        self.progress = Progress(track, self.car.state, self.car.parameters.half_width_m)
+        self.lap_starts_s = [0.0]
+
+    @property
+    def speed_m_s(self) -> float:
+        return self.duty * self.car.parameters.speed_per_duty_m_s
+
+    def steps_for(self, laps: float) -> int:
+        """Steps that `laps` laps take at the drive's speed."""
+        return int(laps * self.track.length_m / self.speed_m_s / self.dt)
+
+    def steps(self, count: int) -> Iterator[tuple[float, float]]:
+        """Yields (label, executed) wheel angles for the car where it is (render or scan it
+        then); then sends the executed angle to the servo and moves on by `dt`. Ends after
+        `count` steps or at a crash."""
+        car, progress = self.car, self.progress
+        for _ in range(count):
+            label, executed = self.expert.commands(car)
+            yield label, executed
+            car.command(servo=self.steering.servo_for(executed), duty=self.duty)
+            car.advance(self.dt)
+            completed = len(progress.lap_times_s)
+            progress.update(car.state, car.time_s)
+            if progress.crashed:
+                return
+            if len(progress.lap_times_s) > completed:
+                self.lap_starts_s.append(car.time_s)

@@ -14,11 +14,13 @@ from pathlib import Path
 
 import numpy as np
 
+from edge.errors import EdgeError
+
 TRACKS = Path(__file__).with_name("tracks")
 SAMPLE_M = 0.05
 
 
-class TrackError(ValueError):
+class TrackError(EdgeError, ValueError):
     pass
 
 

@@ -49,33 +49,33 @@ class LidarModel:
 
 
 class World:
-    """A pybullet scene of one track. `render(state) -> (rgb uint8 [H, W, 3], depth uint16
-    [H, W] in mm, 0 = no return)`."""
+    """A pybullet scene of one track, built on entering the context. `render(state) -> (rgb
+    uint8 [H, W, 3], depth uint16 [H, W] in mm, 0 = no return)`."""
 
     def __init__(self, track: Track, camera: CameraModel | None = None, seed: int = 0):
+        self.track, self.camera = track, camera or CameraModel()
+        self.seed = seed
+        self.client = None
+
+    def __enter__(self) -> World:
+        """Connects a headless pybullet client and builds the scene."""
         import pybullet
 
         self.p = pybullet
         self.client = pybullet.connect(pybullet.DIRECT)
-        self.track, self.camera = track, camera or CameraModel()
-        self.rng = np.random.default_rng(seed)
+        self.rng = np.random.default_rng(self.seed)
         self._build()
         cam = self.camera
         aspect = cam.width / cam.height
         self._projection = pybullet.computeProjectionMatrixFOV(
             cam.vertical_fov_deg, aspect, cam.near_m, cam.max_range_m * 1.5, physicsClientId=self.client
         )
-
-    def close(self) -> None:
-        if self.client is not None:
-            self.p.disconnect(self.client)
-            self.client = None
-
-    def __enter__(self) -> World:
         return self
 
     def __exit__(self, *exc) -> None:
-        self.close()
+        if self.client is not None:
+            self.p.disconnect(self.client)
+            self.client = None
 
     def _build(self) -> None:
         p, c = self.p, self.client

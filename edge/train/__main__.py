@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from edge.models.config import ARCHITECTURES, NORMALIZATIONS, ConfigError
+from edge.models.config import ARCHITECTURES, NORMALIZATIONS, ModelConfigError
 from edge.train.trainer import TrainingError, TrainSettings, train
 
 
@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
         result = train(
             args.dataset, args.out, settings_from(args, args.arch, args.seed, args.lr), args.resume
         )
-    except (TrainingError, ConfigError) as error:
+    except (TrainingError, ModelConfigError) as error:
         print(f"edge-train: error: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -26,6 +26,7 @@ from tqdm import tqdm
 from edge.camera import Intrinsics
 from edge.data.build import DatasetError
 from edge.data.loader import SequenceDataset, read_manifest, split_recordings
+from edge.errors import EdgeError
 from edge.models import build_model
 from edge.models.checkpoint import save_checkpoint
 from edge.models.config import ModelConfig
@@ -33,7 +34,7 @@ from edge.models.config import ModelConfig
 RUN_FORMAT = "edge-training-run"
 
 
-class TrainingError(Exception):
+class TrainingError(EdgeError):
     """Training cannot start or continue; the message says why and what to do."""
 
 

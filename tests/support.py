@@ -1,14 +1,20 @@
-"""Shared fakes for runtime tests: a frame source and a scripted policy (the VESC end of a
-pseudo-terminal is runtime.pty_vesc.PtyVesc)."""
+"""What the tests share: fakes (a frame source, a scripted policy), recorded episodes and test
+images. The VESC's end of a pseudo-terminal is the product's own `runtime.pty_vesc.PtyVesc`,
+the librealsense software camera the benchmark's `benchmarks.mock_devices`."""
 
 from __future__ import annotations
 
 import time
 
+import numpy as np
+from PIL import Image
+
 from edge.preprocess import FrameSpec
-from edge.synthetic import synthetic_frames
+from edge.synthetic_frames import synthetic_frames
 from runtime.errors import SourceStalled
 from runtime.frames import Frameset, SourceInfo
+from runtime.record import EpisodeRecorder
+from runtime.vesc import Command
 
 
 class FakeSource:
@@ -80,3 +86,39 @@ class ScriptedPolicy:
 
     def reset(self) -> None:
         self.resets += 1
+
+
+def record_episode(root, frames: int, seed: int, steering_offset: float = 0.0, spec: FrameSpec | None = None):
+    """An episode of `frames` synthetic framesets with steering 0.01 rad more each frame;
+    returns (its directory, the (rgb, depth) pairs recorded)."""
+    spec = spec or FrameSpec(raw_width=424, raw_height=240, downscale=2)
+    info = SourceInfo("synthetic camera", spec.raw_width, spec.raw_height, 30.0, True, True, 0.001)
+    pairs = list(synthetic_frames(spec, frames, seed=seed))
+    with EpisodeRecorder(root, info, driver="expert", extra={"track": f"t{seed}"}) as recorder:
+        for index, (rgb, depth) in enumerate(pairs):
+            steering = steering_offset + 0.01 * index
+            recorder.write(
+                Frameset.of(rgb, depth, index + 1, index * 33.3), steering, Command(servo=0.5, duty=0.05)
+            )
+    return recorder.directory, pairs
+
+
+def hard_edges_image(seed: int = 0) -> np.ndarray:
+    """Saturated stripes and a checkerboard with noise: Lanczos ringing clips at 0 and 255."""
+    rng = np.random.default_rng(seed)
+    rows, cols = np.mgrid[0:480, 0:848]
+    image = np.stack(
+        (
+            (cols * 0.3 + 40 * np.sin(rows / 17.0)) % 256,
+            (rows * 0.5 + (cols // 64) * 20) % 256,
+            ((cols + rows) // 8 % 2) * 200 + 20,
+        ),
+        axis=-1,
+    )
+    return np.clip(image + rng.normal(0, 12, image.shape), 0, 255).astype(np.uint8)
+
+
+def pillow_lanczos(rgb: np.ndarray, factor: int) -> np.ndarray:
+    """Pillow's own Lanczos downscale: the outside reference for `edge.preprocess`."""
+    height, width = rgb.shape[:2]
+    return np.asarray(Image.fromarray(rgb).resize((width // factor, height // factor), Image.LANCZOS))

@@ -9,39 +9,59 @@ letting go of the pad stops the car.
 from __future__ import annotations
 
 from runtime.config import TeleopSettings
-from runtime.errors import SourceError
+from runtime.errors import GamepadError
+from runtime.frames import SourceInfo
 
 
 def _axis_fraction(value: int, low: int, high: int) -> float:
     return (value - low) / (high - low) if high > low else 0.0
 
 
-class GamepadTeleop:
+class Gamepad:
+    """A human driver. Entering the context opens the input device (`settings.device`, or the
+    `device` given: any object with evdev's `absinfo()` and non-blocking `read()`)."""
+
+    name = "gamepad"
+
     def __init__(self, settings: TeleopSettings, device=None):
         try:
-            from evdev import InputDevice, ecodes
+            from evdev import ecodes
         except ImportError:
-            raise SourceError("teleop needs python-evdev: pip install 'edge-drive[teleop]'") from None
+            raise GamepadError("teleop needs python-evdev: pip install 'edge-drive[teleop]'") from None
         self._ecodes = ecodes
-        if device is None:
-            try:
-                device = InputDevice(settings.device)
-            except OSError as error:
-                raise SourceError(f"teleop device {settings.device}: cannot open ({error})") from None
-        self.device, self.settings = device, settings
+        self.settings, self._given_device = settings, device
         try:
             self._steer_code = ecodes.ecodes[settings.steering_axis]
             self._throttle_code = ecodes.ecodes[settings.throttle_axis]
             self._deadman_code = ecodes.ecodes[settings.deadman_button]
         except KeyError as error:
-            raise SourceError(f"teleop: unknown input code {error}; use evdev names like ABS_X") from None
+            raise GamepadError(f"teleop: unknown input code {error}; use evdev names like ABS_X") from None
+        self.throttle = 0.0
+
+    def __enter__(self) -> Gamepad:
+        device = self._given_device
+        if device is None:
+            from evdev import InputDevice
+
+            try:
+                device = InputDevice(self.settings.device)
+            except OSError as error:
+                raise GamepadError(f"teleop device {self.settings.device}: cannot open ({error})") from None
+        self.device = device
         steer, throttle = device.absinfo(self._steer_code), device.absinfo(self._throttle_code)
         self._steer_range = (steer.min, steer.max)
         self._throttle_range = (throttle.min, throttle.max)
         self._steer_value = (steer.min + steer.max) / 2
         self._throttle_value = throttle.min
         self._deadman = False
-        self.throttle = 0.0
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._given_device is None:
+            self.device.close()
+
+    def check_source(self, info: SourceInfo) -> None:
+        """A person drives from any source."""
 
     def _drain(self) -> None:
         ecodes = self._ecodes
@@ -50,7 +70,7 @@ class GamepadTeleop:
         except BlockingIOError:  # nothing new since the last frame
             return
         except OSError as error:
-            raise SourceError(f"teleop device {self.settings.device} is gone ({error})") from None
+            raise GamepadError(f"teleop device {self.settings.device} is gone ({error})") from None
         for event in events:
             if event.type == ecodes.EV_ABS and event.code == self._steer_code:
                 self._steer_value = event.value

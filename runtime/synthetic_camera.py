@@ -1,18 +1,18 @@
 """A camera-less frame source for dry runs on the car and for tests: synthetic RGB-D frames
-(edge.synthetic), paced at the camera rate, with frame numbers and device-like timestamps."""
+(edge.synthetic_frames), paced at the camera rate, with frame numbers and device-like timestamps."""
 
 from __future__ import annotations
 
 import time
 
 from edge.preprocess import FrameSpec
-from edge.synthetic import synthetic_frames
+from edge.synthetic_frames import synthetic_frames
 from runtime.frames import Frameset, SourceInfo
 
 _DISTINCT_FRAMES = 16  # made once at start, then cycled: no generation cost per frame
 
 
-class SyntheticSource:
+class SyntheticCamera:
     def __init__(self, spec: FrameSpec, fps: float = 30.0, paced: bool = True, clock=time.monotonic):
         self.spec, self.fps, self.paced, self.clock = spec, fps, paced, clock
         self.info = SourceInfo(
@@ -26,7 +26,7 @@ class SyntheticSource:
             realtime=paced,
         )
 
-    def __enter__(self) -> SyntheticSource:
+    def __enter__(self) -> SyntheticCamera:
         self._frames = list(synthetic_frames(self.spec, _DISTINCT_FRAMES, seed=7))
         for rgb, depth in self._frames:
             rgb.flags.writeable = depth.flags.writeable = False

@@ -12,7 +12,7 @@ import numpy as np
 import pyrealsense2 as rs
 
 from edge.preprocess import FrameSpec
-from edge.synthetic import synthetic_frames
+from edge.synthetic_frames import synthetic_frames
 
 
 class SoftwareCamera:
@@ -108,14 +108,19 @@ def record(path, spec: FrameSpec, count: int) -> list[tuple[np.ndarray, np.ndarr
 
 
 class DrainedPort:
-    """A pseudo-terminal for the VESC whose far end is read and discarded (bytes counted)."""
+    """A pseudo-terminal for the VESC whose far end is read and discarded (bytes counted); it
+    opens on entering the context and closes on leaving it."""
 
     def __init__(self):
+        self.bytes = 0
+        self._running = False
+
+    def __enter__(self) -> DrainedPort:
         self.master, self._slave = os.openpty()
         self.port = os.ttyname(self._slave)
-        self.bytes = 0
         self._running = True
         threading.Thread(target=self._drain, name="vesc-drain", daemon=True).start()
+        return self
 
     def _drain(self) -> None:
         while self._running:
@@ -124,7 +129,7 @@ class DrainedPort:
             except OSError:
                 time.sleep(0.01)
 
-    def close(self) -> None:
+    def __exit__(self, *exc) -> None:
         self._running = False
         os.close(self._slave)
         os.close(self.master)

@@ -10,7 +10,7 @@ import onnxruntime as ort
 
 from edge.metadata import MetadataError, ModelMetadata, read_metadata
 from runtime.config import ModelSettings
-from runtime.errors import ModelMismatch, SourceError
+from runtime.errors import ModelError, ModelMismatch
 from runtime.frames import Frameset, SourceInfo
 
 
@@ -50,7 +50,7 @@ class OnnxPolicy:
         try:
             self.metadata: ModelMetadata = read_metadata(path)
         except MetadataError as error:
-            raise SourceError(f"model: {error}") from None
+            raise ModelError(f"model: {error}") from None
         self.session = ort.InferenceSession(
             str(path), options or session_options(threads), providers=["CPUExecutionProvider"]
         )
@@ -62,6 +62,15 @@ class OnnxPolicy:
             spec.input: buffer for spec, buffer in zip(meta.state, self._state, strict=True)
         }
         self.uses_depth = meta.uses_depth
+        self.name = meta.architecture
+
+    def __enter__(self) -> OnnxPolicy:
+        # The session is loaded at construction: its metadata decides what the source must
+        # deliver before anything is opened. Nothing to open or close here.
+        return self
+
+    def __exit__(self, *exc) -> None:
+        pass
 
     def check_source(self, info: SourceInfo) -> None:
         """Refuses a source that does not deliver what the model was trained on."""

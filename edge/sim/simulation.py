@@ -1,29 +1,30 @@
 """The simulator as runtime devices: a camera source and a VESC on a pseudo-terminal.
 
-`edge-run --sim TRACK` drives the exact loop, model and serial encoding used on the car: the
-simulated VESC decodes the real bytes (pyvesc) and turns servo and duty into commands for the
-simulated car. The simulation runs in lockstep with the camera rate in simulated time: each
-frame waits for the loop's command on the previous frame, so results do not depend on how
-fast the host renders.
+The simulated car is driven through the exact loop, model and serial encoding used on the car
+(`runtime.session.run_session`): the virtual VESC decodes the real bytes and turns servo and
+duty into commands for the simulated car. The simulation runs in lockstep with the camera rate
+in simulated time: each frame waits for the loop's command on the previous one, so results do
+not depend on how fast the host renders.
 """
 
 from __future__ import annotations
 
 import threading
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from edge.sim.car import Car, CarParameters
-from edge.sim.drive import Progress, start_state
+from edge.sim.progress import Progress, start_state
 from edge.sim.track import Track
 from edge.sim.world import CameraModel, World
-from runtime.config import SteeringSettings
+from runtime.config import SpeedSettings, SteeringSettings
 from runtime.errors import SourceEnded
 from runtime.frames import Frameset, SourceInfo
 from runtime.pty_vesc import PtyVesc
-from runtime.vesc import SetServoPosition
+from runtime.vesc_protocol import SetDuty, SetRpm, SetServo
 
 COMMAND_WAIT_S = 1.0  # wall-clock wait for the loop's command before the next frame
 
@@ -88,7 +89,11 @@ class SimReport:
 
 
 class Simulation:
-    """One car on one track: `source` (a FrameSource) and `vesc.port` (for edge-run)."""
+    """One car on one track, in simulated time. Entering the context opens the world
+    (pybullet) and the virtual VESC; then `source` is the camera (a FrameSource) and `port`
+    the VESC's serial port for the runtime, `report` tells laps, crash and lap times, and
+    `advance(dt)` moves the car (for drivers outside the runtime loop, such as the LiDAR
+    baseline)."""
 
     def __init__(
         self,
@@ -97,87 +102,48 @@ class Simulation:
         fps: float = 30.0,
         laps: float = 1.0,
         steering: SteeringSettings | None = None,
+        speed: SpeedSettings | None = None,
         car: CarParameters | None = None,
         seed: int = 0,
         noise_variance: float = 0.0,
         delivered_fps: float = 0.0,
     ):
-        self.track, self.camera, self.fps, self.target_laps = track, camera, fps, laps
+        self.track, self.camera_model, self.fps, self.target_laps = track, camera, fps, laps
         self.steering_settings = steering or SteeringSettings()
-        self.car = Car(start_state(track), car or CarParameters(), self.steering_settings)
-        self.world = World(track, camera, seed=seed)
+        self.car = Car(
+            start_state(track), car or CarParameters(), self.steering_settings, speed or SpeedSettings()
+        )
+        self.seed = seed
         self.report = SimReport(track.name)
         # The paper's perturbations: Gaussian noise on the RGB input (variance in [0, 1] pixel
         # units) and frames the car never gets (only `delivered_fps` of the camera's `fps`).
         self.noise_std = float(np.sqrt(noise_variance)) * 255.0
         self.frames_per_delivery = fps / delivered_fps if delivered_fps else 1.0
-        self._rng = np.random.default_rng(seed + 1)
-        self._camera_frames = 0
-        self._due = 0.0
-        self._commanded = threading.Event()
-        self.vesc = PtyVesc(on_message=self._on_message)
-        self.port = self.vesc.port
         self.progress = Progress(track, self.car.state, self.car.parameters.half_width_m)
-
-    def _on_message(self, message) -> None:
-        name = type(message).__name__
-        if isinstance(message, SetServoPosition):
-            self.car.command(servo=message.servo_pos)
-            self._commanded.set()  # the loop answers each frame with duty, then servo
-        elif name == "SetDutyCycle":
-            self.car.command(duty=message.duty_cycle / 100_000)
-        elif name == "SetRPM":
-            self.car.command(erpm=float(message.rpm))
-
-    def close(self) -> None:
-        self.world.close()
-        self.vesc.close()
-
-    # FrameSource interface
-    @property
-    def info(self) -> SourceInfo:
-        cam = self.camera
-        return SourceInfo(
-            name=f"simulator ({self.track.name})",
-            width=cam.width,
-            height=cam.height,
-            fps=self.fps,
-            has_depth=True,
-            depth_aligned_to_color=True,
-            depth_units_m=0.001,
-            intrinsics=cam.intrinsics,
-            realtime=False,
-        )
+        self.source = SimCamera(self)
 
     def __enter__(self) -> Simulation:
+        with ExitStack() as stack:
+            self.world = stack.enter_context(World(self.track, self.camera_model, seed=self.seed))
+            self.vesc = stack.enter_context(PtyVesc(on_message=self._on_message))
+            self._resources = stack.pop_all()
         return self
 
     def __exit__(self, *exc) -> None:
-        self.close()
+        self._resources.close()
 
-    def reopen(self) -> bool:
-        return True
+    @property
+    def port(self) -> str:
+        return self.vesc.port
 
-    def read(self, timeout_s: float) -> Frameset:
-        report = self.report
-        if report.frames > 0:
-            self._commanded.wait(COMMAND_WAIT_S)  # lockstep: the command for the last frame
-            self._commanded.clear()
-            # Advance camera frame by camera frame to the next one the car gets.
-            self._due += self.frames_per_delivery
-            while self._camera_frames < round(self._due) and not report.crashed:
-                self.advance(1.0 / self.fps)
-                self._camera_frames += 1
-        if report.crashed:
-            raise SourceEnded(f"crashed after {report.laps:.2f} laps")
-        if report.laps >= self.target_laps:
-            raise SourceEnded(f"completed {report.laps:.2f} laps")
-        rgb, depth = self.world.render(self.car.state)
-        if self.noise_std:
-            noisy = rgb + self._rng.normal(0.0, self.noise_std, rgb.shape)
-            rgb = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
-        report.frames += 1
-        return Frameset.of(rgb, depth, self._camera_frames + 1, 1000.0 * self.car.time_s)
+    def _on_message(self, message) -> None:
+        if isinstance(message, SetServo):
+            self.car.command(servo=message.position)
+            self.source.commanded.set()  # the loop answers each frame with duty, then servo
+        elif isinstance(message, SetDuty):
+            self.car.command(duty=message.duty)
+        elif isinstance(message, SetRpm):
+            self.car.command(erpm=message.erpm)
 
     def advance(self, dt: float) -> None:
         """Moves the car and the world on by `dt` and updates laps, crash and the report."""
@@ -192,3 +158,57 @@ class Simulation:
         if progress.crashed and not report.crashed:
             report.crashed, report.crash_position = True, progress.crash_position
             report.crash_fraction = progress.crash_s / self.track.length_m
+
+
+class SimCamera:
+    """The simulated car's camera as a FrameSource; the Simulation owns the world it renders,
+    so entering and leaving it opens and closes nothing."""
+
+    def __init__(self, sim: Simulation):
+        self.sim = sim
+        self.commanded = threading.Event()
+        self._rng = np.random.default_rng(sim.seed + 1)
+        self._camera_frames = 0
+        self._due = 0.0
+        cam = sim.camera_model
+        self.info = SourceInfo(
+            name=f"simulator ({sim.track.name})",
+            width=cam.width,
+            height=cam.height,
+            fps=sim.fps,
+            has_depth=True,
+            depth_aligned_to_color=True,
+            depth_units_m=0.001,
+            intrinsics=cam.intrinsics,
+            realtime=False,
+        )
+
+    def __enter__(self) -> SimCamera:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        pass
+
+    def reopen(self) -> bool:
+        return True
+
+    def read(self, timeout_s: float) -> Frameset:
+        sim, report = self.sim, self.sim.report
+        if report.frames > 0:
+            self.commanded.wait(COMMAND_WAIT_S)  # lockstep: the command for the last frame
+            self.commanded.clear()
+            # Advance camera frame by camera frame to the next one the car gets.
+            self._due += sim.frames_per_delivery
+            while self._camera_frames < round(self._due) and not report.crashed:
+                sim.advance(1.0 / sim.fps)
+                self._camera_frames += 1
+        if report.crashed:
+            raise SourceEnded(f"crashed after {report.laps:.2f} laps")
+        if report.laps >= sim.target_laps:
+            raise SourceEnded(f"completed {report.laps:.2f} laps")
+        rgb, depth = sim.world.render(sim.car.state)
+        if sim.noise_std:
+            noisy = rgb + self._rng.normal(0.0, sim.noise_std, rgb.shape)
+            rgb = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+        report.frames += 1
+        return Frameset.of(rgb, depth, self._camera_frames + 1, 1000.0 * sim.car.time_s)

@@ -1,0 +1,1 @@
+"""One module per recording format, each turning its files into `edge.data.recording.Recording`s."""

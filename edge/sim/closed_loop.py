@@ -1,0 +1,57 @@
+"""Closed-loop driving in the simulator through the car's own session: `edge-run --sim TRACK`
+(this module is edge-run's "sim" rig, found by entry point), and `drive()` for the study.
+
+The simulator builds its parts, the simulated camera and the virtual VESC on a pseudo-terminal,
+and hands them to `runtime.session.run_session`, the same session the car runs.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from dataclasses import dataclass
+
+from edge.sim.car import CarParameters
+from edge.sim.simulation import SimReport, Simulation
+from edge.sim.track import Track, TrackError
+from edge.sim.world import CameraModel
+from runtime.config import RunConfig
+from runtime.errors import ConfigError
+from runtime.session import SessionOutcome, open_driver, run_session, say_now
+from runtime.vesc import Vesc
+
+
+@dataclass
+class SimOutcome(SessionOutcome):
+    report: SimReport | None = None
+
+
+def drive(config: RunConfig, max_steps: int | None = None, say=say_now) -> SimOutcome:
+    """The configured model (or gamepad) drives `sim.track` for `sim.laps`; prints the report
+    and, with `sim.plot`, draws the trajectory. edge-run's "sim" rig (entry point)."""
+    if importlib.util.find_spec("pybullet") is None:
+        raise ConfigError("the simulator needs its extra: pip install 'edge-drive[sim]'")
+    driver, frame = open_driver(config)
+    try:
+        track = Track.load(config.sim.track)
+    except TrackError as error:
+        raise ConfigError(f"sim.track: {error}") from None
+    simulation = Simulation(
+        track,
+        CameraModel(width=frame.raw_width, height=frame.raw_height),
+        fps=config.camera.fps,
+        laps=config.sim.laps,
+        steering=config.steering,
+        speed=config.speed,
+        car=CarParameters(actuation_delay_s=config.sim.actuation_delay_ms / 1000.0),
+        noise_variance=config.sim.noise_variance,
+        delivered_fps=config.sim.delivered_fps,
+    )
+    with simulation:
+        vesc = Vesc(simulation.port, config.steering, config.speed, config.vesc.baud)
+        outcome = run_session(config, driver, simulation.source, vesc, max_steps, say)
+    report = simulation.report
+    say(report.summary())
+    if config.sim.plot:
+        report.plot(track, config.sim.plot)
+        say(f"edge-run: wrote {config.sim.plot}")
+    return SimOutcome(outcome.result, outcome.telemetry, report)
