@@ -3,7 +3,8 @@ mocked devices (a librealsense software_device for the camera, a drained pseudo-
 for the VESC), beside the paper-style pipeline (Pillow + torch eager) and onnxruntime with
 default options, measured in the same process.
 
-Writes `results.json` (one record per model × setting), `results.md` and `latency.png`.
+Writes `results.json` (one record per model × setting), `results.md` (every figure),
+`summary.md` (edge-run's setting per model) and `latency.png`.
 """
 
 from __future__ import annotations
@@ -240,6 +241,24 @@ def markdown(records: list[dict], cpu: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def summary(records: list[dict]) -> str:
+    """edge-run's own setting per model, in a few columns: the table the documentation shows."""
+    lines = [
+        "| model | e2e p50 | e2e p99 | unthrottled fps | paper-style p50 | × paper | drops @30 / @60 |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in records:
+        if "paper" not in r:  # only edge-run's setting carries the baselines
+            continue
+        loop, paper = r["memory"]["total_ms"], r["paper"]["step_ms"]["p50"]
+        drops = f"{r['paced_30']['drops']} / {r['paced_60']['drops']}"
+        lines.append(
+            f"| {r['model'].upper()} | {loop['p50']:.1f} | {loop['p99']:.1f} | {r['memory']['fps']:.0f} "
+            f"| {paper:.1f} | {paper / loop['p50']:.1f} | {drops} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def plot(latencies: dict[str, np.ndarray], path: Path) -> None:
     import matplotlib
 
@@ -350,9 +369,10 @@ def main(argv: list[str] | None = None) -> int:
     (args.out / "results.json").write_text(json.dumps(records, indent=2))
     table = markdown(records, cpu)
     (args.out / "results.md").write_text(table)
+    (args.out / "summary.md").write_text(summary(records))
     plot(latencies, args.out / "latency.png")
     print(table)
-    print(f"wrote {args.out / 'results.json'}, {args.out / 'results.md'}, {args.out / 'latency.png'}")
+    print(f"wrote results.json, results.md, summary.md and latency.png in {args.out}")
     return 0
 
 

@@ -58,3 +58,4 @@ def test_quick_run_writes_json_table_and_plot(tmp_path, capsys):
     assert record["paper"]["step_ms"]["p50"] > 0 and record["ort_default"]["step_ms"]["p50"] > 0
     assert (tmp_path / "latency.png").stat().st_size > 1000
     assert "| early-lstm |" in (tmp_path / "results.md").read_text()
+    assert "| EARLY-LSTM |" in (tmp_path / "summary.md").read_text()
