@@ -1,6 +1,6 @@
 # Two commands set up a fresh machine and do the main jobs:
 #   make run    set up, then run the main job
-#   make test   set up, then run the test suite
+#   make test   set up, then run the test suite (and show each stop path is proven by a test)
 VENV ?= .venv
 PYTHON := $(VENV)/bin/python
 
@@ -17,6 +17,7 @@ run: setup
 test: setup
 	$(VENV)/bin/ruff check .
 	$(PYTHON) -m pytest -q
+	$(PYTHON) scripts/mutate_stops.py
 
 lint: setup
 	$(VENV)/bin/ruff check .

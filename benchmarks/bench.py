@@ -92,7 +92,9 @@ def run_loop(
     from benchmarks.mock_devices import DrainedPort, SoftwareCamera
     from runtime.realsense import RealSenseSource
 
-    config = load_config(None, {"output.summary_s": 0.0, "model.threads": threads, "camera.timeout_ms": 1000})
+    settings = {"output.summary_s": 0.0, "model.threads": threads, "camera.timeout_ms": 1000}
+    # Nobody stands beside a benchmark: the loop arms itself, as in the simulator.
+    config = load_config(None, {**settings, "safety.require_arm": False})
     policy = OnnxPolicy(model, options=session_options(threads, spinning))
     steps += WARMUP_STEPS
     telemetry = Telemetry(capacity=max(steps, 256))

@@ -5,6 +5,7 @@ librealsense's own recorder), and a VESC whose pseudo-terminal end is only drain
 from __future__ import annotations
 
 import os
+import select
 import threading
 import time
 
@@ -119,11 +120,14 @@ class DrainedPort:
         self.master, self._slave = os.openpty()
         self.port = os.ttyname(self._slave)
         self._running = True
-        threading.Thread(target=self._drain, name="vesc-drain", daemon=True).start()
+        self._thread = threading.Thread(target=self._drain, name="vesc-drain", daemon=True)
+        self._thread.start()
         return self
 
     def _drain(self) -> None:
         while self._running:
+            if not select.select([self.master], [], [], 0.05)[0]:
+                continue
             try:
                 self.bytes += len(os.read(self.master, 65536))
             except OSError:
@@ -131,5 +135,6 @@ class DrainedPort:
 
     def __exit__(self, *exc) -> None:
         self._running = False
+        self._thread.join()  # before the descriptors close: a closed number is soon reused
         os.close(self._slave)
         os.close(self.master)

@@ -6,7 +6,9 @@ them. An episode is a directory:
   drove, frame and chunk counts;
 - `chunk-00000.npz`, …: `rgb` uint8 [n, H, W, 3], `depth` uint16 [n, H, W] (when recorded),
   `frame_number` int64, `timestamp_ms` float64 (device clock), `steering_rad`, `servo`, `duty`,
-  `erpm` float32 [n] (servo NaN where no command reached the VESC).
+  `erpm` float32 [n] (servo NaN where no command reached the VESC); and what the VESC last
+  reported at each frame, `vesc_voltage_v`, `vesc_erpm`, `vesc_current_a` float32 [n] (NaN
+  where it had not answered; not in episodes recorded before these fields existed).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from edge.errors import EdgeError
 FORMAT = "edge-episode"
 FORMAT_VERSION = 1
 FIELDS = ("frame_number", "timestamp_ms", "steering_rad", "servo", "duty", "erpm")
+VESC_FIELDS = ("vesc_voltage_v", "vesc_erpm", "vesc_current_a")
 
 
 class EpisodeError(EdgeError):

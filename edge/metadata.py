@@ -131,3 +131,37 @@ def read_metadata(source) -> ModelMetadata:
         return ModelMetadata.from_json(props[METADATA_KEY])
     except MetadataError as error:
         raise MetadataError(f"{path}: {error}") from None
+
+
+_ONNX_TYPES = {"uint8": "tensor(uint8)", "uint16": "tensor(uint16)", "float32": "tensor(float)"}
+
+
+def check_graph(metadata: ModelMetadata, session, name: str = "model") -> None:
+    """The graph's real inputs and outputs (names, dtypes, shapes, of an onnxruntime session)
+    against what the metadata says; MetadataError names the first difference."""
+    for kind, declared, actual in (
+        ("input", metadata.inputs, session.get_inputs()),
+        ("output", metadata.outputs, session.get_outputs()),
+    ):
+        found = {item.name: item for item in actual}
+        if set(found) != {spec.name for spec in declared}:
+            raise MetadataError(
+                f"{name}: metadata lists {kind}s {sorted(spec.name for spec in declared)}, "
+                f"the graph has {sorted(found)}"
+            )
+        for spec in declared:
+            item = found[spec.name]
+            if item.type != _ONNX_TYPES.get(spec.dtype) or tuple(item.shape) != spec.shape:
+                raise MetadataError(
+                    f"{name}: {kind} {spec.name} is {item.type}{item.shape} in the graph but "
+                    f"{spec.dtype}{list(spec.shape)} in the metadata"
+                )
+    names_in = {spec.name for spec in metadata.inputs}
+    names_out = {spec.name for spec in metadata.outputs}
+    for state in metadata.state:
+        if state.input not in names_in or state.output not in names_out:
+            raise MetadataError(
+                f"{name}: state {state.name} has no {state.input} input or {state.output} output"
+            )
+    if "steering" not in names_out:
+        raise MetadataError(f"{name}: the graph has no steering output")

@@ -9,10 +9,8 @@ import numpy as np
 import onnxruntime as ort
 
 from edge.errors import EdgeError
-from edge.metadata import MetadataError, ModelMetadata, read_metadata
+from edge.metadata import MetadataError, ModelMetadata, check_graph, read_metadata
 from edge.synthetic_frames import synthetic_frames
-
-_ONNX_TYPES = {"uint8": "tensor(uint8)", "uint16": "tensor(uint16)", "float32": "tensor(float)"}
 
 
 class VerifyError(EdgeError):
@@ -43,15 +41,10 @@ def verify_model(path: str | Path, steps: int = 3) -> VerifyReport:
     except MetadataError as error:
         raise VerifyError(str(error)) from None
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    _compare(path, "input", metadata.inputs, session.get_inputs())
-    _compare(path, "output", metadata.outputs, session.get_outputs())
-    names_in = {spec.name for spec in metadata.inputs}
-    names_out = {spec.name for spec in metadata.outputs}
-    for state in metadata.state:
-        if state.input not in names_in or state.output not in names_out:
-            raise VerifyError(
-                f"{path}: state {state.name} has no {state.input} input or {state.output} output"
-            )
+    try:
+        check_graph(metadata, session, str(path))
+    except MetadataError as error:
+        raise VerifyError(str(error)) from None
     frame = metadata.frame
     expected_rgb = (1, frame.raw_height, frame.raw_width, 3)
     rgb_spec = next((spec for spec in metadata.inputs if spec.name == "rgb"), None)
@@ -76,19 +69,3 @@ def verify_model(path: str | Path, steps: int = 3) -> VerifyReport:
                 raise VerifyError(f"{path}: {spec.output} does not round-trip into {spec.input}")
             state[spec.input] = value
     return VerifyReport(metadata, steps, steering_values)
-
-
-def _compare(path: Path, kind: str, declared, actual) -> None:
-    found = {item.name: item for item in actual}
-    if set(found) != {spec.name for spec in declared}:
-        raise VerifyError(
-            f"{path}: metadata lists {kind}s {sorted(spec.name for spec in declared)}, "
-            f"the graph has {sorted(found)}"
-        )
-    for spec in declared:
-        item = found[spec.name]
-        if item.type != _ONNX_TYPES.get(spec.dtype) or tuple(item.shape) != spec.shape:
-            raise VerifyError(
-                f"{path}: {kind} {spec.name} is {item.type}{item.shape} in the graph but "
-                f"{spec.dtype}{list(spec.shape)} in the metadata"
-            )

@@ -1,13 +1,19 @@
 """`edge-run`: the daemon on the car. Camera (or a recording) → model → VESC.
 
-Exit codes: 0 after a signal, `--max-steps` or the end of a recording; 1 when the loop failed
-(a non-finite steering angle, an error while driving); 2 for bad input (config, model,
-camera, serial port), in which case the motor was never commanded.
+    edge-run [--config car.toml] [--model M.onnx] …   drive (the car waits for a person to arm)
+    edge-run arm | stop | status [--config car.toml] [--socket PATH]   talk to the running edge-run
+
+Exit codes: 0 after SIGINT/SIGTERM, `--max-steps` or the end of a recording; 1 when driving
+failed (a non-finite steering angle, an error, a lost safety layer, another signal, a final
+stop that did not reach the VESC); 2 for bad input (config, model, camera, serial port), in
+which case the motor was never commanded.
 """
 
 from __future__ import annotations
 
 import argparse
+import faulthandler
+import json
 import sys
 from importlib.metadata import entry_points
 
@@ -15,8 +21,7 @@ from edge.preprocess import FrameSpec
 from runtime.config import RunConfig, load_config
 from runtime.errors import ConfigError, RuntimeFault
 from runtime.frames import FrameSource
-from runtime.session import open_driver, run_session
-from runtime.vesc import Vesc
+from runtime.session import REQUESTED_STOPS, open_driver, run_session
 
 # Sources that bring their own actuator (the simulator, in edge.sim) are found by name in this
 # entry-point group: each is `run(config, max_steps) -> SessionOutcome`. The car's runtime
@@ -28,7 +33,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="edge-run", description=__doc__.splitlines()[0])
     parser.add_argument("--config", help="TOML file with every setting (see runtime/deploy/car.toml)")
     parser.add_argument("--model", help="exported ONNX model (overrides model.path)")
-    parser.add_argument("--port", help="VESC serial port (overrides vesc.port)")
+    parser.add_argument(
+        "--port",
+        help="VESC serial port (overrides vesc.port); --bag and --source synthetic need it to drive one",
+    )
     parser.add_argument("--source", choices=("realsense", "bag", "synthetic", "sim"), help="frame source")
     parser.add_argument(
         "--sim", metavar="TRACK", help="drive the simulated car on TRACK; implies --source sim"
@@ -41,7 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--record", metavar="DIR", help="record episodes (frames + commands) under DIR")
     parser.add_argument("--telemetry", metavar="FILE", help="per-step log (read with runtime.telemetry)")
     parser.add_argument(
-        "--teleop", metavar="DEVICE", help="drive by hand from /dev/input/eventN, not the model"
+        "--teleop",
+        metavar="DEVICE",
+        help="a gamepad (/dev/input/eventN): the model's dead-man and override; without --model, the driver",
     )
     parser.add_argument("--max-steps", type=int, help="stop after this many steps")
     return parser
@@ -76,20 +86,60 @@ def rig(name: str):
     return next(iter(found)).load()
 
 
-def run(config: RunConfig, max_steps: int | None = None) -> int:
+def run(config: RunConfig, max_steps: int | None = None, port_given: bool = False) -> int:
     if config.camera.source == "sim":
         outcome = rig("sim")(config, max_steps)
     else:
-        driver, frame = open_driver(config)
-        vesc = Vesc(config.vesc.port, config.steering, config.speed, config.vesc.baud)
-        outcome = run_session(config, driver, make_source(config, frame), vesc, max_steps)
+        driver, frame, gamepad = open_driver(config)
+        port, notice = config.vesc.port, ""
+        if config.camera.source in ("bag", "synthetic"):
+            # Frames that are not the scene in front of the car never move its motor, unless
+            # a person names the port; then they hear about it.
+            port = config.vesc.port if port_given else None
+            if port is not None:
+                notice = (
+                    f"edge-run: WARNING: driving the VESC on {port} from {config.camera.source} frames, not "
+                    "from the camera in front of the car: keep the wheels off the ground"
+                )
+        source = make_source(config, frame)
+        outcome = run_session(config, driver, source, port, gamepad, max_steps, notice=notice)
     result = outcome.result
     counts = f"{result.steps} steps, {result.drops} dropped frames, {result.stalls} stalls"
-    print(f"edge-run: stopped ({result.reason}) after {counts}")
+    print(f"edge-run: stopped ({result.reason}) after {counts}", flush=True)
+    signalled = result.reason.startswith("signal ")
+    if not outcome.final_stop_delivered or (signalled and result.reason[7:] not in REQUESTED_STOPS):
+        return 1
     return 0
 
 
+def control(args) -> int:
+    """`edge-run arm | stop | status`: one request to the running edge-run."""
+    from runtime.control import ask, socket_path
+
+    path = args.socket or socket_path(load_config(args.config).safety.control_socket)
+    reply = ask(path, args.request)
+    if args.request == "status":
+        print(json.dumps(reply, indent=2))
+    else:
+        print(f"edge-run {args.request}: {reply.get('message', '')} ({reply.get('state', '')})")
+    return 0 if reply.get("ok") else 1
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] in ("arm", "stop", "status"):
+        parser = argparse.ArgumentParser(
+            prog=f"edge-run {argv[0]}", description="talk to the running edge-run"
+        )
+        parser.add_argument("request", choices=("arm", "stop", "status"))
+        parser.add_argument("--config", help="the running edge-run's TOML file (for safety.control_socket)")
+        parser.add_argument("--socket", help="its control socket (default: see safety.control_socket)")
+        try:
+            return control(parser.parse_args(argv))
+        except RuntimeFault as error:
+            print(f"edge-run: error: {error}", file=sys.stderr, flush=True)
+            return error.exit_code
+    faulthandler.enable(sys.__stderr__)  # a crash in native code leaves a traceback in the journal
     args = build_parser().parse_args(argv)
     overrides = {
         "model.path": args.model,
@@ -107,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     try:
         config = load_config(args.config, overrides)
-        return run(config, args.max_steps)
+        return run(config, args.max_steps, port_given=args.port is not None)
     except RuntimeFault as error:
         print(f"edge-run: error: {error}", file=sys.stderr, flush=True)
         return error.exit_code

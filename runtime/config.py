@@ -33,6 +33,8 @@ class CameraSettings:
 class VescSettings:
     port: str = "/dev/sensors/vesc"
     baud: int = 115200
+    values_hz: float = 5.0  # COMM_GET_VALUES requests a second (voltage, faults, ERPM); 0 = off
+    min_voltage: float = 0.0  # stop the car below this battery voltage (e.g. 9.9 for 3S); 0 = off
 
 
 @dataclass
@@ -64,12 +66,20 @@ class SpeedSettings:
     duty: float = 0.05
     speed_m_s: float = 0.5
     erpm_per_m_s: float = 4614.0
+    allow_reverse: bool = False  # negative duty or speed
+    stop: str = "coast"  # coast (zero duty) | brake (zero duty, then a brake current)
+    brake_current_a: float = 2.0
 
 
 @dataclass
 class SafetySettings:
-    stale_ms: int = 100  # watchdog: no fresh command for this long = zero duty, neutral servo
-    arm_frames: int = 5  # valid steps before the car may move (after start and after a stall)
+    stale_ms: int = 100  # watchdog and guard: no fresh command for this long = stop
+    arm_frames: int = 5  # valid steps (a fresh model state) before the car may move
+    require_arm: bool = True  # a person arms (dead-man or edge-run arm); false: the simulator, benchmarks
+    max_duty: float = 0.2  # speed.duty above this is refused
+    max_speed_m_s: float = 3.0  # speed.speed_m_s above this is refused
+    guard: bool = True  # the guard process that stops the car when edge-run dies or freezes
+    control_socket: str = ""  # edge-run arm / stop / status; empty = see runtime.control.socket_path
 
 
 @dataclass
@@ -94,6 +104,9 @@ class TeleopSettings:
     deadman_button: str = "BTN_TR"  # right shoulder: hold to drive
     max_steering_rad: float = 0.34
     invert_steering: bool = True  # stick right (positive) = steer right (negative angle)
+    stale_ms: int = 150  # no event (not even a SYN report) for this long: the person is gone; 0 = off
+    override_button: str = "BTN_TL"  # left shoulder: the person takes steering and throttle
+    override_deadzone: float = 0.15  # the stick moved further than this (of full travel) overrides too
 
 
 @dataclass
@@ -116,32 +129,47 @@ class RunConfig:
     output: OutputSettings = field(default_factory=OutputSettings)
 
     def validate(self) -> RunConfig:
-        _choice("camera.source", self.camera.source, ("realsense", "bag", "synthetic", "sim"))
-        _choice("camera.fps", self.camera.fps, (6, 15, 30, 60, 90))
-        _range("camera.timeout_ms", self.camera.timeout_ms, 10, 5000)
-        if self.camera.source == "bag" and not self.camera.bag:
+        camera, speed, safety, steering = self.camera, self.speed, self.safety, self.steering
+        _choice("camera.source", camera.source, ("realsense", "bag", "synthetic", "sim"))
+        _choice("camera.fps", camera.fps, (6, 15, 30, 60, 90))
+        frame_ms = 1000.0 / camera.fps
+        _range("camera.timeout_ms", camera.timeout_ms, max(10, frame_ms), 5000)
+        if camera.source == "bag" and not camera.bag:
             raise ConfigError("camera.bag: give the recording to replay when camera.source = 'bag'")
         _range("model.threads", self.model.threads, 1, 16)
         _range("vesc.baud", self.vesc.baud, 9600, 4_000_000)
-        steering = self.steering
+        _range("vesc.values_hz", self.vesc.values_hz, 0.0, 50.0)
+        _range("vesc.min_voltage", self.vesc.min_voltage, 0.0, 100.0)
         _range("steering.servo_min", steering.servo_min, 0.0, 1.0)
         _range("steering.servo_max", steering.servo_max, steering.servo_min, 1.0)
         _range("steering.servo_gain", steering.servo_gain, -10.0, 10.0)
-        _range("steering.servo_offset", steering.servo_offset, 0.0, 1.0)
+        if steering.servo_gain == 0:
+            raise ConfigError("steering.servo_gain = 0 would never steer; allowed -10.0 … 10.0 but not 0")
+        _range("steering.servo_offset", steering.servo_offset, steering.servo_min, steering.servo_max)
         _range("steering.max_rate_rad_s", steering.max_rate_rad_s, 0.0, 100.0)
-        _choice("speed.mode", self.speed.mode, ("duty", "erpm"))
-        _range("speed.duty", self.speed.duty, -1.0, 1.0)
-        _range("speed.speed_m_s", self.speed.speed_m_s, -10.0, 10.0)
-        _range("speed.erpm_per_m_s", self.speed.erpm_per_m_s, 1.0, 100_000.0)
-        # Above the F1TENTH mux's 0.2 s the watchdog would act later than the mux does.
-        _range("safety.stale_ms", self.safety.stale_ms, 20, 200)
-        _range("safety.arm_frames", self.safety.arm_frames, 1, 1000)
+        _range("safety.max_duty", safety.max_duty, 0.0, 1.0)
+        _range("safety.max_speed_m_s", safety.max_speed_m_s, 0.0, 20.0)
+        _choice("speed.mode", speed.mode, ("duty", "erpm"))
+        _choice("speed.stop", speed.stop, ("coast", "brake"))
+        low_duty, low_speed = (-safety.max_duty, -safety.max_speed_m_s) if speed.allow_reverse else (0.0, 0.0)
+        _range("speed.duty", speed.duty, low_duty, safety.max_duty, "safety.max_duty and speed.allow_reverse")
+        _range("speed.speed_m_s", speed.speed_m_s, low_speed, safety.max_speed_m_s,
+               "safety.max_speed_m_s and speed.allow_reverse")  # fmt: skip
+        _range("speed.erpm_per_m_s", speed.erpm_per_m_s, 1.0, 100_000.0)
+        _range("speed.brake_current_a", speed.brake_current_a, 0.0, 50.0)
+        # Above the F1TENTH mux's 0.2 s the watchdog would act later than the mux does; below a
+        # frame period it would stop the car between two frames.
+        _range("safety.stale_ms", safety.stale_ms, max(20, frame_ms), 200)
+        _range("safety.arm_frames", safety.arm_frames, 1, 1000)
         _range("output.summary_s", self.output.summary_s, 0.0, 3600.0)
         _range("teleop.max_steering_rad", self.teleop.max_steering_rad, 0.0, 1.0)
+        if self.teleop.stale_ms:
+            _range("teleop.stale_ms", self.teleop.stale_ms, max(30, frame_ms), 5000)
+        _range("teleop.override_deadzone", self.teleop.override_deadzone, 0.0, 1.0)
         _range("sim.laps", self.sim.laps, 0.01, 1000.0)
         _range("sim.actuation_delay_ms", self.sim.actuation_delay_ms, 0.0, 1000.0)
         _range("sim.noise_variance", self.sim.noise_variance, 0.0, 1.0)
-        _range("sim.delivered_fps", self.sim.delivered_fps, 0.0, float(self.camera.fps))
+        _range("sim.delivered_fps", self.sim.delivered_fps, 0.0, float(camera.fps))
         return self
 
 
@@ -187,9 +215,10 @@ def _set(config: RunConfig, dotted: str, value: object) -> None:
     setattr(section, key, value)
 
 
-def _range(key: str, value: float, low: float, high: float) -> None:
+def _range(key: str, value: float, low: float, high: float, limits: str = "") -> None:
     if not (low <= value <= high) or (isinstance(value, float) and not math.isfinite(value)):
-        raise ConfigError(f"{key} = {value!r} is out of range; allowed {low} … {high}")
+        set_by = f" (set by {limits})" if limits else ""
+        raise ConfigError(f"{key} = {value!r} is out of range; allowed {low:.4g} … {high:.4g}{set_by}")
 
 
 def _choice(key: str, value, allowed: tuple) -> None:

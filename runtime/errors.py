@@ -50,3 +50,7 @@ class SourceEnded(RuntimeFault):
 
 class UnsafeOutput(RuntimeFault):
     """The policy produced a non-finite steering angle."""
+
+
+class SafetyFault(RuntimeFault):
+    """A safety layer is gone (the watchdog, the guard): the car was stopped; edge-run ends."""

@@ -44,14 +44,16 @@ class SourceInfo:
     depth_units_m: float
     intrinsics: Intrinsics | None = None
     realtime: bool = True  # False for recordings played frame by frame
+    serial: str = ""  # the camera's serial number, where it has one
 
 
 class FrameSource(Protocol):
     """A context manager that yields framesets.
 
     `read(timeout_s)` blocks until the newest fresh frameset (never an older one than the last
-    returned) and raises SourceStalled after `timeout_s`, SourceEnded at the end of a
-    recording. `reopen()` tries to recover after a stall (a camera that came back).
+    returned) and raises SourceStalled after `timeout_s` (or on any fault of the device, such
+    as an unplug), SourceEnded at the end of a recording. `reopen()` tries to recover after a
+    stall (a camera that came back); `info` then describes what came back.
     """
 
     info: SourceInfo

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from edge.metadata import MetadataError, ModelMetadata, read_metadata
+from edge.metadata import MetadataError, ModelMetadata, check_graph, read_metadata
 from runtime.config import ModelSettings
 from runtime.errors import ModelError, ModelMismatch
 from runtime.frames import Frameset, SourceInfo
@@ -54,8 +54,13 @@ class OnnxPolicy:
         self.session = ort.InferenceSession(
             str(path), options or session_options(threads), providers=["CPUExecutionProvider"]
         )
+        try:  # the graph must be what its metadata says, before anything is opened
+            check_graph(self.metadata, self.session, f"model {path}")
+        except MetadataError as error:
+            raise ModelError(f"{error}; re-export the model") from None
         self.path = path
         meta = self.metadata
+        self.steering_limits_rad = tuple(meta.steering_limits_rad)
         self._state = [np.zeros(spec.shape, np.float32) for spec in meta.state]
         self._outputs = ["steering"] + [spec.output for spec in meta.state]
         self._feeds: dict[str, np.ndarray] = {

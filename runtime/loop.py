@@ -1,9 +1,9 @@
 """The drive loop: driven by frames, one policy step and one command per fresh frameset.
 
 frame source → policy (preprocessing + inference in one onnxruntime call) → VESC command.
-Every way out of `run` leaves the car at zero duty and neutral servo: the loop stops it on
-every way out and on every failure, the watchdog when commands go stale, the Vesc context on
-exit.
+The car moves only while `runtime.arming` says so. Every way out of `run` leaves the car
+stopped: the loop stops it on every failure and on the way out, the watchdog when commands go
+stale, the Vesc when it closes, the guard process when edge-run dies or freezes.
 """
 
 from __future__ import annotations
@@ -14,15 +14,16 @@ import threading
 import time
 from dataclasses import dataclass
 
+from runtime.arming import Arming
 from runtime.config import RunConfig
-from runtime.errors import SourceEnded, SourceStalled, UnsafeOutput
+from runtime.errors import SafetyFault, SourceEnded, SourceStalled, UnsafeOutput
 from runtime.frames import Frameset, FrameSource
+from runtime.gamepad import PadState
 from runtime.telemetry import Telemetry, summary_line
 from runtime.vesc import Command, Vesc
 from runtime.watchdog import Watchdog
 
 REOPEN_AFTER_S = 1.0  # a camera silent this long is closed and opened again
-NON_REALTIME_STALE_MS = 5000  # the watchdog with recordings and the simulator (see DriveLoop.run)
 say_now = functools.partial(print, flush=True)  # a line for the terminal or the journal, not held back
 
 
@@ -35,7 +36,7 @@ class LoopResult:
 
 
 class StopRequest:
-    """Set by a signal handler (or a test); the loop finishes its step and exits."""
+    """Set by a signal handler, the watchdog or a test; the loop finishes its step and exits."""
 
     def __init__(self):
         self.event = threading.Event()
@@ -52,9 +53,11 @@ class StopRequest:
 class DriveLoop:
     """`run(max_steps)` steps until `max_steps`, a stop request or the end of a recording.
 
-    One step: the next fresh frameset (a stall stops the car), the drops before it, the
-    policy's steering (checked, rate-limited), the command (moving only once armed), the
-    telemetry row, now and then a summary line.
+    One step: the person's gamepad (when there is one), the next fresh frameset (a stall stops
+    the car), the drops before it, the steering (the policy's, or the person's when they
+    override; refused when not finite; within the model's limits; rate-limited), the arming
+    decision and the command, the guard's heartbeat, the telemetry row, now and then a summary.
+    `stale_ms` is the watchdog's limit (default `safety.stale_ms`).
     """
 
     def __init__(
@@ -68,6 +71,11 @@ class DriveLoop:
         stop: StopRequest | None = None,
         print_fn=say_now,
         clock=time.perf_counter,
+        arming: Arming | None = None,
+        gamepad=None,
+        stale_ms: float | None = None,
+        steering_limits_rad: tuple[float, float] = (-math.inf, math.inf),
+        notifier=None,
     ):
         self.source, self.policy, self.vesc, self.config = source, policy, vesc, config
         self.telemetry = telemetry if telemetry is not None else Telemetry()
@@ -75,28 +83,34 @@ class DriveLoop:
         self.stop = stop if stop is not None else StopRequest()
         self.print = print_fn
         self.clock = clock
+        safety = config.safety
+        self.arming = arming or Arming(safety.require_arm, safety.arm_frames, deadman=gamepad is not None)
+        self.gamepad = gamepad
+        self.stale_ms = stale_ms or safety.stale_ms
+        self.steering_limits_rad = steering_limits_rad
+        self.notifier = notifier  # systemd's watchdog, told every step that the loop is alive
 
     def run(self, max_steps: int | None = None) -> LoopResult:
-        """Exceptions (UnsafeOutput from a NaN steering, any bug) propagate after the car was
-        stopped."""
+        """Exceptions (UnsafeOutput from a NaN steering, a SafetyFault, any bug) propagate after
+        the car was stopped."""
         self.result = LoopResult()
-        self._valid_steps = 0
         self._last_frame_number: int | None = None
         self._last_steering, self._last_time_s = 0.0, None
         self._stalled_since_s = 0.0
+        self._stops_seen = self.vesc.stops
+        self._armed = False
+        self._pad_problem = ""
         self._summary_from, self._next_summary_s = 0, self.clock() + self.config.output.summary_s
-        # A source played frame by frame (a recording, the simulator in lockstep) is not bound
-        # to the wall clock: a frame slow to render or decode is not a hung loop, and a stop
-        # there would reach the simulated car. A hung loop is still caught, later.
-        stale_ms = self.config.safety.stale_ms if self.source.info.realtime else NON_REALTIME_STALE_MS
-        with Watchdog(self.vesc, stale_ms) as self._watchdog:
-            self._interruptions = self._count_interruptions()
+        watchdog = Watchdog(self.vesc, self.stale_ms, on_failure=self.stop.set)
+        with watchdog as self._watchdog:
             try:
                 while not self.stop.is_set() and (max_steps is None or self.result.steps < max_steps):
                     if not self._step():
                         break
             finally:
-                self.vesc.stop()  # first thing on every way out, exceptions included
+                self.vesc.stop("the loop ended")  # first thing on every way out, exceptions included
+        if self._watchdog.failure:
+            raise SafetyFault(f"{self._watchdog.failure}; the car was stopped")
         if self.stop.is_set():
             self.result.reason = self.stop.reason
         return self.result
@@ -105,10 +119,14 @@ class DriveLoop:
         """One frameset → one command; False at the end of a recording."""
         clock = self.clock
         started_s = clock()
+        self._check_safety_layers()
+        if self.notifier is not None:
+            self.notifier.alive()
+        pad = self._poll_gamepad()
         try:
             frameset = self.source.read(self.config.camera.timeout_ms / 1000.0)
-        except SourceStalled:
-            self._on_stall(started_s)
+        except SourceStalled as stall:
+            self._on_stall(started_s, str(stall))
             return True
         except SourceEnded as ended:
             self.result.reason = str(ended) or "end of recording"
@@ -116,9 +134,9 @@ class DriveLoop:
         ready_s = clock()
         self._stalled_since_s = 0.0
         drops = self._count_drops(frameset)
-        steering = self._steer(frameset, ready_s)
+        steering = self._steer(frameset, ready_s, pad)
         inferred_s = clock()
-        command = self._command(steering)
+        command = self._command(steering, pad)
         written_s = clock()
         self._log(frameset, command, steering, drops, (started_s, ready_s, inferred_s, written_s))
         self.result.steps += 1
@@ -126,16 +144,37 @@ class DriveLoop:
             self._summarize(written_s)
         return True
 
-    def _on_stall(self, started_s: float) -> None:
-        """Stale frames: stop, forget the state, re-arm only on fresh frames. A camera silent
-        for REOPEN_AFTER_S is restarted (it may have been unplugged)."""
-        self.vesc.stop()
+    def _check_safety_layers(self) -> None:
+        """The watchdog must be there: without it, end (the way out stops the car). A guard
+        that is gone is noticed at the next heartbeat (Vesc.beat raises)."""
+        if not self._watchdog.alive:
+            reason = self._watchdog.failure or "the watchdog thread is gone"
+            raise SafetyFault(f"{reason}; the car was stopped")
+
+    def _poll_gamepad(self) -> PadState | None:
+        """The person's state; a stale, dropped or vanished gamepad stops the car (once)."""
+        if self.gamepad is None:
+            return None
+        pad = self.gamepad.poll()
+        if pad.problem and pad.problem != self._pad_problem:
+            self.vesc.stop(pad.problem)
+        self._pad_problem = pad.problem
+        return pad
+
+    def _on_stall(self, started_s: float, reason: str) -> None:
+        """Stale frames: stop, forget the state, wait for fresh frames (and a person). A camera
+        silent for REOPEN_AFTER_S is restarted (it may have been unplugged) and checked against
+        the model again."""
+        self.vesc.stop(f"camera stalled ({reason})")
+        self.vesc.beat(driving=False)
         self.policy.reset()
         self.result.stalls += 1
         self._stalled_since_s = self._stalled_since_s or started_s
-        self._valid_steps, self._last_frame_number = 0, None
+        self._last_frame_number = None
+        self._update_arming(valid_step=False, pad=None)
         if self.clock() - self._stalled_since_s >= REOPEN_AFTER_S:
-            self.source.reopen()
+            if self.source.reopen():
+                self.policy.check_source(self.source.info)  # the camera that came back must fit
             self._stalled_since_s = 0.0
 
     def _count_drops(self, frameset: Frameset) -> int:
@@ -147,12 +186,17 @@ class DriveLoop:
         self.result.drops += drops
         return drops
 
-    def _steer(self, frameset: Frameset, ready_s: float) -> float:
-        """The policy's steering angle, refused when not finite, then rate-limited."""
+    def _steer(self, frameset: Frameset, ready_s: float, pad: PadState | None) -> float:
+        """The policy's steering angle (the person's when they override), refused when not
+        finite, kept within the model's limits, then rate-limited."""
         steering = self.policy.step(frameset)
+        if pad is not None and pad.override:
+            steering = pad.steering_rad
         if not math.isfinite(steering):
             self.policy.reset()
             raise UnsafeOutput(f"model produced steering {steering} at frame {frameset.frame_number}")
+        low, high = self.steering_limits_rad
+        steering = min(max(steering, low), high)
         max_rate = self.config.steering.max_rate_rad_s
         if max_rate > 0 and self._last_time_s is not None:
             limit = max_rate * (ready_s - self._last_time_s)
@@ -160,22 +204,29 @@ class DriveLoop:
         self._last_steering, self._last_time_s = steering, ready_s
         return steering
 
-    def _count_interruptions(self) -> tuple[int, int]:
-        return self._watchdog.fired, self.vesc.reconnects
+    def _update_arming(self, valid_step: bool, pad: PadState | None) -> bool:
+        """Tells the arming rule what happened since the last step; makes the Vesc follow it."""
+        vesc = self.vesc
+        stop_reason = ""
+        if vesc.stops != self._stops_seen:  # stopped since the last step, by anyone
+            stop_reason, self._stops_seen = vesc.last_stop_reason, vesc.stops
+        deadman = None if pad is None or pad.problem else pad.deadman  # a stale pad tells nothing
+        released = pad is not None and pad.released
+        armed = self.arming.update(valid_step, stop_reason, deadman, vesc.fault(), released)
+        if armed and not vesc.may_move and not vesc.allow_motion(self._stops_seen):
+            armed = False  # a stop came in between: the next step learns why
+        elif not armed and vesc.may_move:
+            vesc.stop(self.arming.reason)
+            self._stops_seen = vesc.stops
+        return armed
 
-    def _command(self, steering: float) -> Command | None:
-        """Servo always; duty only once `arm_frames` valid steps passed since the start or the
-        last stop behind the loop's back (watchdog, reconnect). None while the port is down."""
-        interruptions = self._count_interruptions()
-        if interruptions != self._interruptions:
-            self._interruptions = interruptions
-            self._valid_steps = 0
-        self._valid_steps += 1
-        armed = self._valid_steps > self.config.safety.arm_frames
-        command = self.vesc.drive(steering, moving=armed, throttle=self.policy.throttle)
-        if command is None:
-            self._valid_steps = 0  # port down: nothing was sent
-        self._armed = armed and command is not None
+    def _command(self, steering: float, pad: PadState | None) -> Command | None:
+        """Servo always; duty only while armed. None while the port is down."""
+        armed = self._update_arming(valid_step=True, pad=pad)
+        throttle = pad.throttle if pad is not None and pad.override else self.policy.throttle
+        command = self.vesc.drive(steering, moving=armed, throttle=throttle)
+        self._armed = armed and command is not None and self.vesc.may_move
+        self.vesc.beat(driving=self._armed)
         return command
 
     def _log(self, frameset: Frameset, command: Command | None, steering: float, drops: int, times) -> None:
@@ -193,13 +244,22 @@ class DriveLoop:
         row["duty"] = command.duty if command else 0.0
         row["drops"] = drops
         row["armed"] = self._armed
+        row["stops"] = self.vesc.stops
+        values = self.vesc.values
+        if values is not None:
+            row["vesc_voltage_v"], row["vesc_erpm"] = values.voltage_in_v, values.erpm
+            row["vesc_current_a"], row["vesc_fault"] = values.current_motor_a, values.fault_code
+        else:
+            row["vesc_voltage_v"] = row["vesc_erpm"] = row["vesc_current_a"] = math.nan
+            row["vesc_fault"] = 0
         self.telemetry.commit()
         if self.recorder is not None:
-            self.recorder.write(frameset, steering, command)
+            self.recorder.write(frameset, steering, command, values)
 
     def _summarize(self, now_s: float) -> None:
         telemetry = self.telemetry
         rows = telemetry.recent(telemetry.count - self._summary_from)
-        self.print(summary_line(rows, self.config.output.summary_s, self.result.stalls))
+        state = self.arming.status if not self._armed else "ARMED"
+        self.print(summary_line(rows, self.config.output.summary_s, self.result.stalls, state))
         self._summary_from = telemetry.count
         self._next_summary_s = now_s + self.config.output.summary_s

@@ -20,6 +20,10 @@ from runtime.frames import Frameset, SourceInfo
 RECORDING_SUFFIXES = (".bag", ".db3")
 
 
+def _info(device, field) -> str:
+    return device.get_info(field) if device.supports(field) else ""
+
+
 def _intrinsics(profile) -> Intrinsics:
     intr = profile.as_video_stream_profile().get_intrinsics()
     return Intrinsics(intr.width, intr.height, intr.fx, intr.fy, intr.ppx, intr.ppy)
@@ -123,6 +127,10 @@ class RealSenseSource:
             sensor.start(self._syncer)
             self._sensors.append(sensor)
         name = device.get_info(rs.camera_info.name) if device.supports(rs.camera_info.name) else "camera"
+        serial = _info(device, rs.camera_info.serial_number)
+        # From now on only this camera: another one plugged in after an unplug may sit
+        # elsewhere on the car, with other intrinsics, and is not what the run was checked on.
+        self.serial = self.serial or serial
         self.info = SourceInfo(
             name=f"RealSense {name}",
             width=self.width,
@@ -132,6 +140,7 @@ class RealSenseSource:
             depth_aligned_to_color=self.align_depth,
             depth_units_m=depth_units_m,
             intrinsics=_intrinsics(color_profile),
+            serial=serial,
         )
         self._last_frame_number = -1
 
@@ -150,16 +159,20 @@ class RealSenseSource:
             remaining_ms = int((deadline - time.monotonic()) * 1000)
             if remaining_ms <= 0:
                 raise SourceStalled(f"no fresh frameset from the camera within {timeout_s * 1000:.0f} ms")
-            ok, frames = self._syncer.try_wait_for_frames(remaining_ms)
-            if not ok:
-                continue
-            frameset = _to_frameset(frames, self._align)
+            try:
+                ok, frames = self._syncer.try_wait_for_frames(remaining_ms)
+                if not ok:
+                    continue
+                frameset = _to_frameset(frames, self._align)
+            except RuntimeError as error:  # librealsense during an unplug, a failed align, …
+                raise SourceStalled(f"camera error: {error}") from None
             if frameset is not None and frameset.frame_number != self._last_frame_number:
                 self._last_frame_number = frameset.frame_number
                 return frameset
 
     def reopen(self) -> bool:
-        """After a stall: close, find the camera again and restart. False if it is not back."""
+        """After a stall: close, find the same camera (serial number) again and restart. False
+        if it is not back."""
         self._close()
         try:
             self._open()

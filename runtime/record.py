@@ -12,11 +12,13 @@ from pathlib import Path
 
 import numpy as np
 
-from edge.episodes import FIELDS, FORMAT, FORMAT_VERSION
+from edge.episodes import FIELDS, FORMAT, FORMAT_VERSION, VESC_FIELDS
 from runtime.frames import Frameset, SourceInfo
 from runtime.vesc import Command
+from runtime.vesc_protocol import Values
 
 CHUNK_FRAMES = 32
+NO_VALUES = (np.nan, np.nan, np.nan)
 
 
 class EpisodeRecorder:
@@ -58,11 +60,15 @@ class EpisodeRecorder:
         self._write_meta()
         return self
 
-    def write(self, frameset: Frameset, steering_rad: float, command: Command | None) -> None:
+    def write(
+        self, frameset: Frameset, steering_rad: float, command: Command | None, values: Values | None = None
+    ) -> None:
+        """One frameset with the command sent for it and the VESC's last report (`values`)."""
         servo = command.servo if command else np.nan
         duty = command.duty if command else 0.0
         erpm = command.erpm if command else 0.0
-        self._pending.append((frameset, steering_rad, servo, duty, erpm))
+        vesc = (values.voltage_in_v, values.erpm, values.current_motor_a) if values else NO_VALUES
+        self._pending.append((frameset, steering_rad, servo, duty, erpm, *vesc))
         if len(self._pending) >= CHUNK_FRAMES:
             self._hand_over()
 
@@ -89,7 +95,7 @@ class EpisodeRecorder:
             }
             if batch[0][0].depth is not None:
                 arrays["depth"] = np.stack([item[0].depth for item in batch])
-            for index, name in enumerate(FIELDS[2:], start=1):
+            for index, name in enumerate(FIELDS[2:] + VESC_FIELDS, start=1):
                 arrays[name] = np.array([item[index] for item in batch], np.float32)
             # Uncompressed: zlib at 60 MB/s of raw frames would need a core of its own.
             np.savez(self.directory / f"chunk-{self.chunks:05d}.npz", **arrays)

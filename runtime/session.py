@@ -1,102 +1,238 @@
-"""One run of the car: a driver, a frame source and an actuator, opened in order, driven by the
-loop, closed in reverse, each exit leaving the car stopped. `edge-run` (the car, recordings, dry
-runs) and the simulator (`edge.sim`, which brings its own source and VESC) both call
-`run_session`; nothing here knows which source or actuator it was given.
+"""One run of the car: a driver, a frame source and the VESC (or a sink), opened in order,
+driven by the loop, closed in reverse, each exit leaving the car stopped. `edge-run` (the car,
+recordings, dry runs) and the simulator (`edge.sim`, which brings its own source and VESC) both
+call `run_session`; nothing here knows which source it was given.
 """
 
 from __future__ import annotations
 
+import os
+import queue
 import signal
+import sys
+import threading
+import time
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
+from runtime.arming import Arming
 from runtime.config import RunConfig
+from runtime.control import Control, ControlServer, socket_path
 from runtime.errors import ConfigError
 from runtime.frames import FrameSource
 from runtime.inference import OnnxPolicy
 from runtime.loop import DriveLoop, LoopResult, StopRequest, say_now
+from runtime.systemd import Notifier
 from runtime.telemetry import Telemetry
 from runtime.vesc import Vesc
+from runtime.vesc_protocol import APPCONF_LAYOUT_SINCE
 
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+# Every signal that would otherwise end the process without a word to the VESC stops the car
+# from the handler and ends the loop, like SIGTERM. (SIGKILL, SIGSTOP and crashes in native
+# code cannot be handled here: the guard process covers those.)
+STOP_SIGNALS = (
+    signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT, signal.SIGABRT,
+    signal.SIGUSR1, signal.SIGUSR2, signal.SIGALRM, signal.SIGPIPE,
+)  # fmt: skip
+REQUESTED_STOPS = ("SIGINT", "SIGTERM")  # a person or the service manager asked: exit 0
+NON_REALTIME_STALE_MS = 5000  # watchdog and guard for sources played frame by frame (see below)
+FIRMWARE_WAIT_S = 0.5  # how long the VESC may take to tell its firmware and timeout
+SAFE_VESC_TIMEOUT_MS = 250
+
+
+def warn_now(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
 
 
 @dataclass
 class SessionOutcome:
     result: LoopResult
     telemetry: np.ndarray  # the last rows of telemetry (up to the ring buffer's size)
+    final_stop_delivered: bool = True
+
+
+def is_pseudo_terminal(port: str | None) -> bool:
+    """A pseudo-terminal (the simulator's virtual VESC, the benchmarks, the tests), not a car."""
+    return port is not None and os.path.realpath(port).startswith(("/dev/pts/", "/dev/pty"))
 
 
 def open_driver(config: RunConfig):
-    """The model (`model.path`), or a human on a gamepad (`teleop.device`); and the frame spec
-    the source must deliver (the model's, or the camera's default for a human)."""
+    """(driver, the frame spec the source must deliver, the person's gamepad or None): the model
+    (`model.path`), with the gamepad (`teleop.device`) as its dead-man when one is given; or,
+    with a gamepad and no model, the person drives."""
     from edge.preprocess import FrameSpec
 
+    gamepad = None
     if config.teleop.device:
-        from runtime.gamepad import Gamepad
+        from runtime.gamepad import Gamepad, HumanDriver
 
-        return Gamepad(config.teleop), FrameSpec()
+        gamepad = Gamepad(config.teleop)
+        if not config.model.path:
+            return HumanDriver(gamepad), FrameSpec(), gamepad
     if not config.model.path:
         raise ConfigError("model.path: give the exported model (--model model.onnx), or --teleop DEVICE")
     policy = OnnxPolicy(config.model.path, threads=config.model.threads)
-    return policy, policy.metadata.frame
+    return policy, policy.metadata.frame, gamepad
 
 
 @contextmanager
 def stop_on_signals(stop: StopRequest, vesc: Vesc):
-    """SIGINT/SIGTERM stop the car at once (from the handler) and end the loop; the previous
-    handlers come back on exit."""
+    """Each of STOP_SIGNALS stops the car and ends the loop; the previous handlers come back
+    on exit. A handler runs on the main thread between two bytecodes, possibly halfway through
+    a command being written: it refuses all further motion at once and wakes a thread that
+    sends the stop as soon as that write is done, so no command it interrupted can follow the
+    stop on the wire."""
+    pending: queue.SimpleQueue = queue.SimpleQueue()  # reentrant: safe to put from a handler
+
+    def send_stops():
+        while (reason := pending.get()) is not None:
+            vesc.stop(reason)
 
     def handle(signum, _frame):
-        vesc.stop()
-        stop.set(f"signal {signal.Signals(signum).name}")
+        reason = f"signal {signal.Signals(signum).name}"
+        vesc.refuse_motion()
+        stop.set(reason)
+        pending.put(reason)
 
+    sender = threading.Thread(target=send_stops, name="signal-stop", daemon=True)
+    sender.start()
     previous = {signum: signal.signal(signum, handle) for signum in STOP_SIGNALS}
     try:
         yield
     finally:
         for signum, handler in previous.items():
             signal.signal(signum, handler)
+        pending.put(None)
+        sender.join(timeout=1.0)
+
+
+def check_vesc_timeout(vesc: Vesc, say, warn) -> None:
+    """The VESC's own communication timeout is the last line of defence (a hung computer, a
+    lost USB link): say what it is, and warn loudly when it cannot be confirmed or is long."""
+    deadline = time.monotonic() + FIRMWARE_WAIT_S
+    while (vesc.firmware is None or vesc.app_timeout is None) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    firmware, timeout = vesc.firmware, vesc.app_timeout
+    advice = (
+        f"set App Settings → General → Timeout to {SAFE_VESC_TIMEOUT_MS} ms or less, with a brake current, "
+        "in VESC Tool (docs/car.md)"
+    )
+    if firmware is None:
+        warn(
+            f"edge-run: WARNING: the VESC did not tell its firmware version; timeout not confirmed: {advice}"
+        )
+        return
+    if timeout is None or (firmware.major, firmware.minor) < APPCONF_LAYOUT_SINCE:
+        warn(
+            f"edge-run: WARNING: VESC firmware {firmware.version} did not report its communication timeout "
+            f"in a layout this version reads; not confirmed: {advice}"
+        )
+        return
+    if not 0 < timeout.timeout_ms <= SAFE_VESC_TIMEOUT_MS:
+        keeps = "forever" if timeout.timeout_ms == 0 else f"for {timeout.timeout_ms} ms"
+        warn(f"edge-run: WARNING: the VESC keeps its last command {keeps} when commands stop: {advice}")
+        return
+    say(
+        f"edge-run: VESC firmware {firmware.version} {firmware.hardware}, communication timeout "
+        f"{timeout.timeout_ms} ms, brake {timeout.brake_current_a:g} A"
+    )
 
 
 def run_session(
     config: RunConfig,
     driver,
     source: FrameSource,
-    vesc: Vesc,
+    port: str | None,
+    gamepad=None,
     max_steps: int | None = None,
     say=say_now,
+    warn=warn_now,
+    notice: str = "",
 ) -> SessionOutcome:
     """Opens the driver and the source, refuses a source the driver cannot use before the VESC
-    is opened, opens the VESC, telemetry and recording, and runs the loop. Raises the
-    RuntimeFaults edge-run reports; whatever happens, the car is stopped before this returns."""
+    is opened, opens the VESC on `port` (None: a sink that only records the commands), the
+    control channel, telemetry and recording, and runs the loop; `notice` is said (on stderr)
+    once the VESC is open. Raises the RuntimeFaults edge-run reports; whatever happens, the car
+    is stopped before this returns."""
     stop = StopRequest()
-    human = not isinstance(driver, OnnxPolicy)
+    safety = config.safety
     telemetry = Telemetry(config.output.telemetry or None)
-    with ExitStack() as stack:
-        stack.enter_context(driver)
-        stack.enter_context(source)
-        driver.check_source(source.info)  # refuse before the VESC is even opened
-        stack.enter_context(vesc)
-        stack.enter_context(stop_on_signals(stop, vesc))
-        stack.enter_context(telemetry)
-        recorder = None
-        if config.output.record:
-            from runtime.record import EpisodeRecorder
+    opened: Vesc | None = None
+    try:
+        with ExitStack() as stack:
+            stack.enter_context(driver)
+            if gamepad is not None:
+                stack.enter_context(gamepad)
+            stack.enter_context(source)
+            driver.check_source(source.info)  # refuse before the VESC is even opened
+            practice = port is None or is_pseudo_terminal(port)
+            if not safety.require_arm and not practice:
+                raise ConfigError(
+                    f"safety.require_arm = false is for the simulator and benchmarks only; a VESC on "
+                    f"{port} moves only when a person arms it"
+                )
+            # A source played frame by frame (a recording, the simulator in lockstep) is not bound
+            # to the wall clock: a frame slow to render or decode is not a hung loop, and a stop
+            # there would reach the simulated car. Never so for a real VESC.
+            stale_ms = NON_REALTIME_STALE_MS if practice and not source.info.realtime else safety.stale_ms
+            vesc = Vesc(
+                port, config.steering, config.speed, config.vesc.baud,
+                guard_stale_ms=stale_ms if safety.guard and port is not None else None,
+                values_hz=config.vesc.values_hz, min_voltage=config.vesc.min_voltage,
+            )  # fmt: skip
+            opened = stack.enter_context(vesc)
+            if notice:
+                warn(notice)
+            if port is not None:
+                check_vesc_timeout(vesc, say, warn)
+            stack.enter_context(stop_on_signals(stop, vesc))
+            arming = Arming(safety.require_arm, safety.arm_frames, deadman=gamepad is not None)
+            if safety.require_arm:
+                stack.enter_context(ControlServer(socket_path(safety.control_socket), Control(arming, vesc)))
+            stack.enter_context(telemetry)
+            recorder = _recorder(config, driver, source, stack, say)
+            info = source.info
+            say(f"edge-run: {_who(config, driver, gamepad)} on {info.name} {info.width}x{info.height}"
+                f"@{info.fps:g}, {vesc.description}")  # fmt: skip
+            say(f"edge-run: {arming.status}")
+            notifier = Notifier()
+            stack.callback(notifier.close)
+            loop = DriveLoop(
+                source, driver, vesc, config, telemetry, recorder, stop, print_fn=say, arming=arming,
+                gamepad=gamepad, stale_ms=stale_ms, steering_limits_rad=driver.steering_limits_rad,
+                notifier=notifier if notifier.active else None,
+            )  # fmt: skip
+            notifier.ready(arming.status)
+            result = loop.run(max_steps)
+    finally:
+        if opened is not None and not opened.final_stop_delivered:
+            warn(
+                f"edge-run: error: the final stop did not reach {opened.description}; the motor is held "
+                "only by the VESC's own timeout"
+            )
+    return SessionOutcome(result, telemetry.recent(len(telemetry.rows)).copy(), vesc.final_stop_delivered)
 
-            extra = {} if human else {"model": str(driver.path), "architecture": driver.metadata.architecture}
-            recorder = EpisodeRecorder(
-                config.output.record, source.info, driver="human" if human else "model", extra=extra
-            )
-            stack.callback(
-                lambda: say(f"edge-run: recorded {recorder.frames} frames to {recorder.directory}")
-            )
-            stack.enter_context(recorder)
-        who = f"teleop {config.teleop.device}" if human else driver.name
-        info = source.info
-        say(f"edge-run: {who} on {info.name} {info.width}x{info.height}@{info.fps:g}, VESC {vesc.port_name}")
-        loop = DriveLoop(source, driver, vesc, config, telemetry, recorder, stop, print_fn=say)
-        result = loop.run(max_steps)
-    return SessionOutcome(result, telemetry.recent(len(telemetry.rows)).copy())
+
+def _who(config: RunConfig, driver, gamepad) -> str:
+    if gamepad is None:
+        return driver.name
+    if isinstance(driver, OnnxPolicy):
+        return f"{driver.name} (dead-man on {config.teleop.device})"
+    return f"teleop {config.teleop.device}"
+
+
+def _recorder(config: RunConfig, driver, source: FrameSource, stack: ExitStack, say):
+    if not config.output.record:
+        return None
+    from runtime.record import EpisodeRecorder
+
+    human = not isinstance(driver, OnnxPolicy)
+    extra = {} if human else {"model": str(driver.path), "architecture": driver.metadata.architecture}
+    recorder = EpisodeRecorder(
+        Path(config.output.record), source.info, driver="human" if human else "model", extra=extra
+    )
+    stack.callback(lambda: say(f"edge-run: recorded {recorder.frames} frames to {recorder.directory}"))
+    return stack.enter_context(recorder)

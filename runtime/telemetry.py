@@ -23,7 +23,12 @@ ROW = np.dtype(
         ("servo", "<f4"),
         ("duty", "<f4"),
         ("drops", "<i4"),  # frames missed before this one (frame-number gap)
-        ("armed", "u1"),
+        ("armed", "u1"),  # the car could move at this step
+        ("stops", "<i4"),  # stops so far (the loop's, the watchdog's, a person's, …)
+        ("vesc_voltage_v", "<f4"),  # the VESC's last COMM_GET_VALUES reply (NaN before the first)
+        ("vesc_erpm", "<f4"),
+        ("vesc_current_a", "<f4"),
+        ("vesc_fault", "u1"),
     ]
 )
 CHUNK_ROWS = 256
@@ -95,16 +100,19 @@ def read_telemetry(path: str | Path) -> np.ndarray:
     return np.fromfile(path, dtype=dtype)
 
 
-def summary_line(rows: np.ndarray, seconds: float, stalls: int) -> str:
-    """fps, latency percentiles, drops, state: one line for stdout or the journal."""
+def summary_line(rows: np.ndarray, seconds: float, stalls: int, state: str = "") -> str:
+    """fps, latency percentiles, drops, battery, state: one line for stdout or the journal.
+    `state` is the arming status (default: ARMED or disarmed from the last row)."""
     if len(rows) == 0:
         return f"no frames in the last {seconds:.1f} s; stalls {stalls}"
     total = rows["total_ms"]
     infer = rows["infer_ms"]
-    state = "ARMED" if rows["armed"][-1] else "disarmed"
+    state = state or ("ARMED" if rows["armed"][-1] else "disarmed")
+    voltage = rows["vesc_voltage_v"][-1]
+    battery = f" | {voltage:.1f} V" if np.isfinite(voltage) else ""
     return (
         f"{len(rows) / seconds:5.1f} fps | e2e p50 {np.percentile(total, 50):5.2f} "
         f"p99 {np.percentile(total, 99):5.2f} ms | infer p50 {np.percentile(infer, 50):5.2f} ms | "
         f"drops {int(rows['drops'].sum())} | stalls {stalls} | steer {rows['steering_rad'][-1]:+.3f} rad "
-        f"| duty {rows['duty'][-1]:.3f} | {state}"
+        f"| duty {rows['duty'][-1]:.3f}{battery} | {state}"
     )

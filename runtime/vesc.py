@@ -1,10 +1,17 @@
 """The VESC over USB serial: servo and duty/ERPM commands, always able to stop the car.
 
-The bytes are `runtime.vesc_protocol`'s (pyvesc's encoding).
+The bytes are `runtime.vesc_protocol`'s (pyvesc's encoding). Every write goes through one lock,
+shared by the loop, the watchdog, the reader, the control channel and the signal handlers.
+
+Stops latch: after any stop (the loop's, the watchdog's, a signal's, a reconnect, a write
+timeout, a VESC fault, the guard, a person's STOP) no command moves the car until the loop
+allows motion again, which it does only when a person arms it. `stops` counts them and
+`last_stop_reason` says why, so the loop can tell a stop behind its back.
 """
 
 from __future__ import annotations
 
+import collections
 import threading
 import time
 from dataclasses import dataclass
@@ -12,8 +19,29 @@ from dataclasses import dataclass
 import serial
 
 from runtime.config import SpeedSettings, SteeringSettings
-from runtime.errors import ActuatorError
-from runtime.vesc_protocol import encode_duty, encode_erpm, encode_servo
+from runtime.errors import ActuatorError, SafetyFault
+from runtime.guard import Guard, GuardLost
+from runtime.vesc_protocol import (
+    FW_VERSION,
+    GET_APPCONF,
+    GET_VALUES,
+    AppTimeout,
+    Firmware,
+    Values,
+    decode,
+    encode_brake,
+    encode_duty,
+    encode_erpm,
+    encode_request,
+    encode_servo,
+)
+
+WRITE_TIMEOUT_S = 0.05  # a write blocked this long raises: the watchdog's stop is never held longer
+READ_TIMEOUT_S = 0.1  # the reader thread's wait for the VESC's replies
+DRAIN_S = 0.2  # at close: how long the last bytes may take to leave
+BUSY_RETRY_S = 1.0  # at open: a previous edge-run's guard may hold the port for a moment
+REQUEST_VALUES = encode_request(GET_VALUES)
+SINK = "no VESC: commands recorded, not sent"
 
 
 @dataclass(frozen=True, slots=True)
@@ -26,107 +54,282 @@ class Command:
     time_s: float = 0.0
 
 
+def stop_bytes(steering: SteeringSettings, speed: SpeedSettings) -> bytes:
+    """Zero duty and the neutral servo; with `speed.stop = "brake"`, a brake current after."""
+    stop = encode_duty(0.0) + encode_servo(steering.neutral_servo)
+    return stop + encode_brake(speed.brake_current_a) if speed.stop == "brake" else stop
+
+
 class Vesc:
-    """One serial port to the VESC, shared by the loop and the watchdog (all writes locked).
+    """One serial port to the VESC; `port=None` is a sink that keeps the bytes that would have
+    been sent (`sent`), for runs whose frames are not the scene in front of the car.
 
     `drive(steering_rad, moving)` maps and sends one servo + speed command and returns the
     Command sent (None while the port is down: it reconnects by itself, and the first thing
-    sent after reconnecting is zero duty). `stop()` sends zero duty and neutral servo.
-    As a context manager it opens the port and, on exit, stops the car before closing it.
+    sent after reconnecting is a stop). `stop(reason)` sends the stop and latches it.
+    Entering opens the port exclusively, starts the reader (COMM_GET_VALUES replies into
+    `values`; a fault code or a low voltage stops the car) and, with `guard_stale_ms`, the
+    guard process; then it asks the firmware version and communication timeout and stops the
+    car. Leaving stops the car, lets the last bytes leave within a bound and closes the port;
+    `final_stop_delivered` says whether that stop reached the port.
     """
 
     def __init__(
         self,
-        port: str,
+        port: str | None,
         steering: SteeringSettings,
         speed: SpeedSettings,
         baud: int = 115200,
         clock=time.monotonic,
         reconnect_interval_s: float = 0.5,
+        guard_stale_ms: float | None = None,
+        values_hz: float = 0.0,
+        min_voltage: float = 0.0,
     ):
         self.port_name, self.baud = port, baud
         self.steering, self.speed = steering, speed
         self.clock = clock
         self.reconnect_interval_s = reconnect_interval_s
+        self.guard_stale_ms = guard_stale_ms
+        self.values_period_s = 1.0 / values_hz if values_hz else 0.0
+        self.min_voltage = min_voltage
         self._lock = threading.RLock()
         self._port: serial.Serial | None = None
+        self._guard: Guard | None = None
         self._next_reconnect_s = 0.0
-        self.last_command_s = 0.0  # clock time of the last fresh command (not stops)
-        self.stopped = True
-        self.reconnects = 0
+        self._next_values_s = 0.0
         self._closed = False
-        self._stop_bytes = encode_duty(0.0) + encode_servo(steering.neutral_servo)
+        self._may_move = False
+        self._refused = False  # for good: the run is ending (a signal)
+        self._guard_fired_seen = 0
+        self._stop_bytes = stop_bytes(steering, speed)
+        self.last_command_s = 0.0  # clock time of the last fresh command (not stops)
+        self.stopped = False  # the last bytes that reached the port were a stop
+        self.stops = 0
+        self.last_stop_reason = ""
+        self.final_stop_delivered = False
+        self.values: Values | None = None
+        self.values_s = 0.0  # clock time of the last COMM_GET_VALUES reply
+        self.firmware: Firmware | None = None
+        self.app_timeout: AppTimeout | None = None
+        self.sent: collections.deque[bytes] = collections.deque(maxlen=4096)  # the sink's bytes
+
+    @property
+    def is_sink(self) -> bool:
+        return self.port_name is None
+
+    @property
+    def description(self) -> str:
+        return SINK if self.is_sink else f"VESC {self.port_name}"
+
+    # lifecycle
 
     def __enter__(self) -> Vesc:
-        try:
-            self._port = self._open()
-        except (serial.SerialException, OSError) as error:
-            raise ActuatorError(
-                f"VESC port {self.port_name}: cannot open ({error}); check the cable, the udev "
-                "rule (/dev/sensors/vesc) and that no other program holds the port"
-            ) from None
-        self.stop()
+        if not self.is_sink:
+            with self._lock:
+                self._port = self._open_for_good()
+                self._start_guard()
+            self._reader = threading.Thread(target=self._read, name="vesc-reader", daemon=True)
+            self._reader.start()
+            self._write(encode_request(FW_VERSION) + encode_request(GET_APPCONF))
+        self.stop("start")
         return self
 
     def __exit__(self, *exc) -> None:
         with self._lock:
-            self.stop()
-            if self._port is not None:
-                try:
-                    self._port.flush()
-                    self._port.close()
-                except (serial.SerialException, OSError):
-                    pass
-                self._port = None
+            self.final_stop_delivered = self.stop("exit")
             self._closed = True  # no reconnecting after this (e.g. a late signal handler)
+            port, self._port = self._port, None
+        if port is not None:
+            try:
+                port.cancel_read()
+            except (serial.SerialException, OSError):
+                pass
+            self._reader.join(timeout=1.0)
+            self._drain(port)
+            try:
+                port.close()  # outside the lock: a close may wait for the driver
+            except (serial.SerialException, OSError):
+                pass
+        self._stop_guard()
 
     def _open(self) -> serial.Serial:
-        return serial.Serial(self.port_name, self.baud, timeout=0, write_timeout=0.05)
+        return serial.Serial(
+            self.port_name, self.baud, timeout=READ_TIMEOUT_S, write_timeout=WRITE_TIMEOUT_S, exclusive=True
+        )
+
+    def _open_for_good(self) -> serial.Serial:
+        deadline = self.clock() + BUSY_RETRY_S
+        while True:
+            try:
+                return self._open()
+            except (serial.SerialException, OSError) as error:
+                busy = "exclusively lock" in str(error)
+                if busy and self.clock() < deadline:
+                    time.sleep(0.05)
+                    continue
+                if busy:
+                    raise ActuatorError(
+                        f"VESC port {self.port_name} is held by another program (another edge-run, a "
+                        "ROS vesc_driver, a serial console); stop it and start again"
+                    ) from None
+                raise ActuatorError(
+                    f"VESC port {self.port_name}: cannot open ({error}); check the cable, the udev "
+                    "rule (/dev/sensors/vesc) and the dialout group"
+                ) from None
+
+    def _start_guard(self) -> None:
+        if self.guard_stale_ms is not None:
+            self._guard = Guard(self._port.fd, self._stop_bytes, self.guard_stale_ms).__enter__()
+            self._guard_fired_seen = self._guard.fired
+
+    def _stop_guard(self) -> None:
+        guard, self._guard = self._guard, None
+        if guard is not None:
+            guard.__exit__()
+
+    def _drain(self, port: serial.Serial) -> None:
+        """Waits until the driver has sent what is queued, at most DRAIN_S (never tcdrain,
+        which can wait forever on a USB link that stopped)."""
+        deadline = time.monotonic() + DRAIN_S
+        try:
+            while port.out_waiting and time.monotonic() < deadline:
+                time.sleep(0.005)
+        except (serial.SerialException, OSError):
+            pass
+
+    # commands
 
     def drive(self, steering_rad: float, moving: bool, throttle: float = 1.0) -> Command | None:
-        """Servo from the steering angle; when `moving`, duty/ERPM from the speed settings
-        scaled by `throttle` in [0, 1] (a human driver's trigger; 1 for the model)."""
+        """Servo from the steering angle; when `moving` and motion is allowed, duty/ERPM from
+        the speed settings scaled by `throttle` in [0, 1] (a human driver's trigger; 1 for the
+        model). Also asks the VESC for its values now and then."""
         servo = self.steering.servo_for(steering_rad)
         speed = self.speed
-        duty = speed.duty * throttle if moving and speed.mode == "duty" else 0.0
-        erpm = speed.speed_m_s * speed.erpm_per_m_s * throttle if moving and speed.mode == "erpm" else 0.0
-        payload = encode_erpm(erpm) if speed.mode == "erpm" and moving else encode_duty(duty)
         with self._lock:
-            if not self._write(payload + encode_servo(servo)):
-                return None
+            if self._guard is not None and self._guard.fired != self._guard_fired_seen:
+                self._guard_fired_seen = self._guard.fired
+                self._latch("the guard stopped the car: edge-run was frozen")
+            moving = moving and self._may_move and not self._refused
+            duty = speed.duty * throttle if moving and speed.mode == "duty" else 0.0
+            erpm = speed.speed_m_s * speed.erpm_per_m_s * throttle if moving and speed.mode == "erpm" else 0.0
+            payload = encode_erpm(erpm) if speed.mode == "erpm" and moving else encode_duty(duty)
+            payload += encode_servo(servo)
             now = self.clock()
+            if self.values_period_s and now >= self._next_values_s:
+                payload += REQUEST_VALUES
+                self._next_values_s = now + self.values_period_s
+            if not self._write(payload):
+                return None
             self.last_command_s = now
             self.stopped = not moving
         return Command(servo=servo, duty=duty, erpm=erpm, time_s=now)
 
-    def stop(self) -> bool:
-        """Zero duty, neutral servo. True when the bytes reached the port."""
+    def stop(self, reason: str = "stop") -> bool:
+        """The stop bytes, now; latched: nothing moves the car until `allow_motion`. True when
+        the bytes reached the port (or the sink). Never refused, not even while reconnecting."""
         with self._lock:
-            self.stopped = True
-            return self._write(self._stop_bytes)
+            self._latch(reason)
+            delivered = self._write(self._stop_bytes, force=True)
+            if delivered:
+                self.stopped = True
+            return delivered
 
-    def _write(self, payload: bytes) -> bool:
+    def repeat_stop(self) -> bool:
+        """The stop bytes again, for a car already stopped (not a new stop: nothing latches)."""
+        with self._lock:
+            delivered = self._write(self._stop_bytes, force=True)
+            self.stopped = self.stopped or delivered
+            return delivered
+
+    def _latch(self, reason: str) -> None:
+        self._may_move = False
+        self.stops += 1
+        self.last_stop_reason = reason
+
+    def allow_motion(self, stops_seen: int) -> bool:
+        """Lets drive() move the car again, unless a stop came after `stops_seen` (then the
+        caller has not seen it yet, and must not move)."""
+        with self._lock:
+            if self.stops != stops_seen or self._closed or self._refused:
+                return False
+            self._may_move = True
+            return True
+
+    def refuse_motion(self) -> None:
+        """No command moves the car from now on. Safe in a signal handler, which may run in
+        the middle of a write on the same thread: it takes no lock and writes nothing."""
+        self._refused = True
+
+    @property
+    def may_move(self) -> bool:
+        return self._may_move and not self._refused
+
+    def beat(self, driving: bool) -> None:
+        """The guard's heartbeat, once per loop step (raises GuardLost when it is gone)."""
+        guard = self._guard
+        if guard is None:
+            return
+        try:
+            guard.beat(driving)
+        except GuardLost as error:  # the loop's way out stops the car
+            raise SafetyFault(f"{error}; the car was stopped") from None
+
+    def fault(self) -> str:
+        """Why the VESC's own report forbids driving (a fault code, a low battery), or ""."""
+        values = self.values
+        if values is None:
+            return ""
+        if values.fault_code:
+            return f"VESC fault: {values.fault}"
+        if self.min_voltage and values.voltage_in_v < self.min_voltage:
+            return f"battery at {values.voltage_in_v:.1f} V, below vesc.min_voltage = {self.min_voltage} V"
+        return ""
+
+    # the wire
+
+    def _write(self, payload: bytes, force: bool = False) -> bool:
         if self._closed:
             return False
-        if self._port is None and not self._reconnect():
+        if self.is_sink:
+            self.sent.append(payload)
+            return True
+        if self._port is None and not self._reconnect(force):
             return False
         try:
             self._port.write(payload)
             return True
-        except (serial.SerialException, OSError):
+        except serial.SerialTimeoutException:
+            # The link does not drain (a USB stall, a VESC that stopped reading): throw away
+            # what is queued, which can only be older commands, and put the stop in front.
+            self._latch("VESC port: a write timed out; queued commands were discarded")
+            try:
+                self._port.reset_output_buffer()
+                self._port.write(self._stop_bytes)
+            except (serial.SerialException, OSError):
+                return False
+            self.stopped = True
+            return payload == self._stop_bytes  # a stop got through; a drive command did not
+        except (serial.SerialException, OSError) as error:
+            self._latch(f"VESC port lost ({error})")
+            try:
+                self._port.write(self._stop_bytes)  # try a stop before letting the port go
+            except (serial.SerialException, OSError):
+                pass
             self._drop_port()
             return False
 
     def _drop_port(self) -> None:
+        port, self._port = self._port, None
         try:
-            self._port.close()
-        except (serial.SerialException, OSError, AttributeError):
+            port.close()
+        except (serial.SerialException, OSError):
             pass
-        self._port = None
+        self._stop_guard()
         self._next_reconnect_s = self.clock() + self.reconnect_interval_s
 
-    def _reconnect(self) -> bool:
-        if self.clock() < self._next_reconnect_s:
+    def _reconnect(self, force: bool) -> bool:
+        if not force and self.clock() < self._next_reconnect_s:
             return False
         try:
             port = self._open()
@@ -135,10 +338,41 @@ class Vesc:
             self._next_reconnect_s = self.clock() + self.reconnect_interval_s
             return False
         self._port = port
-        self.reconnects += 1
+        self._latch("VESC port reconnected")
         self.stopped = True
+        self._start_guard()
         return True
 
     @property
     def connected(self) -> bool:
-        return self._port is not None
+        return self.is_sink or self._port is not None
+
+    # what the VESC says
+
+    def _read(self) -> None:
+        buffer = b""
+        while not self._closed:
+            port = self._port
+            if port is None:
+                time.sleep(0.05)
+                continue
+            try:  # pyserial's own read (up to READ_TIMEOUT_S); cancel_read() ends it at once
+                buffer += port.read(max(port.in_waiting, 1))
+            except (serial.SerialException, OSError, ValueError, TypeError, AttributeError):
+                time.sleep(0.05)  # the port is being replaced or closed: the writer handles it
+                continue
+            messages, used = decode(buffer)
+            buffer = buffer[used:]
+            for message in messages:
+                self._on_reply(message)
+
+    def _on_reply(self, message) -> None:
+        if isinstance(message, Values):
+            self.values, self.values_s = message, self.clock()
+            reason = self.fault()
+            if reason:
+                self.stop(reason)
+        elif isinstance(message, Firmware):
+            self.firmware = message
+        elif isinstance(message, AppTimeout):
+            self.app_timeout = message

@@ -248,7 +248,9 @@ def _message(payload: bytes) -> Message:
 
 
 def _float32_auto(number: float) -> int:
-    """The firmware's portable float encoding (buffer_append_float32_auto in util/buffer.c)."""
+    """The firmware's portable float encoding (buffer_append_float32_auto in util/buffer.c), of
+    the number as the firmware holds it: a single-precision float."""
+    number = struct.unpack("<f", struct.pack("<f", number))[0]
     if abs(number) < 1.5e-38:
         number = 0.0
     significand, exponent = math.frexp(number)

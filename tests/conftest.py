@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from edge.camera import D435I_NOMINAL, Intrinsics
-from runtime.pty_vesc import PtyVesc
+from tests.support import RawVesc
 
 
 @pytest.fixture
@@ -16,8 +16,9 @@ def intrinsics() -> Intrinsics:
 
 @pytest.fixture
 def wire():
-    """The VESC's end of a pseudo-terminal: `wire.port` is what the runtime opens."""
-    with PtyVesc() as wire:
+    """The VESC's end of a pseudo-terminal, decoded from the raw bytes: `wire.port` is what
+    the runtime opens."""
+    with RawVesc() as wire:
         yield wire
 
 

@@ -1,9 +1,15 @@
-"""What the tests share: fakes (a frame source, a scripted policy), recorded episodes and test
-images. The VESC's end of a pseudo-terminal is the product's own `runtime.pty_vesc.PtyVesc`,
-the librealsense software camera the benchmark's `benchmarks.mock_devices`."""
+"""What the tests share: the VESC's end of a pseudo-terminal, decoded here from the raw bytes
+(`RawVesc`), fakes (a frame source, a scripted policy, a gamepad), recorded episodes and test
+images. The librealsense software camera is the benchmark's `benchmarks.mock_devices`."""
 
 from __future__ import annotations
 
+import binascii
+import os
+import select
+import struct
+import tempfile
+import threading
 import time
 
 import numpy as np
@@ -15,6 +21,181 @@ from runtime.errors import SourceStalled
 from runtime.frames import Frameset, SourceInfo
 from runtime.record import EpisodeRecorder
 from runtime.vesc import Command
+
+NEUTRAL = 0.5304  # the F1TENTH default servo for a straight wheel
+STOP_WITHIN_S = 0.150
+
+
+class RawVesc:
+    """The far end of a pseudo-terminal that plays the VESC, decoding what edge-run writes from
+    the raw bytes, independently of the runtime's own protocol code: a packet is 0x02, length,
+    payload, CRC-16/XMODEM (binascii.crc_hqx), 0x03; duty is id 5 (int32 / 100000), servo id
+    12 (int16 / 1000), ERPM id 8, brake id 7 (int32 mA). It answers the firmware and timeout
+    requests (ids 0, 17) like firmware 6.02 with a 250 ms timeout, and COMM_GET_VALUES (id 4)
+    with `voltage_v` and `fault_code`. `port` is a link to the pseudo-terminal, as udev's
+    /dev/sensors/vesc is to the tty: `vanish()` pulls the cable (the tty goes away), `replug()`
+    puts a new one behind the same link. `paused` stops it reading (writes then block).
+    """
+
+    def __init__(self, answer: bool = True):
+        self.answer = answer
+        self.voltage_v, self.fault_code = 12.0, 0
+        self.paused = False
+        self.messages: list[tuple[float, str, float]] = []  # (arrival, kind, value)
+        self.raw = bytearray()
+        self._lock = threading.Lock()
+
+    def __enter__(self) -> RawVesc:
+        self._directory = tempfile.mkdtemp(prefix="raw-vesc-")
+        self.port = os.path.join(self._directory, "vesc")
+        self._running = False
+        self.replug()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.vanish()
+        os.unlink(self.port)
+        os.rmdir(self._directory)
+
+    def replug(self) -> None:
+        """A new pseudo-terminal behind `port`."""
+        self.vanish()
+        self.master, self._slave = os.openpty()
+        os.set_blocking(self.master, False)
+        link = self.port + ".new"
+        os.symlink(os.ttyname(self._slave), link)
+        os.replace(link, self.port)
+        self._running = True
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    def vanish(self) -> None:
+        """The cable is pulled: both ends close, the tty goes away."""
+        if self._running:
+            self._running = False
+            self._thread.join()
+            os.close(self._slave)
+            os.close(self.master)
+
+    def _read(self) -> None:
+        buffer = b""
+        while self._running:
+            if self.paused or not select.select([self.master], [], [], 0.02)[0]:
+                time.sleep(0.001)
+                continue
+            try:
+                chunk = os.read(self.master, 65536)
+            except OSError:
+                continue
+            now = time.monotonic()
+            self.raw += chunk
+            buffer += chunk
+            while True:
+                start = buffer.find(b"\x02")
+                if start < 0 or len(buffer) < start + 2:
+                    break
+                length = buffer[start + 1]
+                end = start + 2 + length + 3
+                if len(buffer) < end:
+                    break
+                payload = buffer[start + 2 : start + 2 + length]
+                crc, terminator = struct.unpack(">HB", buffer[end - 3 : end])
+                if terminator != 3 or binascii.crc_hqx(payload, 0) != crc:
+                    buffer = buffer[start + 1 :]
+                    continue
+                buffer = buffer[end:]
+                self._on_payload(now, payload)
+
+    def _on_payload(self, now: float, payload: bytes) -> None:
+        kind, value = {
+            5: ("duty", lambda b: struct.unpack(">i", b)[0] / 100000),
+            12: ("servo", lambda b: struct.unpack(">h", b)[0] / 1000),
+            8: ("erpm", lambda b: float(struct.unpack(">i", b)[0])),
+            7: ("brake", lambda b: struct.unpack(">i", b)[0] / 1000),
+        }.get(payload[0], (f"id{payload[0]}", lambda b: 0.0))
+        with self._lock:
+            self.messages.append((now, kind, value(payload[1:])))
+        if self.answer and len(payload) == 1:
+            self._reply(payload[0])
+
+    def _reply(self, message_id: int) -> None:
+        if message_id == 0:  # firmware 6.02, hardware "raw"
+            body = bytes([0, 6, 2]) + b"raw\0"
+        elif message_id == 17:  # layout signature, controller id, timeout 250 ms, brake 0 A
+            body = struct.pack(">BIBII", 17, 982638166, 0, 250, 0)
+        elif message_id == 4:
+            body = bytes([4]) + struct.pack(
+                ">hhiiiihihiiiiiiB", 250, 250, 0, 0, 0, 0, 0, 0, round(self.voltage_v * 10),
+                0, 0, 0, 0, 0, 0, self.fault_code,
+            )  # fmt: skip
+        else:
+            return
+        packet = bytes([2, len(body)]) + body + struct.pack(">HB", binascii.crc_hqx(body, 0), 3)
+        try:
+            os.write(self.master, packet)
+        except OSError:
+            pass
+
+    def of(self, kind: str) -> list[tuple[float, float]]:
+        """(arrival time, value) of every message of `kind`: duty, servo, erpm, brake."""
+        with self._lock:
+            return [(when, value) for when, k, value in self.messages if k == kind]
+
+    def wait_for(self, predicate, timeout_s: float = 10.0) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if predicate(self):
+                return True
+            time.sleep(0.005)
+        return False
+
+    def moving(self) -> bool:
+        return any(duty != 0 for _, duty in self.of("duty"))
+
+    def _first_stop_index(self, since: float) -> int | None:
+        """Index in `messages` of the first zero duty followed by the neutral servo after `since`."""
+        with self._lock:
+            messages = list(self.messages)
+        zero_at = None
+        for index, (when, kind, value) in enumerate(messages):
+            if when < since:
+                continue
+            if kind == "duty":
+                zero_at = index if value == 0 else None
+            elif kind == "servo" and zero_at is not None and abs(value - NEUTRAL) < 1e-3:
+                return zero_at
+        return None
+
+    def first_stop_after(self, since: float) -> float | None:
+        """Arrival of the first zero duty followed by the neutral servo after `since`."""
+        index = self._first_stop_index(since)
+        return None if index is None else self.messages[index][0]
+
+    def duty_after_stop(self, since: float) -> list[float]:
+        """Every duty written after the first stop after `since`, in the order written (messages
+        that arrive together share a time; their order tells which came first)."""
+        index = self._first_stop_index(since)
+        with self._lock:
+            return [value for _, kind, value in self.messages[index:] if kind == "duty"]
+
+    def stop_delay(self, since: float, within_s: float = 2.0) -> float:
+        """Seconds from `since` to the first stop after it (waits for it up to `within_s`)."""
+        assert self.wait_for(lambda w: w.first_stop_after(since) is not None, within_s), "no stop on the wire"
+        return self.first_stop_after(since) - since
+
+    def duty_after(self, since: float) -> list[float]:
+        return [duty for when, duty in self.of("duty") if when > since]
+
+    def ends_stopped(self) -> bool:
+        duty, servo = self.of("duty"), self.of("servo")
+        return bool(duty) and duty[-1][1] == 0.0 and abs(servo[-1][1] - NEUTRAL) < 1e-3
+
+
+def assert_stopped_for_good(wire: RawVesc, event_s: float) -> None:
+    """The first stop after the event came within STOP_WITHIN_S, and no duty but zero after it."""
+    assert wire.stop_delay(event_s) <= STOP_WITHIN_S
+    after = wire.duty_after_stop(event_s)
+    assert after and all(duty == 0 for duty in after), after
 
 
 class FakeSource:
@@ -61,9 +242,21 @@ class FakeSource:
 
 
 class ScriptedPolicy:
-    """Returns scripted steering values (repeating the last); can raise or hang on a step."""
+    """Returns scripted steering values (repeating the last); can raise or hang on a step. It
+    fits a session like the exported model does."""
 
     throttle = 1.0
+    name = "scripted policy"
+    steering_limits_rad = (-1.0, 1.0)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        pass
+
+    def check_source(self, info) -> None:
+        pass
 
     def __init__(self, values, raise_at: int | None = None, hang_at: int | None = None, hang_s: float = 0.5):
         self.values, self.raise_at, self.hang_at, self.hang_s = (

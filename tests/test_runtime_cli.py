@@ -1,63 +1,178 @@
-"""edge-run end to end in a subprocess: signals, no torch, recordings, telemetry, bad input."""
+"""edge-run end to end: every way the process ends or hangs, watched on a pseudo-terminal VESC
+decoded from the raw bytes; who may arm it; sources that are not the car's camera; bad input."""
 
 from __future__ import annotations
 
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
 import pytest
+import serial
 
 from benchmarks.mock_devices import record
 from edge.episodes import iter_chunks, read_episode_meta
 from edge.preprocess import FrameSpec
 from runtime.cli import main as run_main
+from runtime.control import ask
 from runtime.telemetry import read_telemetry
+from tests.support import assert_stopped_for_good
 
-NEUTRAL = 0.5304
 SPEC = FrameSpec(raw_width=424, raw_height=240, downscale=2)
 
 
-def edge_run(*args: str) -> subprocess.Popen:
-    command = [sys.executable, "-m", "runtime.cli", *args]
-    return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+def config_file(tmp_path, **sections) -> str:
+    """A car.toml with the given `{section: {key: value}}`."""
+    lines = []
+    for section, values in sections.items():
+        lines.append(f"[{section}]")
+        for key, value in values.items():
+            lines.append(
+                f"{key} = {value!r}".replace("'", '"').replace("True", "true").replace("False", "false")
+            )
+    path = tmp_path / "car.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return str(path)
 
 
-@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
-def test_signal_stops_the_car_within_150_ms(wire, exported_model, signum):
-    process = edge_run(
-        "--model",
-        str(exported_model),
-        "--port",
-        wire.port,
-        "--source",
-        "synthetic",
-        "--duty",
-        "0.08",
-    )
-    try:
-        assert wire.wait_for(lambda w: any(d > 0 for _, d in w.of("duty")), 30.0), process.stderr.read()
-        time.sleep(0.3)
-        sent_at = time.monotonic()
-        process.send_signal(signum)
-        out, err = process.communicate(timeout=10)
-    finally:
-        process.kill()
-    assert process.returncode == 0, err
-    assert wire.wait_for(lambda w: w.first_stop_after(sent_at, NEUTRAL) is not None, 2.0)
-    stop_at = wire.first_stop_after(sent_at, NEUTRAL)
-    assert stop_at is not None and stop_at - sent_at <= 0.150
-    assert wire.wait_for(lambda w: w.ends_stopped(NEUTRAL), 2.0)
+class EdgeRun:
+    """`edge-run --source synthetic` on the wire's port, in its own process, with a person's
+    control socket."""
+
+    def __init__(self, tmp_path, wire, model, require_arm=True, **settings):
+        self.socket = tmp_path / "control.sock"
+        safety = {"require_arm": require_arm, "control_socket": str(self.socket)}
+        self.config = config_file(tmp_path, safety=safety, **settings)
+        self.command = [sys.executable, "-m", "runtime.cli", "--config", self.config, "--model", str(model),
+                        "--port", wire.port, "--source", "synthetic", "--duty", "0.08"]  # fmt: skip
+        self.wire = wire
+        self.start()
+
+    def start(self):
+        self.process = subprocess.Popen(
+            self.command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
+
+    def arm(self, within_s: float = 30.0) -> float:
+        """Asks to arm until the car moves (the model warms up first); the time it moved."""
+        deadline = time.monotonic() + within_s
+        while time.monotonic() < deadline:
+            assert self.process.poll() is None, self.process.communicate()
+            try:
+                if ask(self.socket, "arm")["ok"]:
+                    break
+            except Exception:  # noqa: BLE001 - not listening yet
+                pass
+            time.sleep(0.1)
+        armed_at = time.monotonic()
+        assert self.wire.wait_for(lambda w: any(duty > 0 for duty in w.duty_after(armed_at - 0.1)), 5.0)
+        return armed_at
+
+    def finish(self, timeout_s: float = 10.0) -> tuple[int, str, str]:
+        try:
+            out, err = self.process.communicate(timeout=timeout_s)
+        finally:
+            self.process.kill()
+        return self.process.returncode, out, err
+
+
+@pytest.mark.parametrize(
+    "signum",
+    [signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGQUIT, signal.SIGABRT, signal.SIGUSR1,
+     signal.SIGUSR2, signal.SIGALRM, signal.SIGPIPE],
+)  # fmt: skip
+def test_every_signal_stops_the_car_within_150_ms_and_for_good(tmp_path, wire, exported_model, signum):
+    run = EdgeRun(tmp_path, wire, exported_model)
+    run.arm()
+    time.sleep(0.2)
+    sent_at = time.monotonic()
+    run.process.send_signal(signum)
+    code, out, err = run.finish()
+    assert_stopped_for_good(wire, sent_at)
+    assert code == (0 if signum in (signal.SIGTERM, signal.SIGINT) else 1), err
     assert f"stopped (signal {signal.Signals(signum).name})" in out
 
 
-def test_the_loop_runs_without_importing_torch(wire, exported_model):
+@pytest.mark.parametrize("how", ["SIGKILL", "SIGSTOP"])
+def test_the_guard_stops_the_car_when_edge_run_dies_or_freezes(tmp_path, wire, exported_model, how):
+    run = EdgeRun(tmp_path, wire, exported_model)
+    run.arm()
+    time.sleep(0.2)
+    event_at = time.monotonic()
+    run.process.send_signal(getattr(signal, how))
+    try:
+        # Killed: the guard's pipe ends. Frozen: its heartbeat goes stale (safety.stale_ms 100).
+        assert_stopped_for_good(wire, event_at)
+        if how == "SIGSTOP":
+            run.process.send_signal(signal.SIGCONT)  # edge-run wakes up: it must not drive on
+            time.sleep(1.0)
+            assert_stopped_for_good(wire, event_at)
+            assert ask(run.socket, "status")["state"].startswith("disarmed: ")
+            run.arm()  # until a person arms again
+    finally:
+        run.process.send_signal(signal.SIGCONT)
+        run.process.terminate()
+        run.finish()
+
+
+def test_a_restarted_edge_run_waits_for_a_person_and_edge_run_arm_arms_it(tmp_path, wire, exported_model):
+    run = EdgeRun(tmp_path, wire, exported_model)
+    run.arm()
+    run.process.kill()
+    run.finish()
+    restarted_at = time.monotonic()
+    run.start()  # as systemd would, after a failure
+    try:
+        time.sleep(4.0)  # long enough to load, warm up and, before, drive
+        assert (
+            ask(run.socket, "status")["state"]
+            == "disarmed: not armed yet; arm with edge-run arm (or the dashboard)"
+        )
+        assert all(duty == 0 for duty in wire.duty_after(restarted_at))
+        result = subprocess.run(
+            [sys.executable, "-m", "runtime.cli", "arm", "--socket", str(run.socket)],
+            capture_output=True, text=True, timeout=30,
+        )  # fmt: skip
+        assert result.returncode == 0 and "armed by the control channel" in result.stdout, result.stdout
+        assert wire.wait_for(lambda w: any(duty > 0 for duty in w.duty_after(restarted_at)), 5.0)
+        stopped = subprocess.run(
+            [sys.executable, "-m", "runtime.cli", "stop", "--socket", str(run.socket)],
+            capture_output=True, text=True, timeout=30,
+        )  # fmt: skip
+        assert stopped.returncode == 0 and "stopped" in stopped.stdout
+    finally:
+        run.process.terminate()
+        run.finish()
+
+
+def test_a_vanished_port_that_comes_back_starts_with_a_stop_and_waits_for_a_person(
+    tmp_path, wire, exported_model
+):
+    run = EdgeRun(tmp_path, wire, exported_model)
+    run.arm()
+    wire.vanish()  # the USB cable is pulled while driving
+    time.sleep(0.5)
+    back_at = time.monotonic()
+    wire.replug()
+    try:
+        assert wire.wait_for(lambda w: w.of("duty") and w.of("duty")[-1][0] > back_at, 5.0)  # reconnected
+        time.sleep(0.5)
+        first = [kind for when, kind, _ in wire.messages if when > back_at][:2]
+        assert first == ["duty", "servo"] and wire.first_stop_after(back_at) is not None
+        assert all(duty == 0 for duty in wire.duty_after(back_at))
+        assert "VESC port" in ask(run.socket, "status")["state"]
+    finally:
+        run.process.terminate()
+        run.finish()
+
+
+def test_the_loop_runs_without_importing_torch(wire, exported_model, tmp_path):
     script = (
         "import sys; from runtime.cli import main; "
-        f"code = main(['--model', {str(exported_model)!r}, '--port', {wire.port!r}, "
-        "'--source', 'synthetic', '--max-steps', '10']); "
+        f"code = main(['--model', {str(exported_model)!r}, '--source', 'synthetic', '--max-steps', '10']); "
         "print('torch loaded:', 'torch' in sys.modules); sys.exit(code)"
     )
     result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
@@ -65,15 +180,36 @@ def test_the_loop_runs_without_importing_torch(wire, exported_model):
     assert "torch loaded: False" in result.stdout
 
 
+def no_serial_port(monkeypatch):
+    opened = []
+    monkeypatch.setattr(serial, "Serial", lambda *args, **kwargs: opened.append(args) or 1 / 0)
+    return opened
+
+
+def test_recordings_and_synthetic_frames_command_no_serial_port_unless_one_is_named(
+    tmp_path, wire, exported_model, capsys, monkeypatch
+):
+    bag = tmp_path / "drive.db3"
+    record(bag, SPEC, 10)
+    opened = no_serial_port(monkeypatch)
+    for source in (["--bag", str(bag)], ["--source", "synthetic", "--max-steps", "10"]):
+        code = run_main(["--model", str(exported_model), *source])
+        out = capsys.readouterr().out
+        assert code == 0 and "no VESC: commands recorded, not sent" in out
+    assert opened == [] and wire.messages == []
+
+
 def test_replays_a_recording_records_episodes_and_writes_telemetry(tmp_path, wire, exported_model, capsys):
     bag = tmp_path / "drive.db3"
     sent = record(bag, SPEC, 20)
     telemetry = tmp_path / "log" / "telemetry.bin"
+    config = config_file(tmp_path, safety={"require_arm": False})
     code = run_main(
-        ["--model", str(exported_model), "--port", wire.port, "--bag", str(bag),
+        ["--config", config, "--model", str(exported_model), "--port", wire.port, "--bag", str(bag),
          "--record", str(tmp_path / "episodes"), "--telemetry", str(telemetry)]
     )  # fmt: skip
-    out = capsys.readouterr().out
+    captured = capsys.readouterr()
+    assert "WARNING: driving the VESC on" in captured.err  # a recording, not the scene
     rows = read_telemetry(telemetry)
     frames = [int(number) for number in rows["frame_number"]]
     # librealsense's player now and then loses one frameset at an end of a short recording
@@ -81,9 +217,13 @@ def test_replays_a_recording_records_episodes_and_writes_telemetry(tmp_path, wir
     assert (
         len(frames) >= 19 and frames == list(range(frames[0], frames[0] + len(frames))) and frames[-1] <= 20
     )
-    assert code == 0 and f"stopped (end of recording) after {len(frames)} steps, 0 dropped frames" in out
+    assert (
+        code == 0
+        and f"stopped (end of recording) after {len(frames)} steps, 0 dropped frames" in captured.out
+    )
     assert np.all(rows["infer_ms"] > 0) and np.all(np.isfinite(rows["steering_rad"]))
     assert list(rows["armed"]) == [0] * 5 + [1] * (len(frames) - 5)
+    assert np.all(rows["vesc_voltage_v"][10:] == pytest.approx(12.0))  # the VESC's replies, read back
 
     (episode,) = (tmp_path / "episodes").iterdir()
     meta = read_episode_meta(episode)
@@ -98,6 +238,15 @@ def test_replays_a_recording_records_episodes_and_writes_telemetry(tmp_path, wir
         assert min(abs(value - w) for w in wire_servo) < 1e-3
 
 
+def test_a_final_stop_that_does_not_reach_the_vesc_fails_the_run(tmp_path, wire, exported_model, capsys):
+    config = config_file(tmp_path, safety={"require_arm": False})
+    args = ["--config", config, "--model", str(exported_model), "--port", wire.port, "--source", "synthetic"]
+    threading.Timer(1.0, wire.vanish).start()  # the cable goes, and does not come back
+    code = run_main([*args, "--max-steps", "60"])
+    err = capsys.readouterr().err
+    assert code == 1 and "the final stop did not reach VESC" in err
+
+
 def run_and_capture(capsys, *args) -> tuple[int, str]:
     code = run_main([str(arg) for arg in args])
     return code, capsys.readouterr().err
@@ -109,7 +258,7 @@ def assert_refused(code, err, fragment, wire=None):
     assert fragment in err
     if wire is not None:
         time.sleep(0.05)
-        assert wire.snapshot() == []  # the motor was never commanded
+        assert not wire.moving() and len(wire.of("duty")) <= 2  # at most the opening stop
 
 
 def test_wrong_model_path_is_refused(capsys, wire, tmp_path):
@@ -117,6 +266,7 @@ def test_wrong_model_path_is_refused(capsys, wire, tmp_path):
         capsys, "--model", tmp_path / "none.onnx", "--port", wire.port, "--source", "synthetic"
     )
     assert_refused(code, err, "none.onnx: no such model file", wire)
+    assert wire.messages == []
 
 
 def test_model_that_does_not_match_the_recording_is_refused(tmp_path, capsys, wire, exported_model):
@@ -124,6 +274,7 @@ def test_model_that_does_not_match_the_recording_is_refused(tmp_path, capsys, wi
     record(bag, FrameSpec(), 3)  # 848×480, but the model takes 424×240
     code, err = run_and_capture(capsys, "--model", exported_model, "--port", wire.port, "--bag", bag)
     assert_refused(code, err, "takes 424x240 frames, but recording full.db3 delivers 848x480", wire)
+    assert wire.messages == []
 
 
 def test_missing_serial_port_is_refused(capsys, exported_model):
@@ -135,8 +286,18 @@ def test_missing_serial_port_is_refused(capsys, exported_model):
 
 def test_invalid_config_value_is_refused(tmp_path, capsys, wire, exported_model):
     config = tmp_path / "car.toml"
-    config.write_text(f'[speed]\nduty = 1.5\n[vesc]\nport = "{wire.port}"\n')
+    config.write_text(f'[speed]\nduty = 0.5\n[vesc]\nport = "{wire.port}"\n')
     code, err = run_and_capture(
         capsys, "--config", config, "--model", exported_model, "--source", "synthetic"
     )
-    assert_refused(code, err, "speed.duty = 1.5 is out of range; allowed -1.0 … 1.0", wire)
+    assert_refused(
+        code, err, "speed.duty = 0.5 is out of range; allowed 0 … 0.2 (set by safety.max_duty", wire
+    )
+
+
+def test_a_car_that_arms_itself_is_refused_on_a_real_port(tmp_path, capsys, exported_model):
+    config = config_file(tmp_path, safety={"require_arm": False})
+    code, err = run_and_capture(
+        capsys, "--config", config, "--model", exported_model, "--source", "synthetic", "--port", "/dev/null"
+    )
+    assert_refused(code, err, "safety.require_arm = false is for the simulator and benchmarks only")

@@ -17,8 +17,15 @@ def test_defaults_fit_an_f1tenth_car():
 
 
 def test_the_shipped_car_toml_is_valid_and_complete():
+    import dataclasses
+    import tomllib
+
     config = load_config("runtime/deploy/car.toml")
-    assert config.model.path == "/opt/edge/model.onnx"
+    assert config.model.path == "/opt/edge/model.onnx" and config.safety.require_arm
+    written = tomllib.loads(open("runtime/deploy/car.toml").read())
+    for section in dataclasses.fields(config):
+        keys = {f.name for f in dataclasses.fields(getattr(config, section.name))}
+        assert set(written[section.name]) == keys, section.name
 
 
 def test_toml_then_overrides(tmp_path):
@@ -31,15 +38,40 @@ def test_toml_then_overrides(tmp_path):
 @pytest.mark.parametrize(
     "text,message",
     [
-        ("[speed]\nduty = 2.0\n", "speed.duty = 2.0 is out of range; allowed -1.0 … 1.0"),
-        ("[safety]\nstale_ms = 500\n", "safety.stale_ms = 500 is out of range; allowed 20 … 200"),
+        (
+            "[speed]\nduty = 0.3\n",
+            "speed.duty = 0.3 is out of range; allowed 0 … 0.2 (set by safety.max_duty",
+        ),
+        (
+            "[speed]\nduty = -0.1\n",
+            "speed.duty = -0.1 is out of range; allowed 0 … 0.2 (set by safety.max_duty and "
+            "speed.allow_reverse)",
+        ),
+        (
+            "[speed]\nmode = 'erpm'\nspeed_m_s = 4.0\n",
+            "speed.speed_m_s = 4.0 is out of range; allowed 0 … 3 (set by safety.max_speed_m_s",
+        ),
+        ("[safety]\nstale_ms = 500\n", "safety.stale_ms = 500 is out of range; allowed 33.33 … 200"),
+        (
+            "[safety]\nstale_ms = 100\n[camera]\nfps = 6\ntimeout_ms = 500\n",
+            "safety.stale_ms = 100 is out of range; allowed 166.7 … 200",
+        ),
+        ("[camera]\ntimeout_ms = 20\n", "camera.timeout_ms = 20 is out of range; allowed 33.33 … 5000"),
+        ("[teleop]\nstale_ms = 10\n", "teleop.stale_ms = 10 is out of range; allowed 33.33 … 5000"),
+        ("[steering]\nservo_gain = 0.0\n", "steering.servo_gain = 0 would never steer"),
+        (
+            "[steering]\nservo_offset = 0.9\n",
+            "steering.servo_offset = 0.9 is out of range; allowed 0.15 … 0.85",
+        ),
+        ("[speed]\nstop = 'skid'\n", "speed.stop = 'skid' is not allowed; choose one of coast, brake"),
+        ("[safety]\nmax_duty = 1.5\n", "safety.max_duty = 1.5 is out of range; allowed 0 … 1"),
         ("[camera]\nfps = 45\n", "camera.fps = 45 is not allowed; choose one of 6, 15, 30, 60, 90"),
         ("[camera]\nframe_rate = 30\n", "unknown config key camera.frame_rate"),
         ("[engine]\nx = 1\n", "unknown config section [engine]"),
         ('[speed]\nduty = "fast"\n', "speed.duty = 'fast': expected a float"),
         (
             "[steering]\nservo_min = 0.9\n",
-            "steering.servo_max = 0.85 is out of range; allowed 0.9 … 1.0",
+            "steering.servo_max = 0.85 is out of range; allowed 0.9 … 1",
         ),
         ("[camera]\nsource = 'bag'\n", "camera.bag: give the recording"),
         ("speed = 3\n", "'speed' must be a [section]"),
@@ -52,6 +84,13 @@ def test_errors_name_the_key_the_value_and_what_is_allowed(tmp_path, text, messa
     with pytest.raises(ConfigError) as error:
         load_config(path)
     assert message in str(error.value)
+
+
+def test_reverse_and_faster_speeds_need_their_own_keys():
+    config = load_config(None, {"speed.allow_reverse": True, "speed.duty": -0.1})
+    assert config.speed.duty == -0.1
+    config = load_config(None, {"safety.max_duty": 0.5, "speed.duty": 0.4})
+    assert config.speed.duty == 0.4
 
 
 def test_missing_config_file_is_named(tmp_path):

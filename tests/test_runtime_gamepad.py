@@ -1,6 +1,11 @@
-"""A human driver on a gamepad (python-evdev events), in the loop in place of the model."""
+"""A person on a gamepad (python-evdev events): the dead-man and the override while the model
+drives, the human driver, and a gamepad whose state cannot be trusted (silent, dropped events,
+unplugged) read as no person at all."""
 
 from __future__ import annotations
+
+import threading
+import time
 
 import pytest
 from evdev import AbsInfo, InputEvent, ecodes
@@ -8,49 +13,87 @@ from evdev import AbsInfo, InputEvent, ecodes
 from edge.preprocess import FrameSpec
 from runtime.config import TeleopSettings, load_config
 from runtime.errors import GamepadError
-from runtime.gamepad import Gamepad
+from runtime.gamepad import Gamepad, HumanDriver
 from runtime.loop import DriveLoop, StopRequest
 from runtime.telemetry import Telemetry
 from runtime.vesc import Vesc
-from tests.support import FakeSource
+from tests.support import FakeSource, ScriptedPolicy
+
+SPEC = FrameSpec(raw_width=424, raw_height=240, downscale=2)
+FRAME_S = 1 / 30
 
 
 class FakePad:
-    """What evdev.InputDevice offers the teleop: absinfo() and a non-blocking read()."""
+    """What evdev.InputDevice offers: absinfo(), active_keys(), a non-blocking read(). `press`,
+    `move` and `report` deliver events (each followed by a SYN report); `lose` changes the
+    state without delivering it (then a SYN_DROPPED); `unplug` makes read() fail."""
 
     def __init__(self):
+        self.keys: set[int] = set()
+        self.axes = {ecodes.ABS_X: 128, ecodes.ABS_RZ: 0}
         self.pending: list[InputEvent] = []
+        self.unplugged = False
+        self._lock = threading.Lock()
 
     def absinfo(self, code):
-        return AbsInfo(value=0, min=0, max=255, fuzz=0, flat=0, resolution=0)
+        return AbsInfo(value=self.axes.get(code, 0), min=0, max=255, fuzz=0, flat=0, resolution=0)
 
-    def push(self, kind, code, value):
-        self.pending.append(InputEvent(0, 0, kind, code, value))
+    def active_keys(self):
+        return sorted(self.keys)
+
+    def _deliver(self, *events, state=True):
+        with self._lock:
+            for kind, code, value in events:
+                if state and kind == ecodes.EV_KEY:
+                    (self.keys.add if value else self.keys.discard)(code)
+                elif state and kind == ecodes.EV_ABS:
+                    self.axes[code] = value
+                self.pending.append(InputEvent(0, 0, kind, code, value))
+            self.pending.append(InputEvent(0, 0, ecodes.EV_SYN, ecodes.SYN_REPORT, 0))
+
+    def press(self, code, held=True):
+        self._deliver((ecodes.EV_KEY, code, 1 if held else 0))
+
+    def move(self, code, value):
+        self._deliver((ecodes.EV_ABS, code, value))
+
+    def report(self):
+        """A report with no change (a pad that reports continuously)."""
+        self._deliver()
+
+    def lose(self, code, held):
+        with self._lock:
+            (self.keys.add if held else self.keys.discard)(code)
+            self.pending.append(InputEvent(0, 0, ecodes.EV_SYN, ecodes.SYN_DROPPED, 0))
+            self.pending.append(InputEvent(0, 0, ecodes.EV_KEY, code, int(held)))  # part of a lost report
+            self.pending.append(InputEvent(0, 0, ecodes.EV_SYN, ecodes.SYN_REPORT, 0))
 
     def read(self):
-        if not self.pending:
-            raise BlockingIOError
-        events, self.pending = self.pending, []
+        with self._lock:
+            if self.unplugged:
+                raise OSError(19, "No such device")
+            if not self.pending:
+                raise BlockingIOError
+            events, self.pending = self.pending, []
         return iter(events)
+
+    def close(self):
+        pass
 
 
 def test_stick_trigger_and_deadman_map_to_steering_and_throttle():
     pad = FakePad()
-    with Gamepad(TeleopSettings(device="fake"), device=pad) as teleop:
-        stick_trigger_and_deadman(pad, teleop)
-
-
-def stick_trigger_and_deadman(pad, teleop):
-    assert teleop.step(None) == pytest.approx(0.0, abs=0.002) and teleop.throttle == 0.0
-    pad.push(ecodes.EV_ABS, ecodes.ABS_X, 255)  # stick full right
-    pad.push(ecodes.EV_ABS, ecodes.ABS_RZ, 128)  # trigger half way, dead-man not held
-    assert teleop.step(None) == pytest.approx(-0.34) and teleop.throttle == 0.0
-    pad.push(ecodes.EV_KEY, ecodes.BTN_TR, 1)
-    assert teleop.step(None) == pytest.approx(-0.34)
-    assert teleop.throttle == pytest.approx(128 / 255)
-    pad.push(ecodes.EV_KEY, ecodes.BTN_TR, 0)  # let go: the car stops
-    teleop.step(None)
-    assert teleop.throttle == 0.0
+    with Gamepad(TeleopSettings(device="fake"), device=pad) as gamepad:
+        assert gamepad.poll().steering_rad == pytest.approx(0.0, abs=0.002) and gamepad.state.throttle == 0.0
+        pad.move(ecodes.ABS_X, 255)  # stick full right
+        pad.move(ecodes.ABS_RZ, 128)  # trigger half way, dead-man not held
+        state = gamepad.poll()
+        assert state.steering_rad == pytest.approx(-0.34) and state.throttle == 0.0 and state.override
+        pad.press(ecodes.BTN_TR)
+        state = gamepad.poll()
+        assert state.deadman and state.throttle == pytest.approx(128 / 255)
+        pad.press(ecodes.BTN_TR, held=False)  # let go: no throttle
+        assert gamepad.poll().throttle == 0.0
 
 
 def test_unknown_axis_name_is_refused():
@@ -58,20 +101,152 @@ def test_unknown_axis_name_is_refused():
         Gamepad(TeleopSettings(device="fake", steering_axis="ABS_NOPE"), device=FakePad())
 
 
-def test_teleop_drives_the_loop_with_the_trigger_as_speed(wire):
+def test_silence_dropped_events_and_an_unplug_read_as_no_person():
     pad = FakePad()
-    pad.push(ecodes.EV_KEY, ecodes.BTN_TR, 1)
-    pad.push(ecodes.EV_ABS, ecodes.ABS_RZ, 255)
-    pad.push(ecodes.EV_ABS, ecodes.ABS_X, 0)  # full left
-    config = load_config(None, {"output.summary_s": 0.0, "safety.arm_frames": 2, "speed.duty": 0.2})
-    spec = FrameSpec(raw_width=424, raw_height=240, downscale=2)
+    clock = [0.0]
+    settings = TeleopSettings(device="fake", stale_ms=150)
+    with Gamepad(settings, device=pad, clock=lambda: clock[0]) as gamepad:
+        pad.press(ecodes.BTN_TR)
+        assert gamepad.poll().deadman
+        clock[0] = 0.2  # nothing for 200 ms, not even a SYN report
+        state = gamepad.poll()
+        assert not state.deadman and state.problem == "the gamepad has been silent for 200 ms"
+        pad.report()
+        assert gamepad.poll().deadman  # it speaks again: its state is read back
+        pad.lose(ecodes.BTN_TR, held=False)  # released, but the events were dropped
+        state = gamepad.poll()
+        assert state.problem == "gamepad events were dropped (SYN_DROPPED)" and not state.deadman
+        assert not gamepad._deadman  # resynchronized from the device: the button is up
+        pad.unplugged = True
+        assert gamepad.poll().problem.startswith("the gamepad is gone")
+
+
+def make_loop(wire, policy, **overrides):
+    settings = {"output.summary_s": 0.0, "safety.arm_frames": 2, "speed.duty": 0.1, "teleop.device": "fake"}
+    config = load_config(None, {**settings, **overrides})
+    pad = FakePad()
+    gamepad = Gamepad(config.teleop, device=pad)
     vesc = Vesc(wire.port, config.steering, config.speed)
-    with Gamepad(config.teleop, device=pad) as teleop, vesc:
-        DriveLoop(FakeSource(spec), teleop, vesc, config, Telemetry(), stop=StopRequest()).run(max_steps=6)
-    assert wire.wait_for(lambda w: len(w.of("duty")) >= 8)  # opening stop, 6 steps, closing stop
-    assert wire.wait_for(lambda w: w.ends_stopped(config.steering.neutral_servo), 2.0)
-    duty = [d for _, d in wire.of("duty")]
-    assert 0.2 in duty
+    loop = DriveLoop(FakeSource(SPEC), policy, vesc, config, Telemetry(), stop=StopRequest(), gamepad=gamepad)
+    return loop, pad
+
+
+class KeepReporting:
+    """A pad that reports continuously (as analog sticks do), from a thread."""
+
+    def __init__(self, pad: FakePad):
+        self.pad, self.running = pad, True
+        threading.Thread(target=self._run, daemon=True).start()
+
+    def _run(self):
+        while self.running:
+            self.pad.report()
+            time.sleep(0.02)
+
+
+def drive_with(loop, pad, actions):
+    """Runs the loop in a thread with a pad that keeps reporting; `actions(pad, reporter)`."""
+    reporter = KeepReporting(pad)
+    with loop.gamepad, loop.vesc:
+        thread = threading.Thread(target=loop.run)
+        thread.start()
+        try:
+            actions(pad, reporter)
+        finally:
+            loop.stop.set("test")
+            thread.join(5)
+            reporter.running = False
+
+
+def test_the_model_drives_only_while_the_deadman_is_held_and_stops_within_a_frame(wire):
+    loop, pad = make_loop(wire, ScriptedPolicy([0.1]))
+
+    def actions(pad, reporter):
+        time.sleep(0.3)
+        assert not wire.moving()  # the model runs, nobody holds the button
+        pad.press(ecodes.BTN_TR)
+        assert wire.wait_for(lambda w: w.moving(), 2.0)
+        time.sleep(0.2)
+        released_at = time.monotonic()
+        pad.press(ecodes.BTN_TR, held=False)
+        assert wire.stop_delay(released_at) <= 2 * FRAME_S
+        time.sleep(0.2)
+        assert all(duty == 0 for duty in wire.duty_after_stop(released_at))
+
+    drive_with(loop, pad, actions)
+
+
+@pytest.mark.parametrize("trouble", ["silent", "dropped", "unplugged"])
+def test_untrustworthy_gamepad_stops_the_car_until_the_deadman_is_pressed_again(wire, trouble):
+    loop, pad = make_loop(wire, ScriptedPolicy([0.1]))
+
+    def actions(pad, reporter):
+        time.sleep(0.2)
+        pad.press(ecodes.BTN_TR)
+        assert wire.wait_for(lambda w: w.moving(), 2.0)
+        event_at = time.monotonic()
+        if trouble == "silent":
+            reporter.running = False
+        elif trouble == "dropped":
+            pad.lose(ecodes.BTN_TL, held=False)  # events lost; the dead-man is still held
+        else:
+            pad.unplugged = True
+        within_s = (0.150 if trouble == "silent" else 0.0) + 2 * FRAME_S + 0.03
+        assert wire.stop_delay(event_at) <= within_s
+        time.sleep(2 * FRAME_S)
+        assert {"silent": "silent", "dropped": "dropped", "unplugged": "gone"}[trouble] in loop.arming.reason
+        if trouble == "silent":
+            reporter = KeepReporting(pad)  # it speaks again, the button still held
+        pad.unplugged = False
+        time.sleep(0.5 if trouble != "unplugged" else 1.3)  # (a vanished pad is reopened once a second)
+        assert all(duty == 0 for duty in wire.duty_after_stop(event_at))  # held through it: not enough
+        pad.press(ecodes.BTN_TR, held=False)
+        time.sleep(0.1)
+        pressed_at = time.monotonic()
+        pad.press(ecodes.BTN_TR)
+        assert wire.wait_for(lambda w: any(duty > 0 for duty in w.duty_after(pressed_at)), 2.0)
+        reporter.running = False
+
+    drive_with(loop, pad, actions)
+
+
+def test_the_stick_takes_steering_and_throttle_over_from_the_model(wire):
+    loop, pad = make_loop(wire, ScriptedPolicy([0.05]))
+
+    def actions(pad, reporter):
+        time.sleep(0.2)  # the loop sees the button up first: a press held from the start does not arm
+        pad.move(ecodes.ABS_RZ, 255)  # full trigger
+        pad.press(ecodes.BTN_TR)
+        assert wire.wait_for(lambda w: w.moving(), 2.0)
+        pad.move(ecodes.ABS_X, 0)  # stick full left: +0.34 rad, servo clamped to 0.15
+        assert wire.wait_for(lambda w: any(abs(s - 0.15) < 1e-3 for _, s in w.of("servo")), 2.0)
+
+    drive_with(loop, pad, actions)
+    model_servo = 0.5304 - 1.2135 * 0.05
     servo = [s for _, s in wire.of("servo")]
+    assert any(abs(s - model_servo) < 1e-3 for s in servo) and min(servo) == pytest.approx(0.15)
+
+
+def test_the_human_driver_drives_the_loop_with_the_trigger_as_speed(wire):
+    config = load_config(None, {"output.summary_s": 0.0, "safety.arm_frames": 2, "speed.duty": 0.2})
+    pad = FakePad()
+    pad.press(ecodes.BTN_TR)  # held since before the start: it must be released and pressed
+    gamepad = Gamepad(config.teleop, device=pad)
+    vesc = Vesc(wire.port, config.steering, config.speed)
+    loop = DriveLoop(
+        FakeSource(SPEC), HumanDriver(gamepad), vesc, config, Telemetry(), stop=StopRequest(), gamepad=gamepad
+    )
+
+    def actions(pad, reporter):
+        time.sleep(0.2)
+        assert not wire.moving()
+        pad.press(ecodes.BTN_TR, held=False)
+        pad.press(ecodes.BTN_TR)
+        pad.move(ecodes.ABS_RZ, 255)
+        pad.move(ecodes.ABS_X, 0)  # full left
+        assert wire.wait_for(lambda w: any(abs(d - 0.2) < 1e-6 for _, d in w.of("duty")), 2.0)
+
+    drive_with(loop, pad, actions)
+    assert wire.wait_for(lambda w: w.ends_stopped(), 2.0)
     # Full left: +0.34 rad, servo −1.2135 · 0.34 + 0.5304 = 0.118, clamped to 0.15.
-    assert min(servo) == pytest.approx(0.15)
+    assert min(s for _, s in wire.of("servo")) == pytest.approx(0.15)

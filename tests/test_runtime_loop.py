@@ -1,7 +1,9 @@
-"""The drive loop against a VESC on a pseudo-terminal: mapping, arming and every way out."""
+"""The drive loop against a VESC on a pseudo-terminal: mapping, arming, and every way out,
+each safety layer on its own (the others held back so that they cannot hide it)."""
 
 from __future__ import annotations
 
+import ctypes
 import threading
 import time
 
@@ -9,20 +11,24 @@ import pytest
 
 from edge.preprocess import FrameSpec
 from runtime.config import load_config
-from runtime.errors import UnsafeOutput
+from runtime.errors import SafetyFault, UnsafeOutput
 from runtime.loop import DriveLoop, StopRequest
 from runtime.telemetry import Telemetry
 from runtime.vesc import Vesc
-from tests.support import FakeSource, ScriptedPolicy
+from runtime.watchdog import Watchdog
+from tests.support import NEUTRAL, STOP_WITHIN_S, FakeSource, ScriptedPolicy, assert_stopped_for_good
 
 SPEC = FrameSpec(raw_width=424, raw_height=240, downscale=2)
-NEUTRAL = 0.5304
-STOP_WITHIN_S = 0.150
 
 
 def make_loop(wire, source, policy, **overrides):
-    settings = {"output.summary_s": 0.0, "safety.arm_frames": 3, "speed.duty": 0.1, **overrides}
-    config = load_config(None, settings)
+    settings = {
+        "output.summary_s": 0.0,
+        "safety.arm_frames": 3,
+        "speed.duty": 0.1,
+        "safety.require_arm": False,
+    }
+    config = load_config(None, {**settings, **overrides})
     vesc = Vesc(wire.port, config.steering, config.speed)
     return DriveLoop(source, policy, vesc, config, Telemetry(), stop=StopRequest()), vesc
 
@@ -31,6 +37,20 @@ def commands_on_the_wire(wire) -> list[tuple[float, float]]:
     """(duty, servo) pairs as sent (each write carries both), stops (0, neutral) left out."""
     pairs = zip((d for _, d in wire.of("duty")), (s for _, s in wire.of("servo")), strict=False)
     return [(d, s) for d, s in pairs if not (d == 0.0 and abs(s - NEUTRAL) < 1e-3)]
+
+
+def run_in_thread(loop, max_steps=None):
+    errors = []
+
+    def target():
+        try:
+            loop.run(max_steps)
+        except Exception as error:  # noqa: BLE001 - the test inspects it
+            errors.append(error)
+
+    thread = threading.Thread(target=target)
+    thread.start()
+    return thread, errors
 
 
 def test_commands_follow_the_mapping_clamps_and_arming(wire):
@@ -46,7 +66,17 @@ def test_commands_follow_the_mapping_clamps_and_arming(wire):
     assert [s for _, s in commands] == pytest.approx(expected_servo, abs=1e-3)
     assert expected_servo[4] == 0.85 and expected_servo[5] == 0.15  # both clamps exercised
     assert [d for d, _ in commands] == [0.0] * 3 + [0.1] * (len(steering) - 3)  # armed after 3
-    assert wire.wait_for(lambda w: w.ends_stopped(NEUTRAL), 2.0)
+    assert wire.wait_for(lambda w: w.ends_stopped(), 2.0)
+
+
+def test_the_models_steering_limits_hold_on_every_command(wire):
+    loop, vesc = make_loop(wire, FakeSource(SPEC), ScriptedPolicy([0.3, -0.3, 0.05]))
+    loop.steering_limits_rad = (-0.1, 0.2)
+    with vesc:
+        loop.run(max_steps=3)
+    assert wire.wait_for(lambda w: len(commands_on_the_wire(w)) >= 3)
+    servo = [s for _, s in commands_on_the_wire(wire)]
+    assert servo == pytest.approx([0.5304 - 1.2135 * a for a in (0.2, -0.1, 0.05)], abs=1e-3)
 
 
 def test_commands_arrive_at_the_frame_rate(wire):
@@ -66,82 +96,113 @@ def test_frame_number_gaps_are_counted_as_drops(wire):
     assert int(loop.telemetry.recent(20)["drops"].sum()) == 4
 
 
-def stop_delay(wire, event_time: float) -> float:
-    assert wire.wait_for(lambda w: w.first_stop_after(event_time, NEUTRAL) is not None, 2.0)
-    return wire.first_stop_after(event_time, NEUTRAL) - event_time
-
-
-def run_until_armed_then(wire, loop, vesc, action):
-    """Runs the loop in a thread; once the car moves, `action()` returns the event time."""
-    errors = []
-
-    def target():
-        try:
-            loop.run()
-        except Exception as error:  # noqa: BLE001 - the test inspects it
-            errors.append(error)
-
+def test_the_loop_stops_the_car_on_its_way_out_before_the_port_closes(wire):
+    # The Vesc context would stop the car too, but later: this checks the loop's own stop.
+    loop, vesc = make_loop(wire, FakeSource(SPEC), ScriptedPolicy([0.1]))
     with vesc:
-        thread = threading.Thread(target=target)
-        thread.start()
-        assert wire.wait_for(lambda w: any(d > 0 for _, d in w.of("duty")), 5.0)
-        event_time = action()
-        thread.join(timeout=5)
-    assert not thread.is_alive()
-    return event_time, errors
+        loop.run(max_steps=10)
+        ended_at = time.monotonic()
+        assert wire.wait_for(lambda w: w.moving(), 1.0)
+        assert wire.stop_delay(ended_at - 0.02) <= STOP_WITHIN_S
+        assert wire.ends_stopped()
 
 
 def test_exception_in_the_policy_stops_the_car(wire):
-    policy = ScriptedPolicy([0.1], raise_at=10)
-    loop, vesc = make_loop(wire, FakeSource(SPEC), policy)
-    started = []
-    event_time, errors = run_until_armed_then(
-        wire, loop, vesc, lambda: started.append(time.monotonic()) or 0.0
-    )
-    assert errors and "injected policy failure" in str(errors[0])
-    last_drive = max(when for when, duty in wire.of("duty") if duty > 0)
-    assert stop_delay(wire, last_drive) <= STOP_WITHIN_S
-    assert wire.wait_for(lambda w: w.ends_stopped(NEUTRAL), 2.0)
+    loop, vesc = make_loop(wire, FakeSource(SPEC), ScriptedPolicy([0.1], raise_at=10))
+    with vesc:
+        thread, errors = run_in_thread(loop)
+        thread.join(5)
+        assert errors and "injected policy failure" in str(errors[0])
+        last_drive = max(when for when, duty in wire.of("duty") if duty > 0)
+        assert_stopped_for_good(wire, last_drive)
 
 
 def test_nan_steering_stops_the_car_and_raises(wire):
     policy = ScriptedPolicy([0.1] * 8 + [float("nan")])
     loop, vesc = make_loop(wire, FakeSource(SPEC), policy)
-    _, errors = run_until_armed_then(wire, loop, vesc, lambda: 0.0)
-    assert errors and isinstance(errors[0], UnsafeOutput)
-    assert policy.resets >= 1
-    last_drive = max(when for when, duty in wire.of("duty") if duty > 0)
-    assert stop_delay(wire, last_drive) <= STOP_WITHIN_S
-    assert wire.wait_for(lambda w: w.ends_stopped(NEUTRAL), 2.0)
+    with vesc:
+        thread, errors = run_in_thread(loop)
+        thread.join(5)
+        assert errors and isinstance(errors[0], UnsafeOutput) and policy.resets >= 1
+        assert_stopped_for_good(wire, max(when for when, duty in wire.of("duty") if duty > 0))
 
 
 def test_stalled_source_stops_the_car_resets_and_keeps_waiting(wire):
     source = FakeSource(SPEC, stall_after=10)
     policy = ScriptedPolicy([0.1])
-    loop, vesc = make_loop(wire, source, policy)
-
-    def stall_then_stop():
+    loop, vesc = make_loop(wire, source, policy, **{"safety.stale_ms": 200})
+    with vesc:
+        thread, _ = run_in_thread(loop)
         assert wire.wait_for(lambda w: source.reopened >= 2, 5.0)  # once a second while silent
         loop.stop.set("test")
-        return 0.0
-
-    run_until_armed_then(wire, loop, vesc, stall_then_stop)
+        thread.join(5)
     last_drive = max(when for when, duty in wire.of("duty") if duty > 0)
-    assert stop_delay(wire, last_drive) <= STOP_WITHIN_S  # 100 ms frame timeout, then stop
-    assert policy.resets >= 1 and source.reopened >= 2
-    assert wire.wait_for(lambda w: w.ends_stopped(NEUTRAL), 2.0)
+    assert_stopped_for_good(wire, last_drive)  # the 100 ms frame timeout, then the loop's stop
+    assert policy.resets >= 1 and "camera stalled" in loop.arming.reason
 
 
-def test_watchdog_stops_a_hung_loop_and_the_loop_rearms(wire):
+def test_the_watchdog_stops_a_hung_loop(wire):
     policy = ScriptedPolicy([0.1], hang_at=12, hang_s=0.6)
     loop, vesc = make_loop(wire, FakeSource(SPEC), policy, **{"safety.stale_ms": 100})
     with vesc:
-        thread = threading.Thread(target=loop.run, kwargs={"max_steps": 30})
-        thread.start()
-        thread.join(timeout=10)
+        loop.run(max_steps=14)
+        duty = wire.of("duty")
+        last_before_hang = max(when for when, d in duty if d > 0 and when < duty[0][0] + 0.6)
+        assert wire.stop_delay(last_before_hang) <= STOP_WITHIN_S
+
+
+def test_after_the_watchdog_a_car_that_needs_a_person_stays_stopped(wire):
+    policy = ScriptedPolicy([0.1], hang_at=12, hang_s=0.4)
+    loop, vesc = make_loop(wire, FakeSource(SPEC), policy, **{"safety.require_arm": True})
+    with vesc:
+        thread, _ = run_in_thread(loop, max_steps=40)
+        while not loop.arming.armed and thread.is_alive():
+            loop.arming.request("the test", timeout_s=0.1)
+        thread.join(10)
+    assert "watchdog" in loop.arming.reason
+    moved_at = min(when for when, duty in wire.of("duty") if duty > 0)
+    assert all(duty == 0 for duty in wire.duty_after_stop(moved_at))  # 28 steps after it: no motion
+
+
+def test_without_a_person_required_the_car_rearms_after_the_watchdog(wire):
+    policy = ScriptedPolicy([0.1], hang_at=12, hang_s=0.6)
+    loop, vesc = make_loop(wire, FakeSource(SPEC), policy, **{"safety.stale_ms": 100})
+    with vesc:
+        loop.run(max_steps=30)
     duty = wire.of("duty")
     last_before_hang = max(when for when, d in duty if d > 0 and when < duty[0][0] + 0.6)
-    assert stop_delay(wire, last_before_hang) <= STOP_WITHIN_S
-    # After the hang, the loop waits for 3 valid frames again before it drives.
     after = [d for when, d in duty if when > last_before_hang + 0.5]
-    assert after[:3] == [0.0, 0.0, 0.0] and 0.1 in after
+    assert after[:3] == [0.0, 0.0, 0.0] and 0.1 in after  # 3 valid frames, then it moves again
+
+
+def kill_thread(thread: threading.Thread) -> None:
+    """Raises an exception inside `thread`, as if it failed."""
+    ctypes.pythonapi.PyThreadState_SetAsyncExc(ctypes.c_ulong(thread.ident), ctypes.py_object(RuntimeError))
+
+
+def test_a_failing_watchdog_stops_the_car_itself_even_while_the_loop_hangs(wire):
+    policy = ScriptedPolicy([0.1], hang_at=12, hang_s=1.0)
+    loop, vesc = make_loop(wire, FakeSource(SPEC), policy, **{"safety.stale_ms": 200})
+    with vesc:
+        thread, errors = run_in_thread(loop)
+        assert wire.wait_for(lambda w: policy.calls > 12, 5.0)
+        time.sleep(0.02)
+        failed_at = time.monotonic()
+        kill_thread(loop._watchdog._thread)
+        # The loop hangs and the watchdog's stale limit is 200 ms: only its failure path acts.
+        assert wire.stop_delay(failed_at) <= 0.05
+        thread.join(5)
+    assert errors and isinstance(errors[0], SafetyFault) and "the watchdog failed" in str(errors[0])
+    assert all(duty == 0 for duty in wire.duty_after_stop(failed_at))
+
+
+def test_the_loop_stops_when_the_watchdog_is_gone_without_a_word(wire, monkeypatch):
+    # A watchdog thread that ends without stopping anything: only the loop's own check is left.
+    monkeypatch.setattr(Watchdog, "_run", lambda self: None)
+    loop, vesc = make_loop(wire, FakeSource(SPEC), ScriptedPolicy([0.1]))
+    with vesc:
+        thread, errors = run_in_thread(loop, max_steps=30)
+        thread.join(5)
+        assert errors and isinstance(errors[0], SafetyFault)
+        assert "the watchdog thread is gone" in str(errors[0])
+        assert wire.wait_for(lambda w: w.ends_stopped(), 1.0) and not wire.moving()

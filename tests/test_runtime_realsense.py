@@ -94,3 +94,52 @@ def test_live_source_reopens_after_a_stall_and_streams_again():
         finally:
             halt.set()
         assert first >= 1 and again.frame_number >= 1
+
+
+class FailingSyncer:
+    """What librealsense does while a camera is being unplugged: its calls raise."""
+
+    def try_wait_for_frames(self, timeout_ms):
+        raise RuntimeError("Frame didn't arrive within 5000 / device disconnected")
+
+
+def test_a_librealsense_error_is_a_stall():
+    camera = SoftwareCamera(SPEC)
+    with RealSenseSource(424, 240, 30, align_depth_to_color=False, device=camera.device) as source:
+        source._syncer = FailingSyncer()
+        with pytest.raises(SourceStalled, match="camera error: .*device disconnected"):
+            source.read(timeout_s=0.1)
+
+
+def test_a_camera_that_fails_while_driving_stops_the_car_until_a_person_arms_again(wire):
+    import threading
+
+    from runtime.config import load_config
+    from runtime.loop import DriveLoop
+    from runtime.telemetry import Telemetry
+    from runtime.vesc import Vesc
+    from tests.support import ScriptedPolicy, assert_stopped_for_good
+
+    camera = SoftwareCamera(SPEC)
+    config = load_config(None, {"output.summary_s": 0.0, "speed.duty": 0.1})
+    source = RealSenseSource(424, 240, 30, align_depth_to_color=False, device=camera.device)
+    with source, Vesc(wire.port, config.steering, config.speed) as vesc:
+        halt = camera.stream()
+        loop = DriveLoop(source, ScriptedPolicy([0.1]), vesc, config, Telemetry())
+        thread = threading.Thread(target=loop.run)
+        thread.start()
+        try:
+            while not loop.arming.armed:
+                loop.arming.request("the test", timeout_s=0.2)
+            assert wire.wait_for(lambda w: w.moving(), 3.0)
+            failed_at = time.monotonic()
+            real_syncer, source._syncer = source._syncer, FailingSyncer()
+            assert_stopped_for_good(wire, failed_at)
+            source._syncer = real_syncer  # the camera is back: frames flow, nobody armed
+            time.sleep(0.5)
+            assert_stopped_for_good(wire, failed_at)
+            assert loop.arming.reason.startswith("camera stalled (camera error:")
+        finally:
+            loop.stop.set("test")
+            thread.join(5)
+            halt.set()

@@ -1,26 +1,28 @@
-"""VESC messages and the serial actuator: bytes, mapping, stop, reconnect."""
+"""The serial actuator against a pseudo-terminal decoded from the raw bytes: mapping, the stop
+latch, reconnects, write timeouts, an exclusive port, the VESC's own report, the sink."""
 
 from __future__ import annotations
 
-import os
+import time
 
 import pytest
+import serial
 
 from runtime.config import SpeedSettings, SteeringSettings
 from runtime.errors import ActuatorError
 from runtime.vesc import Vesc
-from runtime.vesc_protocol import SetDuty, SetRpm, encode_duty, encode_erpm, encode_servo
+from tests.support import RawVesc, assert_stopped_for_good
 
 
-def test_encoding_matches_the_vesc_protocol_examples():
-    assert encode_servo(0.5).hex() == "02030c01f4e9cb03"
-    assert encode_duty(0.1).hex() == "02050500002710ae1703"
-    assert encode_erpm(4614 * 0.5)[2] == 8  # COMM_SET_RPM
+def open_vesc(wire, **speed) -> Vesc:
+    return Vesc(
+        wire.port, SteeringSettings(), SpeedSettings(**{"duty": 0.1, **speed}), reconnect_interval_s=0.0
+    )
 
 
 def test_drive_returns_what_was_sent_after_clamping(wire):
-    vesc = Vesc(wire.port, SteeringSettings(), SpeedSettings(mode="duty", duty=0.2))
-    with vesc:
+    with Vesc(wire.port, SteeringSettings(), SpeedSettings(mode="duty", duty=0.2)) as vesc:
+        assert vesc.allow_motion(vesc.stops)
         command = vesc.drive(-1.0, moving=True)
         assert command.servo == 0.85 and command.duty == 0.2
         command = vesc.drive(0.1, moving=False)
@@ -30,30 +32,120 @@ def test_drive_returns_what_was_sent_after_clamping(wire):
     assert [d for _, d in wire.of("duty")] == [0.0, 0.2, 0.0, 0.0]
 
 
+def test_nothing_moves_before_motion_is_allowed_and_every_stop_latches(wire):
+    with open_vesc(wire) as vesc:
+        assert vesc.drive(0.0, moving=True).duty == 0.0  # not allowed yet
+        assert vesc.allow_motion(vesc.stops) and vesc.drive(0.0, moving=True).duty == 0.1
+        seen = vesc.stops
+        vesc.stop("a person's STOP")
+        assert vesc.last_stop_reason == "a person's STOP"
+        assert vesc.drive(0.0, moving=True).duty == 0.0  # latched until allowed again
+        assert not vesc.allow_motion(seen)  # a stop came after what the caller saw: refused
+        assert vesc.drive(0.0, moving=True).duty == 0.0
+        assert vesc.allow_motion(vesc.stops) and vesc.drive(0.0, moving=True).duty == 0.1
+
+
 def test_erpm_mode_sends_rpm_while_moving(wire):
-    vesc = Vesc(wire.port, SteeringSettings(), SpeedSettings(mode="erpm", speed_m_s=0.5))
-    with vesc:
+    with Vesc(wire.port, SteeringSettings(), SpeedSettings(mode="erpm", speed_m_s=0.5)) as vesc:
+        vesc.allow_motion(vesc.stops)
         command = vesc.drive(0.0, moving=True)
     assert command.erpm == pytest.approx(2307.0) and command.duty == 0.0
-    assert wire.wait_for(lambda w: any(isinstance(m, SetRpm) for _, m in w.snapshot()))
-    rpm = [m.erpm for _, m in wire.snapshot() if isinstance(m, SetRpm)]
-    assert rpm == [2307]
+    assert wire.wait_for(lambda w: w.of("erpm"))
+    assert [erpm for _, erpm in wire.of("erpm")] == [2307]
 
 
-def test_lost_port_reconnects_and_sends_zero_duty_first(wire):
-    vesc = Vesc(wire.port, SteeringSettings(), SpeedSettings(duty=0.1), reconnect_interval_s=0.0)
-    with vesc:
-        assert vesc.drive(0.0, moving=True) is not None
-        assert wire.wait_for(lambda w: len(w.of("duty")) >= 2)  # opening stop + that drive
-        os.close(vesc._port.fd)  # the cable is pulled: the next write fails
-        assert vesc.drive(0.0, moving=True) is None
-        assert not vesc.connected
-        before = len(wire.snapshot())
-        command = vesc.drive(0.0, moving=True)
-        assert command is not None and vesc.reconnects == 1
-    assert wire.wait_for(lambda w: len(w.snapshot()) >= before + 4)  # stop pair, then drive pair
-    after = [m for _, m in wire.snapshot()[before:]]
-    assert isinstance(after[0], SetDuty) and after[0].duty == 0  # stop first, then drive
+def test_braking_on_stop_sends_a_brake_current_after_zero_duty(wire):
+    with open_vesc(wire, stop="brake", brake_current_a=3.0) as vesc:
+        vesc.stop("test")
+    assert wire.wait_for(lambda w: len(w.of("brake")) >= 3)  # opening, this and the closing stop
+    assert {value for _, value in wire.of("brake")} == {3.0} and wire.ends_stopped()
+
+
+def test_leaving_the_context_stops_the_car(wire):
+    with open_vesc(wire) as vesc:
+        vesc.allow_motion(vesc.stops)
+        vesc.drive(0.2, moving=True)
+        assert wire.wait_for(lambda w: w.moving())
+        left_at = time.monotonic()
+    assert vesc.final_stop_delivered
+    assert_stopped_for_good(wire, left_at)
+
+
+def test_a_final_stop_that_cannot_be_delivered_is_said():
+    with RawVesc() as wire:
+        vesc = open_vesc(wire).__enter__()
+        wire.vanish()  # the cable is pulled while driving
+        vesc.__exit__(None, None, None)
+    assert not vesc.final_stop_delivered
+
+
+def test_lost_port_reconnects_sends_a_stop_first_and_latches(wire):
+    with open_vesc(wire) as vesc:
+        vesc.allow_motion(vesc.stops)
+        assert vesc.drive(0.0, moving=True).duty == 0.1
+        wire.vanish()  # the cable is pulled: the next write fails
+        assert vesc.drive(0.0, moving=True) is None and not vesc.connected
+        assert vesc.last_stop_reason.startswith("VESC port lost")
+        wire.replug()
+        before = len(wire.messages)
+        command = vesc.drive(0.2, moving=True)
+        assert command is not None and command.duty == 0.0  # back, but latched: not moving
+        assert vesc.last_stop_reason == "VESC port reconnected"
+    assert wire.wait_for(lambda w: len(w.messages) >= before + 4)
+    after = [(kind, round(value, 3)) for _, kind, value in wire.messages[before:]]
+    assert after[:4] == [("duty", 0.0), ("servo", 0.53), ("duty", 0.0), ("servo", 0.287)]  # stop first
+
+
+def test_a_stop_is_never_refused_by_the_reconnect_lockout(wire):
+    with Vesc(wire.port, SteeringSettings(), SpeedSettings(), reconnect_interval_s=60.0) as vesc:
+        wire.vanish()
+        assert vesc.drive(0.0, moving=False) is None  # down; no reconnect for a minute
+        wire.replug()
+        assert vesc.drive(0.0, moving=False) is None
+        since = time.monotonic()
+        assert vesc.stop("test") and vesc.connected  # but a stop reconnects at once
+    assert wire.stop_delay(since) < 0.05
+
+
+def test_a_write_timeout_discards_queued_commands_puts_the_stop_first_and_latches(wire):
+    with open_vesc(wire) as vesc:
+        vesc.allow_motion(vesc.stops)
+        assert wire.wait_for(lambda w: w.of("servo"), 1.0)  # the opening stop was read
+        wire.paused = True  # the VESC stops reading: the port's buffer fills
+        for _ in range(3000):
+            if vesc.drive(0.1, moving=True) is None:
+                break
+        else:
+            pytest.fail("the writes never blocked")
+        timed_out_at = time.monotonic()
+        assert vesc.last_stop_reason.startswith("VESC port: a write timed out")
+        assert vesc.drive(0.1, moving=True) is None or not vesc.may_move
+        wire.paused = False
+        assert wire.wait_for(lambda w: w.first_stop_after(timed_out_at) is not None, 2.0)
+        assert wire.first_stop_after(timed_out_at) - timed_out_at < 0.15
+        assert all(duty == 0 for duty in wire.duty_after_stop(timed_out_at))
+
+
+def test_after_the_guard_stopped_the_car_no_command_moves_it(wire):
+    import struct
+
+    with Vesc(wire.port, SteeringSettings(), SpeedSettings(duty=0.1), guard_stale_ms=100) as vesc:
+        vesc.allow_motion(vesc.stops)
+        assert vesc.drive(0.0, moving=True).duty == 0.1
+        guard = vesc._guard
+        struct.pack_into("<I", guard._shared, 0, guard.fired + 1)  # as the guard counts a stop
+        assert vesc.drive(0.0, moving=True).duty == 0.0
+        assert vesc.last_stop_reason == "the guard stopped the car: edge-run was frozen"
+        assert not vesc.allow_motion(vesc.stops - 1) and vesc.drive(0.0, moving=True).duty == 0.0
+
+
+def test_a_second_holder_of_the_port_is_refused_by_name(wire):
+    with open_vesc(wire):
+        with pytest.raises(ActuatorError, match="is held by another program"):
+            Vesc(wire.port, SteeringSettings(), SpeedSettings()).__enter__()
+    with pytest.raises(serial.SerialException):  # edge-run holds it exclusively, for anyone
+        with open_vesc(wire):
+            serial.Serial(wire.port, 115200, exclusive=True)
 
 
 def test_missing_port_is_an_actuator_error_naming_it():
@@ -62,10 +154,49 @@ def test_missing_port_is_an_actuator_error_naming_it():
 
 
 def test_after_closing_nothing_reopens_the_port(wire):
-    vesc = Vesc(wire.port, SteeringSettings(), SpeedSettings(), reconnect_interval_s=0.0)
-    with vesc:
+    with open_vesc(wire) as vesc:
         pass
     assert wire.wait_for(lambda w: len(w.of("servo")) >= 2)  # the opening and the closing stop
-    count = len(wire.snapshot())
+    count = len(wire.messages)
     assert vesc.stop() is False and vesc.drive(0.0, moving=True) is None  # e.g. a late signal
-    assert not vesc.connected and len(wire.snapshot()) == count
+    time.sleep(0.05)
+    assert not vesc.connected and len(wire.messages) == count
+
+
+def test_the_vesc_tells_its_firmware_and_timeout(wire):
+    with open_vesc(wire) as vesc:
+        assert wire.wait_for(lambda w: vesc.app_timeout is not None, 1.0)
+    assert vesc.firmware.version == "6.02" and vesc.firmware.hardware == "raw"
+    assert vesc.app_timeout.timeout_ms == 250
+
+
+@pytest.mark.parametrize(
+    ("voltage", "fault", "reason"),
+    [(12.0, 2, "VESC fault: under voltage"), (9.1, 0, "battery at 9.1 V, below vesc.min_voltage = 9.9 V")],
+)
+def test_a_fault_or_a_low_battery_in_the_vesc_report_stops_the_car(wire, voltage, fault, reason):
+    wire.voltage_v, wire.fault_code = voltage, fault
+    speed = SpeedSettings(duty=0.1)
+    with Vesc(wire.port, SteeringSettings(), speed, values_hz=50.0, min_voltage=9.9) as vesc:
+        vesc.allow_motion(vesc.stops)
+        started = time.monotonic()
+        while vesc.last_stop_reason != reason and time.monotonic() < started + 2:
+            vesc.drive(0.0, moving=True)
+            time.sleep(0.01)
+        assert vesc.last_stop_reason == reason and vesc.fault() == reason
+        assert vesc.drive(0.0, moving=True).duty == 0.0
+    assert wire.ends_stopped()
+
+
+def test_the_sink_opens_no_port_and_keeps_what_would_have_been_sent(monkeypatch):
+    def no_serial_port(*args, **kwargs):
+        raise AssertionError("a serial port was opened")
+
+    monkeypatch.setattr(serial, "Serial", no_serial_port)
+    with Vesc(None, SteeringSettings(), SpeedSettings(duty=0.1)) as vesc:
+        vesc.allow_motion(vesc.stops)
+        command = vesc.drive(0.0, moving=True)
+    assert command.duty == 0.1 and vesc.is_sink and vesc.final_stop_delivered
+    opening, drive, closing = vesc.sent
+    assert drive.startswith(bytes.fromhex("02050500002710ae1703"))  # duty 0.1, then the servo
+    assert opening == closing and opening.startswith(bytes.fromhex("020505000000000000"[:14]))

@@ -95,9 +95,9 @@ def test_a_slow_host_does_not_change_the_simulated_drive(exported_model, monkeyp
 
     monkeypatch.setattr(World, "render", slow_render)
     slow = drive(load_config(None, overrides), max_steps=25)
-    # Before the fix the slow drive covered an eighth of the distance. The lockstep is not yet
-    # bit-exact under slow renders (a few % between runs; see README), hence the tolerance.
-    assert slow.report.laps == pytest.approx(fast.report.laps, rel=0.15)
+    # Before the first fix the slow drive covered an eighth of the distance; before the second,
+    # a few percent more or less (a command from before a frame could answer it).
+    assert slow.report.trajectory == fast.report.trajectory and slow.report.laps == fast.report.laps
     assert slow.telemetry["armed"][-15:].all() and slow.telemetry["duty"][-1] == pytest.approx(0.08)
 
 

@@ -7,6 +7,7 @@ and hands them to `runtime.session.run_session`, the same session the car runs.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 from dataclasses import dataclass
 
@@ -17,7 +18,6 @@ from edge.sim.world import CameraModel
 from runtime.config import RunConfig
 from runtime.errors import ConfigError
 from runtime.session import SessionOutcome, open_driver, run_session, say_now
-from runtime.vesc import Vesc
 
 
 @dataclass
@@ -27,10 +27,12 @@ class SimOutcome(SessionOutcome):
 
 def drive(config: RunConfig, max_steps: int | None = None, say=say_now) -> SimOutcome:
     """The configured model (or gamepad) drives `sim.track` for `sim.laps`; prints the report
-    and, with `sim.plot`, draws the trajectory. edge-run's "sim" rig (entry point)."""
+    and, with `sim.plot`, draws the trajectory. edge-run's "sim" rig (entry point). The
+    simulated car arms itself (safety.require_arm is off: nobody stands beside it)."""
     if importlib.util.find_spec("pybullet") is None:
         raise ConfigError("the simulator needs its extra: pip install 'edge-drive[sim]'")
-    driver, frame = open_driver(config)
+    config = dataclasses.replace(config, safety=dataclasses.replace(config.safety, require_arm=False))
+    driver, frame, gamepad = open_driver(config)
     try:
         track = Track.load(config.sim.track)
     except TrackError as error:
@@ -47,11 +49,10 @@ def drive(config: RunConfig, max_steps: int | None = None, say=say_now) -> SimOu
         delivered_fps=config.sim.delivered_fps,
     )
     with simulation:
-        vesc = Vesc(simulation.port, config.steering, config.speed, config.vesc.baud)
-        outcome = run_session(config, driver, simulation.source, vesc, max_steps, say)
+        outcome = run_session(config, driver, simulation.source, simulation.port, gamepad, max_steps, say)
     report = simulation.report
     say(report.summary())
     if config.sim.plot:
         report.plot(track, config.sim.plot)
         say(f"edge-run: wrote {config.sim.plot}")
-    return SimOutcome(outcome.result, outcome.telemetry, report)
+    return SimOutcome(outcome.result, outcome.telemetry, outcome.final_stop_delivered, report)

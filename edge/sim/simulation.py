@@ -211,4 +211,8 @@ class SimCamera:
             noisy = rgb + self._rng.normal(0.0, sim.noise_std, rgb.shape)
             rgb = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
         report.frames += 1
+        # Only a command that comes after this frame answers it: one that came before (the
+        # opening stop, a late reply to the last frame) would let the next read run a frame
+        # ahead of the loop, by how fast the host happens to be.
+        self.commanded.clear()
         return Frameset.of(rgb, depth, self._camera_frames + 1, 1000.0 * sim.car.time_s)

@@ -1,0 +1,66 @@
+"""The guard process on its own: it stops the car when edge-run's pipe ends or its heartbeat
+goes stale while driving, and never otherwise."""
+
+from __future__ import annotations
+
+import os
+import time
+
+import pytest
+
+from runtime.guard import Guard, GuardLost
+from runtime.vesc_protocol import encode_duty, encode_servo
+from tests.support import NEUTRAL, STOP_WITHIN_S
+
+STOP = encode_duty(0.0) + encode_servo(NEUTRAL)
+DRIVE = encode_duty(0.1) + encode_servo(0.4)
+
+
+@pytest.fixture
+def port(wire):
+    fd = os.open(wire.port, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+    yield fd
+    os.close(fd)
+
+
+def test_the_end_of_its_pipe_sends_the_stop(wire, port):
+    guard = Guard(port, STOP, stale_ms=100).__enter__()
+    os.write(port, DRIVE)
+    assert wire.wait_for(lambda w: w.moving(), 2.0)
+    ended_at = time.monotonic()
+    guard.__exit__()  # as when edge-run dies: the kernel closes its end of the pipe
+    assert wire.stop_delay(ended_at) <= STOP_WITHIN_S
+    assert not guard.alive
+
+
+def test_a_stale_heartbeat_while_driving_stops_the_car_and_is_counted(wire, port):
+    with Guard(port, STOP, stale_ms=100) as guard:
+        for _ in range(5):
+            guard.beat(driving=True)
+            os.write(port, DRIVE)
+            time.sleep(0.03)
+        last_beat = time.monotonic()
+        assert wire.stop_delay(last_beat) <= STOP_WITHIN_S  # stale_ms 100, then a poll of 25 ms
+        assert wire.wait_for(lambda w: guard.fired == 1, 1.0)
+        guard.beat(driving=False)  # the loop is back and knows it is stopped
+        time.sleep(0.3)
+        assert guard.fired == 1
+
+
+def test_silence_while_stopped_is_no_reason_to_act(wire, port):
+    with Guard(port, STOP, stale_ms=50) as guard:
+        guard.beat(driving=False)
+        time.sleep(0.3)
+        assert guard.fired == 0
+    assert len(wire.of("duty")) == 1  # only the stop at its end
+
+
+def test_a_guard_that_is_gone_is_noticed_at_the_next_beat(port):
+    with Guard(port, STOP, stale_ms=100) as guard:
+        guard.process.kill()
+        guard.process.wait()
+        assert not guard.alive
+        with pytest.raises(GuardLost, match="the guard process is gone"):
+            for _ in range(3):  # the first write may still fit in the pipe's buffer
+                guard.beat(driving=True)
+                time.sleep(0.01)

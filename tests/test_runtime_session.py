@@ -1,0 +1,78 @@
+"""One run as edge-run makes it (the session): the signal handlers on their own, and what a
+session refuses before the VESC opens."""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+
+import pytest
+
+from edge.preprocess import FrameSpec
+from runtime.config import load_config
+from runtime.loop import StopRequest
+from runtime.session import run_session, stop_on_signals
+from runtime.vesc import Vesc
+from tests.support import FakeSource, ScriptedPolicy, assert_stopped_for_good
+
+SPEC = FrameSpec(raw_width=424, raw_height=240, downscale=2)
+
+
+def test_a_signal_stops_the_car_at_once_even_while_the_loop_is_busy(wire):
+    # The step hangs for a second: the loop's own way out comes late, the watchdog (200 ms)
+    # too. Only the signal handler can stop the car within 50 ms.
+    config = load_config(None, {"safety.require_arm": False, "safety.stale_ms": 200, "speed.duty": 0.1})
+    policy = ScriptedPolicy([0.1], hang_at=20, hang_s=1.0)
+    sent = {}
+
+    def signal_during_the_hang():
+        while policy.calls <= 20:
+            time.sleep(0.005)
+        time.sleep(0.02)
+        sent["at"] = time.monotonic()
+        os.kill(os.getpid(), signal.SIGUSR1)
+
+    threading.Thread(target=signal_during_the_hang, daemon=True).start()
+    outcome = run_session(config, policy, FakeSource(SPEC), wire.port, say=lambda *a: None)
+    assert outcome.result.reason == "signal SIGUSR1"
+    assert wire.stop_delay(sent["at"]) <= 0.05
+    assert_stopped_for_good(wire, sent["at"])
+
+
+def test_a_signal_halfway_through_a_command_does_not_let_that_command_follow_the_stop(wire):
+    config = load_config(None, {"speed.duty": 0.1})
+    stop = StopRequest()
+    with Vesc(wire.port, config.steering, config.speed) as vesc, stop_on_signals(stop, vesc):
+        vesc.allow_motion(vesc.stops)
+        # The main thread holds the port's lock, as in the middle of a write, when the signal
+        # comes: the handler runs right there; the stop must wait, and nothing may move after.
+        with vesc._lock:
+            os.kill(os.getpid(), signal.SIGUSR2)
+            time.sleep(0.01)
+            command = vesc.drive(0.0, moving=True)
+        assert stop.reason == "signal SIGUSR2" and command.duty == 0.0
+        assert wire.wait_for(lambda w: w.first_stop_after(0) is not None and w.ends_stopped(), 1.0)
+    assert not wire.moving()
+
+
+def test_the_handlers_of_before_come_back_after_the_session(wire):
+    before = signal.getsignal(signal.SIGHUP)
+    config = load_config(None, {"safety.require_arm": False})
+    run_session(config, ScriptedPolicy([0.0]), FakeSource(SPEC), wire.port, max_steps=3, say=lambda *a: None)
+    assert signal.getsignal(signal.SIGHUP) is before
+
+
+def test_a_source_the_driver_refuses_never_opens_the_vesc(wire):
+    class Refusing(ScriptedPolicy):
+        def check_source(self, info):
+            from runtime.errors import ModelMismatch
+
+            raise ModelMismatch("the model takes other frames")
+
+    config = load_config(None, {"safety.require_arm": False})
+    with pytest.raises(Exception, match="the model takes other frames"):
+        run_session(config, Refusing([0.0]), FakeSource(SPEC), wire.port, say=lambda *a: None)
+    time.sleep(0.05)
+    assert wire.messages == []
