@@ -10,11 +10,15 @@ Writes `results.json` (one record per model × setting), `results.md` (every fig
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
+import threading
 import time
+import urllib.request
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -41,15 +45,26 @@ def setting_name(threads: int, spinning: bool) -> str:
     return f"{threads} thread{'s' if threads > 1 else ''}, {'spin' if spinning else 'no spin'}"
 
 
-# (name, onnxruntime threads, spinning, int8); edge-run's own first
-_THREADS = ModelSettings.threads
-EDGE_RUN = (setting_name(_THREADS, False) + " (edge-run)", _THREADS, False, False)
+@dataclass(frozen=True)
+class Setting:
+    """How the loop runs: onnxruntime threads and spinning, the int8 model, the dashboard
+    served with a browser polling it."""
+
+    name: str
+    threads: int = ModelSettings.threads
+    spinning: bool = False
+    int8: bool = False
+    dashboard: bool = False
+
+
+EDGE_RUN = Setting(setting_name(ModelSettings.threads, False) + " (edge-run)")  # always first
 EXPLORE = [
-    (setting_name(threads, spinning), threads, spinning, False)
+    Setting(setting_name(threads, spinning), threads, spinning)
     for threads in (1, 2)
     for spinning in (False, True)
-    if (threads, spinning) != (_THREADS, False)
-] + [(f"int8, {setting_name(_THREADS, False)}", _THREADS, False, True)]
+    if (threads, spinning) != (ModelSettings.threads, False)
+] + [Setting(f"int8, {setting_name(ModelSettings.threads, False)}", int8=True)]
+WITH_DASHBOARD = Setting(EDGE_RUN.name + " + dashboard, a browser polling", dashboard=True)
 
 
 def percentiles(values: np.ndarray) -> dict[str, float]:
@@ -82,22 +97,54 @@ def export_models(architectures, directory: Path, parity_steps: int) -> dict[str
     }
 
 
-def run_loop(
-    model: Path, steps: int, fps: float | None, threads: int = _THREADS, spinning: bool = False
-) -> dict:
+class Browser:
+    """What the dashboard page does, from a thread: the state every 200 ms, both previews
+    every 250 ms."""
+
+    def __init__(self, url: str):
+        self.url, self.requests = url, 0
+        self._halt = threading.Event()
+        self._thread = threading.Thread(target=self._poll, name="browser", daemon=True)
+
+    def __enter__(self) -> Browser:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._halt.set()
+        self._thread.join(timeout=5)
+
+    def _poll(self) -> None:
+        since, next_images_s = 0, 0.0
+        while not self._halt.wait(0.2):
+            with urllib.request.urlopen(f"{self.url}state?since={since}", timeout=5) as response:
+                since = json.loads(response.read())["count"]
+            if time.monotonic() >= next_images_s:
+                for kind in ("rgb", "depth"):
+                    urllib.request.urlopen(f"{self.url}{kind}.jpg", timeout=5).read()
+                next_images_s = time.monotonic() + 0.25
+            self.requests += 1
+
+
+def run_loop(model: Path, steps: int, fps: float | None, setting: Setting = EDGE_RUN) -> dict:
     """The edge-run loop for `steps` steps. fps None: frames from memory as fast as the loop
     takes them (throughput); otherwise frames pushed through a librealsense software_device
     at `fps` (drops, and latency from the moment a frameset was handed to librealsense).
     Returns a chunk for `loop_record`: telemetry rows, drops, frame→command latencies."""
     from benchmarks.mock_devices import DrainedPort, SoftwareCamera
+    from runtime.arming import Arming
+    from runtime.control import Control
+    from runtime.dashboard import Dashboard, Preview
     from runtime.realsense import RealSenseSource
 
-    settings = {"output.summary_s": 0.0, "model.threads": threads, "camera.timeout_ms": 1000}
+    settings = {"output.summary_s": 0.0, "model.threads": setting.threads, "camera.timeout_ms": 1000}
     # Nobody stands beside a benchmark: the loop arms itself, as in the simulator.
     config = load_config(None, {**settings, "safety.require_arm": False})
-    policy = OnnxPolicy(model, options=session_options(threads, spinning))
+    policy = OnnxPolicy(model, options=session_options(setting.threads, setting.spinning))
     steps += WARMUP_STEPS
     telemetry = Telemetry(capacity=max(steps, 256))
+    arming = Arming(require_person=False, warmup_steps=config.safety.arm_frames)
+    preview = Preview() if setting.dashboard else None
     sent_at: dict[int, float] = {}
     halt = None
     if fps is None:
@@ -106,12 +153,20 @@ def run_loop(
         camera = SoftwareCamera(SPEC, fps=int(fps))
         source = RealSenseSource(848, 480, int(fps), align_depth_to_color=False, device=camera.device)
     try:
-        with DrainedPort() as port, source, Vesc(port.port, config.steering, config.speed) as vesc:
+        with contextlib.ExitStack() as stack:
+            port = stack.enter_context(DrainedPort())
+            stack.enter_context(source)
+            vesc = stack.enter_context(Vesc(port.port, config.steering, config.speed))
+            if setting.dashboard:
+                about = {"model": model.name}
+                board = Dashboard("127.0.0.1:0", Control(arming, vesc), telemetry, preview, about, say=str)
+                stack.enter_context(Browser(stack.enter_context(board).url))
             if fps is not None:
                 halt = camera.stream(sent_at=sent_at)
             loop = DriveLoop(
-                source, policy, vesc, config, telemetry, stop=StopRequest(), print_fn=lambda *a, **k: None
-            )
+                source, policy, vesc, config, telemetry, stop=StopRequest(), print_fn=lambda *a, **k: None,
+                arming=arming, preview=preview,
+            )  # fmt: skip
             result = loop.run(max_steps=steps)
     finally:
         if halt is not None:
@@ -240,7 +295,26 @@ def markdown(records: list[dict], cpu: str) -> str:
         paced = r.get("paced_30", {}).get("frame_to_command_ms")
         cells.append(f"{paced['p50']:.2f} / {paced['p99']:.2f}" if paced else "")
         lines.append("| " + " | ".join(cells) + " |")
+    lines += dashboard_cost(records)
     return "\n".join(lines) + "\n"
+
+
+def dashboard_cost(records: list[dict]) -> list[str]:
+    """What serving the dashboard to a polling browser adds, model by model (measured in turns)."""
+    lines = []
+    by = {(r["model"], r["setting"]): r for r in records}
+    for (model, name), served in by.items():
+        plain = by.get((model, EDGE_RUN.name))
+        if name != WITH_DASHBOARD.name or plain is None:
+            continue
+        p50 = served["memory"]["total_ms"]["p50"] - plain["memory"]["total_ms"]["p50"]
+        p99 = served["memory"]["total_ms"]["p99"] - plain["memory"]["total_ms"]["p99"]
+        drops = [f"{served[k]['drops']} (without: {plain[k]['drops']})" for k in ("paced_30", "paced_60")]
+        lines.append(
+            f"\n{model}: the dashboard with a browser polling adds {p50:+.3f} ms at e2e p50, "
+            f"{p99:+.3f} ms at p99; drops at 30 fps {drops[0]}, at 60 fps {drops[1]}."
+        )
+    return lines
 
 
 def summary(records: list[dict]) -> str:
@@ -291,32 +365,33 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> t
 
     macs = count_macs(path)
     models, int8_errors = {}, {}
-    for name, _, _, int8 in settings:
-        models[name] = path
-        if int8:
-            models[name], int8_errors[name] = int8_variant(path, 16)
-    chunks = {name: [] for name, *_ in settings}
+    for setting in settings:
+        models[setting.name] = path
+        if setting.int8:
+            models[setting.name], int8_errors[setting.name] = int8_variant(path, 16)
+    chunks = {setting.name: [] for setting in settings}
     paper, default = [], []
     steps, baseline_steps = max(1, args.steps // args.rounds), max(2, args.baseline_steps // args.rounds)
     for _ in range(args.rounds):
-        for name, threads, spinning, _ in settings:
-            chunks[name].append(run_loop(models[name], steps, None, threads, spinning))
+        for setting in settings:
+            chunks[setting.name].append(run_loop(models[setting.name], steps, None, setting))
         paper += paper_baseline(architecture, baseline_steps)
         default += default_session_baseline(path, baseline_steps)
     records = []
-    for name, threads, spinning, _ in settings:
-        record = {"setting": name, "macs": macs["total"], "macs_int8": macs["int8"]}
-        record["memory"] = loop_record(chunks[name])
+    for setting in settings:
+        record = {"setting": setting.name, "macs": macs["total"], "macs_int8": macs["int8"]}
+        record["memory"] = loop_record(chunks[setting.name])
         # At the camera's pace, where a spinning thread competes with the camera's own.
-        record["paced_30"] = loop_record([run_loop(models[name], args.paced_frames, 30, threads, spinning)])
-        if name in int8_errors:
-            record["int8_steering_max_abs_error_rad"] = int8_errors[name]
+        record["paced_30"] = loop_record([run_loop(models[setting.name], args.paced_frames, 30, setting)])
+        if setting in (EDGE_RUN, WITH_DASHBOARD):
+            record["paced_60"] = loop_record([run_loop(path, args.paced_frames, 60, setting)])
+        if setting.name in int8_errors:
+            record["int8_steering_max_abs_error_rad"] = int8_errors[setting.name]
         records.append(record)
     edge_run = records[0]
-    edge_run["paced_60"] = loop_record([run_loop(path, args.paced_frames, 60)])
     edge_run["paper"] = {"step_ms": percentiles(paper)}
     edge_run["ort_default"] = {"step_ms": percentiles(default)}
-    return records, np.concatenate([chunk["rows"]["total_ms"] for chunk in chunks[EDGE_RUN[0]]])
+    return records, np.concatenate([chunk["rows"]["total_ms"] for chunk in chunks[EDGE_RUN.name]])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -333,6 +408,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--cores", default="0,1", help="CPU cores to pin to (default 0,1)")
     parser.add_argument("--out", type=Path, default=Path("out/bench"), help="output directory")
+    parser.add_argument(
+        "--dashboard",
+        action="store_true",
+        help="also each model with the dashboard served and a browser polling",
+    )
     parser.add_argument("--quick", action="store_true", help="CI smoke: EARLY-LSTM, few steps, < 1 minute")
     args = parser.parse_args(argv)
     if args.quick:
@@ -365,7 +445,8 @@ def main(argv: list[str] | None = None) -> int:
         pass
     records, latencies = [], {}
     for architecture in tqdm(list(dict.fromkeys(args.models + args.explore)), desc="bench", unit="model"):
-        settings = [EDGE_RUN] + (EXPLORE if architecture in args.explore else [])
+        settings = [EDGE_RUN] + ([WITH_DASHBOARD] if args.dashboard else [])
+        settings += EXPLORE if architecture in args.explore else []
         measured, latencies[architecture] = bench_model(architecture, paths[architecture], settings, args)
         records += [{"model": architecture, **record, **environment} for record in measured]
     (args.out / "results.json").write_text(json.dumps(records, indent=2))

@@ -32,7 +32,7 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.verify:
         # onnxruntime only: this path works on the car, without torch.
-        from export.verify import VerifyError, verify_model
+        from edge.verify import VerifyError, verify_model
 
         try:
             print(verify_model(args.verify))

@@ -53,6 +53,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="DEVICE",
         help="a gamepad (/dev/input/eventN): the model's dead-man and override; without --model, the driver",
     )
+    parser.add_argument(
+        "--dashboard", metavar="[HOST:]PORT", help="serve the web dashboard (127.0.0.1 unless HOST is given)"
+    )
+    parser.add_argument(
+        "--version", action="store_true", help="the versions of everything that matters on the car"
+    )
     parser.add_argument("--max-steps", type=int, help="stop after this many steps")
     return parser
 
@@ -141,6 +147,11 @@ def main(argv: list[str] | None = None) -> int:
             return error.exit_code
     faulthandler.enable(sys.__stderr__)  # a crash in native code leaves a traceback in the journal
     args = build_parser().parse_args(argv)
+    if args.version:
+        from runtime.versions import versions
+
+        print("\n".join(f"{name} {version}" for name, version in versions().items()))
+        return 0
     overrides = {
         "model.path": args.model,
         "vesc.port": args.port,
@@ -154,6 +165,7 @@ def main(argv: list[str] | None = None) -> int:
         "output.record": args.record,
         "output.telemetry": args.telemetry,
         "teleop.device": args.teleop,
+        "dashboard.address": args.dashboard,
     }
     try:
         config = load_config(args.config, overrides)

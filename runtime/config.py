@@ -6,6 +6,7 @@ Every error names the key, the value and what is allowed. Defaults fit an F1TENT
 from __future__ import annotations
 
 import dataclasses
+import ipaddress
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -110,6 +111,15 @@ class TeleopSettings:
 
 
 @dataclass
+class DashboardSettings:
+    """The web page of runtime.dashboard (edge-run --dashboard [HOST:]PORT)."""
+
+    address: str = ""  # [HOST:]PORT to serve it on (HOST defaults to 127.0.0.1); empty = no dashboard
+    token: str = ""  # ARM from the page needs it; empty = a new one each start, printed once
+    arm_from: list = field(default_factory=lambda: ["127.0.0.0/8", "::1/128"])  # networks ARM may come from
+
+
+@dataclass
 class OutputSettings:
     telemetry: str = ""  # per-step log file; empty = none
     summary_s: float = 1.0  # stdout summary period; 0 = none
@@ -126,6 +136,7 @@ class RunConfig:
     safety: SafetySettings = field(default_factory=SafetySettings)
     teleop: TeleopSettings = field(default_factory=TeleopSettings)
     sim: SimSettings = field(default_factory=SimSettings)
+    dashboard: DashboardSettings = field(default_factory=DashboardSettings)
     output: OutputSettings = field(default_factory=OutputSettings)
 
     def validate(self) -> RunConfig:
@@ -166,11 +177,31 @@ class RunConfig:
         if self.teleop.stale_ms:
             _range("teleop.stale_ms", self.teleop.stale_ms, max(30, frame_ms), 5000)
         _range("teleop.override_deadzone", self.teleop.override_deadzone, 0.0, 1.0)
+        if self.dashboard.address:
+            parse_address(self.dashboard.address)
+        for network in self.dashboard.arm_from:
+            try:
+                ipaddress.ip_network(network, strict=False)
+            except (TypeError, ValueError):
+                raise ConfigError(
+                    f"dashboard.arm_from: {network!r} is not a network; write e.g. '192.168.1.0/24'"
+                ) from None
         _range("sim.laps", self.sim.laps, 0.01, 1000.0)
         _range("sim.actuation_delay_ms", self.sim.actuation_delay_ms, 0.0, 1000.0)
         _range("sim.noise_variance", self.sim.noise_variance, 0.0, 1.0)
         _range("sim.delivered_fps", self.sim.delivered_fps, 0.0, float(camera.fps))
         return self
+
+
+def parse_address(text: str) -> tuple[str, int]:
+    """`PORT` or `HOST:PORT` (IPv6 in brackets) → (host, port); the host defaults to 127.0.0.1,
+    port 0 is any free one."""
+    host, _, port = text.rpartition(":")
+    host = host.strip("[]") or "127.0.0.1"
+    number = int(port) if port.isdigit() else -1
+    if not 0 <= number < 65536:
+        raise ConfigError(f"dashboard.address = {text!r}: give PORT or HOST:PORT, e.g. 8080 or 0.0.0.0:8080")
+    return host, number
 
 
 def load_config(path: str | Path | None = None, overrides: dict[str, object] | None = None) -> RunConfig:

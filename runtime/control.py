@@ -120,8 +120,8 @@ class ControlServer:
                 reply = {"ok": True, "message": "", **self.control.status()}
             else:
                 reply = {"ok": False, "message": f"unknown request {request!r}; ask {', '.join(REQUESTS)}"}
-            try:
-                connection.sendall((json.dumps(reply) + "\n").encode())
+            try:  # MSG_NOSIGNAL: a client that left is no SIGPIPE (which stops the car)
+                connection.sendall((json.dumps(reply) + "\n").encode(), socket.MSG_NOSIGNAL)
             except OSError:
                 pass
 

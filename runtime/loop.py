@@ -76,6 +76,7 @@ class DriveLoop:
         stale_ms: float | None = None,
         steering_limits_rad: tuple[float, float] = (-math.inf, math.inf),
         notifier=None,
+        preview=None,
     ):
         self.source, self.policy, self.vesc, self.config = source, policy, vesc, config
         self.telemetry = telemetry if telemetry is not None else Telemetry()
@@ -89,6 +90,7 @@ class DriveLoop:
         self.stale_ms = stale_ms or safety.stale_ms
         self.steering_limits_rad = steering_limits_rad
         self.notifier = notifier  # systemd's watchdog, told every step that the loop is alive
+        self.preview = preview  # the dashboard's mailbox: the newest frameset, by reference
 
     def run(self, max_steps: int | None = None) -> LoopResult:
         """Exceptions (UnsafeOutput from a NaN steering, a SafetyFault, any bug) propagate after
@@ -122,7 +124,6 @@ class DriveLoop:
         self._check_safety_layers()
         if self.notifier is not None:
             self.notifier.alive()
-        pad = self._poll_gamepad()
         try:
             frameset = self.source.read(self.config.camera.timeout_ms / 1000.0)
         except SourceStalled as stall:
@@ -133,7 +134,10 @@ class DriveLoop:
             return False
         ready_s = clock()
         self._stalled_since_s = 0.0
+        if self.preview is not None:
+            self.preview.frameset = frameset  # immutable: no copy
         drops = self._count_drops(frameset)
+        pad = self._poll_gamepad()  # after the frame came: a release is seen within one frame
         steering = self._steer(frameset, ready_s, pad)
         inferred_s = clock()
         command = self._command(steering, pad)

@@ -190,10 +190,21 @@ def run_session(
                 check_vesc_timeout(vesc, say, warn)
             stack.enter_context(stop_on_signals(stop, vesc))
             arming = Arming(safety.require_arm, safety.arm_frames, deadman=gamepad is not None)
+            control = Control(arming, vesc)
             if safety.require_arm:
-                stack.enter_context(ControlServer(socket_path(safety.control_socket), Control(arming, vesc)))
+                stack.enter_context(ControlServer(socket_path(safety.control_socket), control))
             stack.enter_context(telemetry)
             recorder = _recorder(config, driver, source, stack, say)
+            preview = None
+            if config.dashboard.address:
+                from runtime.dashboard import Dashboard, Preview
+
+                preview = Preview()
+                about = _about(config, driver, gamepad, source)
+                settings = config.dashboard
+                dashboard = Dashboard(settings.address, control, telemetry, preview, about, settings.token,
+                                      tuple(settings.arm_from), say)  # fmt: skip
+                stack.enter_context(dashboard)
             info = source.info
             say(f"edge-run: {_who(config, driver, gamepad)} on {info.name} {info.width}x{info.height}"
                 f"@{info.fps:g}, {vesc.description}")  # fmt: skip
@@ -203,7 +214,7 @@ def run_session(
             loop = DriveLoop(
                 source, driver, vesc, config, telemetry, recorder, stop, print_fn=say, arming=arming,
                 gamepad=gamepad, stale_ms=stale_ms, steering_limits_rad=driver.steering_limits_rad,
-                notifier=notifier if notifier.active else None,
+                notifier=notifier if notifier.active else None, preview=preview,
             )  # fmt: skip
             notifier.ready(arming.status)
             result = loop.run(max_steps)
@@ -214,6 +225,23 @@ def run_session(
                 "only by the VESC's own timeout"
             )
     return SessionOutcome(result, telemetry.recent(len(telemetry.rows)).copy(), vesc.final_stop_delivered)
+
+
+def _about(config: RunConfig, driver, gamepad, source: FrameSource) -> dict:
+    """What the dashboard shows of the run: the driver, the source, the model's metadata."""
+    info = source.info
+    about = {
+        "driver": _who(config, driver, gamepad),
+        "source": f"{info.name} {info.width}x{info.height}@{info.fps:g}",
+    }
+    if isinstance(driver, OnnxPolicy):
+        meta = driver.metadata
+        about.update(
+            model=str(driver.path.name), architecture=meta.architecture, normalization=meta.normalization,
+            precision=meta.precision, steering_limits_rad=str(meta.steering_limits_rad),
+            exported_by=f"edge-drive {meta.package_version}", checkpoint=meta.checkpoint_sha256[:12],
+        )  # fmt: skip
+    return about
 
 
 def _who(config: RunConfig, driver, gamepad) -> str:

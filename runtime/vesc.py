@@ -204,16 +204,24 @@ class Vesc:
         """Servo from the steering angle; when `moving` and motion is allowed, duty/ERPM from
         the speed settings scaled by `throttle` in [0, 1] (a human driver's trigger; 1 for the
         model). Also asks the VESC for its values now and then."""
-        servo = self.steering.servo_for(steering_rad)
         speed = self.speed
+        duty = speed.duty * throttle if speed.mode == "duty" else 0.0
+        erpm = speed.speed_m_s * speed.erpm_per_m_s * throttle if speed.mode == "erpm" else 0.0
+        return self.send(self.steering.servo_for(steering_rad), duty, erpm, moving)
+
+    def send(
+        self, servo: float, duty: float = 0.0, erpm: float = 0.0, moving: bool = False
+    ) -> Command | None:
+        """A servo position (0 … 1, as it is) and, when `moving` and motion is allowed, the duty
+        (or, when given, the ERPM); zero duty otherwise. The Command sent, or None while the
+        port is down. For calibration, which sets positions before there is a mapping."""
         with self._lock:
             if self._guard is not None and self._guard.fired != self._guard_fired_seen:
                 self._guard_fired_seen = self._guard.fired
                 self._latch("the guard stopped the car: edge-run was frozen")
             moving = moving and self._may_move and not self._refused
-            duty = speed.duty * throttle if moving and speed.mode == "duty" else 0.0
-            erpm = speed.speed_m_s * speed.erpm_per_m_s * throttle if moving and speed.mode == "erpm" else 0.0
-            payload = encode_erpm(erpm) if speed.mode == "erpm" and moving else encode_duty(duty)
+            duty, erpm = (duty, erpm) if moving else (0.0, 0.0)
+            payload = encode_erpm(erpm) if erpm else encode_duty(duty)
             payload += encode_servo(servo)
             now = self.clock()
             if self.values_period_s and now >= self._next_values_s:
@@ -234,6 +242,11 @@ class Vesc:
             if delivered:
                 self.stopped = True
             return delivered
+
+    def request_values(self) -> bool:
+        """Asks the VESC for COMM_GET_VALUES now (the reply lands in `values`); moves nothing."""
+        with self._lock:
+            return self._write(REQUEST_VALUES)
 
     def repeat_stop(self) -> bool:
         """The stop bytes again, for a car already stopped (not a new stop: nothing latches)."""

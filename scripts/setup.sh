@@ -1,23 +1,31 @@
 #!/usr/bin/env bash
 # Creates or updates the virtual environment with everything this project needs:
-# the system's libusb (pyrealsense2 loads it), the CPU build of torch, the project and extras.
+# the system's libusb (pyrealsense2 loads it), the CPU build of torch, the project and extras,
+# and for development Debian's chromium (the dashboard's browser test).
 # Usage: scripts/setup.sh [extras]   (default: train,sim,sweep,teleop,dev; the car: "car" or "teleop")
 set -euo pipefail
 cd "$(dirname "$0")/.."
 venv=${VENV:-.venv}
 extras=${1:-train,sim,sweep,teleop,dev}
 
-if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
-    echo "setup: installing the Debian package libusb-1.0-0 (needed by pyrealsense2)"
+apt_install() {  # Debian packages, as root or with sudo
+    echo "setup: installing the Debian packages $* "
     if [ "$(id -u)" = 0 ]; then
-        apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0
+        apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "$@"
     elif command -v sudo >/dev/null; then
-        sudo apt-get update -qq && sudo DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0
+        sudo apt-get update -qq && sudo DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "$@"
     else
-        echo "setup: cannot install libusb-1.0-0 without root; run: apt-get install libusb-1.0-0" >&2
+        echo "setup: cannot install $* without root; run: apt-get install $*" >&2
         exit 1
     fi
+}
+
+needed=()
+ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0' || needed+=(libusb-1.0-0)  # pyrealsense2 loads it
+if [[ ",$extras," == *",dev,"* ]] && ! command -v chromium >/dev/null; then
+    needed+=(chromium)  # a real browser for the dashboard's test
 fi
+[ ${#needed[@]} -eq 0 ] || apt_install "${needed[@]}"
 
 [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
 stamp="$venv/.installed-$(cat pyproject.toml scripts/setup.sh | sha256sum | cut -c1-16)-${extras//,/+}"

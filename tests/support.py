@@ -32,14 +32,17 @@ class RawVesc:
     payload, CRC-16/XMODEM (binascii.crc_hqx), 0x03; duty is id 5 (int32 / 100000), servo id
     12 (int16 / 1000), ERPM id 8, brake id 7 (int32 mA). It answers the firmware and timeout
     requests (ids 0, 17) like firmware 6.02 with a 250 ms timeout, and COMM_GET_VALUES (id 4)
-    with `voltage_v` and `fault_code`. `port` is a link to the pseudo-terminal, as udev's
-    /dev/sensors/vesc is to the tty: `vanish()` pulls the cable (the tty goes away), `replug()`
-    puts a new one behind the same link. `paused` stops it reading (writes then block).
+    with `voltage_v`, `fault_code` and an ERPM of `erpm_per_duty` × the last duty. `port` is a
+    link to the pseudo-terminal, as udev's /dev/sensors/vesc is to the tty: `vanish()` pulls the
+    cable (the tty goes away), `replug()` puts a new one behind the same link. `paused` stops it
+    reading (writes then block).
     """
 
     def __init__(self, answer: bool = True):
         self.answer = answer
         self.voltage_v, self.fault_code = 12.0, 0
+        self.erpm_per_duty, self._duty = 0.0, 0.0
+        self.timeout_ms = 250
         self.paused = False
         self.messages: list[tuple[float, str, float]] = []  # (arrival, kind, value)
         self.raw = bytearray()
@@ -115,6 +118,8 @@ class RawVesc:
         }.get(payload[0], (f"id{payload[0]}", lambda b: 0.0))
         with self._lock:
             self.messages.append((now, kind, value(payload[1:])))
+        if kind == "duty":
+            self._duty = self.messages[-1][2]
         if self.answer and len(payload) == 1:
             self._reply(payload[0])
 
@@ -122,10 +127,11 @@ class RawVesc:
         if message_id == 0:  # firmware 6.02, hardware "raw"
             body = bytes([0, 6, 2]) + b"raw\0"
         elif message_id == 17:  # layout signature, controller id, timeout 250 ms, brake 0 A
-            body = struct.pack(">BIBII", 17, 982638166, 0, 250, 0)
+            body = struct.pack(">BIBII", 17, 982638166, 0, self.timeout_ms, 0)
         elif message_id == 4:
             body = bytes([4]) + struct.pack(
-                ">hhiiiihihiiiiiiB", 250, 250, 0, 0, 0, 0, 0, 0, round(self.voltage_v * 10),
+                ">hhiiiihihiiiiiiB", 250, 250, 0, 0, 0, 0, 0, round(self._duty * self.erpm_per_duty),
+                round(self.voltage_v * 10),
                 0, 0, 0, 0, 0, 0, self.fault_code,
             )  # fmt: skip
         else:

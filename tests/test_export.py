@@ -19,10 +19,10 @@ from edge.metadata import MetadataError, read_metadata
 from edge.models import ARCHITECTURES, build_model, save_checkpoint
 from edge.preprocess import FrameSpec, downscale_depth, downscale_rgb, lanczos_weights
 from edge.synthetic_frames import synthetic_frames
+from edge.verify import verify_model
 from export.cli import main as export_main
 from export.graph import LanczosColumnsUint8, Preprocess, lanczos_windows
 from export.onnx_export import ExportError, export_checkpoint
-from export.verify import verify_model
 from tests.support import hard_edges_image, pillow_lanczos
 
 # Half the camera's resolution, downscaled 2× to the same 212×120 model input: the full
@@ -147,7 +147,7 @@ def test_metadata_reader_and_a_step_do_not_import_torch(tmp_path, intrinsics):
         import numpy as np
         import onnxruntime as ort
         from edge.metadata import read_metadata
-        from export.verify import verify_model
+        from edge.verify import verify_model
         meta = read_metadata({str(output)!r})
         session = ort.InferenceSession({str(output)!r}, providers=["CPUExecutionProvider"])
         feeds = {{"rgb": np.zeros((1, 240, 424, 3), np.uint8)}}

@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parent.parent
 # Layer → the modules it is made of (a module belongs to the longest matching prefix).
 LAYERS = {
     "base": ("edge", "edge.camera", "edge.errors", "edge.preprocess", "edge.metadata", "edge.episodes",
-             "edge.synthetic_frames"),
+             "edge.synthetic_frames", "edge.verify"),
     "runtime": ("runtime",),
     "models": ("edge.models",),
     "export": ("export",),
@@ -38,10 +38,11 @@ MAY_IMPORT = {
     "analysis": {"base", "runtime", "models", "export", "sim", "data", "baselines"},
     "benchmarks": {"base", "runtime", "models", "export"},
 }
-# What the car installs must not need the training stack, nor OpenCV.
+# What the car installs must not need the training stack, nor OpenCV (Pillow it has: the
+# dashboard's JPEG previews).
 FORBIDDEN_LIBRARIES = {
     "base": {"torch", "onnx", "cv2", "matplotlib", "ncps", "pybullet"},
-    "runtime": {"torch", "onnx", "cv2", "matplotlib", "ncps", "pybullet", "PIL", "tqdm"},
+    "runtime": {"torch", "onnx", "cv2", "matplotlib", "ncps", "pybullet", "tqdm"},
     "sim": {"torch", "ncps"},
 }
 

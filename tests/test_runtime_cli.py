@@ -4,6 +4,7 @@ decoded from the raw bytes; who may arm it; sources that are not the car's camer
 from __future__ import annotations
 
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -169,6 +170,22 @@ def test_a_vanished_port_that_comes_back_starts_with_a_stop_and_waits_for_a_pers
         run.finish()
 
 
+def test_a_control_client_that_hangs_up_does_not_stop_edge_run(tmp_path, wire, exported_model):
+    run = EdgeRun(tmp_path, wire, exported_model)
+    try:
+        run.arm()
+        for _ in range(5):  # ask, and leave before the answer
+            client = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            client.connect(str(run.socket))
+            client.sendall(b"status\n")
+            client.close()
+        time.sleep(0.5)
+        assert run.process.poll() is None and ask(run.socket, "status")["armed"]
+    finally:
+        run.process.terminate()
+        run.finish()
+
+
 def test_the_loop_runs_without_importing_torch(wire, exported_model, tmp_path):
     script = (
         "import sys; from runtime.cli import main; "
@@ -301,3 +318,10 @@ def test_a_car_that_arms_itself_is_refused_on_a_real_port(tmp_path, capsys, expo
         capsys, "--config", config, "--model", exported_model, "--source", "synthetic", "--port", "/dev/null"
     )
     assert_refused(code, err, "safety.require_arm = false is for the simulator and benchmarks only")
+
+
+def test_version_names_what_matters_on_the_car(capsys):
+    assert run_main(["--version"]) == 0
+    out = capsys.readouterr().out
+    for name in ("edge-drive", "onnxruntime", "pyrealsense2", "pyvesc", "numpy"):
+        assert f"\n{name} " in "\n" + out

@@ -24,7 +24,7 @@ from runtime.config import SpeedSettings, SteeringSettings
 from runtime.errors import SourceEnded
 from runtime.frames import Frameset, SourceInfo
 from runtime.pty_vesc import PtyVesc
-from runtime.vesc_protocol import SetDuty, SetRpm, SetServo
+from runtime.vesc_protocol import SetDuty, SetRpm, SetServo, Values
 
 COMMAND_WAIT_S = 1.0  # wall-clock wait for the loop's command before the next frame
 
@@ -155,6 +155,10 @@ class Simulation:
         report.laps, report.lap_times_s = progress.laps, progress.lap_times_s
         report.steering.append(car.state.steering_rad)
         report.trajectory.append((car.state.x, car.state.y))
+        # What the virtual VESC reports back: the motor's speed, a charged 3S battery.
+        self.vesc.values = Values(
+            erpm=car.state.speed_m_s * car.speed_settings.erpm_per_m_s, voltage_in_v=12.0
+        )
         if progress.crashed and not report.crashed:
             report.crashed, report.crash_position = True, progress.crash_position
             report.crash_fraction = progress.crash_s / self.track.length_m

@@ -1,0 +1,225 @@
+"""The dashboard: in a real browser (headless Chromium, driven by Playwright) against a running
+edge-run, and against clients that misbehave."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+
+import numpy as np
+import pytest
+
+from runtime.arming import Arming
+from runtime.config import SpeedSettings, SteeringSettings
+from runtime.control import Control
+from runtime.dashboard import Dashboard, Preview
+from runtime.errors import ConfigError
+from runtime.frames import Frameset
+from runtime.telemetry import Telemetry
+from runtime.vesc import Vesc
+from tests.support import STOP_WITHIN_S
+
+TOKEN = "let-me-arm"
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def get(url: str, timeout: float = 5.0):
+    with urllib.request.urlopen(url, timeout=timeout) as response:
+        return response.status, response.read()
+
+
+def post(url: str, body: dict) -> tuple[int, dict]:
+    request = urllib.request.Request(url, json.dumps(body).encode(), {"Content-Type": "application/json"})
+    try:
+        with urllib.request.urlopen(request, timeout=5) as response:
+            return response.status, json.loads(response.read())
+    except urllib.error.HTTPError as error:
+        return error.code, json.loads(error.read())
+
+
+@pytest.fixture
+def dashboard():
+    """A dashboard over a sink, a telemetry ring with rows, and one frameset to preview."""
+    arming = Arming(require_person=True, warmup_steps=0)
+    telemetry = Telemetry()
+    for index in range(50):
+        row = telemetry.row()
+        row["frame_number"], row["steering_rad"], row["total_ms"] = index, 0.01 * index, 4.0
+        telemetry.commit()
+    preview = Preview()
+    rgb = np.zeros((240, 424, 3), np.uint8)
+    rgb[:, :212] = (200, 30, 30)
+    depth = np.full((240, 424), 1500, np.uint16)
+    preview.frameset = Frameset.of(rgb, depth, 1, 0.0)
+    with Vesc(None, SteeringSettings(), SpeedSettings()) as vesc:
+        control = Control(arming, vesc)
+        board = Dashboard(f"127.0.0.1:{free_port()}", control, telemetry, preview, {"model": "m.onnx"},
+                          token=TOKEN, say=lambda *a: None)  # fmt: skip
+        with board:
+            yield board
+
+
+def test_the_page_state_and_previews_are_served(dashboard):
+    status, page = get(dashboard.url)
+    assert status == 200 and b'<button id="stop"' in page
+    status, body = get(dashboard.url + "state?since=40")
+    state = json.loads(body)
+    assert (
+        state["count"] == 50
+        and len(state["series"]["steering"]) == 10
+        and state["about"]["model"] == "m.onnx"
+    )
+    assert state["armed"] is False and state["state"].startswith("disarmed")
+    for kind in ("rgb", "depth"):
+        status, jpeg = get(dashboard.url + f"{kind}.jpg")
+        assert status == 200 and jpeg[:2] == b"\xff\xd8"  # a JPEG
+
+
+def test_arm_needs_the_token_and_an_allowed_network_and_stop_needs_nothing(dashboard):
+    assert post(dashboard.url + "arm", {"token": "guess"}) == (
+        403,
+        {"ok": False, "message": "not armed: wrong ARM token"},
+    )
+    assert (
+        dashboard.may_arm("192.168.1.20", TOKEN)
+        == "ARM is not allowed from 192.168.1.20 (dashboard.arm_from)"
+    )
+    assert dashboard.may_arm("::ffff:127.0.0.1", TOKEN) == ""
+    status, reply = post(dashboard.url + "stop", {})
+    assert status == 200 and reply["ok"] and reply["state"].startswith("disarmed: STOP from the dashboard")
+
+
+def test_bad_addresses_and_networks_are_refused_by_name():
+    from runtime.config import load_config
+
+    with pytest.raises(ConfigError, match="dashboard.address = 'car:http'"):
+        load_config(None, {"dashboard.address": "car:http"})
+    with pytest.raises(ConfigError, match="dashboard.arm_from: 'wifi' is not a network"):
+        load_config(None, {"dashboard.arm_from": ["wifi"]})
+
+
+class EdgeRunWithDashboard:
+    def __init__(self, tmp_path, wire, model):
+        self.port = free_port()
+        config = tmp_path / "car.toml"
+        config.write_text(
+            f'[safety]\ncontrol_socket = "{tmp_path / "control.sock"}"\n'
+            f'[dashboard]\naddress = "127.0.0.1:{self.port}"\ntoken = "{TOKEN}"\n'
+        )
+        command = [sys.executable, "-m", "runtime.cli", "--config", str(config), "--model", str(model),
+                   "--source", "synthetic", "--port", wire.port, "--duty", "0.08"]  # fmt: skip
+        self.process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.url = f"http://127.0.0.1:{self.port}/"
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            try:
+                get(self.url + "state", timeout=1)
+                return
+            except OSError:
+                time.sleep(0.2)
+        raise AssertionError(self.finish())
+
+    def finish(self) -> str:
+        self.process.terminate()
+        try:
+            out, err = self.process.communicate(timeout=10)
+        finally:
+            self.process.kill()
+        return out + err
+
+
+def command_rate(wire, seconds: float = 1.0) -> float:
+    before = len(wire.of("servo"))
+    time.sleep(seconds)
+    return (len(wire.of("servo")) - before) / seconds
+
+
+@pytest.mark.skipif(
+    shutil.which("chromium") is None, reason="Debian's chromium (scripts/setup.sh installs it)"
+)
+def test_in_a_real_browser_frames_and_plots_update_stop_stops_and_arm_wants_the_token(
+    tmp_path, wire, exported_model
+):
+    playwright = pytest.importorskip("playwright.sync_api")
+    run = EdgeRunWithDashboard(tmp_path, wire, exported_model)
+    try:
+        with playwright.sync_playwright() as driver:
+            browser = driver.chromium.launch(executable_path=shutil.which("chromium"), args=["--no-sandbox"])
+            page = browser.new_page()
+            page.goto(run.url)
+            page.wait_for_function("document.getElementById('rgb').naturalWidth > 0", timeout=10000)
+            page.wait_for_function("document.getElementById('depth').naturalWidth > 0", timeout=10000)
+            first = page.evaluate("series.steering.length")
+            page.wait_for_timeout(600)
+            assert page.evaluate("series.steering.length") > first  # the plots scroll
+            assert page.inner_text("#state") == "DISARMED"
+
+            page.fill("#token", TOKEN)
+            page.click("#arm")
+            page.wait_for_function("document.getElementById('state').textContent === 'ARMED'", timeout=10000)
+            assert wire.wait_for(lambda w: w.moving(), 5.0)
+            pressed_at = time.monotonic()
+            page.click("#stop")
+            assert wire.stop_delay(pressed_at) <= STOP_WITHIN_S
+            page.wait_for_function(
+                "document.getElementById('state').textContent === 'DISARMED'", timeout=5000
+            )
+
+            page.fill("#token", "")
+            refused_at = time.monotonic()
+            page.click("#arm")
+            page.wait_for_function(
+                "document.getElementById('message').textContent.includes('wrong ARM token')"
+            )
+            time.sleep(0.5)
+            assert all(duty == 0 for duty in wire.duty_after(refused_at))
+            page.screenshot(path=str(tmp_path / "dashboard.png"))
+            browser.close()
+    finally:
+        output = run.finish()
+    assert "dashboard on http://127.0.0.1" in output
+
+
+def test_misbehaving_clients_change_neither_the_loop_rate_nor_the_cars_state(tmp_path, wire, exported_model):
+    run = EdgeRunWithDashboard(tmp_path, wire, exported_model)
+    sockets = []
+    try:
+        baseline = command_rate(wire)
+        # slowloris: connections that send a header a byte at a time, and never finish
+        for _ in range(8):
+            slow = socket.create_connection(("127.0.0.1", run.port))
+            slow.sendall(b"GET /state HTTP/1.1\r\nHost: x\r\n")
+            sockets.append(slow)
+        # garbage, and a client that hangs up halfway through a request
+        for garbage in (
+            b"\x00\xff\x16\x03\x01" * 200,
+            b"POST /arm HTTP/1.1\r\nContent-Length: 999999\r\n\r\n{",
+        ):
+            with socket.create_connection(("127.0.0.1", run.port)) as rude:
+                rude.sendall(garbage)
+        half = socket.create_connection(("127.0.0.1", run.port))
+        half.sendall(b"GET /rgb.jpg HTTP/1.1\r\n")
+        half.close()
+        # two browsers polling
+        for _ in range(10):
+            get(run.url + "state")
+            get(run.url + "rgb.jpg")
+        under_load = command_rate(wire)
+        status, body = get(run.url + "state")
+        assert status == 200 and json.loads(body)["armed"] is False and not wire.moving()
+        assert under_load >= 0.8 * baseline and under_load > 20
+        assert run.process.poll() is None  # a client that hangs up is no SIGPIPE for edge-run
+    finally:
+        for each in sockets:
+            each.close()
+        run.finish()
