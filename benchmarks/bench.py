@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 import edge
 from edge.models import ARCHITECTURES
-from edge.preprocess import FrameSpec
+from edge.preprocess import FrameSpec, frame_feeds
 from edge.synthetic_frames import synthetic_frames
 from runtime.config import ModelSettings, load_config
 from runtime.inference import OnnxPolicy, session_options
@@ -235,17 +235,93 @@ def default_session_baseline(model: Path, steps: int) -> list[float]:
     session = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"])
     policy = OnnxPolicy(model)
     feeds = {spec.input: np.zeros(spec.shape, np.float32) for spec in policy.metadata.state}
+    names = {spec.name for spec in policy.metadata.inputs}
     frames = list(synthetic_frames(SPEC, 8, seed=4))
     times = []
     for index in range(steps):
         rgb, depth = frames[index % len(frames)]
-        feeds["rgb"] = rgb[None]
-        if policy.uses_depth:
-            feeds["depth"] = depth[None]
+        feeds.update(frame_feeds(rgb, depth if policy.uses_depth else None, names))
         start = time.perf_counter()
         session.run(None, feeds)
         times.append((time.perf_counter() - start) * 1e3)
     return times[min(WARMUP_STEPS, steps // 10) :]
+
+
+def preprocess_alone(uses_depth: bool, steps: int, setting: Setting = EDGE_RUN) -> list[float]:
+    """The preprocessing graph by itself (raw frames → the network's frames), with edge-run's
+    session options: its share of a step, measured rather than inferred (ms per call)."""
+    from edge.preprocess_graph import build_preprocess_graph
+
+    graph = build_preprocess_graph(SPEC, uses_depth, planar=True).SerializeToString()
+    session = ort.InferenceSession(graph, session_options(setting.threads, setting.spinning))
+    frames = [
+        frame_feeds(rgb, depth if uses_depth else None) for rgb, depth in synthetic_frames(SPEC, 8, seed=4)
+    ]
+    times = []
+    for index in range(steps):
+        start = time.perf_counter()
+        session.run(None, frames[index % len(frames)])
+        times.append((time.perf_counter() - start) * 1e3)
+    return times[min(WARMUP_STEPS, steps // 10) :]
+
+
+def machine_peaks(threads: int = ModelSettings.threads) -> dict[str, float]:
+    """What this CPU does at best, with the library the models run on: a large float32 and a
+    large uint8 × int8 matmul in onnxruntime, and a 64 MB memory copy."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    size, rng = 1024, np.random.default_rng(0)
+
+    def matmul_rate(op: str, a: np.ndarray, b: np.ndarray) -> float:
+        kind = TensorProto.FLOAT if op == "MatMul" else TensorProto.INT32
+        graph = helper.make_graph(
+            [helper.make_node(op, ["a", "b"], ["c"])],
+            "peak",
+            [helper.make_tensor_value_info("a", helper.np_dtype_to_tensor_dtype(a.dtype), list(a.shape))],
+            [helper.make_tensor_value_info("c", kind, [size, size])],
+            [numpy_helper.from_array(b, "b")],
+        )
+        model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+        session = ort.InferenceSession(model.SerializeToString(), session_options(threads))
+        for _ in range(3):
+            session.run(None, {"a": a})
+        best = min(_seconds(lambda: session.run(None, {"a": a})) for _ in range(10))
+        return 2 * size**3 / best / 1e9
+
+    source, target = np.ones(64 << 20, np.uint8), np.empty(64 << 20, np.uint8)
+    copy_s = min(_seconds(lambda: np.copyto(target, source)) for _ in range(5))
+    return {
+        "float32_gflops": matmul_rate("MatMul", *(rng.random((size, size), np.float32) for _ in range(2))),
+        "int8_gops": matmul_rate(
+            "MatMulInteger",
+            rng.integers(0, 255, (size, size), dtype=np.uint8),
+            rng.integers(-127, 127, (size, size), dtype=np.int8),
+        ),
+        "copy_gbps": 2 * source.nbytes / copy_s / 1e9,  # read and write
+    }
+
+
+def _seconds(call) -> float:
+    start = time.perf_counter()
+    call()
+    return time.perf_counter() - start
+
+
+def roofline(record: dict, peaks: dict) -> dict:
+    """Achieved rates of a step and the floor its work implies on this machine (ms)."""
+    infer_s = record["memory"]["infer_ms"]["p50"] / 1e3
+    float_macs = record["macs"] - record["macs_int8"]
+    compute_s = 2 * float_macs / (peaks["float32_gflops"] * 1e9) + 2 * record["macs_int8"] / (
+        peaks["int8_gops"] * 1e9
+    )
+    memory_s = record["bytes"] / (peaks["copy_gbps"] * 1e9)
+    return {
+        "gops": 2 * record["macs"] / infer_s / 1e9,
+        "gbps": record["bytes"] / infer_s / 1e9,
+        "compute_floor_ms": compute_s * 1e3,
+        "memory_floor_ms": memory_s * 1e3,
+        "floor_ms": max(compute_s, memory_s) * 1e3,
+    }
 
 
 def int8_variant(model: Path, frames: int) -> tuple[Path, float]:
@@ -296,7 +372,38 @@ def markdown(records: list[dict], cpu: str) -> str:
         cells.append(f"{paced['p50']:.2f} / {paced['p99']:.2f}" if paced else "")
         lines.append("| " + " | ".join(cells) + " |")
     lines += dashboard_cost(records)
+    lines += roofline_table(records)
     return "\n".join(lines) + "\n"
+
+
+def roofline_table(records: list[dict]) -> list[str]:
+    """Per model (edge-run's setting): the step's work, what it achieved, and its floor."""
+    rows = [r for r in records if "roofline" in r]
+    if not rows:
+        return []
+    peaks = rows[0]["peaks"]
+    lines = [
+        "",
+        f"Roofline (edge-run's setting): this CPU's peaks, measured in the same run with onnxruntime "
+        f"on {rows[0]['setting'].split(' (')[0]}: float32 matmul {peaks['float32_gflops']:.0f} GFLOP/s, "
+        f"uint8×int8 matmul {peaks['int8_gops']:.0f} GOP/s, memory copy {peaks['copy_gbps']:.1f} GB/s. "
+        "The floor is the larger of the compute and the memory time the step's work needs at those "
+        "peaks; `preprocess` is the preprocessing graph alone.",
+        "",
+        "| model | MMAC (int8) | MB read | preprocess p50 | infer p50 | GOP/s | GB/s | compute floor "
+        "| memory floor | floor | × floor |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        roof, infer = r["roofline"], r["memory"]["infer_ms"]["p50"]
+        preprocess = r["preprocess"]["step_ms"]["p50"]
+        lines.append(
+            f"| {r['model']} | {r['macs'] / 1e6:.0f} ({r['macs_int8'] / 1e6:.0f}) | {r['bytes'] / 1e6:.2f} "
+            f"| {preprocess:.2f} | {infer:.2f} | {roof['gops']:.1f} | {roof['gbps']:.2f} "
+            f"| {roof['compute_floor_ms']:.2f} | {roof['memory_floor_ms']:.2f} | {roof['floor_ms']:.2f} "
+            f"| {infer / roof['floor_ms']:.1f} |"
+        )
+    return lines
 
 
 def dashboard_cost(records: list[dict]) -> list[str]:
@@ -320,17 +427,19 @@ def dashboard_cost(records: list[dict]) -> list[str]:
 def summary(records: list[dict]) -> str:
     """edge-run's own setting per model, in a few columns: the table the documentation shows."""
     lines = [
-        "| model | e2e p50 | e2e p99 | unthrottled fps | paper-style p50 | × paper | drops @30 / @60 |",
-        "|---|---:|---:|---:|---:|---:|---:|",
+        "| model | preprocess p50 | e2e p50 | e2e p99 | unthrottled fps | paper-style p50 | × paper "
+        "| drops @30 / @60 |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in records:
         if "paper" not in r:  # only edge-run's setting carries the baselines
             continue
         loop, paper = r["memory"]["total_ms"], r["paper"]["step_ms"]["p50"]
         drops = f"{r['paced_30']['drops']} / {r['paced_60']['drops']}"
+        preprocess = r["preprocess"]["step_ms"]["p50"]
         lines.append(
-            f"| {r['model'].upper()} | {loop['p50']:.1f} | {loop['p99']:.1f} | {r['memory']['fps']:.0f} "
-            f"| {paper:.1f} | {paper / loop['p50']:.1f} | {drops} |"
+            f"| {r['model'].upper()} | {preprocess:.2f} | {loop['p50']:.2f} | {loop['p99']:.2f} "
+            f"| {r['memory']['fps']:.0f} | {paper:.1f} | {paper / loop['p50']:.1f} | {drops} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -361,25 +470,28 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> t
     The settings and both baselines take turns, `args.rounds` times, so that a slow spell of
     this shared machine falls on all of them alike and the ratios between them hold; the paced
     runs, which count drops, follow once."""
-    from benchmarks.macs import count_macs
+    from benchmarks.macs import count_bytes, count_macs
+    from edge.metadata import read_metadata
 
-    macs = count_macs(path)
+    macs, uses_depth = count_macs(path), read_metadata(path).uses_depth
     models, int8_errors = {}, {}
     for setting in settings:
         models[setting.name] = path
         if setting.int8:
             models[setting.name], int8_errors[setting.name] = int8_variant(path, 16)
     chunks = {setting.name: [] for setting in settings}
-    paper, default = [], []
+    paper, default, preprocess = [], [], []
     steps, baseline_steps = max(1, args.steps // args.rounds), max(2, args.baseline_steps // args.rounds)
     for _ in range(args.rounds):
         for setting in settings:
             chunks[setting.name].append(run_loop(models[setting.name], steps, None, setting))
         paper += paper_baseline(architecture, baseline_steps)
         default += default_session_baseline(path, baseline_steps)
+        preprocess += preprocess_alone(uses_depth, steps)
     records = []
     for setting in settings:
         record = {"setting": setting.name, "macs": macs["total"], "macs_int8": macs["int8"]}
+        record["bytes"] = count_bytes(models[setting.name])
         record["memory"] = loop_record(chunks[setting.name])
         # At the camera's pace, where a spinning thread competes with the camera's own.
         record["paced_30"] = loop_record([run_loop(models[setting.name], args.paced_frames, 30, setting)])
@@ -391,6 +503,7 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> t
     edge_run = records[0]
     edge_run["paper"] = {"step_ms": percentiles(paper)}
     edge_run["ort_default"] = {"step_ms": percentiles(default)}
+    edge_run["preprocess"] = {"step_ms": percentiles(preprocess)}
     return records, np.concatenate([chunk["rows"]["total_ms"] for chunk in chunks[EDGE_RUN.name]])
 
 
@@ -443,11 +556,13 @@ def main(argv: list[str] | None = None) -> int:
         environment["torch"] = torch.__version__
     except ImportError:
         pass
+    peaks = machine_peaks()
     records, latencies = [], {}
     for architecture in tqdm(list(dict.fromkeys(args.models + args.explore)), desc="bench", unit="model"):
         settings = [EDGE_RUN] + ([WITH_DASHBOARD] if args.dashboard else [])
         settings += EXPLORE if architecture in args.explore else []
         measured, latencies[architecture] = bench_model(architecture, paths[architecture], settings, args)
+        measured[0].update(peaks=peaks, roofline=roofline(measured[0], peaks))
         records += [{"model": architecture, **record, **environment} for record in measured]
     (args.out / "results.json").write_text(json.dumps(records, indent=2))
     table = markdown(records, cpu)

@@ -4,4 +4,4 @@
 so that the car can import it.
 """
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"

@@ -1,14 +1,19 @@
 """Frame preprocessing, torch-free: the one definition of what a model sees.
 
-Raw camera frames (RGB8 and Z16 depth) are downscaled by an integer factor with an
-antialiasing Lanczos-3 filter whose coefficients are Pillow's (`Image.resize(..., LANCZOS)`):
-for each output pixel a window of 3·factor input pixels on each side, clipped at the image
-border and renormalized. RGB is rounded back to 8 bits. Depth is filtered as a normalized
-convolution over valid pixels only (0 = no data stays out of the average), rounded to the
-camera's units, and becomes 0 where less than half of the filter weight saw valid depth.
+Raw camera frames (RGB8 and Z16 depth) are downscaled by an integer factor with Pillow's
+antialiasing Lanczos-3 filter (`Image.resize(..., LANCZOS)`: for each output pixel a window of
+3·factor input pixels on each side, clipped at the image border and renormalized), its taps
+quantized to integers so that the car computes it exactly (`integer_filters`):
 
-The dataset builder uses the numpy functions here; the exported ONNX graph runs the same
-weight matrices (`lanczos_weights`), and a test holds the two together.
+- RGB: the horizontal pass, rounded back to 8 bits, then the vertical pass, rounded to 8 bits;
+  each rounding is round(sum / scale), half to even, of exact integer sums.
+- Depth: a normalized convolution over valid pixels (0 = no data stays out of the average):
+  filtered depth over filtered validity, rounded to the camera's units; 0 where less than half
+  of the filter weight saw valid depth.
+
+`edge.preprocess_graph` builds the ONNX graph that computes this; the dataset builder and the
+exported models both run that graph, and `downscale_rgb`/`downscale_depth` here are the
+numpy statement of the same arithmetic that the tests hold the graph to, bit for bit.
 """
 
 from __future__ import annotations
@@ -84,45 +89,130 @@ class FrameSpec:
         return cls(**data)
 
 
-@lru_cache(maxsize=16)
-def _weights_float32(in_size: int, out_size: int) -> np.ndarray:
-    weights = lanczos_weights(in_size, out_size).astype(np.float32)
-    weights.flags.writeable = False
-    return weights
+# Exactness bounds. uint8 × int8 products: 127 is the largest int8 tap; where adjacent bytes of
+# one channel meet one output (the RGB vertical pass) taps stay ≤ 64, so a pair of products
+# fits an int16 (AVX2's vpmaddubsw saturates there). Float passes: integer sums below 2²⁴.
+INTERLEAVED_TAP_LIMIT = 127
+ADJACENT_TAP_LIMIT = 64
+FLOAT_EXACT = 2**24 - 1
 
 
-def _resample(image: np.ndarray, factor: int, axis: int) -> np.ndarray:
-    """Lanczos downscale of a float32 image [H, W, ...] by `factor` along `axis` (0 or 1)."""
-    size = image.shape[axis]
-    weights = _weights_float32(size, size // factor)
-    return np.moveaxis(np.tensordot(weights, image, axes=([1], [axis])), 0, axis)
+@dataclass(frozen=True)
+class IntegerFilter:
+    """The quantized taps of one frame spec: [outputs, inputs] integer matrices whose rows sum
+    to their scale exactly."""
+
+    width: np.ndarray  # RGB horizontal, rows sum to width_scale
+    width_scale: int
+    height: np.ndarray  # RGB vertical
+    height_scale: int
+    depth_width: np.ndarray  # depth and validity, horizontal then vertical
+    depth_height: np.ndarray
+    depth_scale: int  # each depth row sums to it
+
+    @property
+    def depth_valid_weight(self) -> float:
+        """The filtered-validity threshold in integer units (DEPTH_VALID_WEIGHT of the whole)."""
+        return DEPTH_VALID_WEIGHT * self.depth_scale**2
 
 
-def _to_uint8(image: np.ndarray) -> np.ndarray:
-    return np.clip(np.rint(image), 0, 255)
+def quantize_taps(weights: np.ndarray, scale: int) -> np.ndarray:
+    """round(weights · scale) as int64, each row nudged by ±1 on the taps with the largest
+    rounding remainders until it sums to `scale` exactly."""
+    exact = weights * scale
+    taps = np.rint(exact)
+    for row in range(len(taps)):
+        missing = int(scale - taps[row].sum())
+        if missing:
+            candidates = np.flatnonzero(weights[row])
+            remainder = (exact[row] - taps[row])[candidates] * np.sign(missing)
+            taps[row, candidates[np.argsort(-remainder)[: abs(missing)]]] += np.sign(missing)
+    return taps.astype(np.int64)
 
 
-def downscale_rgb(rgb: np.ndarray, factor: int) -> np.ndarray:
-    """uint8 RGB [H, W, 3] → uint8 [H/factor, W/factor, 3].
+def _largest_scale(weights: np.ndarray, fits) -> tuple[np.ndarray, int]:
+    scale = int(INTERLEAVED_TAP_LIMIT / np.abs(weights).max())
+    while not fits(taps := quantize_taps(weights, scale)):
+        scale -= 1
+    return taps, scale
 
-    Like Pillow: the horizontal pass first, rounded and clipped to 8 bits, then the vertical.
-    """
+
+@lru_cache(maxsize=8)
+def integer_filters(spec: FrameSpec) -> IntegerFilter:
+    width_weights = lanczos_weights(spec.raw_width, spec.model_width)
+    height_weights = lanczos_weights(spec.raw_height, spec.model_height)
+    width, width_scale = _largest_scale(width_weights, lambda t: np.abs(t).max() <= INTERLEAVED_TAP_LIMIT)
+    height, height_scale = _largest_scale(height_weights, lambda t: np.abs(t).max() <= ADJACENT_TAP_LIMIT)
+    # Depth: 255 · Σ|horizontal taps| · Σ|vertical taps| < 2²⁴ keeps the float pass exact;
+    # one scale for both passes splits the precision evenly.
+    reach = np.abs(width_weights).sum(1).max() * np.abs(height_weights).sum(1).max()
+    depth_scale = int(np.sqrt(FLOAT_EXACT / 255 / reach))
+    while True:
+        depth_width = quantize_taps(width_weights, depth_scale)
+        depth_height = quantize_taps(height_weights, depth_scale)
+        bound = 255 * np.abs(depth_width).sum(1).max() * np.abs(depth_height).sum(1).max()
+        if bound <= FLOAT_EXACT and np.abs(depth_width).max() <= INTERLEAVED_TAP_LIMIT:
+            break
+        depth_scale -= 1
+    for array in (width, height, depth_width, depth_height):
+        array.flags.writeable = False
+    return IntegerFilter(width, width_scale, height, height_scale, depth_width, depth_height, depth_scale)
+
+
+def _round_uint8(sums: np.ndarray, scale: int) -> np.ndarray:
+    """round(sums / scale) half to even, saturated to 0…255, as the graph's QLinearMatMul does
+    it: float32(sum) × float32(1 / scale)."""
+    step = np.float32(1.0) / np.float32(scale)
+    return np.clip(np.rint(sums.astype(np.float32) * step), 0, 255).astype(np.uint8)
+
+
+def downscale_rgb(rgb: np.ndarray, spec: FrameSpec) -> np.ndarray:
+    """uint8 RGB [H, W, 3] → uint8 [h, w, 3]: the horizontal pass first, rounded to 8 bits,
+    then the vertical (integer sums, computed exactly in float64)."""
     _check(rgb, np.uint8, 3, "rgb")
-    horizontal = _to_uint8(_resample(rgb.astype(np.float32), factor, axis=1))
-    return _to_uint8(_resample(horizontal, factor, axis=0)).astype(np.uint8)
+    if spec.downscale == 1:
+        return rgb.copy()
+    taps = integer_filters(spec)
+    rows = _round_uint8(
+        np.einsum("ow,hwc->hoc", taps.width.astype(np.float64), rgb.astype(np.float64)), taps.width_scale
+    )
+    small = np.einsum("vh,hoc->voc", taps.height.astype(np.float64), rows.astype(np.float64))
+    return _round_uint8(small, taps.height_scale)
 
 
-def downscale_depth(depth: np.ndarray, factor: int) -> np.ndarray:
-    """uint16 depth [H, W] in camera units (0 = no data) → uint16 [H/factor, W/factor]."""
+def downscale_depth(depth: np.ndarray, spec: FrameSpec) -> np.ndarray:
+    """uint16 depth [H, W] in camera units (0 = no data) → uint16 [h, w]."""
     _check(depth, np.uint16, 2, "depth")
-    depth = depth.astype(np.float32)
-    valid = (depth > 0).astype(np.float32)
-    # Linear, so the order of the passes does not matter; the graph runs the vertical first.
-    weight = _resample(_resample(valid, factor, axis=0), factor, axis=1)
-    total = _resample(_resample(depth * valid, factor, axis=0), factor, axis=1)
-    usable = weight >= DEPTH_VALID_WEIGHT
-    out = np.where(usable, total / np.where(usable, weight, 1.0), 0.0)
-    return np.clip(np.rint(out), 0, 65535).astype(np.uint16)
+    if spec.downscale == 1:
+        return depth.copy()
+    taps = integer_filters(spec)
+    width, height = taps.depth_width.astype(np.float64), taps.depth_height.astype(np.float64)
+
+    def filtered(plane: np.ndarray) -> np.float32:
+        return (height @ (plane.astype(np.float64) @ width.T)).astype(np.float32)  # exact integers
+
+    # The graph filters the frame's two bytes apart and adds them in float32.
+    total = filtered(depth & 0xFF) + filtered(depth >> 8) * np.float32(256.0)
+    weight = filtered(depth > 0)
+    mean = np.rint(total / np.maximum(weight, np.float32(1.0)))
+    out = np.where(weight >= np.float32(taps.depth_valid_weight), mean, np.float32(0.0))
+    return np.clip(out, 0, 65535).astype(np.uint16)
+
+
+def depth_bytes(depth: np.ndarray) -> np.ndarray:
+    """A Z16 depth frame [H, W] as its little-endian bytes [H, 2W] (a view when it can be)."""
+    return np.ascontiguousarray(depth, dtype="<u2").view(np.uint8)
+
+
+def frame_feeds(rgb: np.ndarray, depth: np.ndarray | None, inputs=None) -> dict[str, np.ndarray]:
+    """The graph inputs for one frame pair, batch of one, without copies: `rgb`, and with
+    depth `depth` and `depth_bytes` (the same frame twice: ONNX has no bitcast). `inputs`
+    (names) keeps only those a graph declares, for files exported before `depth_bytes`."""
+    feeds = {"rgb": rgb[None]}
+    if depth is not None:
+        feeds["depth"] = depth[None]
+        feeds["depth_bytes"] = depth_bytes(depth)[None]
+    return feeds if inputs is None else {name: value for name, value in feeds.items() if name in inputs}
 
 
 def model_input(rgb_small: np.ndarray, depth_small: np.ndarray | None, depth_units_m: float) -> np.ndarray:
@@ -135,8 +225,8 @@ def model_input(rgb_small: np.ndarray, depth_small: np.ndarray | None, depth_uni
 
 def preprocess(rgb: np.ndarray, depth: np.ndarray | None, spec: FrameSpec) -> np.ndarray:
     """Raw frames → the float32 [C, h, w] model input, as the exported graph computes it."""
-    depth_small = None if depth is None else downscale_depth(depth, spec.downscale)
-    return model_input(downscale_rgb(rgb, spec.downscale), depth_small, spec.depth_units_m)
+    depth_small = None if depth is None else downscale_depth(depth, spec)
+    return model_input(downscale_rgb(rgb, spec), depth_small, spec.depth_units_m)
 
 
 def _check(array: np.ndarray, dtype: type, dims: int, name: str) -> None:

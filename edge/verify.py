@@ -10,6 +10,7 @@ import onnxruntime as ort
 
 from edge.errors import EdgeError
 from edge.metadata import MetadataError, ModelMetadata, check_graph, read_metadata
+from edge.preprocess import frame_feeds
 from edge.synthetic_frames import synthetic_frames
 
 
@@ -55,9 +56,8 @@ def verify_model(path: str | Path, steps: int = 3) -> VerifyReport:
     outputs = [spec.name for spec in metadata.outputs]
     steering_values = []
     for rgb, depth in synthetic_frames(frame, steps, seed=2):
-        feeds = {"rgb": rgb[None], **state}
-        if metadata.uses_depth:
-            feeds["depth"] = depth[None]
+        names = {spec.name for spec in metadata.inputs}
+        feeds = {**frame_feeds(rgb, depth if metadata.uses_depth else None, names), **state}
         results = dict(zip(outputs, session.run(outputs, feeds), strict=True))
         steering = results["steering"]
         if steering.shape != (1,) or not np.isfinite(steering).all():

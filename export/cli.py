@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 from pathlib import Path
 
 
@@ -13,7 +14,11 @@ def main(argv: list[str] | None = None) -> int:
         description="Export a checkpoint to ONNX with raw frames in and the recurrent state as "
         "explicit inputs/outputs, checked against torch; or verify an exported file.",
     )
-    parser.add_argument("checkpoint", nargs="?", help="checkpoint file written by training")
+    parser.add_argument(
+        "checkpoint",
+        nargs="?",
+        help="checkpoint file written by training, or an exported .onnx to re-export from its own weights",
+    )
     parser.add_argument("-o", "--output", help="ONNX file to write")
     parser.add_argument("--opset", type=int, default=19, help="ONNX opset (default 19; DCN/ZACN need ≥ 19)")
     parser.add_argument("--steps", type=int, default=32, help="steps of the torch/onnxruntime parity check")
@@ -47,10 +52,14 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--int8 and --calibration go together")
 
     from edge.models import CheckpointError
-    from export.onnx_export import ExportError, export_checkpoint
+    from export.onnx_export import ExportError, checkpoint_from_model, export_checkpoint
 
     try:
-        report = export_checkpoint(args.checkpoint, args.output, opset=args.opset, parity_steps=args.steps)
+        with tempfile.TemporaryDirectory() as scratch:
+            checkpoint = args.checkpoint
+            if Path(checkpoint).suffix == ".onnx":  # the weights of an earlier export
+                checkpoint = checkpoint_from_model(checkpoint, Path(scratch) / "rebuilt.pt")
+            report = export_checkpoint(checkpoint, args.output, opset=args.opset, parity_steps=args.steps)
     except (CheckpointError, ExportError) as error:
         return _fail(error)
     print(f"wrote {args.output}\n{report}")

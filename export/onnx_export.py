@@ -16,9 +16,11 @@ import torch
 import edge
 from edge.camera import D435I_NOMINAL
 from edge.errors import EdgeError
-from edge.metadata import METADATA_KEY, ModelMetadata, StateSpec, TensorSpec
+from edge.metadata import METADATA_KEY, MetadataError, ModelMetadata, StateSpec, TensorSpec, read_metadata
 from edge.models import CheckpointError, build_model, load_checkpoint, save_checkpoint
-from edge.preprocess import FrameSpec
+from edge.models.config import ModelConfig, ModelConfigError
+from edge.preprocess import FrameSpec, frame_feeds
+from edge.preprocess_graph import DEPTH_SMALL, RGB_SMALL, Downscaler, build_preprocess_graph
 from edge.synthetic_frames import synthetic_frames
 from export.graph import StepGraph
 
@@ -97,11 +99,45 @@ def export_checkpoint(
     return report
 
 
+def checkpoint_from_model(model_path: str | Path, checkpoint_path: str | Path) -> Path:
+    """Writes a checkpoint rebuilt from an exported file: architecture and training facts from
+    its metadata, weights from its initializers, which keep torch's parameter names. For
+    re-exporting a model whose checkpoint is gone with a newer exporter (`edge-export
+    OLD.onnx -o NEW.onnx`)."""
+    model_path = Path(model_path)
+    try:
+        metadata = read_metadata(model_path)
+        config = ModelConfig.from_dict(metadata.model_config)
+    except (MetadataError, ModelConfigError) as error:
+        raise ExportError(f"{model_path}: cannot rebuild its model: {error}") from None
+    model = build_model(config)
+    weights = {item.name: item for item in onnx.load(model_path).graph.initializer}
+    state = {}
+    for name, tensor in model.state_dict().items():
+        stored = weights.get(f"model.{name}")
+        array = None if stored is None else onnx.numpy_helper.to_array(stored)
+        if array is None or array.shape != tuple(tensor.shape):
+            raise ExportError(
+                f"{model_path}: the file does not carry {name} {list(tensor.shape)} under its torch "
+                "name (folded into other constants at export?); re-export from the checkpoint"
+            )
+        state[name] = torch.from_numpy(array.copy())
+    model.load_state_dict(state, strict=True)
+    facts = {
+        **metadata.training,
+        "frame_spec": metadata.frame.to_dict(),
+        "steering_limits_rad": list(metadata.steering_limits_rad),
+        "rebuilt_from": {"file": model_path.name, "checkpoint_sha256": metadata.checkpoint_sha256},
+    }
+    return save_checkpoint(checkpoint_path, model, facts)
+
+
 def export_untrained(architecture: str, directory: Path, parity_steps: int = 32) -> Path:
-    """`directory/<architecture>.onnx` of a seeded, untrained model (cached): for demos and
-    latency figures, which do not depend on the weights."""
+    """`directory/<architecture>.onnx` of a seeded, untrained model (cached, until another
+    version of this package exports): for demos and latency figures, which do not depend on
+    the weights."""
     path = directory / f"{architecture}.onnx"
-    if not path.exists():
+    if not path.exists() or read_metadata(path).package_version != edge.__version__:
         directory.mkdir(parents=True, exist_ok=True)
         torch.manual_seed(0)
         model = build_model(architecture, intrinsics=D435I_NOMINAL)
@@ -113,9 +149,7 @@ def export_untrained(architecture: str, directory: Path, parity_steps: int = 32)
 
 def _io_names(model) -> dict:
     state = list(model.state_names)
-    frames = ["rgb", "depth"] if model.config.uses_depth else ["rgb"]
     return {
-        "frames": frames,
         "state_in": [f"state_{name}" for name in state],
         "state_out": [f"next_state_{name}" for name in state],
         "state": state,
@@ -123,11 +157,14 @@ def _io_names(model) -> dict:
 
 
 def _trace(graph: StepGraph, spec: FrameSpec, model, names: dict, opset: int) -> onnx.ModelProto:
-    height, width = spec.raw_height, spec.raw_width
-    args = [torch.zeros(1, height, width, 3, dtype=torch.uint8)]
+    """The torch step traced on frames at model resolution, behind the preprocessing graph."""
+    height, width = spec.model_height, spec.model_width
+    args = [torch.zeros(1, 3, height, width, dtype=torch.uint8)]
+    frames = [RGB_SMALL]
     if model.config.uses_depth:
         # The TorchScript exporter has no uint16: trace with int32 and retype the input below.
         args.append(torch.zeros(1, height, width, dtype=torch.int32))
+        frames.append(DEPTH_SMALL)
     args.extend(model.initial_state(1))
     buffer = io.BytesIO()
     with warnings.catch_warnings(), torch.no_grad():
@@ -138,25 +175,33 @@ def _trace(graph: StepGraph, spec: FrameSpec, model, names: dict, opset: int) ->
             buffer,
             dynamo=False,
             opset_version=opset,
-            input_names=names["frames"] + names["state_in"],
+            input_names=frames + names["state_in"],
             output_names=["steering"] + names["state_out"],
             do_constant_folding=True,
         )
-    proto = onnx.load_from_string(buffer.getvalue())
+    step = onnx.load_from_string(buffer.getvalue())
     if model.config.uses_depth:
-        _retype_depth_input(proto)
+        _retype_depth_input(step)
+    preprocess = build_preprocess_graph(spec, model.config.uses_depth, opset, planar=True)
+    preprocess.ir_version = step.ir_version
+    proto = onnx.compose.merge_models(preprocess, step, io_map=[(name, name) for name in frames])
+    # merge_models keeps the default domain twice ("" set and unset), which onnxruntime's
+    # quantization tools refuse: one entry per domain.
+    opsets = {entry.domain: entry.version for entry in proto.opset_import}
+    del proto.opset_import[:]
+    proto.opset_import.extend(onnx.helper.make_opsetid(domain, version) for domain, version in opsets.items())
     proto.producer_name, proto.producer_version = "edge-export", edge.__version__
     return proto
 
 
 def _retype_depth_input(proto: onnx.ModelProto) -> None:
-    """Declares `depth` uint16, as the camera delivers it. Safe only because its consumers
-    are Casts to float: check that rather than assume it."""
-    consumers = [node for node in proto.graph.node if "depth" in node.input]
+    """Declares `depth_small` uint16, as the preprocessing makes it. Safe only because its
+    consumers are Casts to float: check that rather than assume it."""
+    consumers = [node for node in proto.graph.node if DEPTH_SMALL in node.input]
     if not consumers or any(node.op_type != "Cast" for node in consumers):
-        raise ExportError("internal: the depth input is not consumed by Casts only; cannot retype it")
+        raise ExportError("internal: depth_small is not consumed by Casts only; cannot retype it")
     for value in proto.graph.input:
-        if value.name == "depth":
+        if value.name == DEPTH_SMALL:
             value.type.tensor_type.elem_type = onnx.TensorProto.UINT16
 
 
@@ -167,6 +212,8 @@ def _metadata(checkpoint, spec: FrameSpec, names: dict, opset: int, model) -> Mo
     if config.uses_depth:
         units = f"depth units of {spec.depth_units_m} m, 0 = no data"
         inputs.append(TensorSpec("depth", (1, spec.raw_height, spec.raw_width), "uint16", units))
+        shape = (1, spec.raw_height, 2 * spec.raw_width)
+        inputs.append(TensorSpec("depth_bytes", shape, "uint8", "the depth frame's bytes, little-endian"))
     state = [
         StateSpec(name, state_in, state_out, (1, size))
         for name, state_in, state_out, size in zip(
@@ -198,20 +245,23 @@ def _metadata(checkpoint, spec: FrameSpec, names: dict, opset: int, model) -> Mo
 
 
 def check_parity(graph: StepGraph, serialized: bytes, metadata: ModelMetadata, spec: FrameSpec, steps: int):
-    """Runs torch and onnxruntime side by side over `steps` different frames, each feeding its
-    own state back, and reports the largest differences."""
+    """Runs torch (on the preprocessing graph's frames) and onnxruntime (on the raw frames)
+    side by side over `steps` different frames, each feeding its own state back, and reports
+    the largest differences."""
     session = ort.InferenceSession(serialized, providers=["CPUExecutionProvider"])
+    downscale = Downscaler(spec, metadata.uses_depth)
     torch_state = graph.model.initial_state(1)
     onnx_state = [state.numpy() for state in torch_state]
     steering_diff = state_diff = 0.0
     with torch.no_grad():
         for rgb, depth in synthetic_frames(spec, steps, seed=1):
-            args = [torch.from_numpy(rgb)[None]]
-            feeds = {"rgb": rgb[None]}
-            if metadata.uses_depth:
-                args.append(torch.from_numpy(depth.astype(np.int32))[None])
-                feeds["depth"] = depth[None]
+            depth = depth if metadata.uses_depth else None
+            rgb_small, depth_small = downscale(rgb, depth)
+            args = [torch.from_numpy(np.ascontiguousarray(rgb_small.transpose(2, 0, 1)))[None]]
+            if depth is not None:
+                args.append(torch.from_numpy(depth_small.astype(np.int32))[None])
             steering, *torch_state = graph(*args, *torch_state)
+            feeds = frame_feeds(rgb, depth)
             feeds.update({item.input: value for item, value in zip(metadata.state, onnx_state, strict=True)})
             onnx_steering, *onnx_state = session.run(None, feeds)
             steering_diff = max(steering_diff, float(np.abs(onnx_steering - steering.numpy()).max()))

@@ -21,6 +21,7 @@ from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantTy
 
 from edge.errors import EdgeError
 from edge.metadata import METADATA_KEY, ModelMetadata, read_metadata
+from edge.preprocess import frame_feeds
 
 
 class QuantizeError(EdgeError):
@@ -67,7 +68,9 @@ def load_calibration(path: str | Path, metadata: ModelMetadata) -> list[dict[str
     count = len(arrays["rgb"])
     if count == 0 or any(len(arrays[key]) != count for key in wanted):
         raise QuantizeError(f"{path}: needs the same number (≥ 1) of frames in every array")
-    return [{key: arrays[key][i : i + 1] for key in wanted} for i in range(count)]
+    names = {spec.name for spec in metadata.inputs}
+    depth = arrays.get("depth") if metadata.uses_depth else None
+    return [frame_feeds(arrays["rgb"][i], None if depth is None else depth[i], names) for i in range(count)]
 
 
 def run_sequence(session: ort.InferenceSession, metadata: ModelMetadata, frames) -> tuple[np.ndarray, list]:

@@ -9,6 +9,7 @@ import numpy as np
 import onnxruntime as ort
 
 from edge.metadata import MetadataError, ModelMetadata, check_graph, read_metadata
+from edge.preprocess import depth_bytes
 from runtime.config import ModelSettings
 from runtime.errors import ModelError, ModelMismatch
 from runtime.frames import Frameset, SourceInfo
@@ -67,6 +68,8 @@ class OnnxPolicy:
             spec.input: buffer for spec, buffer in zip(meta.state, self._state, strict=True)
         }
         self.uses_depth = meta.uses_depth
+        # Files exported before the integer preprocessing take depth once.
+        self._depth_bytes = any(spec.name == "depth_bytes" for spec in meta.inputs)
         self.name = meta.architecture
 
     def __enter__(self) -> OnnxPolicy:
@@ -109,6 +112,8 @@ class OnnxPolicy:
         feeds["rgb"] = frameset.rgb[None]
         if self.uses_depth:
             feeds["depth"] = frameset.depth[None]
+            if self._depth_bytes:
+                feeds["depth_bytes"] = depth_bytes(frameset.depth)[None]
         steering, *next_state = self.session.run(self._outputs, feeds)
         for buffer, update in zip(self._state, next_state, strict=True):
             np.copyto(buffer, update)

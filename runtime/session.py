@@ -6,6 +6,7 @@ call `run_session`; nothing here knows which source it was given.
 
 from __future__ import annotations
 
+import gc
 import os
 import queue
 import signal
@@ -217,6 +218,10 @@ def run_session(
                 notifier=notifier if notifier.active else None, preview=preview,
             )  # fmt: skip
             notifier.ready(arming.status)
+            # Everything loaded so far lives for the whole run: out of the collector's sight, so
+            # that a collection during the loop walks only what the loop itself allocates.
+            gc.collect()
+            gc.freeze()
             result = loop.run(max_steps)
     finally:
         if opened is not None and not opened.final_stop_delivered:

@@ -10,7 +10,8 @@ import pytest
 from edge.data.build import DatasetError, build_dataset
 from edge.data.formats.episode import episode_recording
 from edge.data.loader import SequenceDataset, split_recordings
-from edge.preprocess import FrameSpec, downscale_depth, downscale_rgb
+from edge.preprocess import FrameSpec
+from edge.preprocess_graph import Downscaler
 from tests.support import record_episode
 
 SPEC = FrameSpec(raw_width=424, raw_height=240, downscale=2)
@@ -25,8 +26,9 @@ def test_episodes_become_downscaled_labelled_shards_with_a_manifest(tmp_path):
     assert recording["frames"] == 40 and recording["track"] == "t1" and recording["driver"] == "expert"
     with np.load(tmp_path / "dataset" / manifest["shards"][0]["file"]) as shard:
         assert shard["rgb"].shape == (40, 120, 212, 3)
-        assert np.array_equal(shard["rgb"][7], downscale_rgb(pairs[7][0], 2))  # the graph's downscale
-        assert np.array_equal(shard["depth"][7], downscale_depth(pairs[7][1], 2))
+        rgb, depth = Downscaler(SPEC)(*pairs[7])  # the graph the exported models run
+        assert np.array_equal(shard["rgb"][7], rgb)
+        assert np.array_equal(shard["depth"][7], depth)
         assert shard["steering_rad"] == pytest.approx(0.01 * np.arange(40), abs=1e-6)
 
 

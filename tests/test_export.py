@@ -2,28 +2,29 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
-import io
 import json
 import subprocess
 import sys
 import textwrap
-import warnings
 
 import numpy as np
+import onnx
 import onnxruntime as ort
 import pytest
 import torch
 
-from edge.metadata import MetadataError, read_metadata
+from edge.metadata import METADATA_KEY, MetadataError, read_metadata
 from edge.models import ARCHITECTURES, build_model, save_checkpoint
-from edge.preprocess import FrameSpec, downscale_depth, downscale_rgb, lanczos_weights
+from edge.preprocess import FrameSpec, frame_feeds
+from edge.preprocess_graph import Downscaler
 from edge.synthetic_frames import synthetic_frames
 from edge.verify import verify_model
 from export.cli import main as export_main
-from export.graph import LanczosColumnsUint8, Preprocess, lanczos_windows
 from export.onnx_export import ExportError, export_checkpoint
-from tests.support import hard_edges_image, pillow_lanczos
+from runtime.frames import Frameset
+from runtime.inference import OnnxPolicy
 
 # Half the camera's resolution, downscaled 2× to the same 212×120 model input: the full
 # preprocessing path at a quarter of the pixels, so that all 20 exports stay quick.
@@ -69,6 +70,7 @@ def test_full_camera_resolution_export_declares_raw_camera_inputs(tmp_path, intr
     inputs = {item.name: (item.type, item.shape) for item in session.get_inputs()}
     assert inputs["rgb"] == ("tensor(uint8)", [1, 480, 848, 3])
     assert inputs["depth"] == ("tensor(uint16)", [1, 480, 848])
+    assert inputs["depth_bytes"] == ("tensor(uint8)", [1, 480, 1696])
     assert inputs["state_h"] == ("tensor(float)", [1, 64])
     assert [item.name for item in session.get_outputs()] == [
         "steering",
@@ -77,65 +79,63 @@ def test_full_camera_resolution_export_declares_raw_camera_inputs(tmp_path, intr
     ]
 
 
-def export_preprocess(spec: FrameSpec) -> ort.InferenceSession:
-    module = Preprocess(spec, with_depth=True).eval()
-    rgb = torch.zeros(1, spec.raw_height, spec.raw_width, 3, dtype=torch.uint8)
-    depth = torch.zeros(1, spec.raw_height, spec.raw_width, dtype=torch.int32)
-    buffer = io.BytesIO()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(
-            module,
-            (rgb, depth),
-            buffer,
-            dynamo=False,
-            opset_version=19,
-            input_names=["rgb", "depth"],
+def test_the_exported_model_sees_the_dataset_builders_frames_bit_for_bit(tmp_path, intrinsics):
+    """The file's own preprocessing nodes, read out at their end, against the Downscaler that
+    builds datasets: training data and the car see the same numbers."""
+    path = checkpoint(tmp_path, "early-lstm", intrinsics)
+    output = tmp_path / "early-lstm.onnx"
+    export_checkpoint(path, output, parity_steps=2)
+    proto = onnx.load(output)
+    for name in ("rgb_small", "depth_small"):
+        proto.graph.output.append(onnx.helper.make_empty_tensor_value_info(name))
+    session = ort.InferenceSession(proto.SerializeToString(), providers=["CPUExecutionProvider"])
+    metadata = read_metadata(output)
+    state = {spec.input: np.zeros(spec.shape, np.float32) for spec in metadata.state}
+    downscaler = Downscaler(HALF)
+    for rgb, depth in synthetic_frames(HALF, 3, seed=9):
+        rgb_small, depth_small = session.run(
+            ["rgb_small", "depth_small"], {**frame_feeds(rgb, depth), **state}
         )
-    return ort.InferenceSession(buffer.getvalue(), providers=["CPUExecutionProvider"])
+        expected_rgb, expected_depth = downscaler(rgb, depth)
+        assert np.array_equal(rgb_small[0].transpose(1, 2, 0), expected_rgb)  # the network's planar layout
+        assert np.array_equal(depth_small[0], expected_depth)
 
 
-@pytest.mark.parametrize("spec", [FrameSpec(), HALF], ids=["848x480-by-4", "424x240-by-2"])
-def test_graph_preprocessing_matches_the_reference_and_pillow(spec):
-    session = export_preprocess(spec)
-    frames = list(synthetic_frames(spec, 3, seed=5))
-    frames.append(
-        (
-            np.ascontiguousarray(hard_edges_image()[: spec.raw_height, : spec.raw_width]),
-            frames[0][1],
-        )
+def test_a_model_exported_before_depth_bytes_still_steps(tmp_path, intrinsics):
+    """Older files take depth once: the car feeds what the metadata lists."""
+    path = checkpoint(tmp_path, "early-lstm", intrinsics)
+    output = tmp_path / "early-lstm.onnx"
+    export_checkpoint(path, output, parity_steps=2)
+    metadata = read_metadata(output)
+    # A stand-in of the old layout: depth consumed directly, no depth_bytes input.
+    nodes = [
+        onnx.helper.make_node("Cast", ["depth"], ["depth_float"], to=onnx.TensorProto.FLOAT),
+        onnx.helper.make_node("ReduceMean", ["depth_float"], ["mean"], keepdims=0),
+        onnx.helper.make_node("Reshape", ["mean", "one"], ["steering"]),
+    ]
+    nodes += [onnx.helper.make_node("Identity", [s.input], [s.output]) for s in metadata.state]
+    inputs = [onnx.helper.make_tensor_value_info("rgb", onnx.TensorProto.UINT8, [1, 240, 424, 3])]
+    inputs.append(onnx.helper.make_tensor_value_info("depth", onnx.TensorProto.UINT16, [1, 240, 424]))
+    inputs += [
+        onnx.helper.make_tensor_value_info(s.input, onnx.TensorProto.FLOAT, s.shape) for s in metadata.state
+    ]
+    outputs = [onnx.helper.make_tensor_value_info("steering", onnx.TensorProto.FLOAT, [1])]
+    outputs += [
+        onnx.helper.make_tensor_value_info(s.output, onnx.TensorProto.FLOAT, s.shape) for s in metadata.state
+    ]
+    one = onnx.numpy_helper.from_array(np.array([1], np.int64), "one")
+    graph = onnx.helper.make_graph(nodes, "old", inputs, outputs, [one])
+    old = onnx.helper.make_model(graph, opset_imports=[onnx.helper.make_opsetid("", 17)])
+    old.ir_version = 8
+    old_metadata = dataclasses.replace(
+        metadata, inputs=tuple(s for s in metadata.inputs if s.name != "depth_bytes")
     )
-    for rgb, depth in frames:
-        graph_rgb, graph_depth = session.run(None, {"rgb": rgb[None], "depth": depth[None].astype(np.int32)})
-        graph_rgb = graph_rgb[0].transpose(1, 2, 0)
-        reference_rgb = downscale_rgb(rgb, spec.downscale).astype(np.float32)
-        assert np.abs(graph_rgb - reference_rgb).max() <= 1
-        assert np.abs(graph_depth[0, 0] - downscale_depth(depth, spec.downscale)).max() <= 1
-        pillow = pillow_lanczos(rgb, spec.downscale).astype(np.float32)
-        assert (np.abs(graph_rgb - pillow) <= 1).mean() >= 0.999
-
-
-@pytest.mark.parametrize(("size", "factor", "group"), [(848, 4, 16), (240, 2, 20), (480, 3, 7)])
-def test_lanczos_windows_hold_every_weight(size, factor, group):
-    rebuilt = np.zeros((size // factor, size))
-    for index, (first, end, weights) in enumerate(lanczos_windows(size, factor, group)):
-        rebuilt[index * group : index * group + len(weights), first:end] = weights
-    assert np.array_equal(rebuilt, lanczos_weights(size, size // factor))
-
-
-def test_integer_horizontal_pass_is_the_float_filter_rounded():
-    """The int8 hi/lo split of the weights (exported as MatMulInteger) loses < 0.02 levels:
-    the 8-bit result is the float filter's, rounded, except within 0.02 of a half level."""
-    rgb = np.concatenate([hard_edges_image(), next(synthetic_frames(FrameSpec(), 1, seed=2))[0]])
-    rows = rgb.reshape(rgb.shape[0], -1)
-    exact = np.tensordot(rgb.astype(np.float64), lanczos_weights(848, 212), axes=([1], [1]))
-    exact = exact.transpose(0, 2, 1).reshape(rows.shape[0], -1)  # [rows, 212·3], channels last
-    with torch.no_grad():
-        ours = LanczosColumnsUint8(848, 4, 3)(torch.from_numpy(rows)).numpy().astype(int)
-    expected = np.clip(np.rint(exact), 0, 255).astype(int)
-    near_half = np.abs(np.abs(exact - np.floor(exact)) - 0.5) < 0.02
-    assert np.array_equal(ours[~near_half], expected[~near_half])
-    assert np.abs(ours - expected).max() <= 1
+    old.metadata_props.add(key=METADATA_KEY, value=old_metadata.to_json())
+    onnx.save(old, tmp_path / "old.onnx")
+    policy = OnnxPolicy(tmp_path / "old.onnx")
+    depth = np.full((240, 424), 1500, np.uint16)
+    frameset = Frameset.of(np.zeros((240, 424, 3), np.uint8), depth, 1, 0.0)
+    assert policy.step(frameset) == pytest.approx(1500.0)
 
 
 def test_metadata_reader_and_a_step_do_not_import_torch(tmp_path, intrinsics):
@@ -152,6 +152,7 @@ def test_metadata_reader_and_a_step_do_not_import_torch(tmp_path, intrinsics):
         session = ort.InferenceSession({str(output)!r}, providers=["CPUExecutionProvider"])
         feeds = {{"rgb": np.zeros((1, 240, 424, 3), np.uint8)}}
         feeds["depth"] = np.zeros((1, 240, 424), np.uint16)
+        feeds["depth_bytes"] = np.zeros((1, 240, 848), np.uint8)
         feeds.update({{s.input: np.zeros(s.shape, np.float32) for s in meta.state}})
         steering = session.run(["steering"], feeds)[0]
         verify_model({str(output)!r})
@@ -290,3 +291,27 @@ def test_int8_calibration_of_the_wrong_resolution_is_refused(tmp_path, capsys, i
         calibration,
     )
     assert_one_line_error(code, err, "'rgb' is uint8[2, 480, 848, 3], the model takes uint8[N, 240, 424, 3]")
+
+
+def test_a_model_re_exports_from_its_own_weights(tmp_path, intrinsics, capsys):
+    first, second = tmp_path / "first.onnx", tmp_path / "second.onnx"
+    export_checkpoint(checkpoint(tmp_path, "early-ltc", intrinsics), first, parity_steps=2)
+    assert export_main([str(first), "-o", str(second), "--steps", "4"]) == 0
+    assert "wrote" in capsys.readouterr().out
+    before, after = OnnxPolicy(first), OnnxPolicy(second)
+    for index, (rgb, depth) in enumerate(synthetic_frames(HALF, 6, seed=3)):
+        frameset = Frameset.of(rgb, depth, index, float(index))
+        assert after.step(frameset) == pytest.approx(before.step(frameset), abs=1e-6)
+    rebuilt = read_metadata(second).training["rebuilt_from"]
+    assert rebuilt == {"file": "first.onnx", "checkpoint_sha256": read_metadata(first).checkpoint_sha256}
+
+
+def test_re_exporting_a_file_whose_weights_were_folded_is_refused(tmp_path, capsys, intrinsics):
+    """CfC's wired weights are exported as weight × sparsity mask, one constant: the weights
+    themselves are not in the file, and the message says what to do."""
+    model = tmp_path / "model.onnx"
+    export_checkpoint(checkpoint(tmp_path, "rgb-cfc", intrinsics), model, parity_steps=2)
+    assert export_main([str(model), "-o", str(tmp_path / "new.onnx")]) == 1
+    error = capsys.readouterr().err
+    assert "does not carry core.rnn.rnn_cell" in error and "re-export from the checkpoint" in error
+    assert not (tmp_path / "new.onnx").exists()

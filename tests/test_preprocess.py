@@ -1,23 +1,94 @@
-"""The torch-free preprocessing reference: Pillow agreement and depth handling."""
+"""Preprocessing: the integer Lanczos definition (numpy), the ONNX graph that computes it bit
+for bit, its agreement with Pillow, and depth handling."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from edge.preprocess import FrameSpec, downscale_depth, downscale_rgb, lanczos_weights, preprocess
+from edge.preprocess import (
+    ADJACENT_TAP_LIMIT,
+    FLOAT_EXACT,
+    INTERLEAVED_TAP_LIMIT,
+    FrameSpec,
+    depth_bytes,
+    downscale_depth,
+    downscale_rgb,
+    frame_feeds,
+    integer_filters,
+    lanczos_weights,
+    preprocess,
+)
+from edge.preprocess_graph import Downscaler
 from edge.synthetic_frames import synthetic_frames
 from tests.support import hard_edges_image, pillow_lanczos
 
+SPECS = [
+    FrameSpec(),
+    FrameSpec(raw_width=424, raw_height=240, downscale=2),
+    FrameSpec(raw_width=636, raw_height=480, downscale=3),
+    FrameSpec(raw_width=212, raw_height=120, downscale=1),
+]
+SPEC_IDS = ["848x480-by-4", "424x240-by-2", "636x480-by-3", "212x120-by-1"]
 
-@pytest.mark.parametrize("factor", [2, 3, 4])
-def test_rgb_matches_pillow_lanczos_within_one_level(factor):
-    for image in (hard_edges_image(), next(synthetic_frames(FrameSpec(), 1))[0]):
-        image = np.ascontiguousarray(image[: 480 // factor * factor, : 848 // factor * factor])
-        ours = downscale_rgb(image, factor).astype(int)
-        difference = np.abs(ours - pillow_lanczos(image, factor).astype(int))
-        assert ours.shape == (480 // factor, 848 // factor, 3)
-        assert (difference <= 1).mean() >= 0.999
+
+def crop(image: np.ndarray, spec: FrameSpec) -> np.ndarray:
+    return np.ascontiguousarray(image[: spec.raw_height, : spec.raw_width])
+
+
+def hard_depth(spec: FrameSpec, seed: int = 0) -> np.ndarray:
+    """Every byte pattern that matters: holes, 0 next to far, exact multiples of 256 (low
+    byte 0), the largest value, and values below 256 (high byte 0)."""
+    rng = np.random.default_rng(seed)
+    depth = rng.integers(200, 9000, (spec.raw_height, spec.raw_width)).astype(np.uint16)
+    depth[::7, ::5] = 0
+    depth[10:60, 20:90] = 0
+    depth[:, -30:] = 65535
+    depth[-40:, :50] = 256 * rng.integers(1, 40, (40, 50))
+    depth[-40:, 60:120] = rng.integers(1, 256, (40, 60))
+    return depth
+
+
+@pytest.mark.parametrize("spec", SPECS, ids=SPEC_IDS)
+def test_the_graph_computes_the_definition_bit_for_bit(spec):
+    downscale = Downscaler(spec)
+    frames = [(crop(rgb, spec), depth) for rgb, depth in synthetic_frames(spec, 2, seed=5)]
+    frames.append((crop(hard_edges_image(), spec), hard_depth(spec)))
+    for rgb, depth in frames:
+        rgb_small, depth_small = downscale(rgb, depth)
+        assert rgb_small.shape == (spec.model_height, spec.model_width, 3)
+        assert np.array_equal(rgb_small, downscale_rgb(rgb, spec))
+        assert np.array_equal(depth_small, downscale_depth(depth, spec))
+
+
+@pytest.mark.parametrize("spec", SPECS[:3], ids=SPEC_IDS[:3])
+def test_rgb_matches_pillow_lanczos_within_one_level(spec):
+    """A reported figure, not the contract (training and the car agree exactly): never more
+    than 2 levels off; within one level for ≥ 99.9 % of a scene's values and ≥ 98 % on
+    saturated edges, where the int8 taps differ most (2× downscale: the coarsest taps)."""
+    for image, share in ((next(synthetic_frames(FrameSpec(), 1))[0], 0.999), (hard_edges_image(), 0.98)):
+        ours = downscale_rgb(crop(image, spec), spec).astype(int)
+        difference = np.abs(ours - pillow_lanczos(crop(image, spec), spec.downscale).astype(int))
+        assert (difference <= 1).mean() >= share
+        assert difference.max() <= 2
+
+
+@pytest.mark.parametrize("spec", SPECS[:3], ids=SPEC_IDS[:3])
+def test_integer_taps_sum_to_their_scale_and_keep_every_sum_exact(spec):
+    taps = integer_filters(spec)
+    for matrix, scale in (
+        (taps.width, taps.width_scale),
+        (taps.height, taps.height_scale),
+        (taps.depth_width, taps.depth_scale),
+        (taps.depth_height, taps.depth_scale),
+    ):
+        assert np.all(matrix.sum(axis=1) == scale)
+        assert np.abs(matrix).max() <= INTERLEAVED_TAP_LIMIT
+    assert np.abs(taps.height).max() <= ADJACENT_TAP_LIMIT  # two uint8·int8 products fit an int16
+    reach = np.abs(taps.depth_width).sum(1).max() * np.abs(taps.depth_height).sum(1).max()
+    assert 255 * reach <= FLOAT_EXACT  # the float vertical pass adds integers below 2²⁴
+    weights = lanczos_weights(spec.raw_width, spec.model_width)
+    assert np.abs(taps.width / taps.width_scale - weights).max() < 1 / taps.width_scale
 
 
 def test_weights_rows_sum_to_one_and_are_local():
@@ -29,7 +100,7 @@ def test_weights_rows_sum_to_one_and_are_local():
 def test_constant_depth_stays_constant_and_holes_stay_out_of_the_average():
     depth = np.full((480, 848), 1234, np.uint16)
     depth[::7, ::5] = 0  # scattered missing pixels must not pull the depth towards 0
-    out = downscale_depth(depth, 4)
+    out = downscale_depth(depth, FrameSpec())
     assert out.dtype == np.uint16 and out.shape == (120, 212)
     assert np.all(out == 1234)
 
@@ -37,10 +108,29 @@ def test_constant_depth_stays_constant_and_holes_stay_out_of_the_average():
 def test_large_holes_become_no_data_and_edges_do_not_blend_with_zero():
     depth = np.full((480, 848), 2000, np.uint16)
     depth[100:300, 200:500] = 0
-    out = downscale_depth(depth, 4)
+    out = downscale_depth(depth, FrameSpec())
     assert np.all(out[30:70, 55:120] == 0)  # inside the hole
     valid = out[out > 0]
     assert valid.min() >= 1990 and valid.max() <= 2010  # nothing blended towards 0
+
+
+def test_depth_goes_to_the_graph_twice_without_a_copy():
+    rgb, depth = next(synthetic_frames(FrameSpec(), 1))
+    feeds = frame_feeds(rgb, depth)
+    assert np.shares_memory(feeds["depth"], depth) and np.shares_memory(feeds["depth_bytes"], depth)
+    assert feeds["depth_bytes"].shape == (1, 480, 1696)
+    assert np.array_equal(
+        depth_bytes(depth)[:, 1::2].astype(np.uint16) * 256 + depth_bytes(depth)[:, ::2], depth
+    )
+    assert set(frame_feeds(rgb, depth, inputs={"rgb", "depth"})) == {"rgb", "depth"}
+
+
+def test_an_rgb_d_downscaler_needs_the_depth_frame():
+    rgb, _ = next(synthetic_frames(FrameSpec(), 1))
+    with pytest.raises(ValueError, match="depth: this downscaler was built for RGB-D"):
+        Downscaler(FrameSpec())(rgb)
+    rgb_small, depth_small = Downscaler(FrameSpec(), with_depth=False)(rgb)
+    assert depth_small is None and np.array_equal(rgb_small, downscale_rgb(rgb, FrameSpec()))
 
 
 def test_model_input_scales_rgb_and_depth():
@@ -55,6 +145,6 @@ def test_model_input_scales_rgb_and_depth():
 
 def test_bad_inputs_are_named():
     with pytest.raises(ValueError, match="rgb: expected a uint8 array"):
-        downscale_rgb(np.zeros((480, 848, 3), np.float32), 4)
+        downscale_rgb(np.zeros((480, 848, 3), np.float32), FrameSpec())
     with pytest.raises(ValueError, match="not divisible by 7"):
         FrameSpec(downscale=7)

@@ -130,21 +130,19 @@ def attention_figure(checkpoint: Path, out: Path, positions=(0.1, 0.35, 0.6, 0.8
     from edge.analysis.inputs import load_model
     from edge.analysis.robustness import add_rgb_noise
     from edge.analysis.visualbackprop import visual_backprop
-    from edge.preprocess import downscale_depth, downscale_rgb, model_input
+    from edge.preprocess import model_input
+    from edge.preprocess_graph import Downscaler
     from edge.sim.progress import start_state
     from edge.sim.track import Track
     from edge.sim.world import CameraModel, World
 
     model, spec = load_model(checkpoint)
     track = Track.load("test-hall")
-    rows = []
+    rows, downscaler = [], Downscaler(spec)
     with World(track, CameraModel(width=spec.raw_width, height=spec.raw_height)) as world:
         for fraction in positions:
             rgb, depth = world.render(start_state(track, fraction * track.length_m))
-            small_rgb, small_depth = (
-                downscale_rgb(rgb, spec.downscale),
-                downscale_depth(depth, spec.downscale),
-            )
+            small_rgb, small_depth = downscaler(rgb, depth)
             frame = torch.from_numpy(
                 model_input(small_rgb, small_depth if model.config.uses_depth else None, spec.depth_units_m)
             )[None]

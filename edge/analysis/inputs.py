@@ -1,6 +1,6 @@
 """What the analyses read: a trained model with the frame spec it was trained on, and frames
 at its resolution from a dataset, an episode or a RealSense recording (read by the formats of
-`edge.data`, downscaled by `edge.preprocess`)."""
+`edge.data`, downscaled by `edge.preprocess_graph`)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,8 @@ import numpy as np
 import torch
 
 from edge.errors import EdgeError
-from edge.preprocess import FrameSpec, downscale_depth, downscale_rgb, model_input
+from edge.preprocess import FrameSpec, model_input
+from edge.preprocess_graph import Downscaler
 
 
 class AnalysisError(EdgeError):
@@ -63,15 +64,15 @@ def load_frames(source: Path, spec: FrameSpec, count: int, every: int) -> tuple[
     if (source / "manifest.json").is_file():
         small = list(itertools.islice(_dataset_frames(source, every), count))
     else:
-        small = []
+        small, downscaler = [], None
         for rgb, depth in itertools.islice(_raw_frames(source), 0, None, every):
             if rgb.shape[:2] != (spec.raw_height, spec.raw_width):
                 raise AnalysisError(
                     f"{source}: frames are {rgb.shape[1]}×{rgb.shape[0]}, the model was trained on "
                     f"{spec.raw_width}×{spec.raw_height}"
                 )
-            depth_small = None if depth is None else downscale_depth(depth, spec.downscale)
-            small.append((downscale_rgb(rgb, spec.downscale), depth_small, spec.depth_units_m))
+            downscaler = downscaler or Downscaler(spec, with_depth=depth is not None)
+            small.append((*downscaler(rgb, depth), spec.depth_units_m))
             if len(small) == count:
                 break
     if not small:

@@ -2,7 +2,8 @@
 steering log, ROS bags) → compressed `.npz` shards of downscaled frames with steering labels,
 and a manifest.
 
-The downscale is `edge.preprocess` (the same coefficients the exported graph runs). Each shard
+The downscale is `edge.preprocess_graph.Downscaler`: the very graph the exported models run in
+front of the network, under onnxruntime, so shards hold what the car's model sees. Each shard
 holds one recording's consecutive frames: `rgb` uint8 [n, h, w, 3], `depth` uint16 [n, h, w]
 (when recorded), `steering_rad` float32 [n] (the command sent at that frame: the model's, the
 human's or the expert's), `frame_number`, `timestamp_ms`, `lap`. Only frames inside the
@@ -25,7 +26,8 @@ from tqdm import tqdm
 
 from edge.data.recording import Recording, SourceDataError
 from edge.errors import EdgeError
-from edge.preprocess import FrameSpec, downscale_depth, downscale_rgb
+from edge.preprocess import FrameSpec
+from edge.preprocess_graph import Downscaler
 
 SHARD_FRAMES = 256
 FORMAT = "edge-dataset"
@@ -97,6 +99,7 @@ def build_dataset(recordings: list[Recording], out: Path, downscale: int = 4) ->
         spec = FrameSpec(
             meta["width"], meta["height"], downscale, meta["depth_units_m"], meta["depth_aligned_to_color"]
         )
+        downscaler = None
         pending: dict[str, list] = {key: [] for key in SHARD_KEYS}
         shards_before = len(manifest["shards"])
         frames_per_lap: dict[int, int] = {}
@@ -111,11 +114,13 @@ def build_dataset(recordings: list[Recording], out: Path, downscale: int = 4) ->
                     if current_lap is not None and value != current_lap:
                         _flush(out, manifest, pending, recording_index)  # a shard never spans two laps
                     current_lap = int(value)
-                    pending["rgb"].append(np.stack([downscale_rgb(f, downscale) for f in chunk["rgb"][keep]]))
-                    if "depth" in chunk:
-                        pending["depth"].append(
-                            np.stack([downscale_depth(f, downscale) for f in chunk["depth"][keep]])
-                        )
+                    downscaler = downscaler or Downscaler(spec, with_depth="depth" in chunk)
+                    rgbs = chunk["rgb"][keep]
+                    depths = chunk["depth"][keep] if downscaler.with_depth else [None] * len(rgbs)
+                    small = [downscaler(rgb, depth) for rgb, depth in zip(rgbs, depths, strict=True)]
+                    pending["rgb"].append(np.stack([rgb for rgb, _ in small]))
+                    if downscaler.with_depth:
+                        pending["depth"].append(np.stack([depth for _, depth in small]))
                     for key in ("steering_rad", "frame_number", "timestamp_ms"):
                         pending[key].append(chunk[key][keep])
                     pending["lap"].append(lap[keep])

@@ -1,0 +1,322 @@
+"""The preprocessing as an ONNX graph: raw camera frames → frames at model resolution.
+
+One implementation, two users: `Downscaler` runs this graph under onnxruntime to build
+datasets, and the export puts the very same nodes in front of every model. So training data
+and the car see the same numbers bit for bit, by construction (a test checks it anyway).
+`edge.preprocess` holds the definition in numpy, the oracle the graph is tested against.
+
+Why it looks the way it does (measured with onnxruntime on 2 cores, docs/benchmarks.md):
+every pass over the 2 MB frame costs more than the filter's arithmetic, and slices, gathers
+and transposes along the inner axis cost most. So:
+
+- each horizontal pass reads the camera's interleaved bytes as they are, in a free reshape to
+  `chunks` pieces per row, and runs one integer matmul (uint8 × int8, exact in int32) whose
+  weights are the filter's taps for one piece: a polyphase filter without im2col. The few
+  outputs whose taps differ between pieces (the image borders, where the taps are
+  renormalized, and the seams between pieces) come from a second, small matmul over thin
+  slices around them. Outputs land out of order; a cheap row gather at model resolution
+  puts them back.
+- RGB rounds to 8 bits between the passes (as Pillow does), inside `QLinearMatMul`, and runs
+  its vertical pass the same way on the transposed, 4× narrower result.
+- Depth is a normalized convolution over valid pixels. Its horizontal pass filters the Z16
+  frame's two bytes as two channels (`depth_bytes`, the same buffer as `depth` viewed as
+  uint8: no full-resolution copy or cast; ONNX has no bitcast, so the caller passes both
+  views) and the validity mask (from `depth`, one Cast to bool); the vertical pass is a float
+  matmul on integers, exact because every partial sum stays below 2²⁴.
+
+Every integer product stays exact on every x86 kernel: where one output column meets two
+adjacent bytes of one channel (the RGB vertical pass), taps are at most 64, so a pair of
+uint8 × int8 products fits the int16 of AVX2's `vpmaddubsw`; in the interleaved passes
+adjacent bytes are different channels and never meet the same column.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import onnx
+from onnx import TensorProto, helper, numpy_helper
+
+from edge.preprocess import FrameSpec, IntegerFilter, frame_feeds, integer_filters
+
+OPSET = 19
+PREFIX = "preprocess/"
+# The outputs, at model resolution; the exported step takes them as its frames.
+RGB_SMALL, DEPTH_SMALL = "rgb_small", "depth_small"
+
+
+class _Builder:
+    def __init__(self):
+        self.nodes: list[onnx.NodeProto] = []
+        self.initializers: list[onnx.TensorProto] = []
+        self._count = 0
+
+    def name(self, hint: str) -> str:
+        self._count += 1
+        return f"{PREFIX}{hint}_{self._count}"
+
+    def const(self, array, hint: str = "const") -> str:
+        name = self.name(hint)
+        self.initializers.append(numpy_helper.from_array(np.asarray(array), name))
+        return name
+
+    def op(self, op_type: str, inputs: list[str], output: str | None = None, outputs: int = 1, **attrs):
+        """One node; its output is named `output` (a graph output) or gets a fresh name."""
+        names = [output] if output else [self.name(op_type.lower()) for _ in range(outputs)]
+        self.nodes.append(helper.make_node(op_type, inputs, names, name=names[0], **attrs))
+        return names[0] if outputs == 1 else names
+
+    def reshape(self, x: str, shape) -> str:
+        return self.op("Reshape", [x, self.const(np.array(shape, np.int64), "shape")])
+
+    def transpose(self, x: str, perm) -> str:
+        return self.op("Transpose", [x], perm=list(perm))
+
+    def concat(self, parts: list[str], axis: int) -> str:
+        return parts[0] if len(parts) == 1 else self.op("Concat", parts, axis=axis)
+
+    def slice(self, x: str, start: int, end: int, axis: int) -> str:
+        ints = lambda value: self.const(np.array([value], np.int64), "index")  # noqa: E731
+        return self.op("Slice", [x, ints(start), ints(end), ints(axis)])
+
+    def gather_rows(self, x: str, index) -> str:
+        if np.array_equal(index, np.arange(len(index))):
+            return x
+        return self.op("Gather", [x, self.const(np.asarray(index, np.int64), "order")], axis=0)
+
+    def matmul_u8(self, x: str, weights: np.ndarray, scale: int) -> str:
+        """uint8 x × int8 weights, rounded to uint8 as round(x·w / scale), half to even."""
+        one = self.const(np.float32(1.0), "one")
+        return self.op(
+            "QLinearMatMul",
+            [
+                x, one, self.const(np.uint8(0), "zero"),
+                self.const(weights.astype(np.int8), "taps"), one, self.const(np.int8(0), "zero"),
+                self.const(np.float32(scale), "scale"), self.const(np.uint8(0), "zero"),
+            ],
+        )  # fmt: skip
+
+    def matmul_i32(self, x: str, weights: np.ndarray) -> str:
+        return self.op("MatMulInteger", [x, self.const(weights.astype(np.int8), "taps")])
+
+
+@dataclass
+class _Part:
+    """One matmul's output: `name` is [rows, len(order)], column i holds output `order[i]`
+    (an index into outputs × channels, output-major)."""
+
+    name: str
+    order: np.ndarray
+    block: int  # the columns run in blocks of channels × block (channel-major within a block)
+
+
+def _chunks(outputs: int) -> int:
+    """How many equal pieces to cut a pass into: pieces of ~50 outputs ran fastest
+    (docs/benchmarks.md); a window spans 6 outputs, so a piece needs at least 12 to keep most."""
+    divisors = [n for n in range(1, outputs + 1) if outputs % n == 0 and outputs // n >= 12]
+    return min(divisors, key=lambda n: abs(outputs // n - 50)) if divisors else 1
+
+
+@dataclass
+class _Pieces:
+    """A pass cut into `chunks` equal pieces: the taps every piece shares (`shared`, for the
+    outputs `kept` of each piece) and the outputs whose taps differ (`fixed`: image borders and
+    seams), with the runs of input positions those read."""
+
+    chunks: int
+    piece_in: int
+    piece_out: int
+    kept: np.ndarray
+    shared: np.ndarray  # [len(kept), piece_in]
+    fixed: np.ndarray
+    runs: list[np.ndarray]
+
+    @classmethod
+    def of(cls, taps: np.ndarray, chunks: int = 0) -> _Pieces:
+        outputs, inputs = taps.shape
+        chunks = chunks or _chunks(outputs)
+        piece_in, piece_out = inputs // chunks, outputs // chunks
+        rows = [taps[k * piece_out : (k + 1) * piece_out] for k in range(chunks)]
+        local = [row[:, k * piece_in : (k + 1) * piece_in] for k, row in enumerate(rows)]
+        # Shared: all of the output's taps inside its own piece, the same in every piece.
+        same = np.all(
+            [
+                (np.abs(rows[k]).sum(1) == np.abs(local[k]).sum(1)) & (local[k] == local[0]).all(1)
+                for k in range(chunks)
+            ],
+            axis=0,
+        )
+        kept = np.flatnonzero(same)
+        fixed = np.array([o for o in range(outputs) if not same[o % piece_out]], np.int64)
+        used = np.flatnonzero(np.abs(taps[fixed]).sum(0)) if len(fixed) else np.array([], np.int64)
+        runs = np.split(used, np.flatnonzero(np.diff(used) > 1) + 1) if len(used) else []
+        return cls(chunks, piece_in, piece_out, kept, local[0][kept], fixed, runs)
+
+    def kept_outputs(self) -> np.ndarray:
+        return np.concatenate([k * self.piece_out + self.kept for k in range(self.chunks)])
+
+    def fixed_taps(self, taps: np.ndarray) -> np.ndarray:
+        return taps[self.fixed][:, np.concatenate(self.runs)]
+
+
+def _row_pass(
+    b: _Builder,
+    x: str,
+    rows: int,
+    taps: np.ndarray,
+    channels: int,
+    kind: str,
+    scale: int = 1,
+    chunks: int = 0,
+) -> list[_Part]:
+    """The filter along the inner axis of `x` ([rows, inputs × channels], channels
+    interleaved, uint8) → parts holding every output × channel; `kind` "u8" rounds by
+    `scale`, "i32" keeps the exact sums. `chunks` 0 picks the number of pieces."""
+    pieces = _Pieces.of(taps, chunks)
+    matmul = (lambda x_, w: b.matmul_u8(x_, w, scale)) if kind == "u8" else b.matmul_i32
+
+    def weights(block: np.ndarray) -> np.ndarray:
+        """[outputs', inputs'] taps → [inputs' × channels, channels × outputs'] (channel-major
+        columns: channel c of output j is column c·outputs' + j)."""
+        n_out, n_in = block.shape
+        matrix = np.zeros((n_in, channels, channels, n_out), np.int64)
+        for c in range(channels):
+            matrix[:, c, c, :] = block.T
+        return matrix.reshape(n_in * channels, channels * n_out)
+
+    def column_order(outputs: np.ndarray) -> np.ndarray:
+        return (outputs[None, :] * channels + np.arange(channels)[:, None]).ravel()
+
+    parts = []
+    if len(pieces.kept):
+        cut = b.reshape(x, [rows * pieces.chunks, pieces.piece_in * channels])  # free: a view
+        out = b.reshape(matmul(cut, weights(pieces.shared)), [rows, -1])
+        order = np.concatenate(
+            [column_order(outputs) for outputs in np.split(pieces.kept_outputs(), pieces.chunks)]
+        )
+        parts.append(_Part(out, order, len(pieces.kept)))
+    if len(pieces.fixed):
+        slices = [b.slice(x, run[0] * channels, (run[-1] + 1) * channels, axis=1) for run in pieces.runs]
+        out = matmul(b.concat(slices, axis=1), weights(pieces.fixed_taps(taps)))
+        parts.append(_Part(out, column_order(pieces.fixed), len(pieces.fixed)))
+    return parts
+
+
+def _column_pass_float(b: _Builder, x: str, taps: np.ndarray) -> tuple[str, np.ndarray]:
+    """The filter along the rows of float `x` ([inputs, columns], integer-valued) →
+    ([outputs, columns] with row i holding output order[i], order): the pieces of
+    `_row_pass`, as float matmuls with the taps on the left."""
+    pieces = _Pieces.of(taps)
+    parts, order = [], []
+    if len(pieces.kept):
+        cut = b.reshape(x, [pieces.chunks, pieces.piece_in, -1])
+        shared = b.const(pieces.shared.astype(np.float32), "taps")
+        parts.append(b.reshape(b.op("MatMul", [shared, cut]), [pieces.chunks * len(pieces.kept), -1]))
+        order.append(pieces.kept_outputs())
+    if len(pieces.fixed):
+        rows = b.concat([b.slice(x, run[0], run[-1] + 1, axis=0) for run in pieces.runs], axis=0)
+        parts.append(b.op("MatMul", [b.const(pieces.fixed_taps(taps).astype(np.float32), "taps"), rows]))
+        order.append(pieces.fixed)
+    return b.concat(parts, axis=0), np.concatenate(order)
+
+
+def _inverse(order: np.ndarray) -> np.ndarray:
+    inverse = np.empty_like(order)
+    inverse[order] = np.arange(len(order))
+    return inverse
+
+
+def _rgb(b: _Builder, spec: FrameSpec, filters: IntegerFilter, planar: bool) -> str:
+    height, width, (h, w) = spec.raw_height, spec.raw_width, (spec.model_height, spec.model_width)
+    rows = b.reshape("rgb", [height, width * 3])
+    parts = _row_pass(b, rows, height, filters.width, 3, "u8", filters.width_scale)
+    # Transposed, the vertical pass is a row pass too (one channel, and 4× narrower).
+    columns = b.concat([b.transpose(part.name, [1, 0]) for part in parts], axis=0)
+    order = np.concatenate([part.order for part in parts])
+    # One piece: its outputs stay in order, and at this size the waste is cheaper than a gather.
+    (vertical,) = _row_pass(b, columns, len(order), filters.height, 1, "u8", filters.height_scale, chunks=1)
+    rows = _inverse(order).reshape(w, 3)  # the row of each (column, channel)
+    if planar:  # [3, h, w]: a transpose of 2-D planes, which onnxruntime does fast
+        small = b.transpose(b.reshape(b.gather_rows(vertical.name, rows.T.ravel()), [3, w, h]), [0, 2, 1])
+    else:
+        small = b.transpose(b.reshape(b.gather_rows(vertical.name, rows.ravel()), [w, 3, h]), [2, 0, 1])
+    return b.op("Reshape", [small, b.const(np.array(_rgb_shape(spec, planar), np.int64))], RGB_SMALL)
+
+
+def _rgb_shape(spec: FrameSpec, planar: bool) -> list[int]:
+    h, w = spec.model_height, spec.model_width
+    return [1, 3, h, w] if planar else [1, h, w, 3]
+
+
+def _depth(b: _Builder, spec: FrameSpec, filters: IntegerFilter) -> str:
+    height, width, (h, w) = spec.raw_height, spec.raw_width, (spec.model_height, spec.model_width)
+    # Channel 0 of depth_bytes is the low byte, 1 the high byte (Z16 is little-endian); the
+    # two are filtered apart, exactly, and added at model resolution.
+    parts = _row_pass(b, b.reshape("depth_bytes", [height, width * 2]), height, filters.depth_width, 2, "i32")
+    valid = b.op("Cast", [b.op("Cast", ["depth"], to=TensorProto.BOOL)], to=TensorProto.UINT8)
+    valid_parts = _row_pass(b, b.reshape(valid, [height, width]), height, filters.depth_width, 1, "i32")
+    # Planes low, high, valid, each w wide: where each part's columns land.
+    order = [(p.order % 2) * w + p.order // 2 for p in parts] + [2 * w + p.order for p in valid_parts]
+    sums = [b.op("Cast", [p.name], to=TensorProto.FLOAT) for p in parts + valid_parts]
+    filtered, row_order = _column_pass_float(b, b.concat(sums, axis=1), filters.depth_height)
+    filtered = b.transpose(b.gather_rows(filtered, _inverse(row_order)), [1, 0])  # [3·w, h]
+    planes = b.reshape(b.gather_rows(filtered, _inverse(np.concatenate(order))), [3, w, h])
+    low, high, weight = b.op("Split", [planes, b.const(np.array([1, 1, 1], np.int64))], outputs=3, axis=0)
+    total = b.op("Add", [low, b.op("Mul", [high, b.const(np.float32(256.0))])])
+    mean = b.op("Div", [total, b.op("Max", [weight, b.const(np.float32(1.0))])])
+    usable = b.op("GreaterOrEqual", [weight, b.const(np.float32(filters.depth_valid_weight))])
+    depth = b.op("Where", [usable, b.op("Round", [mean]), b.const(np.float32(0.0))])
+    depth = b.op("Clip", [depth, b.const(np.float32(0.0)), b.const(np.float32(65535.0))])
+    return b.op("Cast", [b.transpose(depth, [0, 2, 1])], DEPTH_SMALL, to=TensorProto.UINT16)
+
+
+def build_preprocess_graph(
+    spec: FrameSpec, with_depth: bool, opset: int = OPSET, planar: bool = False
+) -> onnx.ModelProto:
+    """The preprocessing graph: inputs `rgb` uint8 [1, H, W, 3] and, with depth, `depth`
+    uint16 [1, H, W] and `depth_bytes` uint8 [1, H, 2W] (the same Z16 frame viewed as bytes;
+    `edge.preprocess.frame_feeds` builds both); outputs `rgb_small` uint8 [1, h, w, 3]
+    ([1, 3, h, w] when `planar`: the same numbers, as the network takes them) and
+    `depth_small` uint16 [1, h, w]."""
+    b = _Builder()
+    height, width, (h, w) = spec.raw_height, spec.raw_width, (spec.model_height, spec.model_width)
+    inputs = [helper.make_tensor_value_info("rgb", TensorProto.UINT8, [1, height, width, 3])]
+    outputs = [helper.make_tensor_value_info(RGB_SMALL, TensorProto.UINT8, _rgb_shape(spec, planar))]
+    if with_depth:
+        inputs.append(helper.make_tensor_value_info("depth", TensorProto.UINT16, [1, height, width]))
+        inputs.append(helper.make_tensor_value_info("depth_bytes", TensorProto.UINT8, [1, height, 2 * width]))
+        outputs.append(helper.make_tensor_value_info(DEPTH_SMALL, TensorProto.UINT16, [1, h, w]))
+    if spec.downscale == 1:
+        b.op("Transpose", ["rgb"], RGB_SMALL, perm=[0, 3, 1, 2] if planar else [0, 1, 2, 3])
+        if with_depth:
+            b.op("Identity", ["depth"], DEPTH_SMALL)
+    else:
+        filters = integer_filters(spec)
+        _rgb(b, spec, filters, planar)
+        if with_depth:
+            _depth(b, spec, filters)
+    graph = helper.make_graph(b.nodes, "preprocess", inputs, outputs, b.initializers)
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", opset)])
+
+
+class Downscaler:
+    """`(rgb_small, depth_small) = downscaler(rgb, depth)`: the preprocessing graph under
+    onnxruntime, for one frame pair at a time (depth None for RGB-only)."""
+
+    def __init__(self, spec: FrameSpec, with_depth: bool = True, threads: int = 1):
+        import onnxruntime as ort
+
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads
+        model = build_preprocess_graph(spec, with_depth)
+        self.session = ort.InferenceSession(
+            model.SerializeToString(), options, providers=["CPUExecutionProvider"]
+        )
+        self.with_depth = with_depth
+
+    def __call__(self, rgb: np.ndarray, depth: np.ndarray | None = None):
+        if self.with_depth and depth is None:
+            raise ValueError("depth: this downscaler was built for RGB-D frames; pass the depth frame")
+        outputs = self.session.run(None, frame_feeds(rgb, depth if self.with_depth else None))
+        return outputs[0][0], (outputs[1][0] if self.with_depth else None)
