@@ -91,7 +91,12 @@ class SimSettings:
     laps: float = 2.0  # end the run after this many laps (or at a crash)
     actuation_delay_ms: float = 0.0  # model latency injected as actuation delay
     plot: str = ""  # PNG of the trajectory over the track map; empty = none
-    noise_variance: float = 0.0  # Gaussian noise on the RGB input, variance in [0, 1] units (paper: 0.1-0.3)
+    # The paper's noise test: Gaussian noise at the model's input (after the downscale; RGB in
+    # [0, 1], depth in metres), variance 0.1-0.3 in the paper; see edge.input_noise.
+    noise_variance: float = 0.0
+    noise_channels: str = "rgbd"  # rgbd (the paper's "RGB-D stream input"), rgb or depth
+    noise_clip: bool = True  # clip to the valid range (RGB [0, 1], depth [0, 10 m])
+    camera_noise_variance: float = 0.0  # sensor-like noise on the raw 8-bit RGB pixels instead
     delivered_fps: float = 0.0  # frames the car gets per second (e.g. 7 of 30); 0 = every frame
 
 
@@ -189,6 +194,11 @@ class RunConfig:
         _range("sim.laps", self.sim.laps, 0.01, 1000.0)
         _range("sim.actuation_delay_ms", self.sim.actuation_delay_ms, 0.0, 1000.0)
         _range("sim.noise_variance", self.sim.noise_variance, 0.0, 1.0)
+        _range("sim.camera_noise_variance", self.sim.camera_noise_variance, 0.0, 1.0)
+        if self.sim.noise_channels not in ("rgbd", "rgb", "depth"):
+            raise ConfigError(
+                f"sim.noise_channels: unknown {self.sim.noise_channels!r}; choose one of rgbd, rgb, depth"
+            )
         _range("sim.delivered_fps", self.sim.delivered_fps, 0.0, float(camera.fps))
         return self
 

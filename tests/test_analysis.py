@@ -168,6 +168,18 @@ def test_double_grouping_picks_the_best_cores_per_extractor_and_extractors_per_c
     assert len(select_models(table, per_group=2)) == 6
 
 
+def test_the_drops_curve_needs_three_rates_of_one_model(tmp_path):
+    from edge.analysis.experiments import Run, drops_curve
+
+    def run(condition, laps):
+        return Run("m", condition, "test-hall", laps, False, None, [], 0.0, None, None, "p.png", 5.0)
+
+    assert drops_curve([run("clean", 5.0), run("drops (23 of 30 fps)", 5.0)], tmp_path) is None
+    runs = [run("clean", 5.0), run("drops (23 of 30 fps)", 3.0), run("drops (10 of 30 fps)", 0.2)]
+    assert drops_curve(runs + [run("noise 0.1", 1.0)], tmp_path) == tmp_path / "drops-curve.png"
+    assert (tmp_path / "drops-curve.png").stat().st_size > 1000
+
+
 def test_the_closed_loop_report_builds_on_a_tiny_configuration(tmp_path):
     pytest.importorskip("pybullet")
     from edge.analysis.__main__ import main
@@ -182,19 +194,22 @@ def test_the_closed_loop_report_builds_on_a_tiny_configuration(tmp_path):
     lidar = export_tinylidarnet(TinyLidarNet().eval(), tmp_path / "lidar.onnx")
     out = tmp_path / "study"
     argv = [str(checkpoint), "--out", str(out), "--laps", "0.01", "--lidar", str(lidar)]
-    assert main(["closed-loop", *argv, "--conditions", "clean", "out of distribution"]) == 0
+    conditions = ["clean", "noise 0.1", "drops (23 of 30 fps)", "drops (10 of 30 fps)", "out of distribution"]
+    assert main(["closed-loop", *argv, "--conditions", *conditions]) == 0
     report = (out / "report.md").read_text()
-    assert "| model | clean | out of distribution |" in report
+    assert "| model | " + " | ".join(conditions) + " |" in report
     assert "| tiny |" in report and "| tinylidarnet |" in report
     assert (out / "tiny-clean.png").exists() and (out / "tinylidarnet-out-of-distribution.png").exists()
     assert (out / "attention-early-lstm.png").exists()
+    assert (out / "drops-curve.png").exists() and "![drops curve](drops-curve.png)" in report
     runs = json.loads((out / "study.json").read_text())
     assert {(r["model"], r["condition"]) for r in runs} == {
-        ("tiny", "clean"), ("tiny", "out of distribution"),
+        *(("tiny", condition) for condition in conditions),
         ("tinylidarnet", "clean"), ("tinylidarnet", "out of distribution"),
     }  # fmt: skip
+    assert list(out.glob("*.onnx")) == [out / "tiny.onnx"]  # the noisy copy is the simulator's, gone
     before = (out / "tiny-clean.png").stat().st_mtime_ns
-    assert main(["closed-loop", *argv, "--conditions", "clean", "out of distribution"]) == 0
+    assert main(["closed-loop", *argv, "--conditions", *conditions]) == 0
     assert (out / "tiny-clean.png").stat().st_mtime_ns == before  # finished runs are not driven again
     assert main(["closed-loop", "--out", str(out), "--sweep", str(tmp_path)]) == 2
 

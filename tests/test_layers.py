@@ -16,7 +16,7 @@ ROOT = Path(__file__).resolve().parent.parent
 LAYERS = {
     "base": ("edge", "edge.camera", "edge.errors", "edge.preprocess", "edge.metadata", "edge.episodes",
              "edge.synthetic_frames", "edge.verify"),
-    "preprocess graph": ("edge.preprocess_graph",),
+    "graphs": ("edge.preprocess_graph", "edge.input_noise"),
     "runtime": ("runtime",),
     "models": ("edge.models",),
     "export": ("export",),
@@ -29,22 +29,22 @@ LAYERS = {
 }  # fmt: skip
 MAY_IMPORT = {
     "base": {"base"},
-    "preprocess graph": {"base"},  # builds with onnx: the training side's, never the car's
+    "graphs": {"base"},  # built with onnx: the training and simulation side's, never the car's
     "runtime": {"base"},
     "models": {"base"},
-    "export": {"base", "preprocess graph", "models"},
-    "sim": {"base", "runtime"},
-    "data": {"base", "preprocess graph", "runtime"},
+    "export": {"base", "graphs", "models"},
+    "sim": {"base", "graphs", "runtime"},
+    "data": {"base", "graphs", "runtime"},
     "train": {"base", "models", "data"},
     "baselines": {"base", "runtime", "sim"},
-    "analysis": {"base", "preprocess graph", "runtime", "models", "export", "sim", "data", "baselines"},
-    "benchmarks": {"base", "preprocess graph", "runtime", "models", "export"},
+    "analysis": {"base", "graphs", "runtime", "models", "export", "sim", "data", "baselines"},
+    "benchmarks": {"base", "graphs", "runtime", "models", "export"},
 }
 # What the car installs must not need the training stack, nor OpenCV (Pillow it has: the
 # dashboard's JPEG previews).
 FORBIDDEN_LIBRARIES = {
     "base": {"torch", "onnx", "cv2", "matplotlib", "ncps", "pybullet"},
-    "preprocess graph": {"torch", "cv2", "matplotlib", "ncps", "pybullet"},
+    "graphs": {"torch", "cv2", "matplotlib", "ncps", "pybullet"},
     "runtime": {"torch", "onnx", "cv2", "matplotlib", "ncps", "pybullet", "tqdm"},
     "sim": {"torch", "ncps"},
 }

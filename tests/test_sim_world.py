@@ -217,7 +217,7 @@ def test_perturbations_drop_frames_and_add_input_noise():
             frame_numbers = list(loop.telemetry.recent(10)["frame_number"])
     assert frame_numbers == list(range(1, 31, 3))  # 10 of 30 fps: two frames missed each time
     assert result.drops == 18
-    with Simulation(Track.load("oval"), camera, noise_variance=0.1) as noisy:
+    with Simulation(Track.load("oval"), camera, camera_noise_variance=0.1) as noisy:
         rgb_noisy = noisy.source.read(1.0).rgb.astype(float)
     with Simulation(Track.load("oval"), camera) as plain:
         rgb_plain = plain.source.read(1.0).rgb.astype(float)

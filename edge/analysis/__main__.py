@@ -87,7 +87,7 @@ def smoothness(args) -> int:
 
 
 def closed_loop(args) -> int:
-    from edge.analysis.experiments import CONDITIONS, run_study, sweep_checkpoints
+    from edge.analysis.experiments import CONDITIONS, DROPS_CURVE, run_study, sweep_checkpoints
 
     checkpoints = list(args.checkpoints)
     if args.sweep:
@@ -99,9 +99,9 @@ def closed_loop(args) -> int:
     for path in checkpoints + ([args.lidar] if args.lidar else []):
         if not path.is_file():
             raise AnalysisError(f"{path}: no such file")
-    conditions = CONDITIONS
+    conditions = CONDITIONS + (DROPS_CURVE if args.drops_curve else ())
     if args.conditions:
-        known = {c[0]: c for c in CONDITIONS}
+        known = {c[0]: c for c in CONDITIONS + DROPS_CURVE}
         unknown = [c for c in args.conditions if c not in known]
         if unknown:
             raise AnalysisError(f"unknown conditions {unknown}; choose from {list(known)}")
@@ -168,6 +168,11 @@ def main(argv: list[str] | None = None) -> int:
     command.add_argument("--laps", type=float, default=5.0)
     command.add_argument("--duty", type=float, default=0.09, help="the speed the models were trained at")
     command.add_argument("--conditions", nargs="+", help="a subset, e.g. clean 'noise 0.1'")
+    command.add_argument(
+        "--drops-curve",
+        action="store_true",
+        help="also drive at 25, 20, 15, 10 of 30 fps (a curve in the report)",
+    )
     command = commands.add_parser("overhead", help="the car's path from an overhead camera video")
     command.add_argument("video", type=Path)
     command.add_argument("--calibration", type=Path, required=True, help="JSON: pixels ↔ world_m points")

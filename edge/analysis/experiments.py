@@ -3,11 +3,13 @@
 Models: given as checkpoints, or picked from a sweep's open-loop table by the paper's double
 grouping (the best two cores of each extractor and the best two extractors of each core, by
 test MSE). Each is exported (parity-checked) and driven through `edge-run --sim` — the real
-loop, model file and serial bytes — on the test layout clean, with Gaussian RGB noise of
-variance 0.1/0.2/0.3, with frame drops, and in the out-of-distribution hall (intersection,
-roundabout exit, static and moving obstacles, reflective foil). TinyLidarNet, when given,
-drives the clean test layout and the foil hall beside them. Output: `report.md` with the
-tables, one crash map per run and attention figures (VisualBackProp, clean and noisy).
+loop, model file and serial bytes — on the test layout clean, with the paper's Gaussian noise
+of variance 0.1/0.2/0.3 at the model's input (clipped and unclipped), with sensor-like noise on
+the raw pixels, with the paper's frame drops (23 of 30 fps; `--drops-curve` adds 25 → 10), and
+in the out-of-distribution hall (intersection, roundabout exit, static and moving obstacles,
+reflective foil). TinyLidarNet, when given, drives the clean test layout and the foil hall
+beside them. Output: `report.md` with the tables, one crash map per run, the drops curve and
+attention figures (VisualBackProp, clean and noisy).
 """
 
 from __future__ import annotations
@@ -18,14 +20,31 @@ from pathlib import Path
 
 import numpy as np
 
+from edge.input_noise import PAPER_VARIANCES
+
+PAPER_DELIVERED_FPS = 23.0  # "about 7 of 30 fps dropped"
+DROPS_CURVE_FPS = (25.0, 20.0, 15.0, 10.0)  # with clean (30) and the paper's 23: the drops curve
+
+
+def _drops(fps: float) -> tuple:
+    return (f"drops ({fps:g} of 30 fps)", "test-hall", {"sim.delivered_fps": fps})
+
+
+# (name, track, config overrides). Noise is the paper's (edge.input_noise: at the model's input,
+# on RGB and depth), clipped to the valid range and, to tell the clipping bias from the noise,
+# unclipped; "camera noise" is sensor-like noise on the raw pixels before the downscale.
 CONDITIONS = (
     ("clean", "test-hall", {}),
-    ("noise 0.1", "test-hall", {"sim.noise_variance": 0.1}),
-    ("noise 0.2", "test-hall", {"sim.noise_variance": 0.2}),
-    ("noise 0.3", "test-hall", {"sim.noise_variance": 0.3}),
-    ("drops (20 of 30 fps)", "test-hall", {"sim.delivered_fps": 20.0}),
+    *((f"noise {v:g}", "test-hall", {"sim.noise_variance": v}) for v in PAPER_VARIANCES),
+    *(
+        (f"noise {v:g} unclipped", "test-hall", {"sim.noise_variance": v, "sim.noise_clip": False})
+        for v in PAPER_VARIANCES
+    ),
+    ("camera noise 0.1", "test-hall", {"sim.camera_noise_variance": 0.1}),
+    _drops(PAPER_DELIVERED_FPS),
     ("out of distribution", "ood-hall", {}),
 )
+DROPS_CURVE = tuple(_drops(fps) for fps in DROPS_CURVE_FPS)
 
 
 def select_models(table: dict[str, dict], per_group: int = 2) -> list[str]:
@@ -128,8 +147,9 @@ def attention_figure(checkpoint: Path, out: Path, positions=(0.1, 0.35, 0.6, 0.8
 
     from edge.analysis.figures import depth_view, overlay
     from edge.analysis.inputs import load_model
-    from edge.analysis.robustness import add_rgb_noise
+    from edge.analysis.robustness import add_noise
     from edge.analysis.visualbackprop import visual_backprop
+    from edge.input_noise import InputNoise
     from edge.preprocess import model_input
     from edge.preprocess_graph import Downscaler
     from edge.sim.progress import start_state
@@ -146,7 +166,7 @@ def attention_figure(checkpoint: Path, out: Path, positions=(0.1, 0.35, 0.6, 0.8
             frame = torch.from_numpy(
                 model_input(small_rgb, small_depth if model.config.uses_depth else None, spec.depth_units_m)
             )[None]
-            noisy = add_rgb_noise(frame, 0.2, torch.Generator().manual_seed(0))
+            noisy = add_noise(frame, InputNoise(0.2))
             panels = [small_rgb]
             for inputs in (frame, noisy):
                 shown = (inputs[0, :3].permute(1, 2, 0).numpy() * 255).astype(np.uint8)
@@ -218,9 +238,47 @@ def run_study(
             save()
         names.append("tinylidarnet")
     save()
+    curve = drops_curve(runs, out)
     report = out / "report.md"
-    report.write_text(_markdown(runs, names, [c for c, _, _ in conditions], laps, figures))
+    report.write_text(_markdown(runs, names, [c for c, _, _ in conditions], laps, figures, curve))
     return report
+
+
+def drops_curve(runs: list[Run], out: Path) -> Path | None:
+    """Laps completed against the frames delivered per second, a line per model, from the
+    clean runs (30 fps) and every drops condition; None with fewer than three points."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves: dict[str, list[tuple[float, float]]] = {}
+    for run in runs:
+        fps = 30.0 if run.condition == "clean" else _drops_fps(run.condition)
+        if fps is not None:
+            curves.setdefault(run.model, []).append((fps, run.laps))
+    if max((len(points) for points in curves.values()), default=0) < 3:
+        return None
+    figure, axis = plt.subplots(figsize=(6, 4))
+    for model, points in curves.items():
+        points.sort()
+        axis.plot(*zip(*points, strict=True), marker="o", label=model)
+    axis.axvline(PAPER_DELIVERED_FPS, color="0.6", linestyle=":", label="the paper's 23 of 30")
+    axis.set_xlabel("frames delivered per second (of 30)")
+    axis.set_ylabel("laps completed")
+    axis.set_title("Frame drops: laps before a crash")
+    axis.legend(fontsize=8)
+    figure.tight_layout()
+    path = out / "drops-curve.png"
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+    return path
+
+
+def _drops_fps(condition: str) -> float | None:
+    if not condition.startswith("drops ("):
+        return None
+    return float(condition[len("drops (") :].split(" ")[0])
 
 
 def _slug(text: str) -> str:
@@ -246,7 +304,12 @@ def _cell(run: Run, laps: float) -> str:
 
 
 def _markdown(
-    runs: list[Run], names: list[str], conditions: list[str], laps: float, figures: list[Path]
+    runs: list[Run],
+    names: list[str],
+    conditions: list[str],
+    laps: float,
+    figures: list[Path],
+    curve: Path | None = None,
 ) -> str:
     by = {(run.model, run.condition): run for run in runs}
     lines = [
@@ -280,6 +343,8 @@ def _markdown(
             f"| {run.model} | {run.condition} | {run.mean_change_rad:.4f} | {p50} | {p99} | {times} "
             f"| {unarmed} | {stalls} |"
         )
+    if curve is not None:
+        lines += ["", "## Frame drops: laps against frames delivered", "", f"![drops curve]({curve.name})"]
     lines += ["", "## Crash maps", ""]
     for run in runs:
         lines.append(f"- {run.model}, {run.condition}: ![{run.model} {run.condition}]({run.plot})")

@@ -9,8 +9,11 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
+import tempfile
 from dataclasses import dataclass
+from pathlib import Path
 
+from edge.input_noise import InputNoise, InputNoiseError, perturbed_model
 from edge.sim.car import CarParameters
 from edge.sim.simulation import SimReport, Simulation
 from edge.sim.track import Track, TrackError
@@ -32,6 +35,29 @@ def drive(config: RunConfig, max_steps: int | None = None, say=say_now) -> SimOu
     if importlib.util.find_spec("pybullet") is None:
         raise ConfigError("the simulator needs its extra: pip install 'edge-drive[sim]'")
     config = dataclasses.replace(config, safety=dataclasses.replace(config.safety, require_arm=False))
+    with tempfile.TemporaryDirectory(prefix="edge-sim-") as scratch:
+        if config.sim.noise_variance:
+            config = _with_input_noise(config, Path(scratch))
+        return _drive(config, max_steps, say)
+
+
+def _with_input_noise(config: RunConfig, scratch: Path) -> RunConfig:
+    """The config with its model swapped for a copy that adds the paper's noise at the
+    network's input (edge.input_noise), in `scratch`: the model file itself is not touched."""
+    sim = config.sim
+    if not config.model.path:
+        raise ConfigError("sim.noise_variance: noise at the model's input needs a model (--model)")
+    noise = InputNoise(sim.noise_variance, sim.noise_channels, sim.noise_clip)
+    try:
+        proto = perturbed_model(config.model.path, noise)
+    except InputNoiseError as error:
+        raise ConfigError(f"sim.noise_variance: {error}") from None
+    path = scratch / Path(config.model.path).name
+    path.write_bytes(proto.SerializeToString())
+    return dataclasses.replace(config, model=dataclasses.replace(config.model, path=str(path)))
+
+
+def _drive(config: RunConfig, max_steps: int | None, say) -> SimOutcome:
     driver, frame, gamepad = open_driver(config)
     try:
         track = Track.load(config.sim.track)
@@ -45,7 +71,7 @@ def drive(config: RunConfig, max_steps: int | None = None, say=say_now) -> SimOu
         steering=config.steering,
         speed=config.speed,
         car=CarParameters(actuation_delay_s=config.sim.actuation_delay_ms / 1000.0),
-        noise_variance=config.sim.noise_variance,
+        camera_noise_variance=config.sim.camera_noise_variance,
         delivered_fps=config.sim.delivered_fps,
     )
     with simulation:

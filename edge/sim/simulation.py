@@ -105,7 +105,7 @@ class Simulation:
         speed: SpeedSettings | None = None,
         car: CarParameters | None = None,
         seed: int = 0,
-        noise_variance: float = 0.0,
+        camera_noise_variance: float = 0.0,
         delivered_fps: float = 0.0,
     ):
         self.track, self.camera_model, self.fps, self.target_laps = track, camera, fps, laps
@@ -115,9 +115,10 @@ class Simulation:
         )
         self.seed = seed
         self.report = SimReport(track.name)
-        # The paper's perturbations: Gaussian noise on the RGB input (variance in [0, 1] pixel
-        # units) and frames the car never gets (only `delivered_fps` of the camera's `fps`).
-        self.noise_std = float(np.sqrt(noise_variance)) * 255.0
+        # Sensor-like Gaussian noise on the raw RGB pixels (variance in [0, 1] pixel units; the
+        # paper's noise at the model's input is edge.input_noise) and frames the car never gets
+        # (only `delivered_fps` of the camera's `fps`).
+        self.noise_std = float(np.sqrt(camera_noise_variance)) * 255.0
         self.frames_per_delivery = fps / delivered_fps if delivered_fps else 1.0
         self.progress = Progress(track, self.car.state, self.car.parameters.half_width_m)
         self.source = SimCamera(self)
