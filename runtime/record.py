@@ -47,12 +47,15 @@ class EpisodeRecorder:
         self._pending: list = []
 
     def __enter__(self) -> EpisodeRecorder:
-        self.directory = self.root / time.strftime("episode-%Y%m%d-%H%M%S")
-        suffix = 1
-        while self.directory.exists():
-            suffix += 1
-            self.directory = self.root / time.strftime(f"episode-%Y%m%d-%H%M%S-{suffix}")
-        self.directory.mkdir(parents=True)
+        self.root.mkdir(parents=True, exist_ok=True)
+        stamp, suffix = time.strftime("episode-%Y%m%d-%H%M%S"), 1
+        while True:  # mkdir decides, not a check before it: two recorders may start at once
+            self.directory = self.root / (stamp if suffix == 1 else f"{stamp}-{suffix}")
+            try:
+                self.directory.mkdir()
+                break
+            except FileExistsError:
+                suffix += 1
         self.meta["started"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
         self._queue: queue.Queue = queue.Queue(maxsize=4)
         self._thread = threading.Thread(target=self._write, name="recorder", daemon=True)

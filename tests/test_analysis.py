@@ -194,11 +194,14 @@ def test_the_closed_loop_report_builds_on_a_tiny_configuration(tmp_path):
     lidar = export_tinylidarnet(TinyLidarNet().eval(), tmp_path / "lidar.onnx")
     out = tmp_path / "study"
     argv = [str(checkpoint), "--out", str(out), "--laps", "0.01", "--lidar", str(lidar)]
-    conditions = ["clean", "noise 0.1", "drops (23 of 30 fps)", "drops (10 of 30 fps)", "out of distribution"]
+    conditions = [
+        "clean", "noise 0.1", "drops (23 of 30 fps)", "drops (10 of 30 fps)", "out of distribution", "carpet"
+    ]  # fmt: skip
     assert main(["closed-loop", *argv, "--conditions", *conditions]) == 0
     report = (out / "report.md").read_text()
-    assert "| model | " + " | ".join(conditions) + " |" in report
-    assert "| tiny |" in report and "| tinylidarnet |" in report
+    assert "| condition | tiny | tinylidarnet |" in report
+    assert all(f"| {condition} |" in report for condition in conditions)
+    assert json.loads((out / "tracks" / "test-hall-carpet.json").read_text())["hall"]["floor"] == "carpet"
     assert (out / "tiny-clean.png").exists() and (out / "tinylidarnet-out-of-distribution.png").exists()
     assert (out / "attention-early-lstm.png").exists()
     assert (out / "drops-curve.png").exists() and "![drops curve](drops-curve.png)" in report
@@ -256,3 +259,31 @@ def test_the_car_is_tracked_in_an_overhead_video_where_the_true_path_is_known(tm
     assert (out / "path-over-video.png").exists() and (out / "path-over-track.png").exists()
     calibration.write_text("{}")
     assert main(argv) == 2 and "not a calibration file" in capsys.readouterr().err
+
+
+def test_a_signal_to_the_study_ends_it_instead_of_counting_as_a_result(tmp_path, monkeypatch):
+    """SIGTERM reaches the session, which stops the car and returns: a run cut short that way
+    must not be kept as the model's result (and the study must not go on to the next run)."""
+    pytest.importorskip("pybullet")
+    import edge.sim.closed_loop
+    from edge.analysis.experiments import StudyInterrupted, drive_model
+    from runtime.loop import LoopResult
+
+    def stopped_by_a_signal(config, *args, **kwargs):
+        return edge.sim.closed_loop.SimOutcome(LoopResult(steps=5, reason="signal SIGTERM"), None)
+
+    monkeypatch.setattr(edge.sim.closed_loop, "drive", stopped_by_a_signal)
+    with pytest.raises(StudyInterrupted, match="signal SIGTERM"):
+        drive_model(tmp_path / "m.onnx", "test-hall", 1.0, 0.09, {}, tmp_path / "m-clean.png")
+
+
+def test_the_papers_outcomes_sit_beside_ours_where_it_reports_them():
+    from edge.analysis.experiments import paper_outcome
+
+    assert paper_outcome("rgb-lstm", "clean") == "paper: failed"
+    assert paper_outcome("late-cfc", "drops (23 of 30 fps)") == "paper: passed"
+    assert paper_outcome("early-lstm", "noise 0.3 unclipped") == "paper: passed"
+    assert paper_outcome("late-cfc", "noise 0.1") == "paper: failed"
+    assert paper_outcome("late-cfc", "noise 0.2") == ""  # it had already failed at 0.1
+    assert paper_outcome("early-ltc", "clean") == ""  # not driven in the paper
+    assert paper_outcome("early-lstm", "carpet") == ""

@@ -80,3 +80,23 @@ def test_cli_builds_every_episode_of_a_record_directory(tmp_path, capsys):
     assert "2 recordings, 32 frames" in capsys.readouterr().out
     assert main(["build", str(tmp_path / "nowhere"), "--out", str(tmp_path / "d2")]) == 2
     assert "nowhere: not an episode, a directory of episodes, a recording or a bag" in capsys.readouterr().err
+
+
+def test_recorders_started_in_the_same_second_get_their_own_directories(tmp_path, monkeypatch):
+    import time
+    from pathlib import Path
+
+    from runtime.frames import SourceInfo
+    from runtime.record import EpisodeRecorder
+
+    monkeypatch.setattr(time, "strftime", lambda pattern, *args: pattern.replace("%", ""))
+    info = SourceInfo("synthetic camera", 64, 48, 30.0, True, True, 0.001)
+    # Another process makes the directory between any look and the mkdir: nothing may rest on
+    # a look (Path.exists says no, as it would have a moment earlier).
+    monkeypatch.setattr(Path, "exists", lambda self: False)
+    with (
+        EpisodeRecorder(tmp_path, info, "expert") as first,
+        EpisodeRecorder(tmp_path, info, "expert") as second,
+    ):
+        assert first.directory != second.directory
+        assert first.directory.is_dir() and second.directory.is_dir()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -172,15 +173,17 @@ def test_lidar_sees_both_walls_at_their_distance():
     assert np.isinf(beam(angles, ranges, 0)) or beam(angles, ranges, 0) > 9  # down the straight
 
 
-def test_foil_corrupts_the_lidar_but_not_the_depth_camera():
+def test_foil_corrupts_the_lidar_and_only_the_foils_pixels_of_the_depth_camera():
     camera = CameraModel(width=64, height=36, pitch_down_deg=0.0)
     state = CarState(8.0, 0.0, math.radians(60))  # looking at the left wall
     with World(straight_hall(), camera, seed=5) as plain:
         clean_depth = plain.render(state)[1]
+    no_mirror = dataclasses.replace(camera, foil_depth_missing=0.0, foil_depth_wrong=0.0)
+    with World(straight_hall(foil=[[4.0, 14.0, "left"]]), no_mirror, seed=5) as foiled:
+        assert np.array_equal(clean_depth, foiled.render(state)[1])  # the geometry is the same
     with World(straight_hall(foil=[[4.0, 14.0, "left"]]), camera, seed=5) as foiled:
-        foil_depth = foiled.render(state)[1]
+        assert not np.array_equal(clean_depth, foiled.render(state)[1])  # the mirror is not
         scans = np.stack([foiled.lidar(CarState(8.0, 0.0, 0.0)) for _ in range(20)])
-    assert np.array_equal(clean_depth, foil_depth)  # depth is geometry: foil does not change it
     angles = np.linspace(-135, 135, 1081)
     left = scans[:, np.abs(angles - 90) < 10]
     right = scans[:, np.abs(angles + 90) < 10]
@@ -258,3 +261,24 @@ def test_the_bundled_model_drives_the_unseen_test_layout(capsys):
     assert code == 0, out
     summary = next(line for line in out.splitlines() if line.startswith("sim test-hall:"))
     assert "no crash" in summary and float(summary.split()[2]) >= 0.25
+
+
+def test_the_depth_camera_loses_and_misplaces_reflective_foil():
+    """Active-IR stereo on a mirror-like surface: holes, and depth too far (the mirrored scene);
+    elsewhere the depth is as without foil."""
+    from edge.sim.progress import start_state
+
+    track = Track.load("ood-hall")
+    state = start_state(track, track.extras["foil"][0][0] - 1.0)  # a metre before the foil
+    clean = dict(depth_noise_at_1m_m=0.0, hole_fraction=0.0)
+    with World(
+        track, CameraModel(width=212, height=120, foil_depth_missing=0.0, foil_depth_wrong=0.0, **clean)
+    ) as world:
+        truth = world.render(state)[1].astype(float)
+    with World(track, CameraModel(width=212, height=120, **clean)) as world:
+        seen = world.render(state)[1].astype(float)
+    changed = seen != truth
+    assert (truth[changed] > 0).all() and 0.02 < changed.mean() < 0.5
+    holes, further = (seen == 0) & changed, (seen > truth) & changed
+    assert holes.sum() > further.sum() > 0
+    assert (seen[further] >= 1.29 * truth[further]).all()

@@ -87,7 +87,13 @@ def smoothness(args) -> int:
 
 
 def closed_loop(args) -> int:
-    from edge.analysis.experiments import CONDITIONS, DROPS_CURVE, run_study, sweep_checkpoints
+    from edge.analysis.experiments import (
+        CONDITIONS,
+        DROPS_CURVE,
+        StudyInterrupted,
+        run_study,
+        sweep_checkpoints,
+    )
 
     checkpoints = list(args.checkpoints)
     if args.sweep:
@@ -106,7 +112,10 @@ def closed_loop(args) -> int:
         if unknown:
             raise AnalysisError(f"unknown conditions {unknown}; choose from {list(known)}")
         conditions = tuple(known[c] for c in args.conditions)
-    report = run_study(checkpoints, args.out, args.laps, args.duty, args.lidar, conditions)
+    try:
+        report = run_study(checkpoints, args.out, args.laps, args.duty, args.lidar, conditions)
+    except StudyInterrupted as error:
+        raise AnalysisError(f"interrupted: {error}") from None
     print(f"wrote {report}")
     return 0
 

@@ -32,7 +32,9 @@ def _drops(fps: float) -> tuple:
 
 # (name, track, config overrides). Noise is the paper's (edge.input_noise: at the model's input,
 # on RGB and depth), clipped to the valid range and, to tell the clipping bias from the noise,
-# unclipped; "camera noise" is sensor-like noise on the raw pixels before the downscale.
+# unclipped; "camera noise" is sensor-like noise on the raw pixels before the downscale. A track
+# is a shipped layout, or (layout, changes to its file) for a variant the study writes under
+# OUT/tracks/.
 CONDITIONS = (
     ("clean", "test-hall", {}),
     *((f"noise {v:g}", "test-hall", {"sim.noise_variance": v}) for v in PAPER_VARIANCES),
@@ -43,8 +45,48 @@ CONDITIONS = (
     ("camera noise 0.1", "test-hall", {"sim.camera_noise_variance": 0.1}),
     _drops(PAPER_DELIVERED_FPS),
     ("out of distribution", "ood-hall", {}),
+    # The paper's other unseen conditions, on the test layout. The renderer has no
+    # transparency: a clear wall is one side's pipes gone for a stretch, to the camera as to
+    # the depth sensor (a D435 sees through clear glass: Sensors 22(19):7378, 2022).
+    ("dark hall", ("test-hall", {"hall": {"ambient": 0.12, "diffuse": 0.12, "exposure": 0.45}}), {}),
+    (
+        "light beam",
+        ("test-hall", {"hall": {"ambient": 0.15, "diffuse": 1.0, "light_direction": [0.9, 0.3, 0.25]}}),
+        {},
+    ),
+    ("carpet", ("test-hall", {"hall": {"floor": "carpet"}}), {}),
+    ("transparent wall", ("test-hall", {"openings": [[20.0, 25.0, "left"]]}), {}),
+    ("pipes removed", ("test-hall", {"openings": [[8.0, 11.0, "both"], [30.0, 33.0, "both"]]}), {}),
+    # Layouts nobody trained on (edge.sim.layouts' test seeds), each in its own hall.
+    *((f"unseen layout {seed}", f"gen-test-{seed}", {}) for seed in (1, 2, 3)),
 )
 DROPS_CURVE = tuple(_drops(fps) for fps in DROPS_CURVE_FPS)
+
+
+def track_file(out: Path, condition: str, track) -> str:
+    """What `sim.track` gets for a condition's track: a shipped layout's name as it is, a
+    variant written as a track file under `out/tracks/`."""
+    if isinstance(track, str):
+        return track
+    from edge.sim.track import TRACKS
+
+    base, changes = track
+    data = json.loads((TRACKS / f"{base}.json").read_text())
+    for key, value in changes.items():
+        if key == "hall":
+            hall = data.get("hall", "classic")
+            data["hall"] = {**({"preset": hall} if isinstance(hall, str) else hall), **value}
+        else:
+            data[key] = value
+    data["name"] = f"{base} ({condition})"
+    path = out / "tracks" / f"{base}-{_slug(condition)}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=2) + "\n")
+    return str(path)
+
+
+class StudyInterrupted(RuntimeError):
+    pass
 
 
 def select_models(table: dict[str, dict], per_group: int = 2) -> list[str]:
@@ -136,6 +178,10 @@ def drive_model(onnx: Path, track: str, laps: float, duty: float, overrides: dic
         },
     )
     outcome = drive(config)
+    if outcome.result.reason.startswith("signal "):
+        # The session stopped the car for a signal sent to the study: that ends the study, it
+        # is not the model's result (a run cut short would be kept as done).
+        raise StudyInterrupted(f"{plot.stem}: {outcome.result.reason}; finished runs are kept in study.json")
     return outcome, read_telemetry(telemetry)
 
 
@@ -219,8 +265,11 @@ def run_study(
             if (name, condition) in done:
                 runs.append(done[(name, condition)])
                 continue
-            outcome, telemetry = drive_model(onnx, track, laps, duty, dict(overrides), plot)
-            runs.append(_run_row(name, condition, track, outcome.report, plot, laps, outcome, telemetry))
+            where = track_file(out, condition, track)
+            outcome, telemetry = drive_model(onnx, where, laps, duty, dict(overrides), plot)
+            runs.append(
+                _run_row(name, condition, Path(where).stem, outcome.report, plot, laps, outcome, telemetry)
+            )
             save()
         figures.append(attention_figure(checkpoint, out))
     if lidar is not None:
@@ -297,6 +346,26 @@ def sweep_checkpoints(sweep: Path) -> list[Path]:
     return picked
 
 
+PAPER_PASSED_CLEAN = ("early-lstm", "late-cfc", "zacn-lrc", "dcn-lstm")
+
+
+def paper_outcome(architecture: str, condition: str) -> str:
+    """What the paper reports on the real car for this architecture and condition ("" where it
+    reports nothing). Its drives ran at about 23 of 30 fps (so "clean" and the paper's drops are
+    one condition there): no RGB model passed; EARLY-LSTM, LATE-CfC, ZACN-LRC and DCN-LSTM did;
+    with noise of variance 0.1 only EARLY-LSTM did, and it kept driving at 0.2 and 0.3. The
+    paper does not say whether its noise was clipped."""
+    passed_clean = architecture in PAPER_PASSED_CLEAN
+    if condition in ("clean", f"drops ({PAPER_DELIVERED_FPS:g} of 30 fps)"):
+        return "paper: passed" if passed_clean else "paper: failed" if architecture.startswith("rgb-") else ""
+    if condition.startswith("noise "):
+        if architecture == "early-lstm":
+            return "paper: passed"
+        if condition.startswith("noise 0.1") and (passed_clean or architecture.startswith("rgb-")):
+            return "paper: failed"
+    return ""
+
+
 def _cell(run: Run, laps: float) -> str:
     if run.crashed:
         return f"crash at {run.laps:.2f} laps ({100 * (run.crash_fraction or 0):.0f}% into the lap)"
@@ -315,16 +384,21 @@ def _markdown(
     lines = [
         "# Closed-loop study in the simulator",
         "",
-        f"Each model drives {laps:g} laps of the test layout (and of the out-of-distribution hall) "
-        "through `edge-run --sim`: the exported model, the real loop and serial bytes. A cell is the "
-        "laps completed, or where the car crashed.",
+        f"Each model drives {laps:g} laps per condition through `edge-run --sim`: the exported model, "
+        "the real loop and serial bytes. A cell is the laps completed, or where the car crashed; "
+        "in brackets what the paper reports for that model on the real car (5 laps to pass), "
+        "where it reports anything.",
         "",
-        "| model | " + " | ".join(conditions) + " |",
-        "|---|" + "---|" * len(conditions),
+        "| condition | " + " | ".join(names) + " |",
+        "|---|" + "---|" * len(names),
     ]
-    for name in names:
-        cells = [_cell(by[(name, c)], laps) if (name, c) in by else "—" for c in conditions]
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    for condition in conditions:
+        cells = []
+        for name in names:
+            cell = _cell(by[(name, condition)], laps) if (name, condition) in by else "—"
+            paper = paper_outcome(name, condition)
+            cells.append(f"{cell} ({paper})" if paper else cell)
+        lines.append(f"| {condition} | " + " | ".join(cells) + " |")
     lines += [
         "",
         "## Smoothness, latency and lost time (every run)",

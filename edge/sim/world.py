@@ -1,5 +1,6 @@
 """The test hall in pybullet (headless, CPU rendering): floor, walls of pipes along both track
-edges, boxes, and an RGB-D camera modelled on the D435i mounted on the car."""
+edges, boxes, the room around the track (edge.sim.hall), and an RGB-D camera modelled on the
+D435i mounted on the car."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import numpy as np
 
 from edge.camera import Intrinsics
 from edge.sim.car import CarState
+from edge.sim.hall import Hall
 from edge.sim.track import Track
 
 
@@ -29,6 +31,8 @@ class CameraModel:
     max_range_m: float = 10.0
     depth_noise_at_1m_m: float = 0.002  # grows with the square of the distance
     hole_fraction: float = 0.005
+    foil_depth_missing: float = 0.5  # reflective foil: share of its pixels with no depth
+    foil_depth_wrong: float = 0.3  # and with a depth too far (the mirrored scene)
 
     @property
     def intrinsics(self) -> Intrinsics:
@@ -49,11 +53,15 @@ class LidarModel:
 
 
 class World:
-    """A pybullet scene of one track, built on entering the context. `render(state) -> (rgb
-    uint8 [H, W, 3], depth uint16 [H, W] in mm, 0 = no return)`."""
+    """A pybullet scene of one track in a hall (the track file's, or `hall`), built on entering
+    the context. `render(state) -> (rgb uint8 [H, W, 3], depth uint16 [H, W] in mm, 0 = no
+    return)`."""
 
-    def __init__(self, track: Track, camera: CameraModel | None = None, seed: int = 0):
+    def __init__(
+        self, track: Track, camera: CameraModel | None = None, seed: int = 0, hall: Hall | None = None
+    ):
         self.track, self.camera = track, camera or CameraModel()
+        self.hall = hall or Hall.of(track.extras)
         self.seed = seed
         self.client = None
 
@@ -88,16 +96,25 @@ class World:
         floor_body = p.createMultiBody(
             baseVisualShapeIndex=floor, basePosition=[centre[0], centre[1], -0.01], physicsClientId=c
         )
-        texture = self.track.extras.get("floor", {}).get("texture", "concrete")
+        hall = self.hall
+        texture = hall.floor or self.track.extras.get("floor", {}).get("texture", "concrete")
         if texture != "plain":
-            p.changeVisualShape(
-                floor_body, -1, textureUniqueId=self._floor_texture(texture), physicsClientId=c
-            )
+            texture_id = self._floor_texture(texture, hall.floor_shade)
+            p.changeVisualShape(floor_body, -1, textureUniqueId=texture_id, physicsClientId=c)
         lights = self.track.extras.get("lights", [])
         position = np.asarray(lights[0]["position"], float) if lights else np.array([3.0, 2.0, 3.0])
+        if hall.light_direction is not None:
+            position = np.asarray(hall.light_direction, float)
         self.light_direction = (position / np.linalg.norm(position)).tolist()
+        self._light = {
+            key: value
+            for key, value in (("lightAmbientCoeff", hall.ambient), ("lightDiffuseCoeff", hall.diffuse))
+            if value is not None
+        }
+        self._gain = hall.colour_gain
         wall = self.track.wall or {}
         radius, height = float(wall.get("radius_m", 0.05)), float(wall.get("height_m", 0.25))
+        height = hall.wall_height_m or height
         normal = np.stack((-self.track.tangent[:, 1], self.track.tangent[:, 0]), axis=1)
         # Reflective foil: [[s_start, s_end, "left" | "right" | "both"], …] along the centreline.
         foil = self.track.extras.get("foil", [])
@@ -105,8 +122,10 @@ class World:
         # `branches`: corridors leaving there, as wall polylines [[x, y], …].
         openings = self.track.extras.get("openings", [])
         self.foil_bodies: set[int] = set()
+        self.pipe_bodies: dict[str, list[int]] = {"left": [], "right": []}
         step = max(int(0.2 / 0.05), 1)  # a pipe segment every ~20 cm
-        for side, name, color in ((1, "left", [0.15, 0.2, 0.7, 1]), (-1, "right", [0.7, 0.15, 0.15, 1])):
+        left, right = [*hall.pipe_rgb, 1], [*(hall.right_pipe_rgb or hall.pipe_rgb), 1]
+        for side, name, color in ((1, "left", left), (-1, "right", right)):
             edge = self.track.centreline + side * (self.track.width_m / 2 + radius) * normal
             for index in range(0, len(edge), step):
                 start, end = edge[index], edge[(index + step) % len(edge)]
@@ -120,6 +139,7 @@ class World:
                 body = self._body(
                     half, (middle[0], middle[1], height / 2), yaw, [0.85, 0.85, 0.9, 1] if foiled else color
                 )
+                self.pipe_bodies[name].append(body)
                 if foiled:
                     self.foil_bodies.add(body)
         for polyline in self.track.extras.get("branches", []):
@@ -128,7 +148,9 @@ class World:
                 half = [float(np.linalg.norm(end - start)) / 2 + 0.01, radius, height / 2]
                 middle = (start + end) / 2
                 yaw = math.atan2(end[1] - start[1], end[0] - start[0])
-                self._body(half, (middle[0], middle[1], height / 2), yaw, [0.3, 0.5, 0.3, 1])
+                self._body(
+                    half, (middle[0], middle[1], height / 2), yaw, [*(hall.branch_rgb or hall.pipe_rgb), 1]
+                )
         self.obstacles: list[tuple[np.ndarray, np.ndarray]] = []
         for box in self.track.extras.get("obstacles", []):
             self.add_box(box["position"], box["size"], box.get("color", [0.9, 0.6, 0.1, 1]))
@@ -138,15 +160,89 @@ class World:
             half = [float(v) / 2 for v in mover.get("size", [0.5, 0.3, 0.2])]
             body = self._body(half, (0, 0, half[2]), 0.0, mover.get("color", [0.1, 0.7, 0.7, 1]))
             self.movers.append((body, mover, np.asarray(half[:2])))
+        self.clutter: list[tuple[np.ndarray, float]] = []  # (centre x, y; radius) of what stands around
+        if hall.room:
+            self._room(low, high)
+        self._clutter(low, high)
         self.update(0.0)
 
-    def _floor_texture(self, kind: str) -> int:
-        """A procedural floor (mottled concrete, or tiles), written once as a PNG and loaded."""
+    def _room(self, low: np.ndarray, high: np.ndarray) -> None:
+        """The hall's walls around the floor, with windows (bright panels) on them."""
+        hall, rng = self.hall, np.random.default_rng(self.hall.seed)
+        height, thickness = hall.room_height_m, 0.1
+        size = high - low
+        walls = [  # (centre x, y, half extent along the wall, yaw)
+            ((low[0] + high[0]) / 2, low[1], size[0] / 2, 0.0),
+            ((low[0] + high[0]) / 2, high[1], size[0] / 2, 0.0),
+            (low[0], (low[1] + high[1]) / 2, size[1] / 2, math.pi / 2),
+            (high[0], (low[1] + high[1]) / 2, size[1] / 2, math.pi / 2),
+        ]
+        for x, y, half, yaw in walls:
+            self._body([half, thickness / 2, height / 2], (x, y, height / 2), yaw, [*hall.room_rgb, 1])
+        for _ in range(hall.windows):
+            x, y, half, yaw = walls[rng.integers(4)]
+            along = rng.uniform(-half + 1.2, half - 1.2) if half > 1.5 else 0.0
+            centre = np.array([x, y]) + along * np.array([math.cos(yaw), math.sin(yaw)])
+            normal = np.array([-math.sin(yaw), math.cos(yaw)])
+            centre = centre + 0.06 * np.sign(np.dot((low + high) / 2 - centre, normal)) * normal  # inside
+            bottom, top = rng.uniform(0.6, 1.2), min(height - 0.2, rng.uniform(1.8, 2.8))
+            glow = rng.uniform(0.85, 1.0)
+            self._body(
+                [rng.uniform(0.5, 1.2), 0.02, (top - bottom) / 2],
+                (centre[0], centre[1], (top + bottom) / 2),
+                yaw,
+                [glow, glow, min(1.0, glow + 0.05), 1],
+            )
+
+    def _clutter(self, low: np.ndarray, high: np.ndarray) -> None:
+        """Furniture-like boxes and people-like standing cylinders on the floor, all at least
+        `clearance_m` outside the track's edges (seen by the camera and the LiDAR, never hit)."""
+        hall, rng = self.hall, np.random.default_rng(self.hall.seed + 1)
+        keep_out = self.track.width_m / 2 + hall.clearance_m
+        p, c = self.p, self.client
+
+        def free_spot(radius: float):
+            for _ in range(50):
+                point = rng.uniform(low + 0.3 + radius, high - 0.3 - radius)
+                if np.min(np.linalg.norm(self.track.centreline - point, axis=1)) > keep_out + radius:
+                    return point
+            return None
+
+        for _ in range(hall.boxes):
+            size = rng.uniform([0.3, 0.3, 0.3], [1.4, 0.9, 1.5])
+            spot = free_spot(float(np.hypot(size[0], size[1])) / 2)
+            if spot is not None:
+                colour = [*np.clip(rng.uniform(0.1, 0.9, 3), 0, 1), 1]
+                self._body(list(size / 2), (spot[0], spot[1], size[2] / 2), rng.uniform(0, math.pi), colour)
+                self.clutter.append((spot, float(np.hypot(size[0], size[1])) / 2))
+        for _ in range(hall.people):
+            radius, tall = rng.uniform(0.16, 0.24), rng.uniform(1.5, 1.9)
+            spot = free_spot(radius)
+            if spot is None:
+                continue
+            colour = [*np.clip(rng.uniform(0.05, 0.85, 3), 0, 1), 1]
+            self.clutter.append((spot, radius))
+            visual = p.createVisualShape(
+                p.GEOM_CYLINDER, radius=radius, length=tall, rgbaColor=colour, physicsClientId=c
+            )
+            collision = p.createCollisionShape(p.GEOM_CYLINDER, radius=radius, height=tall, physicsClientId=c)
+            p.createMultiBody(
+                baseMass=0,
+                baseCollisionShapeIndex=collision,
+                baseVisualShapeIndex=visual,
+                basePosition=[spot[0], spot[1], tall / 2],
+                physicsClientId=c,
+            )
+
+    def _floor_texture(self, kind: str, shade: float = 1.0) -> int:
+        """A procedural floor (mottled concrete, tiles, carpet, linoleum), written once as a PNG
+        and loaded."""
         import tempfile
 
         from PIL import Image
 
-        path = Path(tempfile.gettempdir()) / f"edge-sim-floor-{kind}-v1.png"
+        shade_tag = "" if shade == 1.0 else f"-{shade:.2f}"
+        path = Path(tempfile.gettempdir()) / f"edge-sim-floor-{kind}{shade_tag}-v1.png"
         if path.exists():  # the same seed makes the same picture: make it once per machine
             return self.p.loadTexture(str(path), physicsClientId=self.client)
         rng = np.random.default_rng(7)
@@ -154,9 +250,20 @@ class World:
         if kind == "tiles":
             rows, cols = np.mgrid[0:size, 0:size] // 32
             image = np.where((rows + cols) % 2 == 0, 150, 95)[..., None].repeat(3, axis=2).astype(float)
+        elif kind == "carpet":  # dark, blue-grey, fine fibre grain and a faint pattern
+            rows, cols = np.mgrid[0:size, 0:size]
+            pattern = 8 * np.sin(rows / 9.0) * np.sin(cols / 9.0)
+            grain = rng.normal(0, 14, (size, size))
+            image = np.stack([70 + pattern + grain, 78 + pattern + grain, 96 + pattern + grain], axis=2)
+        elif kind == "linoleum":  # light, warm, large soft blotches and sparse flecks
+            blotches = np.kron(rng.normal(0, 1, (16, 16)), np.ones((size // 16, size // 16)))
+            flecks = 40 * (rng.random((size, size)) < 0.01)
+            base = 185 + 10 * blotches - flecks
+            image = np.stack([base, base - 8, base - 22], axis=2)
         else:  # concrete: low-frequency blotches plus grain
             blotches = np.kron(rng.normal(0, 1, (64, 64)), np.ones((size // 64, size // 64)))
             image = (150 + 15 * blotches + rng.normal(0, 12, (size, size)))[..., None].repeat(3, axis=2)
+        image = image * shade
         partial = path.with_suffix(f".{os.getpid()}.png")
         Image.fromarray(np.clip(image, 0, 255).astype(np.uint8)).save(partial)
         partial.replace(path)
@@ -285,7 +392,7 @@ class World:
         view = p.computeViewMatrix(
             eye.tolist(), (eye + direction).tolist(), [0, 0, 1], physicsClientId=self.client
         )
-        _, _, rgba, depth_buffer, _ = p.getCameraImage(
+        _, _, rgba, depth_buffer, segmentation = p.getCameraImage(
             cam.width,
             cam.height,
             view,
@@ -293,12 +400,38 @@ class World:
             renderer=p.ER_TINY_RENDERER,
             lightDirection=self.light_direction,
             physicsClientId=self.client,
+            **self._light,
         )
         rgb = np.ascontiguousarray(np.reshape(rgba, (cam.height, cam.width, 4))[:, :, :3], dtype=np.uint8)
+        if self._gain is not None:  # the camera's exposure and white balance
+            rgb = np.clip(rgb * self._gain, 0, 255).astype(np.uint8)
         near, far = cam.near_m, cam.max_range_m * 1.5
         buffer = np.reshape(depth_buffer, (cam.height, cam.width))
         distance = far * near / (far - (far - near) * buffer)  # along the optical axis (z), metres
         noise = self.rng.normal(0.0, 1.0, distance.shape) * cam.depth_noise_at_1m_m * distance**2
         depth_mm = np.rint((distance + noise) * 1000.0)
         depth_mm[(distance > cam.max_range_m) | (self.rng.random(distance.shape) < cam.hole_fraction)] = 0
+        if self.foil_bodies:
+            self._foil_depth(depth_mm, np.reshape(segmentation, (cam.height, cam.width)))
         return rgb, np.clip(depth_mm, 0, 65535).astype(np.uint16)
+
+    def _foil_depth(self, depth_mm: np.ndarray, segmentation: np.ndarray) -> None:
+        """What an active-IR stereo camera (the D435) makes of a mirror-like surface: the
+        projector's pattern is reflected away, so the foil itself has no texture to match and
+        gives holes; where the two imagers do match, they match the reflected scene, which
+        lies behind the mirror: a depth too far. Seen on RealSense cameras in front of glass
+        and mirrors (Sensors 22(19):7378, 2022, for the D415; Nature Communications 14:7200,
+        2023, Fig. 3, for the D455). Shares per foil pixel: `foil_depth_missing` holes,
+        `foil_depth_wrong` too far (1.3-2.5× the true distance), the rest right (crumpled
+        foil scatters some light back)."""
+        cam = self.camera
+        foil = np.isin(segmentation, list(self.foil_bodies))
+        if not foil.any():
+            return
+        draw = self.rng.random(int(foil.sum()))
+        values = depth_mm[foil]
+        wrong = (draw >= cam.foil_depth_missing) & (draw < cam.foil_depth_missing + cam.foil_depth_wrong)
+        values[wrong] *= self.rng.uniform(1.3, 2.5, int(wrong.sum()))
+        values[values > cam.max_range_m * 1000.0] = 0
+        values[draw < cam.foil_depth_missing] = 0
+        depth_mm[foil] = values

@@ -1,0 +1,150 @@
+"""How a simulated hall looks: the track's pipes, the floor, the light, the room around the track
+and what stands in it, and the camera's exposure. The World builds a track inside a Hall.
+
+Two presets and a random draw:
+- "paper": what the paper's car drove in: both track boundaries the same pipe colour, inside a
+  hall with walls, windows and furniture-like boxes and standing people-like cylinders outside
+  the track. A model cannot tell left from right by colour; it must see the geometry.
+- "classic": the first simulator's look (blue left wall, red right wall, an empty white void):
+  the side of the track is written in colour, which no real hall offers. Kept for comparison.
+- `Hall.randomized(rng)`: domain randomization for training drives: pipe colour, floor texture
+  and shade, light direction and strength, wall colour and height, clutter, exposure and white
+  balance all drawn afresh.
+
+A track file chooses with `"hall": "paper"` or a dict of fields (with an optional "preset" to
+start from); without one it gets "classic".
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+
+import numpy as np
+
+from edge.errors import EdgeError
+
+FLOORS = ("concrete", "tiles", "carpet", "linoleum", "plain")
+# Pipe colours seen in halls: grey and white plastic, black rubber, orange and yellow
+# insulation, galvanized silver, blue.
+PIPE_COLOURS = (
+    (0.55, 0.55, 0.58),
+    (0.85, 0.85, 0.82),
+    (0.12, 0.12, 0.13),
+    (0.85, 0.45, 0.12),
+    (0.85, 0.75, 0.2),
+    (0.68, 0.7, 0.72),
+    (0.2, 0.3, 0.6),
+)
+
+
+class HallError(EdgeError, ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class Hall:
+    pipe_rgb: tuple[float, float, float] = PIPE_COLOURS[1]  # white plastic
+    right_pipe_rgb: tuple[float, float, float] | None = None  # None: both sides alike
+    branch_rgb: tuple[float, float, float] | None = None  # corridors leaving the track; None: pipes'
+    wall_height_m: float | None = None  # pipe height; None: the track file's
+    floor: str | None = None  # None: the track file's (concrete without one)
+    floor_shade: float = 1.0  # brightness of the floor texture (1 = as generated)
+    light_direction: tuple[float, float, float] | None = None  # None: the track file's light
+    ambient: float | None = None  # light coefficients; None: the renderer's defaults
+    diffuse: float | None = None
+    room: bool = True  # walls around the floor, with windows
+    room_rgb: tuple[float, float, float] = (0.78, 0.76, 0.72)
+    room_height_m: float = 3.0
+    windows: int = 4
+    boxes: int = 10  # furniture-like boxes outside the track
+    people: int = 5  # standing people-like cylinders outside the track
+    clearance_m: float = 0.6  # how far from the track's edge the clutter keeps
+    exposure: float = 1.0  # a gain on the rendered RGB
+    white_balance: tuple[float, float, float] = (1.0, 1.0, 1.0)  # per-channel gains
+    seed: int = 0  # where the clutter stands and what colour it is
+
+    def __post_init__(self) -> None:
+        if self.floor is not None and self.floor not in FLOORS:
+            raise HallError(f"hall floor: unknown {self.floor!r}; choose one of {', '.join(FLOORS)}")
+
+    @classmethod
+    def preset(cls, name: str) -> Hall:
+        if name == "paper":
+            return cls()
+        if name == "classic":
+            return cls(
+                pipe_rgb=(0.15, 0.2, 0.7),
+                right_pipe_rgb=(0.7, 0.15, 0.15),
+                branch_rgb=(0.3, 0.5, 0.3),
+                room=False,
+                windows=0,
+                boxes=0,
+                people=0,
+            )
+        raise HallError(f"hall: unknown preset {name!r}; choose paper or classic")
+
+    @classmethod
+    def of(cls, extras: dict) -> Hall:
+        """The hall a track file asks for (its `hall` entry): a preset name or a dict."""
+        spec = extras.get("hall", "classic")
+        if isinstance(spec, str):
+            return cls.preset(spec)
+        if not isinstance(spec, dict):
+            raise HallError(f"hall: expected a preset name or a table, got {spec!r}")
+        values = dict(spec)
+        base = cls.preset(values.pop("preset", "paper"))
+        known = {field.name for field in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise HallError(f"hall: unknown keys {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+        for key in (
+            "pipe_rgb",
+            "right_pipe_rgb",
+            "branch_rgb",
+            "light_direction",
+            "room_rgb",
+            "white_balance",
+        ):
+            if values.get(key) is not None:
+                values[key] = tuple(float(v) for v in values[key])
+        return replace(base, **values)
+
+    @classmethod
+    def randomized(cls, rng: np.random.Generator) -> Hall:
+        """A hall drawn for a training drive: everything a real hall can vary in."""
+        azimuth, elevation = rng.uniform(0, 2 * math.pi), rng.uniform(math.radians(25), math.radians(80))
+        direction = (
+            math.cos(elevation) * math.cos(azimuth),
+            math.cos(elevation) * math.sin(azimuth),
+            math.sin(elevation),
+        )
+        pipe = np.asarray(PIPE_COLOURS[rng.integers(len(PIPE_COLOURS))])
+        pipe = np.clip(pipe * rng.uniform(0.8, 1.15) + rng.normal(0, 0.03, 3), 0.02, 1.0)
+        return cls(
+            pipe_rgb=tuple(pipe.round(3)),
+            wall_height_m=float(rng.uniform(0.15, 0.35)),
+            floor=str(rng.choice(FLOORS[:4])),
+            floor_shade=float(rng.uniform(0.6, 1.3)),
+            light_direction=direction,
+            ambient=float(rng.uniform(0.35, 0.8)),
+            diffuse=float(rng.uniform(0.2, 0.6)),
+            room_rgb=tuple(np.clip(rng.uniform(0.35, 0.95) + rng.normal(0, 0.06, 3), 0, 1).round(3)),
+            room_height_m=float(rng.uniform(2.5, 5.0)),
+            windows=int(rng.integers(0, 7)),
+            boxes=int(rng.integers(0, 16)),
+            people=int(rng.integers(0, 9)),
+            clearance_m=float(rng.uniform(0.4, 1.0)),
+            exposure=float(rng.uniform(0.75, 1.25)),
+            white_balance=tuple(np.clip(rng.normal(1.0, 0.06, 3), 0.85, 1.15).round(3)),
+            seed=int(rng.integers(1 << 31)),
+        )
+
+    @property
+    def colour_gain(self) -> np.ndarray | None:
+        """Per-channel gain on the rendered RGB, or None when it is 1 (no work per frame)."""
+        gain = self.exposure * np.asarray(self.white_balance, np.float32)
+        return None if np.allclose(gain, 1.0) else gain.astype(np.float32)
+
+    def to_dict(self) -> dict:
+        return {field.name: getattr(self, field.name) for field in fields(self)}

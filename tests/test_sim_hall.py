@@ -1,0 +1,120 @@
+"""How the simulated hall looks (edge.sim.hall), procedural layouts (edge.sim.layouts) and
+randomized training drives (edge.sim.generate)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet")
+
+from edge.sim.hall import Hall, HallError  # noqa: E402
+from edge.sim.layouts import TEST_SEEDS, TRAINING_SEEDS, random_layout, write_layout  # noqa: E402
+from edge.sim.progress import start_state  # noqa: E402
+from edge.sim.track import Track  # noqa: E402
+from edge.sim.world import CameraModel, World  # noqa: E402
+
+CAMERA = CameraModel(width=106, height=60, depth_noise_at_1m_m=0.0, hole_fraction=0.0)
+
+
+def _pipe_colours(world: World) -> dict[str, set[tuple]]:
+    colours = {}
+    for side, bodies in world.pipe_bodies.items():
+        colours[side] = {
+            tuple(np.round(world.p.getVisualShapeData(body, physicsClientId=world.client)[0][7], 3))
+            for body in bodies
+        }
+    return colours
+
+
+def test_the_paper_hall_has_like_pipes_the_classic_one_tells_the_sides_by_colour():
+    track = Track.load("oval")
+    with World(track, CAMERA, hall=Hall.preset("paper")) as world:
+        paper = _pipe_colours(world)
+        assert world.clutter, "the paper's hall has things standing around the track"
+    assert paper["left"] == paper["right"] and len(paper["left"]) == 1
+    with World(track, CAMERA, hall=Hall.preset("classic")) as world:
+        classic = _pipe_colours(world)
+        assert world.clutter == []
+    assert classic["left"] != classic["right"]
+
+
+def test_clutter_keeps_out_of_the_track_by_its_clearance():
+    track = Track.load("kidney")
+    hall = Hall(boxes=25, people=15, clearance_m=0.5, seed=3)
+    with World(track, CAMERA, hall=hall) as world:
+        assert len(world.clutter) > 20
+        for centre, radius in world.clutter:
+            nearest = np.min(np.linalg.norm(track.centreline - centre, axis=1))
+            assert nearest - radius > track.width_m / 2 + 0.5
+
+
+def test_exposure_and_white_balance_scale_the_rendered_colours():
+    track = Track.load("oval")
+    state = start_state(track, 3.0)
+    with World(track, CAMERA, hall=Hall(exposure=1.0, boxes=0, people=0)) as world:
+        plain = world.render(state)[0].astype(float)
+    with World(
+        track, CAMERA, hall=Hall(exposure=0.8, white_balance=(1.0, 1.0, 0.5), boxes=0, people=0)
+    ) as world:
+        dimmed, depth = world.render(state)
+    ratio = dimmed.reshape(-1, 3).mean(axis=0) / plain.reshape(-1, 3).mean(axis=0)
+    np.testing.assert_allclose(ratio, [0.8, 0.8, 0.4], atol=0.02)
+    assert depth.max() > 0
+
+
+def test_randomized_halls_differ_and_render():
+    rng = np.random.default_rng(0)
+    halls = [Hall.randomized(rng) for _ in range(4)]
+    assert len({hall.pipe_rgb for hall in halls}) == 4 and len({hall.light_direction for hall in halls}) == 4
+    track = Track.load("oval")
+    means = []
+    for hall in halls[:2]:
+        with World(track, CAMERA, hall=hall) as world:
+            means.append(world.render(start_state(track))[0].mean())
+    assert abs(means[0] - means[1]) > 1.0
+
+
+def test_a_track_file_picks_its_hall_and_bad_ones_are_refused():
+    assert Hall.of({}) == Hall.preset("classic")
+    assert Hall.of({"hall": "paper"}) == Hall.preset("paper")
+    assert Hall.of({"hall": {"pipe_rgb": [0.1, 0.2, 0.3], "boxes": 2}}).pipe_rgb == (0.1, 0.2, 0.3)
+    with pytest.raises(HallError, match="unknown preset 'disco'"):
+        Hall.of({"hall": "disco"})
+    with pytest.raises(HallError, match="unknown keys colour"):
+        Hall.of({"hall": {"colour": 1}})
+    with pytest.raises(HallError, match="choose one of concrete"):
+        Hall(floor="lava")
+
+
+def test_layouts_are_seeded_feasible_and_the_shipped_test_layouts_are_their_seeds(tmp_path):
+    first, points = random_layout(TEST_SEEDS[0])
+    again, same = random_layout(TEST_SEEDS[0])
+    assert points == same and np.array_equal(first.centreline, again.centreline)
+    assert random_layout(TEST_SEEDS[1])[1] != points
+    assert 0.9 <= first.width_m <= 1.5
+    written = Track.load(write_layout(7, tmp_path / "mine.json"))
+    assert written.length_m == pytest.approx(random_layout(7)[0].length_m)
+    assert json.loads((tmp_path / "mine.json").read_text())["hall"] == "paper"
+    for seed in TEST_SEEDS:
+        shipped = Track.load(f"gen-test-{seed}")
+        assert shipped.extras["seed"] == seed
+        assert np.allclose(shipped.centreline, random_layout(seed)[0].centreline)
+    assert min(TEST_SEEDS) < TRAINING_SEEDS > max(TEST_SEEDS)
+
+
+def test_randomized_drives_record_their_hall_and_use_training_layouts_only(tmp_path):
+    from edge.episodes import read_episode_meta
+    from edge.sim.generate import generate
+
+    episodes = generate([], tmp_path, CAMERA, laps=0.01, seed=2, randomize=True, layouts=1)
+    metas = [read_episode_meta(episode) for episode in episodes]
+    assert [meta["track"] for meta in metas] == [
+        f"gen-{TRAINING_SEEDS + 200}",
+        f"gen-{TRAINING_SEEDS + 200}-reversed",
+    ]
+    assert metas[0]["hall"] != metas[1]["hall"]
+    assert metas[0]["camera"] != metas[1]["camera"]
+    assert all(meta["frames"] > 0 for meta in metas)
