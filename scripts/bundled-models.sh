@@ -1,11 +1,13 @@
 #!/usr/bin/env bash
-# Reproduces the bundled models in edge/sim/models/: expert drives on the five training
-# layouts (both directions, 424×240 camera, DART-style perturbations), a dataset downscaled 2×
-# to the paper's 212×120 input, EARLY-LSTM and RGB-LSTM trained with the paper's recipe
-# (seed 0, lr 1e-3, early stop), exported with the parity check, then each drives the test
-# layout. About an hour of CPU on 2 cores (rendering ~12 min, each training 15-30 min).
-# The committed models saw 14,190 frames: the completed laps only. The generator now also marks
-# the partial lap at the end of each drive, so a rerun trains on ~10 % more frames.
+# Reproduces the bundled models in edge/sim/models/: expert drives with domain randomization
+# (every drive in a hall drawn afresh: pipe colour, floor, light, walls, clutter, exposure, white
+# balance; camera height and pitch jittered) on the five training layouts and five procedural
+# ones (training seeds only), both directions, 424×240 camera, DART-style perturbations; a
+# dataset downscaled 2× to the paper's 212×120 input; EARLY-LSTM and RGB-LSTM trained side by
+# side with the paper's recipe (seed 0, lr 1e-3, early stop; half the training windows per
+# epoch, for time on 2 cores); exported with the parity check; then each drives the test layout
+# (the paper's hall, never trained on). About 1.5 hours on 2 cores (rendering ~20 min with two
+# generators at once, the two trainings ~45 min side by side).
 # Usage: scripts/bundled-models.sh [WORK_DIR]   (default out/bundled)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -13,12 +15,26 @@ work=${1:-out/bundled}
 bin=${VENV:-.venv}/bin
 mkdir -p "$work" edge/sim/models
 
-[ -d "$work/episodes" ] || "$bin/python" -m edge.sim generate --out "$work/episodes" --laps 1 --width 424 --height 240
+if [ ! -d "$work/episodes" ]; then
+    "$bin/python" -m edge.sim generate --out "$work/episodes.partial" --laps 1 --randomize --seed 0 &
+    shipped=$!
+    "$bin/python" -m edge.sim generate --out "$work/episodes.partial" --laps 1 --randomize --seed 1 \
+        --tracks --layouts 5 &
+    layouts=$!
+    wait "$shipped"; wait "$layouts"  # either failing stops the script (set -e)
+    mv "$work/episodes.partial" "$work/episodes"
+fi
 [ -f "$work/dataset/manifest.json" ] || "$bin/edge-data" build "$work/episodes" --out "$work/dataset" --downscale 2
+pids=()
 for arch in early-lstm rgb-lstm; do
     resume=""
     [ -f "$work/runs/$arch/last.pt" ] && resume="--resume"
-    "$bin/edge-train" "$work/dataset" --arch "$arch" --out "$work/runs/$arch" --seed 0 --epochs 30 $resume
+    OMP_NUM_THREADS=1 "$bin/edge-train" "$work/dataset" --arch "$arch" --out "$work/runs/$arch" --seed 0 \
+        --epochs 30 --max-train-windows 700 $resume &
+    pids+=("$!")
+done
+for pid in "${pids[@]}"; do wait "$pid"; done
+for arch in early-lstm rgb-lstm; do
     "$bin/edge-export" "$work/runs/$arch/best.pt" -o "edge/sim/models/$arch.onnx"
     "$bin/edge-run" --model "edge/sim/models/$arch.onnx" --sim test-hall --laps 2 --duty 0.09 \
         --plot "$work/$arch-test-hall.png" || true  # a crash is a result, not a failure

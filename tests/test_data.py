@@ -100,3 +100,30 @@ def test_recorders_started_in_the_same_second_get_their_own_directories(tmp_path
     ):
         assert first.directory != second.directory
         assert first.directory.is_dir() and second.directory.is_dir()
+
+
+def test_two_runs_unpacking_one_shard_at_once_both_get_it(tmp_path, monkeypatch):
+    """The runs of a sweep share a dataset and its cache: a run that unpacks a shard while
+    another is halfway through the same one must not pull the file from under it."""
+    import threading
+
+    import edge.data.loader as loader
+
+    episode, _ = record_episode(tmp_path / "episodes", 20, seed=1)
+    build_dataset([episode_recording(episode)], tmp_path / "dataset", downscale=2)
+    first = SequenceDataset(tmp_path / "dataset", recordings=[0])
+    second = SequenceDataset(tmp_path / "dataset", recordings=[0])
+    save, interleaved = np.save, []
+
+    def save_then_let_the_other_run_go(path, array):
+        save(path, array)
+        if not interleaved:  # the other run unpacks the whole shard between our save and rename
+            interleaved.append(path)
+            other = threading.Thread(target=second._unpack, args=(0,))
+            other.start()
+            other.join()
+
+    monkeypatch.setattr(loader.np, "save", save_then_let_the_other_run_go)
+    first._unpack(0)
+    assert interleaved and first[0][0].shape == second[0][0].shape == (16, 4, 120, 212)
+    assert not list((tmp_path / "dataset" / ".cache").glob("*partial*"))

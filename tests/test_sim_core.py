@@ -30,7 +30,7 @@ def test_five_training_layouts_and_a_test_layout_are_shipped():
 @pytest.mark.parametrize("name", SHIPPED)
 def test_shipped_tracks_are_closed_and_drivable(name):
     track = Track.load(name)
-    assert 15 < track.length_m < 60
+    assert 15 < track.length_m < 80  # procedural layouts run to 80 m
     assert np.linalg.norm(track.centreline[-1] - track.centreline[0]) < 0.1
     # the car turns no tighter than wheelbase / tan(max steering) = 0.78 m
     assert minimum_radius(track) > 0.9

@@ -78,8 +78,8 @@ def test_randomized_halls_differ_and_render():
 
 
 def test_a_track_file_picks_its_hall_and_bad_ones_are_refused():
-    assert Hall.of({}) == Hall.preset("classic")
-    assert Hall.of({"hall": "paper"}) == Hall.preset("paper")
+    assert Hall.of({}) == Hall.preset("paper")
+    assert Hall.of({"hall": "classic"}) == Hall.preset("classic")
     assert Hall.of({"hall": {"pipe_rgb": [0.1, 0.2, 0.3], "boxes": 2}}).pipe_rgb == (0.1, 0.2, 0.3)
     with pytest.raises(HallError, match="unknown preset 'disco'"):
         Hall.of({"hall": "disco"})

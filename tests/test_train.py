@@ -105,8 +105,8 @@ def test_sweep_writes_the_open_loop_table_and_skips_finished_cells(tiny_dataset,
     assert early["test_mse_e3_mean"] == pytest.approx(sum(tests) / 2) and early["test_mse_e3_std"] > 0
     assert early["paper_test_mse_e3"] == [7.53, 0.49]
     table = (tmp_path / "sweep" / "open-loop.md").read_text()
-    assert "| EARLY-LSTM | 0.003 | 2 |" in table and "7.53 ± 0.49" in table
-    history = tmp_path / "sweep" / "early-lstm-lr0.003-s0" / "history.json"
+    assert "| EARLY-LSTM | 0.003 | none | yes | 2 |" in table and "7.53 ± 0.49" in table
+    history = tmp_path / "sweep" / "early-lstm-lr0.003-s0-padded" / "history.json"
     before = history.stat().st_mtime_ns
     capsys.readouterr()
     assert main(argv) == 0  # every cell finished: nothing is trained again
@@ -122,4 +122,49 @@ def test_sweep_cells_run_as_ray_tasks(tiny_dataset, tmp_path):
     assert main(argv) == 0
     runs = json.loads((tmp_path / "sweep" / "open-loop.json").read_text())["runs"]
     assert sorted(run["seed"] for run in runs) == [0, 1]
-    assert all((tmp_path / "sweep" / f"early-lstm-lr0.003-s{seed}" / "best.pt").exists() for seed in (0, 1))
+    assert all(
+        (tmp_path / "sweep" / f"early-lstm-lr0.003-s{seed}-padded" / "best.pt").exists() for seed in (0, 1)
+    )
+
+
+def test_the_authors_fidelity_preset_reaches_the_trained_model(tiny_dataset, tmp_path):
+    from edge.models.config import AUTHORS_WIRING_SEED
+
+    settings = dict(TINY, architecture="dcn-cfc", epochs=1, max_train_windows=2)
+    ours = train(tiny_dataset, tmp_path / "paper", TrainSettings(**settings), progress=False)
+    theirs = train(
+        tiny_dataset, tmp_path / "authors", TrainSettings(**settings, fidelity="authors"), progress=False
+    )
+    paper, authors = (load_checkpoint(r.best_checkpoint).model.config for r in (ours, theirs))
+    assert (paper.dcn_offset_relu, authors.dcn_offset_relu) == (False, True)
+    assert authors.wiring_seed == AUTHORS_WIRING_SEED != paper.wiring_seed
+
+
+def test_the_sweep_searches_the_setting_with_the_best_validation_loss(tiny_dataset, tmp_path):
+    from edge.train.sweep import main
+
+    argv = [str(tiny_dataset), "--out", str(tmp_path / "sweep"), "--archs", "early-lstm", "--padded"]
+    argv += ["--seeds", "0", "1", "--epochs", "1", "--max-train-windows", "2", "--lrs", "3e-3"]
+    argv += ["--normalizations", "none", "zscore", "--split-per-seed"]
+    assert main(argv) == 0
+    result = json.loads((tmp_path / "sweep" / "open-loop.json").read_text())
+    runs = result["runs"]
+    assert [(run["normalization"], run["seed"], run["split_seed"]) for run in runs] == [
+        ("none", 0, 0), ("none", 1, 1), ("zscore", 0, 0), ("zscore", 1, 1)
+    ]  # fmt: skip
+    mean_val = {
+        n: sum(r["val_loss"] for r in runs if r["normalization"] == n) / 2 for n in ("none", "zscore")
+    }
+    assert result["table"]["early-lstm"]["normalization"] == min(mean_val, key=mean_val.get)
+
+
+def test_the_papers_protocol_is_72_runs_per_architecture_with_a_split_per_seed():
+    from edge.models.config import NORMALIZATIONS
+    from edge.train.sweep import PAPER_LEARNING_RATES, grid
+
+    cells = grid(
+        TrainSettings(), ["early-lstm"], [0, 1, 2], PAPER_LEARNING_RATES, NORMALIZATIONS, (False, True), True
+    )
+    assert len(cells) == 72 and len(set(cells)) == 72
+    assert all(cell.split_seed == cell.seed for cell in cells)
+    assert {cell.learning_rate for cell in cells} == {1e-3, 1e-4, 1e-5}

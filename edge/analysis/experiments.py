@@ -74,7 +74,7 @@ def track_file(out: Path, condition: str, track) -> str:
     data = json.loads((TRACKS / f"{base}.json").read_text())
     for key, value in changes.items():
         if key == "hall":
-            hall = data.get("hall", "classic")
+            hall = data.get("hall", "paper")
             data["hall"] = {**({"preset": hall} if isinstance(hall, str) else hall), **value}
         else:
             data[key] = value

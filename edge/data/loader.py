@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import threading
 import zipfile
 from collections import OrderedDict
 from pathlib import Path
@@ -85,7 +87,8 @@ class SequenceDataset(torch.utils.data.Dataset):
         return len(self.windows)
 
     def _unpack(self, index: int) -> None:
-        """Shard → one uncompressed .npy per array in the cache (atomic per file)."""
+        """Shard → one uncompressed .npy per array in the cache (atomic per file; a partial file
+        of its own per process, since runs of a sweep share the dataset and its cache)."""
         path = self.root / self.shards[index]["file"]
         try:
             with np.load(path) as data:
@@ -95,7 +98,7 @@ class SequenceDataset(torch.utils.data.Dataset):
         self.cache_dir.mkdir(parents=True, exist_ok=True)
         for key, array in arrays.items():
             target = self._cached(index, key)
-            partial = target.with_name(target.name + ".partial.npy")
+            partial = target.with_name(f"{target.name}.{os.getpid()}-{threading.get_ident()}.partial.npy")
             np.save(partial, array)
             partial.replace(target)
         self._cached(index, "done").touch()

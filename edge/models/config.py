@@ -12,6 +12,15 @@ CORES = ("lstm", "ltc", "cfc", "lrc")
 ARCHITECTURES = tuple(f"{extractor}-{core}" for extractor in EXTRACTORS for core in CORES)
 NORMALIZATIONS = ("none", "minmax", "zscore", "both")
 ELASTANCES = ("asymmetric", "symmetric")
+AUTHORS_WIRING_SEED = 20240109  # the NCP wiring seed in the authors' public code
+# Where the authors' public code differs from the paper's text, as named presets (edge-train
+# --fidelity): "paper" follows the text (signed DCN offsets, as deformable convolutions have
+# them; our own wiring seed), "authors" their code (ReLU on the DCN offsets, as Table I was
+# made; their wiring seed). Only DCN and the NCP cores (LTC, CfC) are affected.
+FIDELITY_PRESETS = {
+    "paper": {"dcn_offset_relu": False, "wiring_seed": 22222},
+    "authors": {"dcn_offset_relu": True, "wiring_seed": AUTHORS_WIRING_SEED},
+}
 
 
 class ModelConfigError(EdgeError, ValueError):

@@ -11,8 +11,8 @@ Two presets and a random draw:
   and shade, light direction and strength, wall colour and height, clutter, exposure and white
   balance all drawn afresh.
 
-A track file chooses with `"hall": "paper"` or a dict of fields (with an optional "preset" to
-start from); without one it gets "classic".
+A track file chooses with `"hall": "classic"` or a dict of fields (with an optional "preset" to
+start from); without one it gets "paper".
 """
 
 from __future__ import annotations
@@ -87,7 +87,7 @@ class Hall:
     @classmethod
     def of(cls, extras: dict) -> Hall:
         """The hall a track file asks for (its `hall` entry): a preset name or a dict."""
-        spec = extras.get("hall", "classic")
+        spec = extras.get("hall", "paper")
         if isinstance(spec, str):
             return cls.preset(spec)
         if not isinstance(spec, dict):

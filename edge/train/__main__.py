@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from edge.models.config import ARCHITECTURES, NORMALIZATIONS, ModelConfigError
+from edge.models.config import ARCHITECTURES, FIDELITY_PRESETS, NORMALIZATIONS, ModelConfigError
 from edge.train.trainer import TrainingError, TrainSettings, train
 
 
@@ -22,6 +22,12 @@ def add_training_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lr", type=float, default=defaults.learning_rate, help="Adam learning rate")
     parser.add_argument("--normalization", choices=NORMALIZATIONS, default=defaults.normalization)
     parser.add_argument("--padded", action="store_true", help="TF-'same' padded convolutions")
+    parser.add_argument(
+        "--fidelity",
+        choices=list(FIDELITY_PRESETS),
+        default=defaults.fidelity,
+        help="paper: as its text (signed DCN offsets); authors: as their code (ReLU'd, their NCP seed)",
+    )
     parser.add_argument("--split-seed", type=int, default=defaults.split_seed, help="train/val/test split")
     parser.add_argument("--epochs", type=int, default=defaults.epochs)
     parser.add_argument("--patience", type=int, default=defaults.patience)

@@ -1,9 +1,14 @@
-"""`edge-sweep`: the architecture × seed (× learning rate) grid, and the open-loop table.
+"""`edge-sweep`: the architecture × seed (× learning rate × normalization × padding) grid, and
+the open-loop table.
 
-Every cell is one `edge-train` run in `OUT/<architecture>-lr<rate>-s<seed>/`; a finished cell
-(its best checkpoint has a test loss) is skipped and an unfinished one resumed, so the sweep
-itself can be interrupted and rerun. With several learning rates, each architecture keeps the
-rate with the lowest mean validation loss (the paper picked one from {1e-3, 1e-4, 1e-5}).
+Every cell is one `edge-train` run in `OUT/<architecture>-lr<rate>-s<seed>[-<normalization>][-padded]/`;
+a finished cell (its best checkpoint has a test loss) is skipped and an unfinished one resumed,
+so the sweep itself can be interrupted and rerun. Each architecture keeps the setting (learning
+rate, normalization, padding) with the lowest mean validation loss. `--paper-protocol` is the
+paper's search: learning rate {1e-3, 1e-4, 1e-5} × the four normalizations × padded or not, 3
+seeds, each seed with its own train/val/test split (`--split-per-seed`); 72 runs per
+architecture, 1,440 for the 20, which is a Ray cluster's job:
+`edge-sweep DATASET --out OUT --paper-protocol --ray auto`.
 Cells run one after another here, or as Ray tasks with `--ray ADDRESS` (`auto` joins the
 cluster this machine belongs to; `local` starts one on this machine): the run directories
 must then be on storage every node sees.
@@ -22,7 +27,7 @@ import sys
 from dataclasses import asdict, replace
 from pathlib import Path
 
-from edge.models.config import ARCHITECTURES, CORES
+from edge.models.config import ARCHITECTURES, CORES, NORMALIZATIONS
 from edge.train.trainer import TrainingError, TrainSettings, train
 
 # The paper's open-loop table: test MSE ×10⁻³, mean ± std over 3 seeds (DESIGN §3), by core.
@@ -40,8 +45,19 @@ PAPER_OPEN_LOOP = {
 }
 
 
+PAPER_LEARNING_RATES = (1e-3, 1e-4, 1e-5)
+
+
 def cell_name(settings: TrainSettings) -> str:
-    return f"{settings.architecture}-lr{settings.learning_rate:g}-s{settings.seed}"
+    name = f"{settings.architecture}-lr{settings.learning_rate:g}-s{settings.seed}"
+    if settings.normalization != "none":
+        name += f"-{settings.normalization}"
+    return name + ("-padded" if settings.padded else "")
+
+
+def setting_of(row: dict) -> tuple:
+    """What the search chooses between: (learning rate, normalization, padded)."""
+    return row["learning_rate"], row.get("normalization", "none"), row.get("padded", False)
 
 
 def run_cell(dataset: str, out: str, settings: TrainSettings) -> dict:
@@ -71,22 +87,25 @@ def run_cell(dataset: str, out: str, settings: TrainSettings) -> dict:
 
 
 def summarize(rows: list[dict]) -> dict[str, dict]:
-    """Per architecture: the learning rate with the lowest mean validation loss, and the test
-    MSE (×10⁻³) mean ± std over the seeds at that rate."""
+    """Per architecture: the setting (learning rate, normalization, padding) with the lowest
+    mean validation loss, and the test MSE (×10⁻³) mean ± std over the seeds at that setting."""
     table = {}
     for architecture in dict.fromkeys(row["architecture"] for row in rows):
-        by_rate: dict[float, list[dict]] = {}
+        by_setting: dict[tuple, list[dict]] = {}
         for row in rows:
             if row["architecture"] == architecture:
-                by_rate.setdefault(row["learning_rate"], []).append(row)
-        rate = min(by_rate, key=lambda r: statistics.fmean(row["val_loss"] for row in by_rate[r]))
-        tests = [1e3 * row["test_loss"] for row in by_rate[rate]]
+                by_setting.setdefault(setting_of(row), []).append(row)
+        best = min(by_setting, key=lambda key: statistics.fmean(row["val_loss"] for row in by_setting[key]))
+        tests = [1e3 * row["test_loss"] for row in by_setting[best]]
+        rate, normalization, padded = best
         table[architecture] = {
             "learning_rate": rate,
-            "seeds": sorted(row["seed"] for row in by_rate[rate]),
+            "normalization": normalization,
+            "padded": padded,
+            "seeds": sorted(row["seed"] for row in by_setting[best]),
             "test_mse_e3_mean": statistics.fmean(tests),
             "test_mse_e3_std": statistics.stdev(tests) if len(tests) > 1 else 0.0,
-            "mean_epochs": statistics.fmean(row["epochs_run"] for row in by_rate[rate]),
+            "mean_epochs": statistics.fmean(row["epochs_run"] for row in by_setting[best]),
             "paper_test_mse_e3": PAPER_OPEN_LOOP.get(architecture),
         }
     return table
@@ -94,8 +113,9 @@ def summarize(rows: list[dict]) -> dict[str, dict]:
 
 def markdown(table: dict[str, dict], note: str = "") -> str:
     lines = [
-        "| model | lr | seeds | test MSE ×10⁻³ (ours) | rank | paper | paper rank | epochs |",
-        "|---|---|---|---|---|---|---|---|",
+        "| model | lr | normalization | padded | seeds | test MSE ×10⁻³ (ours) | rank | paper | paper rank "
+        "| epochs |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     ours = sorted(table, key=lambda a: table[a]["test_mse_e3_mean"])
     paper = sorted(table, key=lambda a: PAPER_OPEN_LOOP[a][0])
@@ -103,12 +123,36 @@ def markdown(table: dict[str, dict], note: str = "") -> str:
         row = table[architecture]
         mean, std = PAPER_OPEN_LOOP[architecture]
         lines.append(
-            f"| {architecture.upper()} | {row['learning_rate']:g} | {len(row['seeds'])} | "
+            f"| {architecture.upper()} | {row['learning_rate']:g} | {row.get('normalization', 'none')} | "
+            f"{'yes' if row.get('padded') else 'no'} | {len(row['seeds'])} | "
             f"{row['test_mse_e3_mean']:.2f} ± {row['test_mse_e3_std']:.2f} | "
             f"{ours.index(architecture) + 1} | {mean:.2f} ± {std:.2f} | {paper.index(architecture) + 1} | "
             f"{row['mean_epochs']:.1f} |"
         )
     return "\n".join(lines) + ("\n\n" + note if note else "") + "\n"
+
+
+def grid(
+    base: TrainSettings, archs, seeds, rates, normalizations, paddings, split_per_seed: bool
+) -> list[TrainSettings]:
+    """Every cell of the search: architecture × learning rate × normalization × padding × seed;
+    with `split_per_seed`, the seed also draws the train/val/test split."""
+    return [
+        replace(
+            base,
+            architecture=a,
+            seed=s,
+            learning_rate=r,
+            normalization=n,
+            padded=p,
+            split_seed=s if split_per_seed else base.split_seed,
+        )
+        for a in archs
+        for r in rates
+        for n in normalizations
+        for p in paddings
+        for s in seeds
+    ]
 
 
 def run_grid(dataset: str, out: Path, cells: list[TrainSettings], ray_address: str | None) -> list[dict]:
@@ -143,6 +187,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--archs", nargs="+", choices=ARCHITECTURES, default=list(ARCHITECTURES))
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--lrs", nargs="+", type=float, default=[1e-3])
+    parser.add_argument("--normalizations", nargs="+", choices=NORMALIZATIONS, help="search these too")
+    parser.add_argument("--paddings", nargs="+", choices=["valid", "same"], help="search these too")
+    parser.add_argument(
+        "--split-per-seed", action="store_true", help="each seed its own train/val/test split (the paper's)"
+    )
+    parser.add_argument(
+        "--paper-protocol",
+        action="store_true",
+        help="the paper's search: lr 1e-3/1e-4/1e-5 × every normalization × padding, split per seed",
+    )
     parser.add_argument(
         "--ray", metavar="ADDRESS", help="run the cells as Ray tasks (auto | local | host:port)"
     )
@@ -150,12 +204,19 @@ def main(argv: list[str] | None = None) -> int:
     add_training_options(parser)
     args = parser.parse_args(argv)
     base = settings_from(args, args.archs[0], args.seeds[0], args.lrs[0])
-    cells = [
-        replace(base, architecture=a, seed=s, learning_rate=r)
-        for a in args.archs
-        for r in args.lrs
-        for s in args.seeds
-    ]
+    rates, normalizations = args.lrs, args.normalizations or [base.normalization]
+    paddings = [padding == "same" for padding in args.paddings] if args.paddings else [base.padded]
+    if args.paper_protocol:
+        rates, normalizations, paddings = PAPER_LEARNING_RATES, NORMALIZATIONS, (False, True)
+    cells = grid(
+        base,
+        args.archs,
+        args.seeds,
+        rates,
+        normalizations,
+        paddings,
+        args.split_per_seed or args.paper_protocol,
+    )
     try:
         rows = run_grid(str(args.dataset), args.out, cells, args.ray)
     except TrainingError as error:

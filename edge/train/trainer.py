@@ -29,7 +29,7 @@ from edge.data.loader import SequenceDataset, read_manifest, split_recordings
 from edge.errors import EdgeError
 from edge.models import build_model
 from edge.models.checkpoint import save_checkpoint
-from edge.models.config import ModelConfig
+from edge.models.config import FIDELITY_PRESETS, ModelConfig
 
 RUN_FORMAT = "edge-training-run"
 
@@ -44,6 +44,7 @@ class TrainSettings:
     learning_rate: float = 1e-3
     normalization: str = "none"
     padded: bool = False
+    fidelity: str = "paper"  # edge.models.config.FIDELITY_PRESETS
     seed: int = 0
     split_seed: int = 0  # which recordings are train/val/test; the same for every model compared
     epochs: int = 100
@@ -137,6 +138,7 @@ def train(
         input_height=frame_spec["raw_height"] // downscale,
         input_width=frame_spec["raw_width"] // downscale,
         intrinsics=intrinsics,
+        **FIDELITY_PRESETS[settings.fidelity],
     )
     split = split_recordings(len(manifest["recordings"]), settings.split_seed)
     device = _device(settings.device)
