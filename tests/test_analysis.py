@@ -287,3 +287,22 @@ def test_the_papers_outcomes_sit_beside_ours_where_it_reports_them():
     assert paper_outcome("late-cfc", "noise 0.2") == ""  # it had already failed at 0.1
     assert paper_outcome("early-ltc", "clean") == ""  # not driven in the paper
     assert paper_outcome("early-lstm", "carpet") == ""
+
+
+def test_the_study_drives_as_ray_tasks(tmp_path):
+    pytest.importorskip("pybullet")
+    pytest.importorskip("ray")
+    from edge.analysis.__main__ import main
+    from edge.models.checkpoint import save_checkpoint
+    from edge.preprocess import FrameSpec
+
+    torch.manual_seed(0)
+    spec = FrameSpec(raw_width=128, raw_height=96, downscale=2)
+    model = build_model("rgb-lstm", padded=True, input_height=48, input_width=64)
+    checkpoint = save_checkpoint(tmp_path / "tiny.pt", model, facts={"frame_spec": spec.to_dict()})
+    out = tmp_path / "study"
+    argv = [str(checkpoint), "--out", str(out), "--laps", "0.01", "--ray", "local"]
+    assert main(["closed-loop", *argv, "--conditions", "clean", "carpet"]) == 0
+    runs = json.loads((out / "study.json").read_text())
+    assert sorted(run["condition"] for run in runs) == ["carpet", "clean"]
+    assert all((out / run["plot"]).exists() and run["laps"] > 0 for run in runs)

@@ -113,7 +113,7 @@ def closed_loop(args) -> int:
             raise AnalysisError(f"unknown conditions {unknown}; choose from {list(known)}")
         conditions = tuple(known[c] for c in args.conditions)
     try:
-        report = run_study(checkpoints, args.out, args.laps, args.duty, args.lidar, conditions)
+        report = run_study(checkpoints, args.out, args.laps, args.duty, args.lidar, conditions, args.ray)
     except StudyInterrupted as error:
         raise AnalysisError(f"interrupted: {error}") from None
     print(f"wrote {report}")
@@ -177,6 +177,7 @@ def main(argv: list[str] | None = None) -> int:
     command.add_argument("--laps", type=float, default=5.0)
     command.add_argument("--duty", type=float, default=0.09, help="the speed the models were trained at")
     command.add_argument("--conditions", nargs="+", help="a subset, e.g. clean 'noise 0.1'")
+    command.add_argument("--ray", metavar="ADDRESS", help="drive as Ray tasks (local | auto | host:port)")
     command.add_argument(
         "--drops-curve",
         action="store_true",

@@ -232,11 +232,15 @@ def run_study(
     duty: float = 0.09,
     lidar: Path | None = None,
     conditions=CONDITIONS,
+    ray_address: str | None = None,
 ) -> Path:
+    """Drives every model in every condition (one after another, or as Ray tasks with
+    `ray_address`: `local`, `auto` or `host:port`, as edge-sweep), then writes the report."""
     from edge.baselines.tinylidarnet import OnnxLidarPolicy, drive_lidar
     from edge.sim.track import Track
     from export.onnx_export import export_checkpoint
 
+    out = out.resolve()  # Ray workers start elsewhere
     out.mkdir(parents=True, exist_ok=True)
     # Runs already in the study (same model, condition and laps) are kept, not driven again:
     # a study can be interrupted, or extended by more models, and rerun.
@@ -252,6 +256,7 @@ def run_study(
     def save() -> None:
         (out / "study.json").write_text(json.dumps([run.__dict__ for run in runs], indent=2))
 
+    jobs = []
     for checkpoint in checkpoints:
         name = checkpoint.parent.name if checkpoint.name == "best.pt" else checkpoint.stem
         if name in names:
@@ -261,16 +266,15 @@ def run_study(
         if not onnx.exists():
             export_checkpoint(checkpoint, onnx)
         for condition, track, overrides in conditions:
-            plot = out / f"{name}-{_slug(condition)}.png"
             if (name, condition) in done:
                 runs.append(done[(name, condition)])
-                continue
-            where = track_file(out, condition, track)
-            outcome, telemetry = drive_model(onnx, where, laps, duty, dict(overrides), plot)
-            runs.append(
-                _run_row(name, condition, Path(where).stem, outcome.report, plot, laps, outcome, telemetry)
-            )
-            save()
+            else:
+                where = track_file(out, condition, track)
+                jobs.append((onnx, name, condition, where, laps, duty, dict(overrides), out))
+    for run in _drive_all(jobs, ray_address):
+        runs.append(run)
+        save()
+    for checkpoint in checkpoints:
         figures.append(attention_figure(checkpoint, out))
     if lidar is not None:
         policy = OnnxLidarPolicy(lidar)
@@ -328,6 +332,40 @@ def _drops_fps(condition: str) -> float | None:
     if not condition.startswith("drops ("):
         return None
     return float(condition[len("drops (") :].split(" ")[0])
+
+
+def drive_row(onnx: Path, name: str, condition: str, where: str, laps, duty, overrides, out: Path) -> Run:
+    """One study run: the drive and its row (a Ray task, or called in this process)."""
+    plot = out / f"{name}-{_slug(condition)}.png"
+    outcome, telemetry = drive_model(onnx, where, laps, duty, overrides, plot)
+    return _run_row(name, condition, Path(where).stem, outcome.report, plot, laps, outcome, telemetry)
+
+
+def _drive_all(jobs: list[tuple], ray_address: str | None):
+    """Yields each job's Run as it finishes: in order here, or from Ray tasks (one CPU each:
+    a drive renders on one core and steps the model beside it)."""
+    if ray_address is None:
+        from tqdm import tqdm
+
+        for job in tqdm(jobs, desc="study", unit="run"):
+            yield drive_row(*job)
+        return
+    try:
+        import ray
+    except ImportError:
+        raise StudyInterrupted("--ray needs Ray: pip install -e '.[sweep]'") from None
+    if ray_address == "local":
+        ray.init(include_dashboard=False, log_to_driver=False)
+    else:
+        ray.init(address=ray_address, log_to_driver=False)
+    try:
+        remote = ray.remote(num_cpus=1)(drive_row)
+        pending = [remote.remote(*job) for job in jobs]
+        while pending:
+            finished, pending = ray.wait(pending, num_returns=1)
+            yield ray.get(finished[0])
+    finally:
+        ray.shutdown()
 
 
 def _slug(text: str) -> str:
