@@ -201,6 +201,7 @@ def test_the_closed_loop_report_builds_on_a_tiny_configuration(tmp_path):
     report = (out / "report.md").read_text()
     assert "| condition | tiny | tinylidarnet |" in report
     assert all(f"| {condition} |" in report for condition in conditions)
+    assert (out / "table.md").read_text().splitlines()[0] == "| condition | tiny | tinylidarnet |"
     assert json.loads((out / "tracks" / "test-hall-carpet.json").read_text())["hall"]["floor"] == "carpet"
     assert (out / "tiny-clean.png").exists() and (out / "tinylidarnet-out-of-distribution.png").exists()
     assert (out / "attention-early-lstm.png").exists()

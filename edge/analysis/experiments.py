@@ -292,8 +292,9 @@ def run_study(
         names.append("tinylidarnet")
     save()
     curve = drops_curve(runs, out)
-    report = out / "report.md"
-    report.write_text(_markdown(runs, names, [c for c, _, _ in conditions], laps, figures, curve))
+    report, names_of_conditions = out / "report.md", [c for c, _, _ in conditions]
+    report.write_text(_markdown(runs, names, names_of_conditions, laps, figures, curve))
+    (out / "table.md").write_text("\n".join(outcome_table(runs, names, names_of_conditions, laps)) + "\n")
     return report
 
 
@@ -310,7 +311,8 @@ def drops_curve(runs: list[Run], out: Path) -> Path | None:
         fps = 30.0 if run.condition == "clean" else _drops_fps(run.condition)
         if fps is not None:
             curves.setdefault(run.model, []).append((fps, run.laps))
-    if max((len(points) for points in curves.values()), default=0) < 3:
+    curves = {model: points for model, points in curves.items() if len(points) >= 3}
+    if not curves:
         return None
     figure, axis = plt.subplots(figsize=(6, 4))
     for model, points in curves.items():
@@ -344,9 +346,9 @@ def drive_row(onnx: Path, name: str, condition: str, where: str, laps, duty, ove
 def _drive_all(jobs: list[tuple], ray_address: str | None):
     """Yields each job's Run as it finishes: in order here, or from Ray tasks (one CPU each:
     a drive renders on one core and steps the model beside it)."""
-    if ray_address is None:
-        from tqdm import tqdm
+    from tqdm import tqdm
 
+    if ray_address is None:
         for job in tqdm(jobs, desc="study", unit="run"):
             yield drive_row(*job)
         return
@@ -361,9 +363,11 @@ def _drive_all(jobs: list[tuple], ray_address: str | None):
     try:
         remote = ray.remote(num_cpus=1)(drive_row)
         pending = [remote.remote(*job) for job in jobs]
-        while pending:
-            finished, pending = ray.wait(pending, num_returns=1)
-            yield ray.get(finished[0])
+        with tqdm(total=len(jobs), desc="study (Ray)", unit="run") as progress:
+            while pending:
+                finished, pending = ray.wait(pending, num_returns=1)
+                progress.update()
+                yield ray.get(finished[0])
     finally:
         ray.shutdown()
 
@@ -410,6 +414,21 @@ def _cell(run: Run, laps: float) -> str:
     return f"**{run.laps:.2f} laps**" if run.laps >= laps - 1e-6 else f"{run.laps:.2f} laps (time out)"
 
 
+def outcome_table(runs: list[Run], names: list[str], conditions: list[str], laps: float) -> list[str]:
+    """The study's table: a row per condition, a column per model, the paper's outcome beside
+    ours where it reports one (also written alone as `table.md`, for the README)."""
+    by = {(run.model, run.condition): run for run in runs}
+    lines = ["| condition | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for condition in conditions:
+        cells = []
+        for name in names:
+            cell = _cell(by[(name, condition)], laps) if (name, condition) in by else "—"
+            paper = paper_outcome(name, condition)
+            cells.append(f"{cell} ({paper})" if paper else cell)
+        lines.append(f"| {condition} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def _markdown(
     runs: list[Run],
     names: list[str],
@@ -418,7 +437,6 @@ def _markdown(
     figures: list[Path],
     curve: Path | None = None,
 ) -> str:
-    by = {(run.model, run.condition): run for run in runs}
     lines = [
         "# Closed-loop study in the simulator",
         "",
@@ -427,16 +445,8 @@ def _markdown(
         "in brackets what the paper reports for that model on the real car (5 laps to pass), "
         "where it reports anything.",
         "",
-        "| condition | " + " | ".join(names) + " |",
-        "|---|" + "---|" * len(names),
+        *outcome_table(runs, names, conditions, laps),
     ]
-    for condition in conditions:
-        cells = []
-        for name in names:
-            cell = _cell(by[(name, condition)], laps) if (name, condition) in by else "—"
-            paper = paper_outcome(name, condition)
-            cells.append(f"{cell} ({paper})" if paper else cell)
-        lines.append(f"| {condition} | " + " | ".join(cells) + " |")
     lines += [
         "",
         "## Smoothness, latency and lost time (every run)",
