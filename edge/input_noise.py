@@ -61,7 +61,7 @@ class InputNoise:
         return float(np.sqrt(self.variance))
 
     def touches(self, channel: str) -> bool:
-        return channel in ("rgb", "depth") and (self.channels == "rgbd" or self.channels == channel)
+        return self.channels in ("rgbd", channel)
 
     def apply(self, frames: np.ndarray) -> np.ndarray:
         """Noisy copies of frames in model units, float32 [N, C, h, w] (C = 3: RGB; 4: RGB +

@@ -267,14 +267,14 @@ def test_a_signal_to_the_study_ends_it_instead_of_counting_as_a_result(tmp_path,
     must not be kept as the model's result (and the study must not go on to the next run)."""
     pytest.importorskip("pybullet")
     import edge.sim.closed_loop
-    from edge.analysis.experiments import StudyInterrupted, drive_model
+    from edge.analysis.experiments import StudyError, drive_model
     from runtime.loop import LoopResult
 
     def stopped_by_a_signal(config, *args, **kwargs):
         return edge.sim.closed_loop.SimOutcome(LoopResult(steps=5, reason="signal SIGTERM"), None)
 
     monkeypatch.setattr(edge.sim.closed_loop, "drive", stopped_by_a_signal)
-    with pytest.raises(StudyInterrupted, match="signal SIGTERM"):
+    with pytest.raises(StudyError, match="signal SIGTERM"):
         drive_model(tmp_path / "m.onnx", "test-hall", 1.0, 0.09, {}, tmp_path / "m-clean.png")
 
 

@@ -90,7 +90,7 @@ def closed_loop(args) -> int:
     from edge.analysis.experiments import (
         CONDITIONS,
         DROPS_CURVE,
-        StudyInterrupted,
+        StudyError,
         run_study,
         sweep_checkpoints,
     )
@@ -114,8 +114,8 @@ def closed_loop(args) -> int:
         conditions = tuple(known[c] for c in args.conditions)
     try:
         report = run_study(checkpoints, args.out, args.laps, args.duty, args.lidar, conditions, args.ray)
-    except StudyInterrupted as error:
-        raise AnalysisError(f"interrupted: {error}") from None
+    except StudyError as error:
+        raise AnalysisError(str(error)) from None
     print(f"wrote {report}")
     return 0
 

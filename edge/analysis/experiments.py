@@ -85,8 +85,9 @@ def track_file(out: Path, condition: str, track) -> str:
     return str(path)
 
 
-class StudyInterrupted(RuntimeError):
-    pass
+class StudyError(RuntimeError):
+    """The study cannot go on (a signal stopped it, or an extra is missing); the runs it
+    finished are kept in study.json."""
 
 
 def select_models(table: dict[str, dict], per_group: int = 2) -> list[str]:
@@ -181,7 +182,7 @@ def drive_model(onnx: Path, track: str, laps: float, duty: float, overrides: dic
     if outcome.result.reason.startswith("signal "):
         # The session stopped the car for a signal sent to the study: that ends the study, it
         # is not the model's result (a run cut short would be kept as done).
-        raise StudyInterrupted(f"{plot.stem}: {outcome.result.reason}; finished runs are kept in study.json")
+        raise StudyError(f"{plot.stem}: {outcome.result.reason}; finished runs are kept in study.json")
     return outcome, read_telemetry(telemetry)
 
 
@@ -300,7 +301,8 @@ def run_study(
 
 def drops_curve(runs: list[Run], out: Path) -> Path | None:
     """Laps completed against the frames delivered per second, a line per model, from the
-    clean runs (30 fps) and every drops condition; None with fewer than three points."""
+    clean runs (30 fps) and every drops condition, for the models driven at three rates or
+    more; None when there is none."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -355,7 +357,7 @@ def _drive_all(jobs: list[tuple], ray_address: str | None):
     try:
         import ray
     except ImportError:
-        raise StudyInterrupted("--ray needs Ray: pip install -e '.[sweep]'") from None
+        raise StudyError("--ray needs Ray: pip install -e '.[sweep]'") from None
     if ray_address == "local":
         ray.init(include_dashboard=False, log_to_driver=False)
     else:

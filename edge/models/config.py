@@ -12,13 +12,14 @@ CORES = ("lstm", "ltc", "cfc", "lrc")
 ARCHITECTURES = tuple(f"{extractor}-{core}" for extractor in EXTRACTORS for core in CORES)
 NORMALIZATIONS = ("none", "minmax", "zscore", "both")
 ELASTANCES = ("asymmetric", "symmetric")
+WIRING_SEED = 22222  # our NCP wiring seed
 AUTHORS_WIRING_SEED = 20240109  # the NCP wiring seed in the authors' public code
 # Where the authors' public code differs from the paper's text, as named presets (edge-train
 # --fidelity): "paper" follows the text (signed DCN offsets, as deformable convolutions have
 # them; our own wiring seed), "authors" their code (ReLU on the DCN offsets, as Table I was
 # made; their wiring seed). Only DCN and the NCP cores (LTC, CfC) are affected.
 FIDELITY_PRESETS = {
-    "paper": {"dcn_offset_relu": False, "wiring_seed": 22222},
+    "paper": {"dcn_offset_relu": False, "wiring_seed": WIRING_SEED},
     "authors": {"dcn_offset_relu": True, "wiring_seed": AUTHORS_WIRING_SEED},
 }
 
@@ -46,7 +47,7 @@ class ModelConfig:
     dcn_offset_relu: bool = False
     lrc_elastance: str = "asymmetric"
     ltc_ode_unfolds: int = 6
-    wiring_seed: int = 22222
+    wiring_seed: int = WIRING_SEED
 
     def __post_init__(self) -> None:
         if self.architecture not in ARCHITECTURES:
