@@ -18,7 +18,7 @@ start from); without one it gets "paper".
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields, replace
+from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
 
@@ -147,4 +147,4 @@ class Hall:
         return None if np.allclose(gain, 1.0) else gain.astype(np.float32)
 
     def to_dict(self) -> dict:
-        return {field.name: getattr(self, field.name) for field in fields(self)}
+        return asdict(self)
