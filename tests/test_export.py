@@ -31,11 +31,18 @@ from runtime.inference import OnnxPolicy
 HALF = FrameSpec(raw_width=424, raw_height=240, downscale=2)
 
 
-def checkpoint(tmp_path, architecture, intrinsics, spec=HALF, **facts):
+def checkpoint(tmp_path, architecture, intrinsics, spec=HALF, options=None, **facts):
     torch.manual_seed(0)
-    model = build_model(architecture, normalization="zscore", intrinsics=intrinsics)
+    model = build_model(architecture, normalization="zscore", intrinsics=intrinsics, **(options or {}))
     facts = {"frame_spec": spec.to_dict(), "steering_limits_rad": [-0.35, 0.35], **facts}
     return save_checkpoint(tmp_path / f"{architecture}.pt", model, facts=facts)
+
+
+@pytest.mark.parametrize("offsets", ["authors", "aligned"])
+def test_the_other_zacn_offsets_export_and_match_torch(tmp_path, intrinsics, offsets):
+    path = checkpoint(tmp_path, "zacn-lstm", intrinsics, options={"zacn_offsets": offsets})
+    report = export_checkpoint(path, tmp_path / "zacn.onnx", parity_steps=8)
+    assert report.steering_max_abs_diff <= 1e-4 and report.state_max_abs_diff <= 1e-4
 
 
 @pytest.mark.parametrize("architecture", ARCHITECTURES)

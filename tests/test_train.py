@@ -138,6 +138,11 @@ def test_the_authors_fidelity_preset_reaches_the_trained_model(tiny_dataset, tmp
     paper, authors = (load_checkpoint(r.best_checkpoint).model.config for r in (ours, theirs))
     assert (paper.dcn_offset_relu, authors.dcn_offset_relu) == (False, True)
     assert authors.wiring_seed == AUTHORS_WIRING_SEED != paper.wiring_seed
+    assert (paper.zacn_offsets, authors.zacn_offsets) == ("paper", "authors")
+    aligned = train(
+        tiny_dataset, tmp_path / "aligned", TrainSettings(**settings, zacn_offsets="aligned"), progress=False
+    )
+    assert load_checkpoint(aligned.best_checkpoint).model.config.zacn_offsets == "aligned"
 
 
 def test_the_sweep_searches_the_setting_with_the_best_validation_loss(tiny_dataset, tmp_path):

@@ -12,15 +12,20 @@ CORES = ("lstm", "ltc", "cfc", "lrc")
 ARCHITECTURES = tuple(f"{extractor}-{core}" for extractor in EXTRACTORS for core in CORES)
 NORMALIZATIONS = ("none", "minmax", "zscore", "both")
 ELASTANCES = ("asymmetric", "symmetric")
+# How ZACN gets its offsets (edge.models.zacn): "paper" as its text (metric depth of the whole
+# frame, the camera's intrinsics, every window), "authors" as their public code, "aligned" ours
+# with depth sampled where the feature map's receptive fields are centred.
+ZACN_OFFSETS = ("paper", "authors", "aligned")
 WIRING_SEED = 22222  # our NCP wiring seed
 AUTHORS_WIRING_SEED = 20240109  # the NCP wiring seed in the authors' public code
 # Where the authors' public code differs from the paper's text, as named presets (edge-train
 # --fidelity): "paper" follows the text (signed DCN offsets, as deformable convolutions have
 # them; our own wiring seed), "authors" their code (ReLU on the DCN offsets, as Table I was
-# made; their wiring seed). Only DCN and the NCP cores (LTC, CfC) are affected.
+# made; their wiring seed; their ZACN offsets). Only DCN, ZACN and the NCP cores (LTC, CfC)
+# are affected.
 FIDELITY_PRESETS = {
-    "paper": {"dcn_offset_relu": False, "wiring_seed": WIRING_SEED},
-    "authors": {"dcn_offset_relu": True, "wiring_seed": AUTHORS_WIRING_SEED},
+    "paper": {"dcn_offset_relu": False, "wiring_seed": WIRING_SEED, "zacn_offsets": "paper"},
+    "authors": {"dcn_offset_relu": True, "wiring_seed": AUTHORS_WIRING_SEED, "zacn_offsets": "authors"},
 }
 
 
@@ -45,6 +50,7 @@ class ModelConfig:
     intrinsics: Intrinsics | None = None
     # The authors put a ReLU on DCN offsets (offsets ≥ 0 only); signed offsets are the default.
     dcn_offset_relu: bool = False
+    zacn_offsets: str = "paper"  # ZACN_OFFSETS
     lrc_elastance: str = "asymmetric"
     ltc_ode_unfolds: int = 6
     wiring_seed: int = WIRING_SEED
@@ -56,6 +62,7 @@ class ModelConfig:
             )
         _choice("normalization", self.normalization, NORMALIZATIONS)
         _choice("lrc_elastance", self.lrc_elastance, ELASTANCES)
+        _choice("zacn_offsets", self.zacn_offsets, ZACN_OFFSETS)
         if self.input_height < 40 or self.input_width < 40:
             raise ModelConfigError(
                 f"input size: {self.input_height}x{self.input_width} is too small for the "

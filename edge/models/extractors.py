@@ -14,7 +14,7 @@ from edge.camera import Intrinsics
 from edge.models.config import ModelConfig
 from edge.models.deform import DeformConv2d
 from edge.models.normalization import PerImageNormalization
-from edge.models.zacn import zacn_offsets
+from edge.models.zacn import zacn_offsets, zacn_offsets_authors
 
 # (filters, kernel, stride) of the six layers of the convolutional head (DESIGN §2).
 HEAD_LAYERS = ((24, 5, 2), (36, 5, 2), (48, 3, 2), (64, 5, 1), (64, 5, 1), (8, 3, 1))
@@ -71,6 +71,22 @@ class ConvStack(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.layers(x)
+
+
+def receptive_field_centres(
+    layers: tuple[tuple[int, int, int], ...], input_hw: tuple[int, int], padded: bool
+) -> tuple[tuple[float, float], int]:
+    """Where the output cells of a conv stack are centred in its input: cell (i, j) at input
+    pixel (top + stride·i, left + stride·j); returns ((top, left), stride)."""
+    offsets, stride = [0.0, 0.0], 1
+    sizes = list(input_hw)
+    for _, kernel, layer_stride in layers:
+        for axis in (0, 1):
+            before = same_padding(sizes[axis], kernel, layer_stride)[0] if padded else 0
+            offsets[axis] += stride * ((kernel - 1) / 2 - before)
+            sizes[axis] = conv_output_size(sizes[axis], kernel, layer_stride, padded)
+        stride *= layer_stride
+    return (offsets[0], offsets[1]), stride
 
 
 class ConvHead(nn.Module):
@@ -137,13 +153,48 @@ class DepthAdapted(nn.Module):
             if self.offset_net.output_shape[1:] != self.map_hw:
                 raise ValueError("DCN offset map does not match the feature map")
         else:
+            self.zacn = config.zacn_offsets
             self.map_intrinsics: Intrinsics = config.intrinsics.scaled(width, height)
+            if self.zacn == "aligned":
+                self._align(config, HEAD_LAYERS[:5])
+
+    def _align(self, config: ModelConfig, layers) -> None:
+        """Depth for the map where each cell's receptive field is centred: the mean over the
+        stride × stride box around that centre (outside the frame: no data), and the intrinsics
+        of that sampling."""
+        (top, left), stride = receptive_field_centres(
+            layers, (config.input_height, config.input_width), config.padded
+        )
+        # The box of cell 0 spans [centre − stride/2, centre + stride/2), whole pixels.
+        self.box = (round(top - (stride - 1) / 2), round(left - (stride - 1) / 2), stride)
+        box_top, box_left, _ = self.box
+        camera = config.intrinsics.scaled(config.input_width, config.input_height)
+        height, width = self.map_hw
+        half = (stride - 1) / 2  # a box's centre, from its first pixel
+        self.map_intrinsics = Intrinsics(
+            width, height, camera.fx / stride, camera.fy / stride,
+            (camera.cx - box_left - half) / stride, (camera.cy - box_top - half) / stride,
+        )  # fmt: skip
+
+    def _aligned_depth(self, depth: torch.Tensor) -> torch.Tensor:
+        top, left, stride = self.box
+        height, width = self.map_hw
+        rows, cols = depth.shape[2], depth.shape[3]
+        bottom, right = top + stride * height, left + stride * width
+        pad = (max(0, -left), max(0, right - cols), max(0, -top), max(0, bottom - rows))
+        depth = F.pad(depth, pad)[:, :, top + pad[2] : bottom + pad[2], left + pad[0] : right + pad[0]]
+        return F.avg_pool2d(depth, stride)
 
     def offsets(self, frames: torch.Tensor, normalized: torch.Tensor) -> torch.Tensor:
         """Deformable-conv offsets [N, 18, h, w] from the depth channel."""
         if self.kind == "dcn":
             return self.offset_net(normalized[:, 3:])
+        if self.zacn == "authors":  # their code: the model's (normalized) input, corners aligned
+            depth = F.interpolate(normalized[:, 3:], size=self.map_hw, mode="bilinear", align_corners=True)
+            return zacn_offsets_authors(depth)
         # ZACN works on metric depth, so it takes the channel before normalization.
+        if self.zacn == "aligned":
+            return zacn_offsets(self._aligned_depth(frames[:, 3:]), self.map_intrinsics)
         depth = F.interpolate(frames[:, 3:], size=self.map_hw, mode="bilinear", align_corners=False)
         return zacn_offsets(depth, self.map_intrinsics)
 

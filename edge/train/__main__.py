@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from edge.models.config import ARCHITECTURES, FIDELITY_PRESETS, NORMALIZATIONS, ModelConfigError
+from edge.models.config import ARCHITECTURES, FIDELITY_PRESETS, NORMALIZATIONS, ZACN_OFFSETS, ModelConfigError
 from edge.train.trainer import TrainingError, TrainSettings, train
 
 
@@ -26,7 +26,14 @@ def add_training_options(parser: argparse.ArgumentParser) -> None:
         "--fidelity",
         choices=list(FIDELITY_PRESETS),
         default=defaults.fidelity,
-        help="paper: as its text (signed DCN offsets); authors: as their code (ReLU'd, their NCP seed)",
+        help="paper: as its text (signed DCN offsets); authors: as their code (ReLU'd, their NCP seed, "
+        "their ZACN offsets)",
+    )
+    parser.add_argument(
+        "--zacn-offsets",
+        choices=ZACN_OFFSETS,
+        default="",
+        help="ZACN only, over --fidelity: aligned samples depth where the feature map's receptive fields are",
     )
     parser.add_argument("--split-seed", type=int, default=defaults.split_seed, help="train/val/test split")
     parser.add_argument("--epochs", type=int, default=defaults.epochs)

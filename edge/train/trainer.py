@@ -45,6 +45,7 @@ class TrainSettings:
     normalization: str = "none"
     padded: bool = False
     fidelity: str = "paper"  # edge.models.config.FIDELITY_PRESETS
+    zacn_offsets: str = ""  # edge.models.config.ZACN_OFFSETS; empty: the fidelity preset's
     seed: int = 0
     split_seed: int = 0  # which recordings are train/val/test; the same for every model compared
     epochs: int = 100
@@ -131,6 +132,9 @@ def train(
         raise TrainingError(str(error)) from None
     frame_spec, intrinsics = _dataset_facts(manifest, dataset)
     downscale = frame_spec["downscale"]
+    fidelity = dict(FIDELITY_PRESETS[settings.fidelity])
+    if settings.zacn_offsets:
+        fidelity["zacn_offsets"] = settings.zacn_offsets
     config = ModelConfig(
         settings.architecture,
         normalization=settings.normalization,
@@ -138,7 +142,7 @@ def train(
         input_height=frame_spec["raw_height"] // downscale,
         input_width=frame_spec["raw_width"] // downscale,
         intrinsics=intrinsics,
-        **FIDELITY_PRESETS[settings.fidelity],
+        **fidelity,
     )
     split = split_recordings(len(manifest["recordings"]), settings.split_seed)
     device = _device(settings.device)
