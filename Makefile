@@ -4,7 +4,7 @@
 VENV ?= .venv
 PYTHON := $(VENV)/bin/python
 
-.PHONY: setup run test lint
+.PHONY: setup run test lint study
 
 setup:
 	@VENV=$(VENV) scripts/setup.sh train,sim,sweep,teleop,dev
@@ -21,3 +21,7 @@ test: setup
 
 lint: setup
 	$(VENV)/bin/ruff check .
+
+# The closed-loop study from nothing (data, models, drives, report): hours; see scripts/study.sh.
+study: setup
+	VENV=$(VENV) scripts/study.sh

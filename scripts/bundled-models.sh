@@ -1,9 +1,6 @@
 #!/usr/bin/env bash
-# Reproduces the bundled models in edge/sim/models/: expert drives with domain randomization
-# (every drive in a hall drawn afresh: pipe colour, floor, light, walls, clutter, exposure, white
-# balance; camera height and pitch jittered) on the five training layouts and five procedural
-# ones (training seeds only), both directions, 424×240 camera, DART-style perturbations; a
-# dataset downscaled 2× to the paper's 212×120 input; EARLY-LSTM and RGB-LSTM trained side by
+# Reproduces the bundled models in edge/sim/models/: the randomized simulator data
+# (scripts/sim-dataset.sh); EARLY-LSTM and RGB-LSTM trained side by
 # side with the paper's recipe (seed 0, lr 1e-3, early stop; half the training windows per
 # epoch, for time on 2 cores); exported with the parity check; then each drives the test layout
 # (the paper's hall, never trained on). About 1.5 hours on 2 cores (rendering ~20 min with two
@@ -15,16 +12,7 @@ work=${1:-out/bundled}
 bin=${VENV:-.venv}/bin
 mkdir -p "$work" edge/sim/models
 
-if [ ! -d "$work/episodes" ]; then
-    "$bin/python" -m edge.sim generate --out "$work/episodes.partial" --laps 1 --randomize --seed 0 &
-    shipped=$!
-    "$bin/python" -m edge.sim generate --out "$work/episodes.partial" --laps 1 --randomize --seed 1 \
-        --tracks --layouts 5 &
-    layouts=$!
-    wait "$shipped"; wait "$layouts"  # either failing stops the script (set -e)
-    mv "$work/episodes.partial" "$work/episodes"
-fi
-[ -f "$work/dataset/manifest.json" ] || "$bin/edge-data" build "$work/episodes" --out "$work/dataset" --downscale 2
+"scripts/sim-dataset.sh" "$work"
 pids=()
 for arch in early-lstm rgb-lstm; do
     resume=""

@@ -171,10 +171,12 @@ def test_double_grouping_picks_the_best_cores_per_extractor_and_extractors_per_c
 def test_the_drops_curve_needs_three_rates_of_one_model(tmp_path):
     from edge.analysis.experiments import Run, drops_curve
 
-    def run(condition, laps):
-        return Run("m", condition, "test-hall", laps, False, None, [], 0.0, None, None, "p.png", 5.0)
+    def run(condition, laps, track="test-hall"):
+        return Run("m", condition, track, laps, False, None, [], 0.0, None, None, "p.png", 5.0)
 
     assert drops_curve([run("clean", 5.0), run("drops (23 of 30 fps)", 5.0)], tmp_path) is None
+    elsewhere = run("drops (10 of 30 fps), unseen layout 1", 5.0, "gen-test-1")  # not on the curve
+    assert drops_curve([run("clean", 5.0), run("drops (23 of 30 fps)", 5.0), elsewhere], tmp_path) is None
     runs = [run("clean", 5.0), run("drops (23 of 30 fps)", 3.0), run("drops (10 of 30 fps)", 0.2)]
     assert drops_curve(runs + [run("noise 0.1", 1.0)], tmp_path) == tmp_path / "drops-curve.png"
     assert (tmp_path / "drops-curve.png").stat().st_size > 1000
@@ -195,7 +197,8 @@ def test_the_closed_loop_report_builds_on_a_tiny_configuration(tmp_path):
     out = tmp_path / "study"
     argv = [str(checkpoint), "--out", str(out), "--laps", "0.01", "--lidar", str(lidar)]
     conditions = [
-        "clean", "noise 0.1", "drops (23 of 30 fps)", "drops (10 of 30 fps)", "out of distribution", "carpet"
+        "clean", "noise 0.1", "drops (23 of 30 fps)", "drops (10 of 30 fps)", "out of distribution", "carpet",
+        "noise 0.1, unseen layout 2",
     ]  # fmt: skip
     assert main(["closed-loop", *argv, "--conditions", *conditions]) == 0
     report = (out / "report.md").read_text()
@@ -288,6 +291,19 @@ def test_the_papers_outcomes_sit_beside_ours_where_it_reports_them():
     assert paper_outcome("late-cfc", "noise 0.2") == ""  # it had already failed at 0.1
     assert paper_outcome("early-ltc", "clean") == ""  # not driven in the paper
     assert paper_outcome("early-lstm", "carpet") == ""
+    assert paper_outcome("early-lstm", "noise 0.1, unseen layout 2") == ""  # the paper drove one track
+
+
+def test_the_papers_scale_puts_its_noise_and_drops_on_every_unseen_layout():
+    from edge.analysis.experiments import CONDITIONS, DROPS_CURVE, on_unseen_layouts
+
+    crossed = on_unseen_layouts(CONDITIONS + DROPS_CURVE)
+    by_name = {name: (track, overrides) for name, track, overrides in crossed}
+    assert by_name["noise 0.2, unseen layout 3"] == ("gen-test-3", {"sim.noise_variance": 0.2})
+    assert by_name["drops (10 of 30 fps), unseen layout 1"] == ("gen-test-1", {"sim.delivered_fps": 10.0})
+    perturbed = [c for c in CONDITIONS + DROPS_CURVE if c[0].startswith(("noise", "drops"))]
+    assert len(crossed) == 3 * len(perturbed)
+    assert not any(name.startswith(("clean", "carpet", "out of")) for name in by_name)
 
 
 def test_the_study_drives_as_ray_tasks(tmp_path):

@@ -91,6 +91,7 @@ def closed_loop(args) -> int:
         CONDITIONS,
         DROPS_CURVE,
         StudyError,
+        on_unseen_layouts,
         run_study,
         sweep_checkpoints,
     )
@@ -107,11 +108,14 @@ def closed_loop(args) -> int:
             raise AnalysisError(f"{path}: no such file")
     conditions = CONDITIONS + (DROPS_CURVE if args.drops_curve else ())
     if args.conditions:
-        known = {c[0]: c for c in CONDITIONS + DROPS_CURVE}
+        everything = CONDITIONS + DROPS_CURVE
+        known = {c[0]: c for c in everything + on_unseen_layouts(everything)}
         unknown = [c for c in args.conditions if c not in known]
         if unknown:
             raise AnalysisError(f"unknown conditions {unknown}; choose from {list(known)}")
         conditions = tuple(known[c] for c in args.conditions)
+    if args.on_unseen_layouts:
+        conditions += tuple(c for c in on_unseen_layouts(conditions) if c not in conditions)
     try:
         report = run_study(checkpoints, args.out, args.laps, args.duty, args.lidar, conditions, args.ray)
     except StudyError as error:
@@ -182,6 +186,11 @@ def main(argv: list[str] | None = None) -> int:
         "--drops-curve",
         action="store_true",
         help="also drive at 25, 20, 15, 10 of 30 fps (a curve in the report)",
+    )
+    command.add_argument(
+        "--on-unseen-layouts",
+        action="store_true",
+        help="the noise and drops conditions also on the 3 unseen layouts (the paper's scale)",
     )
     command = commands.add_parser("overhead", help="the car's path from an overhead camera video")
     command.add_argument("video", type=Path)

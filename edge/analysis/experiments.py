@@ -26,6 +26,9 @@ PAPER_DELIVERED_FPS = 23.0  # "about 7 of 30 fps dropped"
 DROPS_CURVE_FPS = (25.0, 20.0, 15.0, 10.0)  # with clean (30) and the paper's 23: the drops curve
 
 
+UNSEEN_SEEDS = (1, 2, 3)  # edge.sim.layouts' test seeds, shipped as gen-test-1…3
+
+
 def _drops(fps: float) -> tuple:
     return (f"drops ({fps:g} of 30 fps)", "test-hall", {"sim.delivered_fps": fps})
 
@@ -58,9 +61,21 @@ CONDITIONS = (
     ("transparent wall", ("test-hall", {"openings": [[20.0, 25.0, "left"]]}), {}),
     ("pipes removed", ("test-hall", {"openings": [[8.0, 11.0, "both"], [30.0, 33.0, "both"]]}), {}),
     # Layouts nobody trained on (edge.sim.layouts' test seeds), each in its own hall.
-    *((f"unseen layout {seed}", f"gen-test-{seed}", {}) for seed in (1, 2, 3)),
+    *((f"unseen layout {seed}", f"gen-test-{seed}", {}) for seed in UNSEEN_SEEDS),
 )
 DROPS_CURVE = tuple(_drops(fps) for fps in DROPS_CURVE_FPS)
+
+
+def on_unseen_layouts(conditions) -> tuple:
+    """The paper's perturbations (noise, drops) of `conditions` again on each unseen layout:
+    the study at the paper's scale, its conditions on test-hall and on three layouts nobody
+    trained on. (Clean on each layout is already a condition: `unseen layout N`.)"""
+    return tuple(
+        (f"{name}, unseen layout {seed}", f"gen-test-{seed}", overrides)
+        for name, track, overrides in conditions
+        if track == "test-hall" and (name.startswith(("noise ", "drops (")))
+        for seed in UNSEEN_SEEDS
+    )
 
 
 def track_file(out: Path, condition: str, track) -> str:
@@ -301,8 +316,8 @@ def run_study(
 
 def drops_curve(runs: list[Run], out: Path) -> Path | None:
     """Laps completed against the frames delivered per second, a line per model, from the
-    clean runs (30 fps) and every drops condition, for the models driven at three rates or
-    more; None when there is none."""
+    clean runs (30 fps) and every drops condition on the test layout, for the models driven at
+    three rates or more; None when there is none."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -311,7 +326,7 @@ def drops_curve(runs: list[Run], out: Path) -> Path | None:
     curves: dict[str, list[tuple[float, float]]] = {}
     for run in runs:
         fps = 30.0 if run.condition == "clean" else _drops_fps(run.condition)
-        if fps is not None:
+        if fps is not None and run.track == "test-hall":
             curves.setdefault(run.model, []).append((fps, run.laps))
     curves = {model: points for model, points in curves.items() if len(points) >= 3}
     if not curves:
@@ -398,7 +413,9 @@ def paper_outcome(architecture: str, condition: str) -> str:
     reports nothing). Its drives ran at about 23 of 30 fps (so "clean" and the paper's drops are
     one condition there): no RGB model passed; EARLY-LSTM, LATE-CfC, ZACN-LRC and DCN-LSTM did;
     with noise of variance 0.1 only EARLY-LSTM did, and it kept driving at 0.2 and 0.3. The
-    paper does not say whether its noise was clipped."""
+    paper does not say whether its noise was clipped. It drove one track: nothing for ours."""
+    if "unseen layout" in condition:
+        return ""
     passed_clean = architecture in PAPER_PASSED_CLEAN
     if condition in ("clean", f"drops ({PAPER_DELIVERED_FPS:g} of 30 fps)"):
         return "paper: passed" if passed_clean else "paper: failed" if architecture.startswith("rgb-") else ""

@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# The simulator's training data, as the bundled models and the study use it: expert drives with
+# domain randomization (every drive in a hall drawn afresh: pipe colour, floor, light, walls,
+# clutter, exposure, white balance; camera height and pitch jittered) on the five training
+# layouts and five procedural ones (training seeds only), both directions, 424×240 camera,
+# DART-style perturbations; then a dataset downscaled 2× to the paper's 212×120 input.
+# test-hall, ood-hall and the unseen layouts gen-test-1…3 stay out. About 25 minutes on 2 cores.
+# Usage: scripts/sim-dataset.sh WORK_DIR   (writes WORK_DIR/episodes and WORK_DIR/dataset; kept if there)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+work=${1:?usage: scripts/sim-dataset.sh WORK_DIR}
+bin=${VENV:-.venv}/bin
+mkdir -p "$work"
+if [ ! -d "$work/episodes" ]; then
+    "$bin/python" -m edge.sim generate --out "$work/episodes.partial" --laps 1 --randomize --seed 0 &
+    shipped=$!
+    "$bin/python" -m edge.sim generate --out "$work/episodes.partial" --laps 1 --randomize --seed 1 \
+        --tracks --layouts 5 &
+    layouts=$!
+    wait "$shipped"; wait "$layouts"  # either failing stops the script (set -e)
+    mv "$work/episodes.partial" "$work/episodes"
+fi
+[ -f "$work/dataset/manifest.json" ] || "$bin/edge-data" build "$work/episodes" --out "$work/dataset" --downscale 2
