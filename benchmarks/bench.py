@@ -55,6 +55,7 @@ class Setting:
     spinning: bool = False
     int8: bool = False
     dashboard: bool = False
+    pinned: bool = False  # onnxruntime's worker on the second core, the loop thread on the first
 
 
 EDGE_RUN = Setting(setting_name(ModelSettings.threads, False) + " (edge-run)")  # always first
@@ -63,7 +64,10 @@ EXPLORE = [
     for threads in (1, 2)
     for spinning in (False, True)
     if (threads, spinning) != (ModelSettings.threads, False)
-] + [Setting(f"int8, {setting_name(ModelSettings.threads, False)}", int8=True)]
+] + [
+    Setting(f"int8, {setting_name(ModelSettings.threads, False)}", int8=True),
+    Setting(f"{setting_name(ModelSettings.threads, False)}, pinned", pinned=True),
+]
 WITH_DASHBOARD = Setting(EDGE_RUN.name + " + dashboard, a browser polling", dashboard=True)
 
 
@@ -140,7 +144,9 @@ def run_loop(model: Path, steps: int, fps: float | None, setting: Setting = EDGE
     settings = {"output.summary_s": 0.0, "model.threads": setting.threads, "camera.timeout_ms": 1000}
     # Nobody stands beside a benchmark: the loop arms itself, as in the simulator.
     config = load_config(None, {**settings, "safety.require_arm": False})
-    policy = OnnxPolicy(model, options=session_options(setting.threads, setting.spinning))
+    cores = sorted(os.sched_getaffinity(0))
+    options = session_options(setting.threads, setting.spinning, cores if setting.pinned else ())
+    policy = OnnxPolicy(model, options=options)
     steps += WARMUP_STEPS
     telemetry = Telemetry(capacity=max(steps, 256))
     arming = Arming(require_person=False, warmup_steps=config.safety.arm_frames)
@@ -167,8 +173,11 @@ def run_loop(model: Path, steps: int, fps: float | None, setting: Setting = EDGE
                 source, policy, vesc, config, telemetry, stop=StopRequest(), print_fn=lambda *a, **k: None,
                 arming=arming, preview=preview,
             )  # fmt: skip
+            if setting.pinned:
+                os.sched_setaffinity(0, cores[:1])
             result = loop.run(max_steps=steps)
     finally:
+        os.sched_setaffinity(0, cores)
         if halt is not None:
             halt.set()
     rows = telemetry.recent(steps)[WARMUP_STEPS:].copy()

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import json
+import os
+import sys
 
 import onnx
+import pytest
 from onnx import TensorProto, helper, numpy_helper
 
 from benchmarks.bench import main as bench_main
@@ -59,3 +62,29 @@ def test_quick_run_writes_json_table_and_plot(tmp_path, capsys):
     assert (tmp_path / "latency.png").stat().st_size > 1000
     assert "| early-lstm |" in (tmp_path / "results.md").read_text()
     assert "| EARLY-LSTM |" in (tmp_path / "summary.md").read_text()
+
+
+def test_pinning_puts_each_onnxruntime_worker_on_its_own_cpu_and_the_loop_gets_its_cores_back(tmp_path):
+    from benchmarks.bench import EXPLORE, run_loop
+    from export.onnx_export import export_untrained
+    from runtime.inference import session_options
+
+    # onnxruntime numbers processors from 1 and pins only its workers (threads - 1 of them).
+    key = "session.intra_op_thread_affinities"
+    assert session_options(3, cpus=[4, 6, 7]).get_session_config_entry(key) == "7;8"
+    assert session_options(2, cpus=[0, 1]).get_session_config_entry(key) == "2"
+    with pytest.raises(RuntimeError, match="does not have configuration"):
+        session_options(2).get_session_config_entry(key)
+    pinned = next(setting for setting in EXPLORE if setting.pinned)
+    cores = os.sched_getaffinity(0)
+    model = export_untrained("rgb-lstm", tmp_path, 2)
+    chunk = run_loop(model, 10, None, pinned)
+    assert len(chunk["rows"]) == 10 and os.sched_getaffinity(0) == cores
+
+
+def test_the_openvino_comparison_says_what_to_install_when_the_plugin_is_missing(monkeypatch, tmp_path):
+    from benchmarks.openvino import main
+
+    monkeypatch.setitem(sys.modules, "onnxruntime_ep_openvino", None)  # importing it fails
+    with pytest.raises(SystemExit, match="pip install onnxruntime-ep-openvino"):
+        main([str(tmp_path / "model.onnx")])
