@@ -165,12 +165,12 @@ class DepthAdapted(nn.Module):
         (top, left), stride = receptive_field_centres(
             layers, (config.input_height, config.input_width), config.padded
         )
-        # The box of cell 0 spans [centre − stride/2, centre + stride/2), whole pixels.
-        self.box = (round(top - (stride - 1) / 2), round(left - (stride - 1) / 2), stride)
+        # Cell 0's box: `stride` whole pixels around its centre (half a pixel off for even strides).
+        half = (stride - 1) / 2  # from a box's first pixel to its centre
+        self.box = (round(top - half), round(left - half), stride)
         box_top, box_left, _ = self.box
         camera = config.intrinsics.scaled(config.input_width, config.input_height)
         height, width = self.map_hw
-        half = (stride - 1) / 2  # a box's centre, from its first pixel
         self.map_intrinsics = Intrinsics(
             width, height, camera.fx / stride, camera.fy / stride,
             (camera.cx - box_left - half) / stride, (camera.cy - box_top - half) / stride,
