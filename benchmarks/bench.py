@@ -56,6 +56,7 @@ class Setting:
     int8: bool = False
     dashboard: bool = False
     pinned: bool = False  # onnxruntime's worker on the second core, the loop thread on the first
+    aligned: bool = False  # librealsense aligns depth to color in the paced runs, as on the car
 
 
 EDGE_RUN = Setting(setting_name(ModelSettings.threads, False) + " (edge-run)")  # always first
@@ -67,6 +68,7 @@ EXPLORE = [
 ] + [
     Setting(f"int8, {setting_name(ModelSettings.threads, False)}", int8=True),
     Setting(f"{setting_name(ModelSettings.threads, False)}, pinned", pinned=True),
+    Setting(f"{setting_name(ModelSettings.threads, False)}, depth aligned to color", aligned=True),
 ]
 WITH_DASHBOARD = Setting(EDGE_RUN.name + " + dashboard, a browser polling", dashboard=True)
 
@@ -157,7 +159,9 @@ def run_loop(model: Path, steps: int, fps: float | None, setting: Setting = EDGE
         source = SyntheticCamera(SPEC, paced=False)
     else:
         camera = SoftwareCamera(SPEC, fps=int(fps))
-        source = RealSenseSource(848, 480, int(fps), align_depth_to_color=False, device=camera.device)
+        source = RealSenseSource(
+            848, 480, int(fps), align_depth_to_color=setting.aligned, device=camera.device
+        )
     try:
         with contextlib.ExitStack() as stack:
             port = stack.enter_context(DrainedPort())

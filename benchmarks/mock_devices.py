@@ -15,9 +15,13 @@ import pyrealsense2 as rs
 from edge.preprocess import FrameSpec
 from edge.synthetic_frames import synthetic_frames
 
+# The D435i's color camera sits about 15 mm beside the depth origin (the left imager).
+COLOR_BASELINE_M = 0.015
+
 
 class SoftwareCamera:
-    """A librealsense software_device shaped like a D435i: depth (Z16) and color (RGB8)."""
+    """A librealsense software_device shaped like a D435i: depth (Z16) and color (RGB8), the
+    color camera COLOR_BASELINE_M to the side, so that aligning depth to color has work to do."""
 
     def __init__(self, spec: FrameSpec, fps: int = 30):
         self.spec, self.fps = spec, fps
@@ -48,6 +52,12 @@ class SoftwareCamera:
             )
             self.profiles[stream] = sensor.add_video_stream(video)
             self.sensors[stream] = sensor
+        beside = rs.extrinsics()
+        beside.rotation, beside.translation = (
+            [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            [COLOR_BASELINE_M, 0.0, 0.0],
+        )
+        self.profiles[rs.stream.depth].register_extrinsics_to(self.profiles[rs.stream.color], beside)
         self.sensors[rs.stream.depth].add_read_only_option(rs.option.depth_units, spec.depth_units_m)
         self.device.create_matcher(rs.matchers.default)
         self.frames = list(synthetic_frames(spec, 8, seed=11))

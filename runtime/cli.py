@@ -63,12 +63,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def make_source(config: RunConfig, frame: FrameSpec) -> FrameSource:
+def aligns_depth(config: RunConfig, driver, frame: FrameSpec) -> bool:
+    """Whether librealsense aligns depth to color: when the model was trained on aligned depth
+    or a recording is kept (training data), not for an RGB model that records nothing; the
+    alignment of an 848×480 frameset costs several ms on the loop thread (docs/benchmarks.md)."""
+    return frame.depth_aligned_to_color and (
+        getattr(driver, "uses_depth", True) or bool(config.output.record)
+    )
+
+
+def make_source(config: RunConfig, frame: FrameSpec, align: bool) -> FrameSource:
+    """The frame source of `camera.source`; `align` aligns depth to color (aligns_depth)."""
     kind = config.camera.source
     if kind == "bag":
         from runtime.realsense import RecordingSource
 
-        return RecordingSource(config.camera.bag, align_depth_to_color=frame.depth_aligned_to_color)
+        return RecordingSource(config.camera.bag, align_depth_to_color=align)
     if kind == "synthetic":
         from runtime.synthetic_camera import SyntheticCamera
 
@@ -79,7 +89,7 @@ def make_source(config: RunConfig, frame: FrameSpec) -> FrameSource:
         frame.raw_width,
         frame.raw_height,
         config.camera.fps,
-        align_depth_to_color=frame.depth_aligned_to_color,
+        align_depth_to_color=align,
         serial=config.camera.serial,
     )
 
@@ -107,7 +117,7 @@ def run(config: RunConfig, max_steps: int | None = None, port_given: bool = Fals
                     f"edge-run: WARNING: driving the VESC on {port} from {config.camera.source} frames, not "
                     "from the camera in front of the car: keep the wheels off the ground"
                 )
-        source = make_source(config, frame)
+        source = make_source(config, frame, aligns_depth(config, driver, frame))
         outcome = run_session(config, driver, source, port, gamepad, max_steps, notice=notice)
     result = outcome.result
     counts = f"{result.steps} steps, {result.drops} dropped frames, {result.stalls} stalls"

@@ -325,3 +325,20 @@ def test_version_names_what_matters_on_the_car(capsys):
     out = capsys.readouterr().out
     for name in ("edge-drive", "onnxruntime", "pyrealsense2", "pyvesc", "numpy"):
         assert f"\n{name} " in "\n" + out
+
+
+def test_depth_is_aligned_for_models_that_read_it_and_for_recordings_only():
+    from types import SimpleNamespace
+
+    from runtime.cli import aligns_depth, make_source
+    from runtime.config import load_config
+
+    aligned, unaligned = FrameSpec(), FrameSpec(depth_aligned_to_color=False)
+    rgb, rgbd, person = SimpleNamespace(uses_depth=False), SimpleNamespace(uses_depth=True), object()
+    plain, recording = load_config(), load_config(None, {"output.record": "/tmp/episodes"})
+    assert aligns_depth(plain, rgbd, aligned) and aligns_depth(plain, person, aligned)
+    assert not aligns_depth(plain, rgb, aligned)  # an RGB model: the alignment is wasted work
+    assert aligns_depth(recording, rgb, aligned)  # but a recording is training data
+    assert not aligns_depth(plain, rgbd, unaligned)
+    assert make_source(plain, aligned, align=False)._align is None
+    assert make_source(plain, aligned, align=True)._align is not None

@@ -35,6 +35,24 @@ def test_live_source_delivers_synthetic_framesets_through_librealsense():
         assert not frameset.rgb.flags.writeable
 
 
+def test_aligned_depth_is_reprojected_into_the_color_camera():
+    """The car's default for RGB-D models: depth aligned to color by librealsense, on the
+    loop thread. With the color camera 15 mm beside the depth origin, a plane at 1 m shifts by
+    fx · 0.015 / 1 ≈ 4.6 px, so aligned depth is the unaligned frame moved sideways."""
+    camera = SoftwareCamera(SPEC)
+    camera.frames = [(rgb, np.full_like(depth, 1000)) for rgb, depth in camera.frames]  # 1 m
+    with RealSenseSource(424, 240, 30, align_depth_to_color=True, device=camera.device) as source:
+        halt = camera.stream()
+        try:
+            frameset = source.read(timeout_s=1.0)
+        finally:
+            halt.set()
+    assert source.info.depth_aligned_to_color and frameset.depth.shape == (240, 424)
+    empty = np.flatnonzero((frameset.depth == 0).all(axis=0))
+    assert empty.tolist() == [0, 1, 2, 3]  # the strip no depth pixel lands in: 4.6 px wide
+    assert (frameset.depth[:, 4:] == 1000).mean() > 0.97  # the rest, bar librealsense's rounding gaps
+
+
 def test_live_source_keeps_only_the_newest_and_reports_a_stall():
     camera = SoftwareCamera(SPEC)
     with RealSenseSource(424, 240, 30, align_depth_to_color=False, device=camera.device) as source:
