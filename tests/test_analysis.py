@@ -3,6 +3,12 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -323,3 +329,46 @@ def test_the_study_drives_as_ray_tasks(tmp_path):
     runs = json.loads((out / "study.json").read_text())
     assert sorted(run["condition"] for run in runs) == ["carpet", "clean"]
     assert all((out / run["plot"]).exists() and run["laps"] > 0 for run in runs)
+
+
+def test_a_signal_ends_a_study_on_ray_at_once(tmp_path):
+    """SIGTERM (as Ctrl-C) to a study on Ray stops it within seconds, cancels the drives in
+    progress and says so (by default SIGTERM ends the process without shutting Ray down or a
+    word, and Ctrl-C with a traceback)."""
+    pytest.importorskip("pybullet")
+    pytest.importorskip("ray")
+    from edge.models.checkpoint import save_checkpoint
+    from edge.preprocess import FrameSpec
+
+    torch.manual_seed(0)
+    spec = FrameSpec(raw_width=128, raw_height=96, downscale=2)
+    model = build_model("rgb-lstm", padded=True, input_height=48, input_width=64)
+    checkpoint = save_checkpoint(tmp_path / "tiny.pt", model, facts={"frame_spec": spec.to_dict()})
+    out = tmp_path / "study"
+    command = [sys.executable, "-m", "edge.analysis", "closed-loop", str(checkpoint), "--out", str(out)]
+    command += ["--laps", "1", "--duty", "0", "--ray", "local", "--conditions", "clean"]  # never ends
+    study = subprocess.Popen(command, stderr=subprocess.PIPE)
+    chunks: list[bytes] = []  # raw: tqdm ends its lines with \r
+
+    def read() -> None:
+        while chunk := os.read(study.stderr.fileno(), 4096):
+            chunks.append(chunk)
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    try:
+        deadline = time.monotonic() + 120
+        while b"study (Ray)" not in b"".join(chunks) and time.monotonic() < deadline:
+            assert study.poll() is None, b"".join(chunks).decode()
+            time.sleep(0.2)
+        time.sleep(3.0)  # the drive is under way
+        study.send_signal(signal.SIGTERM)
+        sent = time.monotonic()
+        code = study.wait(timeout=60)
+        assert time.monotonic() - sent < 20
+    finally:
+        study.kill()
+    reader.join(timeout=5)
+    errors = b"".join(chunks).decode()
+    assert code == 2 and "stopped by a signal" in errors, errors
+    assert not (out / "study.json").exists() or json.loads((out / "study.json").read_text()) == []

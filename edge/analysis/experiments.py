@@ -15,6 +15,7 @@ attention figures (VisualBackProp, clean and noisy).
 from __future__ import annotations
 
 import json
+import signal
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -377,6 +378,7 @@ def _drive_all(jobs: list[tuple], ray_address: str | None):
         ray.init(include_dashboard=False, log_to_driver=False)
     else:
         ray.init(address=ray_address, log_to_driver=False)
+    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)  # as Ctrl-C does
     try:
         remote = ray.remote(num_cpus=1)(drive_row)
         pending = [remote.remote(*job) for job in jobs]
@@ -385,7 +387,12 @@ def _drive_all(jobs: list[tuple], ray_address: str | None):
                 finished, pending = ray.wait(pending, num_returns=1)
                 progress.update()
                 yield ray.get(finished[0])
+    except KeyboardInterrupt:
+        raise StudyError(
+            "stopped by a signal: the drives in progress were cancelled; finished runs are kept in study.json"
+        ) from None
     finally:
+        signal.signal(signal.SIGTERM, previous)
         ray.shutdown()
 
 
