@@ -312,17 +312,23 @@ def test_the_papers_scale_puts_its_noise_and_drops_on_every_unseen_layout():
     assert not any(name.startswith(("clean", "carpet", "out of")) for name in by_name)
 
 
-def test_the_study_drives_as_ray_tasks(tmp_path):
-    pytest.importorskip("pybullet")
-    pytest.importorskip("ray")
-    from edge.analysis.__main__ import main
+def tiny_rgb_checkpoint(tmp_path):
+    """An untrained RGB-LSTM for 128×96 frames: a study's drives in seconds."""
     from edge.models.checkpoint import save_checkpoint
     from edge.preprocess import FrameSpec
 
     torch.manual_seed(0)
     spec = FrameSpec(raw_width=128, raw_height=96, downscale=2)
     model = build_model("rgb-lstm", padded=True, input_height=48, input_width=64)
-    checkpoint = save_checkpoint(tmp_path / "tiny.pt", model, facts={"frame_spec": spec.to_dict()})
+    return save_checkpoint(tmp_path / "tiny.pt", model, facts={"frame_spec": spec.to_dict()})
+
+
+def test_the_study_drives_as_ray_tasks(tmp_path):
+    pytest.importorskip("pybullet")
+    pytest.importorskip("ray")
+    from edge.analysis.__main__ import main
+
+    checkpoint = tiny_rgb_checkpoint(tmp_path)
     out = tmp_path / "study"
     argv = [str(checkpoint), "--out", str(out), "--laps", "0.01", "--ray", "local"]
     assert main(["closed-loop", *argv, "--conditions", "clean", "carpet"]) == 0
@@ -337,13 +343,7 @@ def test_a_signal_ends_a_study_on_ray_at_once(tmp_path):
     word, and Ctrl-C with a traceback)."""
     pytest.importorskip("pybullet")
     pytest.importorskip("ray")
-    from edge.models.checkpoint import save_checkpoint
-    from edge.preprocess import FrameSpec
-
-    torch.manual_seed(0)
-    spec = FrameSpec(raw_width=128, raw_height=96, downscale=2)
-    model = build_model("rgb-lstm", padded=True, input_height=48, input_width=64)
-    checkpoint = save_checkpoint(tmp_path / "tiny.pt", model, facts={"frame_spec": spec.to_dict()})
+    checkpoint = tiny_rgb_checkpoint(tmp_path)
     out = tmp_path / "study"
     command = [sys.executable, "-m", "edge.analysis", "closed-loop", str(checkpoint), "--out", str(out)]
     command += ["--laps", "1", "--duty", "0", "--ray", "local", "--conditions", "clean"]  # never ends
