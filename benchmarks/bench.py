@@ -73,6 +73,16 @@ EXPLORE = [
 WITH_DASHBOARD = Setting(EDGE_RUN.name + " + dashboard, a browser polling", dashboard=True)
 
 
+def pin_workers(options: ort.SessionOptions, cpus: list[int]) -> ort.SessionOptions:
+    """onnxruntime's worker threads one per CPU, from the second on (the thread that calls
+    `run` takes the first share of every node; onnxruntime leaves its affinity alone)."""
+    workers = options.intra_op_num_threads - 1
+    if workers > 0:  # onnxruntime numbers processors from 1; one entry per worker thread
+        pins = [str(cpus[(i + 1) % len(cpus)] + 1) for i in range(workers)]
+        options.add_session_config_entry("session.intra_op_thread_affinities", ";".join(pins))
+    return options
+
+
 def percentiles(values: np.ndarray) -> dict[str, float]:
     values = np.asarray(values, dtype=np.float64)
     return {
@@ -147,8 +157,8 @@ def run_loop(model: Path, steps: int, fps: float | None, setting: Setting = EDGE
     # Nobody stands beside a benchmark: the loop arms itself, as in the simulator.
     config = load_config(None, {**settings, "safety.require_arm": False})
     cores = sorted(os.sched_getaffinity(0))
-    options = session_options(setting.threads, setting.spinning, cores if setting.pinned else ())
-    policy = OnnxPolicy(model, options=options)
+    options = session_options(setting.threads, setting.spinning)
+    policy = OnnxPolicy(model, options=pin_workers(options, cores) if setting.pinned else options)
     steps += WARMUP_STEPS
     telemetry = Telemetry(capacity=max(steps, 256))
     arming = Arming(require_person=False, warmup_steps=config.safety.arm_frames)

@@ -15,15 +15,13 @@ from runtime.errors import ModelError, ModelMismatch
 from runtime.frames import Frameset, SourceInfo
 
 
-def session_options(threads: int, spinning: bool = False, cpus=()) -> ort.SessionOptions:
+def session_options(threads: int, spinning: bool = False) -> ort.SessionOptions:
     """Options for a small graph on 2 cores, next to the camera's and the watchdog's threads.
 
     edge-run uses 2 intra-op threads without spinning (`model.threads`): in edge-bench on
     2 cores that beat 1 thread both unthrottled and at the camera's 30 fps (README,
     Benchmarks), and a thread that does not spin leaves its core to the camera driver and the
-    watchdog between steps. Full graph optimization, sequential execution. `cpus`: pin
-    onnxruntime's worker threads one per CPU, from the second on (the thread that calls `run`
-    takes the first share of every node; onnxruntime leaves its affinity alone).
+    watchdog between steps. Full graph optimization, sequential execution.
     """
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
@@ -31,10 +29,6 @@ def session_options(threads: int, spinning: bool = False, cpus=()) -> ort.Sessio
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     options.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
-    if cpus and threads > 1:
-        # onnxruntime numbers processors from 1; one entry per worker thread (threads - 1).
-        workers = [str(cpus[(i + 1) % len(cpus)] + 1) for i in range(threads - 1)]
-        options.add_session_config_entry("session.intra_op_thread_affinities", ";".join(workers))
     return options
 
 

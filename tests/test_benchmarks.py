@@ -65,14 +65,14 @@ def test_quick_run_writes_json_table_and_plot(tmp_path, capsys):
 
 
 def test_pinning_puts_each_onnxruntime_worker_on_its_own_cpu_and_the_loop_gets_its_cores_back(tmp_path):
-    from benchmarks.bench import EXPLORE, run_loop
+    from benchmarks.bench import EXPLORE, pin_workers, run_loop
     from export.onnx_export import export_untrained
     from runtime.inference import session_options
 
     # onnxruntime numbers processors from 1 and pins only its workers (threads - 1 of them).
     key = "session.intra_op_thread_affinities"
-    assert session_options(3, cpus=[4, 6, 7]).get_session_config_entry(key) == "7;8"
-    assert session_options(2, cpus=[0, 1]).get_session_config_entry(key) == "2"
+    assert pin_workers(session_options(3), [4, 6, 7]).get_session_config_entry(key) == "7;8"
+    assert pin_workers(session_options(2), [0, 1]).get_session_config_entry(key) == "2"
     with pytest.raises(RuntimeError, match="does not have configuration"):
         session_options(2).get_session_config_entry(key)
     pinned = next(setting for setting in EXPLORE if setting.pinned)

@@ -22,12 +22,10 @@ from pathlib import Path
 import numpy as np
 
 from edge.input_noise import PAPER_VARIANCES
+from edge.sim.layouts import TEST_SEEDS
 
 PAPER_DELIVERED_FPS = 23.0  # "about 7 of 30 fps dropped"
 DROPS_CURVE_FPS = (25.0, 20.0, 15.0, 10.0)  # with clean (30) and the paper's 23: the drops curve
-
-
-UNSEEN_SEEDS = (1, 2, 3)  # edge.sim.layouts' test seeds, shipped as gen-test-1…3
 
 
 def _drops(fps: float) -> tuple:
@@ -62,7 +60,7 @@ CONDITIONS = (
     ("transparent wall", ("test-hall", {"openings": [[20.0, 25.0, "left"]]}), {}),
     ("pipes removed", ("test-hall", {"openings": [[8.0, 11.0, "both"], [30.0, 33.0, "both"]]}), {}),
     # Layouts nobody trained on (edge.sim.layouts' test seeds), each in its own hall.
-    *((f"unseen layout {seed}", f"gen-test-{seed}", {}) for seed in UNSEEN_SEEDS),
+    *((f"unseen layout {seed}", f"gen-test-{seed}", {}) for seed in TEST_SEEDS),
 )
 DROPS_CURVE = tuple(_drops(fps) for fps in DROPS_CURVE_FPS)
 
@@ -75,7 +73,7 @@ def on_unseen_layouts(conditions) -> tuple:
         (f"{name}, unseen layout {seed}", f"gen-test-{seed}", overrides)
         for name, track, overrides in conditions
         if track == "test-hall" and (name.startswith(("noise ", "drops (")))
-        for seed in UNSEEN_SEEDS
+        for seed in TEST_SEEDS
     )
 
 
