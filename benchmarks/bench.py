@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import os
 import platform
@@ -57,6 +58,7 @@ class Setting:
     dashboard: bool = False
     pinned: bool = False  # onnxruntime's worker on the second core, the loop thread on the first
     aligned: bool = False  # librealsense aligns depth to color in the paced runs, as on the car
+    filter: str = "lanczos"  # the model's antialiasing filter (edge.preprocess.FILTERS)
 
 
 EDGE_RUN = Setting(setting_name(ModelSettings.threads, False) + " (edge-run)")  # always first
@@ -69,6 +71,7 @@ EXPLORE = [
     Setting(f"int8, {setting_name(ModelSettings.threads, False)}", int8=True),
     Setting(f"{setting_name(ModelSettings.threads, False)}, pinned", pinned=True),
     Setting(f"{setting_name(ModelSettings.threads, False)}, depth aligned to color", aligned=True),
+    Setting(f"{setting_name(ModelSettings.threads, False)}, area filter", filter="area"),
 ]
 WITH_DASHBOARD = Setting(EDGE_RUN.name + " + dashboard, a browser polling", dashboard=True)
 
@@ -103,13 +106,16 @@ def cpu_name() -> str:
     return platform.processor() or "unknown CPU"
 
 
-def export_models(architectures, directory: Path, parity_steps: int) -> dict[str, Path]:
+def export_models(
+    architectures, directory: Path, parity_steps: int, filter: str = "lanczos"
+) -> dict[str, Path]:
     """Untrained, seeded models (latency does not depend on the weights), cached on disk."""
     from export.onnx_export import export_untrained
 
+    spec = dataclasses.replace(SPEC, filter=filter)
     return {
-        architecture: export_untrained(architecture, directory, parity_steps)
-        for architecture in tqdm(architectures, desc="export", unit="model")
+        architecture: export_untrained(architecture, directory, parity_steps, spec)
+        for architecture in tqdm(architectures, desc=f"export ({filter})", unit="model")
     }
 
 
@@ -275,7 +281,8 @@ def preprocess_alone(uses_depth: bool, steps: int, setting: Setting = EDGE_RUN) 
     session options: its share of a step, measured rather than inferred (ms per call)."""
     from edge.preprocess_graph import build_preprocess_graph
 
-    graph = build_preprocess_graph(SPEC, uses_depth, planar=True).SerializeToString()
+    spec = dataclasses.replace(SPEC, filter=setting.filter)
+    graph = build_preprocess_graph(spec, uses_depth, planar=True).SerializeToString()
     session = ort.InferenceSession(graph, session_options(setting.threads, setting.spinning))
     frames = [
         frame_feeds(rgb, depth if uses_depth else None) for rgb, depth in synthetic_frames(SPEC, 8, seed=4)
@@ -395,6 +402,7 @@ def markdown(records: list[dict], cpu: str) -> str:
         cells.append(f"{paced['p50']:.2f} / {paced['p99']:.2f}" if paced else "")
         lines.append("| " + " | ".join(cells) + " |")
     lines += dashboard_cost(records)
+    lines += filter_cost(records)
     lines += roofline_table(records)
     return "\n".join(lines) + "\n"
 
@@ -443,6 +451,24 @@ def dashboard_cost(records: list[dict]) -> list[str]:
         lines.append(
             f"\n{model}: the dashboard with a browser polling adds {p50:+.3f} ms at e2e p50, "
             f"{p99:+.3f} ms at p99; drops at 30 fps {drops[0]}, at 60 fps {drops[1]}."
+        )
+    return lines
+
+
+def filter_cost(records: list[dict]) -> list[str]:
+    """What another antialiasing filter changes against Lanczos, model by model (in turns)."""
+    lines = []
+    by = {(r["model"], r["setting"]): r for r in records}
+    for (model, name), other in by.items():
+        plain = by.get((model, EDGE_RUN.name))
+        if plain is None or other is plain or "preprocess" not in other:
+            continue
+        alone = other["preprocess"]["step_ms"]["p50"], plain["preprocess"]["step_ms"]["p50"]
+        e2e = other["memory"]["total_ms"], plain["memory"]["total_ms"]
+        lines.append(
+            f"\n{model}, {name}: the preprocessing alone p50 {alone[0]:.2f} ms against {alone[1]:.2f} "
+            f"(Lanczos, edge-run's setting); e2e p50 {e2e[0]['p50']:.2f} against {e2e[1]['p50']:.2f}, "
+            f"p99 {e2e[0]['p99']:.2f} against {e2e[1]['p99']:.2f}."
         )
     return lines
 
@@ -496,23 +522,30 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> t
     from benchmarks.macs import count_bytes, count_macs
     from edge.metadata import read_metadata
 
-    macs, uses_depth = count_macs(path), read_metadata(path).uses_depth
+    uses_depth = read_metadata(path).uses_depth
     models, int8_errors = {}, {}
     for setting in settings:
         models[setting.name] = path
+        if setting.filter != "lanczos":
+            (models[setting.name],) = export_models([architecture], path.parent, 2, setting.filter).values()
         if setting.int8:
             models[setting.name], int8_errors[setting.name] = int8_variant(path, 16)
     chunks = {setting.name: [] for setting in settings}
-    paper, default, preprocess = [], [], []
+    paper, default = [], []
+    # The preprocessing alone, per filter the settings use (edge-run's first), in the same turns.
+    filters = {setting.filter: setting for setting in reversed(settings)}
+    preprocess = {name: [] for name in filters}
     steps, baseline_steps = max(1, args.steps // args.rounds), max(2, args.baseline_steps // args.rounds)
     for _ in range(args.rounds):
         for setting in settings:
             chunks[setting.name].append(run_loop(models[setting.name], steps, None, setting))
         paper += paper_baseline(architecture, baseline_steps)
         default += default_session_baseline(path, baseline_steps)
-        preprocess += preprocess_alone(uses_depth, steps)
+        for name in preprocess:
+            preprocess[name] += preprocess_alone(uses_depth, steps, filters[name])
     records = []
     for setting in settings:
+        macs = count_macs(models[setting.name])
         record = {"setting": setting.name, "macs": macs["total"], "macs_int8": macs["int8"]}
         record["bytes"] = count_bytes(models[setting.name])
         record["memory"] = loop_record(chunks[setting.name])
@@ -522,11 +555,12 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> t
             record["paced_60"] = loop_record([run_loop(path, args.paced_frames, 60, setting)])
         if setting.name in int8_errors:
             record["int8_steering_max_abs_error_rad"] = int8_errors[setting.name]
+        if filters[setting.filter] is setting:
+            record["preprocess"] = {"step_ms": percentiles(preprocess[setting.filter])}
         records.append(record)
     edge_run = records[0]
     edge_run["paper"] = {"step_ms": percentiles(paper)}
     edge_run["ort_default"] = {"step_ms": percentiles(default)}
-    edge_run["preprocess"] = {"step_ms": percentiles(preprocess)}
     return records, np.concatenate([chunk["rows"]["total_ms"] for chunk in chunks[EDGE_RUN.name]])
 
 

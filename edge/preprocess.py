@@ -1,15 +1,25 @@
 """Frame preprocessing, torch-free: the one definition of what a model sees.
 
-Raw camera frames (RGB8 and Z16 depth) are downscaled by an integer factor with Pillow's
-antialiasing Lanczos-3 filter (`Image.resize(..., LANCZOS)`: for each output pixel a window of
-3·factor input pixels on each side, clipped at the image border and renormalized), its taps
-quantized to integers so that the car computes it exactly (`integer_filters`):
+Raw camera frames (RGB8 and Z16 depth) are downscaled by an integer factor with one of two
+antialiasing filters, named by the frame spec's `filter`:
+
+`lanczos` (the default, the paper's): Pillow's Lanczos-3 (`Image.resize(..., LANCZOS)`: for
+each output pixel a window of 3·factor input pixels on each side, clipped at the image border
+and renormalized), its taps quantized to integers so that the car computes it exactly
+(`integer_filters`):
 
 - RGB: the horizontal pass, rounded back to 8 bits, then the vertical pass, rounded to 8 bits;
   each rounding is round(sum / scale), half to even, of exact integer sums.
 - Depth: a normalized convolution over valid pixels (0 = no data stays out of the average):
   filtered depth over filtered validity, rounded to the camera's units; 0 where less than half
   of the filter weight saw valid depth.
+
+`area`, the fast option: the mean of each factor × factor block (a box filter, OpenCV's
+INTER_AREA at integer factors). RGB: round(sum / n) half up, which is Pillow's
+`Image.reduce(factor)` bit for bit at factors 2, 4 and 8. Depth: the same normalized mean over
+the block's valid pixels, 0 where fewer than half are valid. No window reaches a neighbouring
+block, so depth edges do not ring and the car's graph does a fraction of the work
+(docs/benchmarks.md).
 
 `edge.preprocess_graph` builds the ONNX graph that computes this; the dataset builder and the
 exported models both run that graph, and `downscale_rgb`/`downscale_depth` here are the
@@ -24,6 +34,9 @@ from functools import lru_cache
 import numpy as np
 
 LANCZOS_LOBES = 3
+FILTERS = ("lanczos", "area")
+# The area filter's depth mean is exact in float32 up to this factor (docs in `downscale_depth`).
+AREA_MAX_DOWNSCALE = 8
 # Below this share of filter weight on valid depth, an output depth pixel is "no data".
 DEPTH_VALID_WEIGHT = 0.5
 
@@ -57,8 +70,16 @@ class FrameSpec:
     downscale: int = 4
     depth_units_m: float = 0.001
     depth_aligned_to_color: bool = True
+    filter: str = "lanczos"  # the antialiasing filter: one of FILTERS
 
     def __post_init__(self) -> None:
+        if self.filter not in FILTERS:
+            raise ValueError(f"filter: must be one of {', '.join(FILTERS)}, got {self.filter!r}")
+        if self.filter == "area" and self.downscale > AREA_MAX_DOWNSCALE:
+            raise ValueError(
+                f"filter: area is exact up to downscale {AREA_MAX_DOWNSCALE}, got {self.downscale}; "
+                "use lanczos or a smaller factor"
+            )
         if self.downscale < 1:
             raise ValueError(f"downscale: must be a whole number ≥ 1, got {self.downscale}")
         if self.raw_width % self.downscale or self.raw_height % self.downscale:
@@ -166,12 +187,23 @@ def _round_uint8(sums: np.ndarray, scale: int) -> np.ndarray:
     return np.clip(np.rint(sums.astype(np.float32) * step), 0, 255).astype(np.uint8)
 
 
+def _block_sums(plane: np.ndarray, spec: FrameSpec) -> np.ndarray:
+    """[H, W, …] → int64 [h, w, …]: the sum of each downscale × downscale block."""
+    f = spec.downscale
+    blocks = plane.reshape(spec.model_height, f, spec.model_width, f, *plane.shape[2:])
+    return blocks.astype(np.int64).sum(axis=(1, 3))
+
+
 def downscale_rgb(rgb: np.ndarray, spec: FrameSpec) -> np.ndarray:
-    """uint8 RGB [H, W, 3] → uint8 [h, w, 3]: the horizontal pass first, rounded to 8 bits,
-    then the vertical (integer sums, computed exactly in float64)."""
+    """uint8 RGB [H, W, 3] → uint8 [h, w, 3]. Lanczos: the horizontal pass first, rounded to 8
+    bits, then the vertical (integer sums, computed exactly in float64). Area: each block's
+    mean, rounded half up."""
     _check(rgb, np.uint8, 3, "rgb")
     if spec.downscale == 1:
         return rgb.copy()
+    if spec.filter == "area":
+        n = spec.downscale**2
+        return ((2 * _block_sums(rgb, spec) + n) // (2 * n)).astype(np.uint8)
     taps = integer_filters(spec)
     rows = _round_uint8(
         np.einsum("ow,hwc->hoc", taps.width.astype(np.float64), rgb.astype(np.float64)), taps.width_scale
@@ -185,6 +217,14 @@ def downscale_depth(depth: np.ndarray, spec: FrameSpec) -> np.ndarray:
     _check(depth, np.uint16, 2, "depth")
     if spec.downscale == 1:
         return depth.copy()
+    if spec.filter == "area":
+        # Sums below 65535 · 8² < 2²⁴ are exact in float32, and the division is correctly
+        # rounded, so the graph's float32 Div and Round give these numbers exactly.
+        total = _block_sums(depth, spec).astype(np.float32)
+        weight = _block_sums(depth > 0, spec).astype(np.float32)
+        valid_weight = np.float32(DEPTH_VALID_WEIGHT * spec.downscale**2)
+        mean = np.rint(total / np.maximum(weight, np.float32(1.0)))
+        return np.where(weight >= valid_weight, mean, np.float32(0.0)).astype(np.uint16)
     taps = integer_filters(spec)
     width, height = taps.depth_width.astype(np.float64), taps.depth_height.astype(np.float64)
 

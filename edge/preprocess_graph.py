@@ -38,7 +38,7 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from edge.preprocess import FrameSpec, IntegerFilter, frame_feeds, integer_filters
+from edge.preprocess import DEPTH_VALID_WEIGHT, FrameSpec, IntegerFilter, frame_feeds, integer_filters
 
 OPSET = 19
 PREFIX = "preprocess/"
@@ -271,6 +271,73 @@ def _depth(b: _Builder, spec: FrameSpec, filters: IntegerFilter) -> str:
     return b.op("Cast", [b.transpose(depth, [0, 2, 1])], DEPTH_SMALL, to=TensorProto.UINT16)
 
 
+def _largest_divisor(n: int, at_most: int) -> int:
+    return max(d for d in range(1, max(at_most, 1) + 1) if n % d == 0)
+
+
+def _box_piece(spec: FrameSpec) -> int:
+    """Outputs per piece of the box filter's row pass: pieces of ≤ 32 pixels ran fastest."""
+    return _largest_divisor(spec.raw_height * spec.model_width, 32 // spec.downscale)
+
+
+def _box_row_pass(b: _Builder, x: str, spec: FrameSpec, channels: int) -> str:
+    """Block sums along the rows of `x` (uint8 [H, W × channels], channels interleaved) →
+    int32 [H, w × channels], interleaved too: pieces of q outputs, each one row of one matmul
+    (uint8 × int8 ones, exact). Pieces may span rows, as no block does (W is a multiple of
+    the factor)."""
+    f, q = spec.downscale, _box_piece(spec)
+    taps = np.zeros((q * f, channels, q, channels), np.int8)
+    for j in range(q):
+        for c in range(channels):
+            taps[j * f : (j + 1) * f, c, j, c] = 1
+    pieces = b.reshape(x, [spec.raw_height * spec.model_width // q, q * f * channels])
+    sums = b.matmul_i32(pieces, taps.reshape(q * f * channels, q * channels))
+    return b.reshape(sums, [spec.raw_height, spec.model_width * channels])
+
+
+def _box_column_pass(b: _Builder, x: str, spec: FrameSpec) -> str:
+    """Block sums down the rows of float `x` ([H, columns], integer-valued) → [h, columns]:
+    one batched matmul of [q, q × factor] ones over pieces of q outputs."""
+    f, h = spec.downscale, spec.model_height
+    q = _largest_divisor(h, 16 // f)
+    taps = np.kron(np.eye(q, dtype=np.float32), np.ones((1, f), np.float32))
+    out = b.op("MatMul", [b.const(taps, "taps"), b.reshape(x, [h // q, q * f, -1])])
+    return b.reshape(out, [h, -1])
+
+
+def _rgb_area(b: _Builder, spec: FrameSpec, planar: bool) -> str:
+    h, w, n = spec.model_height, spec.model_width, spec.downscale**2
+    sums = _box_row_pass(b, b.reshape("rgb", [spec.raw_height, spec.raw_width * 3]), spec, 3)
+    sums = _box_column_pass(b, b.op("Cast", [sums], to=TensorProto.FLOAT), spec)  # [h, 3w]
+    # round half up: floor((sum + n/2) / n), exact (a correctly rounded division of small integers)
+    half_up = b.op("Add", [sums, b.const(np.float32(n / 2))])
+    mean = b.op("Floor", [b.op("Div", [half_up, b.const(np.float32(n))])])
+    small = b.reshape(b.op("Cast", [mean], to=TensorProto.UINT8), [h, w, 3])
+    if planar:
+        small = b.transpose(small, [2, 0, 1])
+    return b.op("Reshape", [small, b.const(np.array(_rgb_shape(spec, planar), np.int64))], RGB_SMALL)
+
+
+def _depth_area(b: _Builder, spec: FrameSpec) -> str:
+    height, (h, w) = spec.raw_height, (spec.model_height, spec.model_width)
+    # The Z16 frame's low and high bytes summed apart (exact), and the valid pixels counted.
+    sums = _box_row_pass(b, b.reshape("depth_bytes", [height, spec.raw_width * 2]), spec, 2)
+    sums = _box_column_pass(b, b.op("Cast", [sums], to=TensorProto.FLOAT), spec)  # [h, 2w]: low, high
+    # low + 256 · high, exact below 2²⁴, as a small matmul over pieces of q pixels (a
+    # matrix-vector product per pixel, or Split + Mul + Add, ran several times slower)
+    q = _largest_divisor(h * w, 8)
+    bytes_to_depth = np.kron(np.eye(q, dtype=np.float32), np.array([[1.0], [256.0]], np.float32))
+    total = b.op("MatMul", [b.reshape(sums, [h * w // q, 2 * q]), b.const(bytes_to_depth, "bytes")])
+    total = b.reshape(total, [h, w])
+    valid = b.op("Cast", [b.op("Cast", ["depth"], to=TensorProto.BOOL)], to=TensorProto.UINT8)
+    count = _box_row_pass(b, b.reshape(valid, [height, spec.raw_width]), spec, 1)
+    weight = _box_column_pass(b, b.op("Cast", [count], to=TensorProto.FLOAT), spec)  # [h, w]
+    mean = b.op("Round", [b.op("Div", [total, b.op("Max", [weight, b.const(np.float32(1.0))])])])
+    usable = b.op("GreaterOrEqual", [weight, b.const(np.float32(DEPTH_VALID_WEIGHT * spec.downscale**2))])
+    depth = b.op("Where", [usable, mean, b.const(np.float32(0.0))])
+    return b.op("Cast", [b.reshape(depth, [1, h, w])], DEPTH_SMALL, to=TensorProto.UINT16)
+
+
 def build_preprocess_graph(
     spec: FrameSpec, with_depth: bool, opset: int = OPSET, planar: bool = False
 ) -> onnx.ModelProto:
@@ -291,6 +358,10 @@ def build_preprocess_graph(
         b.op("Transpose", ["rgb"], RGB_SMALL, perm=[0, 3, 1, 2] if planar else [0, 1, 2, 3])
         if with_depth:
             b.op("Identity", ["depth"], DEPTH_SMALL)
+    elif spec.filter == "area":
+        _rgb_area(b, spec, planar)
+        if with_depth:
+            _depth_area(b, spec)
     else:
         filters = integer_filters(spec)
         _rgb(b, spec, filters, planar)

@@ -132,18 +132,24 @@ def checkpoint_from_model(model_path: str | Path, checkpoint_path: str | Path) -
     return save_checkpoint(checkpoint_path, model, facts)
 
 
-def export_untrained(architecture: str, directory: Path, parity_steps: int = 32) -> Path:
+def export_untrained(
+    architecture: str, directory: Path, parity_steps: int = 32, spec: FrameSpec | None = None
+) -> Path:
     """`directory/<architecture>.onnx` of a seeded, untrained model (cached, until another
     version of this package exports): for demos and latency figures, which do not depend on
-    the weights."""
-    path = directory / f"{architecture}.onnx"
-    if not path.exists() or read_metadata(path).package_version != edge.__version__:
+    the weights. `spec`: the camera frames and filter (default: the D435i's 848×480, 4×
+    Lanczos); a filter other than Lanczos is named in the file name."""
+    spec = spec or FrameSpec()
+    name = architecture if spec.filter == "lanczos" else f"{architecture}-{spec.filter}"
+    path = directory / f"{name}.onnx"
+    if not path.exists() or (
+        (metadata := read_metadata(path)).package_version != edge.__version__ or metadata.frame != spec
+    ):
         directory.mkdir(parents=True, exist_ok=True)
         torch.manual_seed(0)
         model = build_model(architecture, intrinsics=D435I_NOMINAL)
-        export_checkpoint(
-            save_checkpoint(directory / f"{architecture}.pt", model), path, parity_steps=parity_steps
-        )
+        checkpoint = save_checkpoint(directory / f"{name}.pt", model, facts={"frame_spec": spec.to_dict()})
+        export_checkpoint(checkpoint, path, parity_steps=parity_steps)
     return path
 
 

@@ -82,6 +82,25 @@ def test_pinning_puts_each_onnxruntime_worker_on_its_own_cpu_and_the_loop_gets_i
     assert len(chunk["rows"]) == 10 and os.sched_getaffinity(0) == cores
 
 
+def test_the_area_filter_setting_runs_its_own_model_and_measures_its_own_preprocessing(tmp_path):
+    from argparse import Namespace
+
+    from benchmarks.bench import EDGE_RUN, EXPLORE, bench_model, filter_cost
+    from edge.metadata import read_metadata
+    from export.onnx_export import export_untrained
+
+    area = next(setting for setting in EXPLORE if setting.filter == "area")
+    model = export_untrained("early-lstm", tmp_path, 2)
+    args = Namespace(steps=10, rounds=1, baseline_steps=4, paced_frames=6)
+    (lanczos, boxed), _ = bench_model("early-lstm", model, [EDGE_RUN, area], args)
+    assert read_metadata(tmp_path / "early-lstm-area.onnx").frame.filter == "area"
+    assert boxed["macs_int8"] < lanczos["macs_int8"] / 2  # its own file, with far fewer integer MACs
+    assert boxed["preprocess"]["step_ms"]["p50"] > 0 and lanczos["preprocess"]["step_ms"]["p50"] > 0
+    records = [{"model": "early-lstm", **record} for record in (lanczos, boxed)]
+    (line,) = filter_cost(records)
+    assert "early-lstm, 2 threads, no spin, area filter: the preprocessing alone p50" in line
+
+
 def test_the_openvino_comparison_says_what_to_install_when_the_plugin_is_missing(monkeypatch, tmp_path):
     from benchmarks.openvino import main
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -17,16 +18,19 @@ from tests.support import record_episode
 SPEC = FrameSpec(raw_width=424, raw_height=240, downscale=2)
 
 
-def test_episodes_become_downscaled_labelled_shards_with_a_manifest(tmp_path):
+@pytest.mark.parametrize("filter", ["lanczos", "area"])
+def test_episodes_become_downscaled_labelled_shards_with_a_manifest(tmp_path, filter):
     episode, pairs = record_episode(tmp_path / "episodes", 40, seed=1)
-    report = build_dataset([episode_recording(episode)], tmp_path / "dataset", downscale=2)
+    report = build_dataset([episode_recording(episode)], tmp_path / "dataset", downscale=2, filter=filter)
     assert (report.recordings, report.frames) == (1, 40)
     manifest = json.loads((tmp_path / "dataset" / "manifest.json").read_text())
     (recording,) = manifest["recordings"]
     assert recording["frames"] == 40 and recording["track"] == "t1" and recording["driver"] == "expert"
+    spec = dataclasses.replace(SPEC, filter=filter)
+    assert FrameSpec.from_dict(recording["frame_spec"]) == spec  # what training hands to the export
     with np.load(tmp_path / "dataset" / manifest["shards"][0]["file"]) as shard:
         assert shard["rgb"].shape == (40, 120, 212, 3)
-        rgb, depth = Downscaler(SPEC)(*pairs[7])  # the graph the exported models run
+        rgb, depth = Downscaler(spec)(*pairs[7])  # the graph the exported models run
         assert np.array_equal(shard["rgb"][7], rgb)
         assert np.array_equal(shard["depth"][7], depth)
         assert shard["steering_rad"] == pytest.approx(0.01 * np.arange(40), abs=1e-6)
@@ -73,11 +77,11 @@ def test_cli_builds_every_episode_of_a_record_directory(tmp_path, capsys):
 
     record_episode(tmp_path / "episodes", 16, seed=1)
     record_episode(tmp_path / "episodes", 16, seed=2)
-    assert (
-        main(["build", str(tmp_path / "episodes"), "--out", str(tmp_path / "dataset"), "--downscale", "2"])
-        == 0
-    )
+    command = ["build", str(tmp_path / "episodes"), "--out", str(tmp_path / "dataset"), "--downscale", "2"]
+    assert main([*command, "--filter", "area"]) == 0
     assert "2 recordings, 32 frames" in capsys.readouterr().out
+    manifest = json.loads((tmp_path / "dataset" / "manifest.json").read_text())
+    assert {r["frame_spec"]["filter"] for r in manifest["recordings"]} == {"area"}
     assert main(["build", str(tmp_path / "nowhere"), "--out", str(tmp_path / "d2")]) == 2
     assert "nowhere: not an episode, a directory of episodes, a recording or a bag" in capsys.readouterr().err
 

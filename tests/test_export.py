@@ -86,20 +86,22 @@ def test_full_camera_resolution_export_declares_raw_camera_inputs(tmp_path, intr
     ]
 
 
-def test_the_exported_model_sees_the_dataset_builders_frames_bit_for_bit(tmp_path, intrinsics):
+@pytest.mark.parametrize("spec", [HALF, dataclasses.replace(HALF, filter="area")], ids=["lanczos", "area"])
+def test_the_exported_model_sees_the_dataset_builders_frames_bit_for_bit(tmp_path, intrinsics, spec):
     """The file's own preprocessing nodes, read out at their end, against the Downscaler that
     builds datasets: training data and the car see the same numbers."""
-    path = checkpoint(tmp_path, "early-lstm", intrinsics)
+    path = checkpoint(tmp_path, "early-lstm", intrinsics, spec=spec)
     output = tmp_path / "early-lstm.onnx"
-    export_checkpoint(path, output, parity_steps=2)
+    report = export_checkpoint(path, output, parity_steps=8)
+    assert report.steering_max_abs_diff <= 1e-4 and read_metadata(output).frame == spec
     proto = onnx.load(output)
     for name in ("rgb_small", "depth_small"):
         proto.graph.output.append(onnx.helper.make_empty_tensor_value_info(name))
     session = ort.InferenceSession(proto.SerializeToString(), providers=["CPUExecutionProvider"])
     metadata = read_metadata(output)
     state = {spec.input: np.zeros(spec.shape, np.float32) for spec in metadata.state}
-    downscaler = Downscaler(HALF)
-    for rgb, depth in synthetic_frames(HALF, 3, seed=9):
+    downscaler = Downscaler(spec)
+    for rgb, depth in synthetic_frames(spec, 3, seed=9):
         rgb_small, depth_small = session.run(
             ["rgb_small", "depth_small"], {**frame_feeds(rgb, depth), **state}
         )

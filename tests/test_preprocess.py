@@ -1,10 +1,13 @@
-"""Preprocessing: the integer Lanczos definition (numpy), the ONNX graph that computes it bit
-for bit, its agreement with Pillow, and depth handling."""
+"""Preprocessing: the integer Lanczos and area definitions (numpy), the ONNX graph that
+computes them bit for bit, their agreement with Pillow, and depth handling."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
+from PIL import Image
 
 from edge.preprocess import (
     ADJACENT_TAP_LIMIT,
@@ -30,6 +33,7 @@ SPECS = [
     FrameSpec(raw_width=212, raw_height=120, downscale=1),
 ]
 SPEC_IDS = ["848x480-by-4", "424x240-by-2", "636x480-by-3", "212x120-by-1"]
+AREA = [dataclasses.replace(spec, filter="area") for spec in SPECS]
 
 
 def crop(image: np.ndarray, spec: FrameSpec) -> np.ndarray:
@@ -49,7 +53,7 @@ def hard_depth(spec: FrameSpec, seed: int = 0) -> np.ndarray:
     return depth
 
 
-@pytest.mark.parametrize("spec", SPECS, ids=SPEC_IDS)
+@pytest.mark.parametrize("spec", SPECS + AREA, ids=SPEC_IDS + [f"area-{name}" for name in SPEC_IDS])
 def test_the_graph_computes_the_definition_bit_for_bit(spec):
     downscale = Downscaler(spec)
     frames = [(crop(rgb, spec), depth) for rgb, depth in synthetic_frames(spec, 2, seed=5)]
@@ -148,3 +152,51 @@ def test_bad_inputs_are_named():
         downscale_rgb(np.zeros((480, 848, 3), np.float32), FrameSpec())
     with pytest.raises(ValueError, match="not divisible by 7"):
         FrameSpec(downscale=7)
+
+
+@pytest.mark.parametrize("factor", [2, 4])
+def test_area_rgb_is_pillows_reduce_bit_for_bit(factor):
+    spec = FrameSpec(raw_width=424, raw_height=240, downscale=factor, filter="area")
+    for image in (crop(next(synthetic_frames(FrameSpec(), 1))[0], spec), crop(hard_edges_image(), spec)):
+        expected = np.asarray(Image.fromarray(image).reduce(factor))
+        assert np.array_equal(downscale_rgb(image, spec), expected)
+        assert np.array_equal(Downscaler(spec, with_depth=False)(image)[0], expected)
+
+
+def test_area_rgb_rounds_the_block_mean_half_up():
+    spec = FrameSpec(raw_width=4, raw_height=2, downscale=2, filter="area")
+    rgb = np.zeros((2, 4, 3), np.uint8)
+    rgb[0, 0] = [1, 2, 3]  # block sums 1, 2, 3 of 4 pixels: means 0.25, 0.5, 0.75
+    rgb[:, 2:] = 200
+    assert downscale_rgb(rgb, spec).tolist() == [[[0, 1, 1], [200, 200, 200]]]
+
+
+def test_area_depth_averages_valid_pixels_and_needs_half_of_the_block():
+    spec = FrameSpec(raw_width=16, raw_height=4, downscale=4, filter="area")
+    depth = np.full((4, 16), 1000, np.uint16)
+    depth[0, 0] = 0  # 15 valid of 16: the mean of the valid ones
+    depth[:2, 4:8] = 0  # 8 valid: still a depth
+    depth[:2, 8:12], depth[2, 8] = 0, 0  # 7 valid: no data
+    depth[:, 12:], depth[0, 12] = 3000, 3001  # the mean 3000.0625 rounds to 3000
+    for out in (downscale_depth(depth, spec), Downscaler(spec)(np.zeros((4, 16, 3), np.uint8), depth)[1]):
+        assert out.tolist() == [[1000, 1000, 0, 3000]]
+
+
+def test_area_depth_edges_do_not_ring_where_lanczos_overshoots():
+    """A step from 0.5 m to 5 m: Lanczos's negative lobes put depths outside the step's two
+    sides next to it (surfaces that are not there); block means never leave [0.5, 5] m."""
+    depth = np.full((480, 848), 500, np.uint16)
+    depth[:, 423:] = 5000
+    lanczos = downscale_depth(depth, FrameSpec())
+    area = downscale_depth(depth, FrameSpec(filter="area"))
+    assert lanczos.min() < 500 or lanczos.max() > 5000
+    assert area.min() == 500 and area.max() == 5000
+
+
+def test_a_bad_filter_is_named():
+    with pytest.raises(ValueError, match="filter: must be one of lanczos, area, got 'box'"):
+        FrameSpec(filter="box")
+    with pytest.raises(ValueError, match="filter: area is exact up to downscale 8"):
+        FrameSpec(raw_width=160, raw_height=160, downscale=16, filter="area")
+    before_filters = {k: v for k, v in FrameSpec().to_dict().items() if k != "filter"}
+    assert FrameSpec.from_dict(before_filters) == FrameSpec()  # files from before: Lanczos

@@ -1,4 +1,4 @@
-"""`edge-data build INPUT… --out DIR [--downscale 4]`: recordings → a training dataset.
+"""`edge-data build INPUT… --out DIR [--downscale 4] [--filter F]`: recordings → a training dataset.
 
 INPUT is one of:
 - an episode directory (`edge-run --record`, `python -m edge.sim generate`), or a directory of them;
@@ -16,6 +16,7 @@ from pathlib import Path
 from edge.data.build import DatasetError, build_dataset
 from edge.data.formats.episode import episode_recording
 from edge.data.recording import SourceDataError, with_laps
+from edge.preprocess import FILTERS
 
 
 def _recordings(args: argparse.Namespace) -> list:
@@ -72,6 +73,11 @@ def main(argv: list[str] | None = None) -> int:
     build.add_argument("inputs", nargs="+", type=Path)
     build.add_argument("--out", type=Path, required=True)
     build.add_argument("--downscale", type=int, default=4)
+    build.add_argument(
+        "--filter", choices=FILTERS, default="lanczos",
+        help="antialiasing filter: lanczos (the paper's) or area (block means: about half the car's "
+        "RGB-D preprocessing time; see docs/benchmarks.md)",
+    )  # fmt: skip
     build.add_argument("--steering-log", type=Path, help="for a RealSense recording: CSV of commands")
     build.add_argument("--color-topic", help="ROS bag: sensor_msgs/Image color topic")
     build.add_argument("--depth-topic", help="ROS bag: aligned depth topic (16UC1 mm or 32FC1 m)")
@@ -87,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"edge-data: error: {error}", file=sys.stderr)
         return 2
     try:
-        report = build_dataset(recordings, args.out, args.downscale)
+        report = build_dataset(recordings, args.out, args.downscale, args.filter)
     except (DatasetError, SourceDataError, ValueError) as error:
         print(f"edge-data: error: {error}", file=sys.stderr)
         return 1

@@ -87,9 +87,12 @@ def _laps_ms(meta: dict, first_frame_ms: float) -> list[list[float]] | None:
     return None
 
 
-def build_dataset(recordings: list[Recording], out: Path, downscale: int = 4) -> BuildReport:
+def build_dataset(
+    recordings: list[Recording], out: Path, downscale: int = 4, filter: str = "lanczos"
+) -> BuildReport:
     """Writes every recording's frames inside its lap intervals as shards (each shard: one
-    lap's consecutive frames) and the manifest; returns what was written."""
+    lap's consecutive frames) and the manifest; returns what was written. `filter` names the
+    antialiasing filter (`edge.preprocess.FILTERS`)."""
     out.mkdir(parents=True, exist_ok=True)
     manifest_path = out / "manifest.json"
     manifest = {"format": FORMAT, "format_version": FORMAT_VERSION, "recordings": [], "shards": []}
@@ -97,8 +100,9 @@ def build_dataset(recordings: list[Recording], out: Path, downscale: int = 4) ->
     for recording_index, recording in enumerate(tqdm(recordings, desc="recordings", unit="rec")):
         meta = recording.meta
         spec = FrameSpec(
-            meta["width"], meta["height"], downscale, meta["depth_units_m"], meta["depth_aligned_to_color"]
-        )
+            meta["width"], meta["height"], downscale, meta["depth_units_m"], meta["depth_aligned_to_color"],
+            filter,
+        )  # fmt: skip
         downscaler = None
         pending: dict[str, list] = {key: [] for key in SHARD_KEYS}
         shards_before = len(manifest["shards"])
