@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+from pathlib import Path
 
 import onnx
 import pytest
@@ -107,3 +108,42 @@ def test_the_openvino_comparison_says_what_to_install_when_the_plugin_is_missing
     monkeypatch.setitem(sys.modules, "onnxruntime_ep_openvino", None)  # importing it fails
     with pytest.raises(SystemExit, match="pip install onnxruntime-ep-openvino"):
         main([str(tmp_path / "model.onnx")])
+
+
+def test_the_filter_comparison_reads_runs_study_and_bench_into_one_table(tmp_path):
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "scripts"))
+    import filter_comparison
+
+    from edge.models import build_model, save_checkpoint
+
+    losses = {"lanczos-s0": 4.0e-3, "lanczos-s1": 5.0e-3, "area-s0": 6.0e-3, "area-s1": 8.0e-3}
+    for run, loss in losses.items():
+        (tmp_path / "runs" / run).mkdir(parents=True)
+        facts = {"epoch": 3, "val_loss": loss / 2, "test_loss": loss}
+        save_checkpoint(tmp_path / "runs" / run / "best.pt", build_model("rgb-lstm"), facts)
+    (tmp_path / "runs" / "study").mkdir()  # not a run: left out
+    drive = {"laps_target": 1.0, "crash_fraction": None, "laps": 1.0, "crashed": False}
+    study = [{**drive, "model": run, "condition": "clean"} for run in losses]
+    study.append({**drive, "model": "area-s1", "condition": "dark hall", "crashed": True})
+    study[-1]["crash_fraction"] = 0.25
+    (tmp_path / "study").mkdir()
+    (tmp_path / "study" / "study.json").write_text(json.dumps(study))
+    step = {"total_ms": {"p50": 3.0, "p99": 5.0}}
+    bench = [
+        {"model": "early-lstm", "setting": "2 threads, no spin (edge-run)", "cpu": "x", "memory": step,
+         "preprocess": {"step_ms": {"p50": 2.0, "p99": 3.0}}},
+        {"model": "early-lstm", "setting": "2 threads, no spin, area filter", "cpu": "x",
+         "memory": {"total_ms": {"p50": 2.0, "p99": 4.0}},
+         "preprocess": {"step_ms": {"p50": 1.0, "p99": 1.5}}},
+        {"model": "early-lstm", "setting": "1 thread, no spin", "cpu": "x", "memory": step},
+    ]  # fmt: skip
+    (tmp_path / "bench.json").write_text(json.dumps(bench))
+    argv = ["--runs", str(tmp_path / "runs"), "--study", str(tmp_path / "study"), "--out", str(tmp_path)]
+    assert filter_comparison.main([*argv, "--bench", str(tmp_path / "bench.json")]) == 0
+    table = (tmp_path / "comparison.md").read_text()
+    assert "| preprocessing alone p50 (ms) | 2.00 | 1.00 |" in table
+    assert "| test MSE ×10⁻³, mean ± std over seeds | 4.50 ± 0.71 (4.00, 5.00) | 7.00 ± 1.41" in table
+    assert "| clean | **lap** | **lap** | **lap** | **lap** |" in table
+    assert "| dark hall | — | — | — | crash at 25 % |" in table
+    assert "| **conditions lapped** | **1 of 2** | **1 of 2** | **1 of 2** | **1 of 2** |" in table
+    assert (tmp_path / "comparison.png").stat().st_size > 1000
