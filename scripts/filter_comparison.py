@@ -56,7 +56,8 @@ def latency(bench: Path) -> dict[str, dict]:
 
 
 def passed(run: dict) -> bool:
-    return not run["crashed"] and run["laps"] >= run["laps_target"] - 1e-3
+    """The laps asked for, completed (a crash after the line, in the next lap, still counts)."""
+    return run["laps"] >= run["laps_target"] - 1e-3
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -91,9 +92,9 @@ def main(argv: list[str] | None = None) -> int:
             if drive is None:
                 cells.append("—")
             elif passed(drive):
-                cells.append("**lap**")
+                cells.append("**laps**" if not drive["crashed"] else "laps, then a crash")
             else:
-                cells.append(f"crash at {100 * (drive['crash_fraction'] or drive['laps']):.0f} %")
+                cells.append(f"crash at {drive['laps']:.2f} laps")
         lines.append(f"| {condition} | " + " | ".join(cells) + " |")
     totals = [sum(passed(by[(m, c)]) for c in conditions if (m, c) in by) for m in models]
     cells = [f"**{total} of {len(conditions)}**" for total in totals]
@@ -122,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     laps.imshow(np.array(share, float), cmap="RdYlGn", vmin=0, vmax=1, aspect="auto")
     laps.set_xticks(range(len(models)), models, rotation=45, ha="right")
     laps.set_yticks(range(len(conditions)), conditions, fontsize=7)
-    laps.set_title("closed loop: lapped (green) or crashed")
+    laps.set_title("closed loop: lap completed (green) or crashed")
     figure.tight_layout()
     figure.savefig(args.out / "comparison.png", dpi=110)
     print(f"wrote comparison.md and comparison.png in {args.out}")

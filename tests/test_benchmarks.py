@@ -124,8 +124,8 @@ def test_the_filter_comparison_reads_runs_study_and_bench_into_one_table(tmp_pat
     (tmp_path / "runs" / "study").mkdir()  # not a run: left out
     drive = {"laps_target": 1.0, "crash_fraction": None, "laps": 1.0, "crashed": False}
     study = [{**drive, "model": run, "condition": "clean"} for run in losses]
-    study.append({**drive, "model": "area-s1", "condition": "dark hall", "crashed": True})
-    study[-1]["crash_fraction"] = 0.25
+    study.append({**drive, "model": "area-s1", "condition": "dark hall", "crashed": True, "laps": 0.25})
+    study.append({**drive, "model": "area-s0", "condition": "dark hall", "crashed": True, "laps": 1.0})
     (tmp_path / "study").mkdir()
     (tmp_path / "study" / "study.json").write_text(json.dumps(study))
     step = {"total_ms": {"p50": 3.0, "p99": 5.0}}
@@ -143,7 +143,7 @@ def test_the_filter_comparison_reads_runs_study_and_bench_into_one_table(tmp_pat
     table = (tmp_path / "comparison.md").read_text()
     assert "| preprocessing alone p50 (ms) | 2.00 | 1.00 |" in table
     assert "| test MSE ×10⁻³, mean ± std over seeds | 4.50 ± 0.71 (4.00, 5.00) | 7.00 ± 1.41" in table
-    assert "| clean | **lap** | **lap** | **lap** | **lap** |" in table
-    assert "| dark hall | — | — | — | crash at 25 % |" in table
-    assert "| **conditions lapped** | **1 of 2** | **1 of 2** | **1 of 2** | **1 of 2** |" in table
+    assert "| clean | **laps** | **laps** | **laps** | **laps** |" in table
+    assert "| dark hall | — | — | laps, then a crash | crash at 0.25 laps |" in table
+    assert "| **conditions lapped** | **1 of 2** | **1 of 2** | **2 of 2** | **1 of 2** |" in table
     assert (tmp_path / "comparison.png").stat().st_size > 1000
