@@ -92,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
             if drive is None:
                 cells.append("—")
             elif passed(drive):
-                cells.append("**laps**" if not drive["crashed"] else "laps, then a crash")
+                cells.append("**lapped**" if not drive["crashed"] else "lapped, then a crash")
             else:
                 cells.append(f"crash at {drive['laps']:.2f} laps")
         lines.append(f"| {condition} | " + " | ".join(cells) + " |")
@@ -109,8 +109,9 @@ def main(argv: list[str] | None = None) -> int:
         speed.bar(x + offset, [times[f][key] for f in filters], 0.4, label=label)
     speed.set_xticks(x, filters)
     speed.set_ylabel("ms (p50, EARLY-LSTM, 848×480 → 212×120)")
-    speed.set_title("latency, side by side in one edge-bench run")
-    speed.legend()
+    speed.set_title("latency (one edge-bench run)")
+    speed.set_ylim(0, 1.3 * max(times[f]["e2e_p50"] for f in filters))
+    speed.legend(loc="upper right")
     for index, f in enumerate(filters):
         values = [r["test"] * 1e3 for r in runs if r["filter"] == f]
         loss.scatter([index] * len(values), values, s=40)
@@ -123,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     laps.imshow(np.array(share, float), cmap="RdYlGn", vmin=0, vmax=1, aspect="auto")
     laps.set_xticks(range(len(models)), models, rotation=45, ha="right")
     laps.set_yticks(range(len(conditions)), conditions, fontsize=7)
-    laps.set_title("closed loop: lap completed (green) or crashed")
+    laps.set_title("closed loop (green: lap completed)")
     figure.tight_layout()
     figure.savefig(args.out / "comparison.png", dpi=110)
     print(f"wrote comparison.md and comparison.png in {args.out}")

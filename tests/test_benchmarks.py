@@ -143,7 +143,7 @@ def test_the_filter_comparison_reads_runs_study_and_bench_into_one_table(tmp_pat
     table = (tmp_path / "comparison.md").read_text()
     assert "| preprocessing alone p50 (ms) | 2.00 | 1.00 |" in table
     assert "| test MSE ×10⁻³, mean ± std over seeds | 4.50 ± 0.71 (4.00, 5.00) | 7.00 ± 1.41" in table
-    assert "| clean | **laps** | **laps** | **laps** | **laps** |" in table
-    assert "| dark hall | — | — | laps, then a crash | crash at 0.25 laps |" in table
+    assert "| clean | **lapped** | **lapped** | **lapped** | **lapped** |" in table
+    assert "| dark hall | — | — | lapped, then a crash | crash at 0.25 laps |" in table
     assert "| **conditions lapped** | **1 of 2** | **1 of 2** | **2 of 2** | **1 of 2** |" in table
     assert (tmp_path / "comparison.png").stat().st_size > 1000
