@@ -31,10 +31,8 @@ def open_loop(runs: Path) -> list[dict]:
         match = RUN.match(run.name)
         if match and (run / "best.pt").is_file():
             facts = load_checkpoint(run / "best.pt").facts
-            rows.append(
-                {"run": run.name, **match.groupdict(), "epoch": facts["epoch"], "val": facts["val_loss"],
-                 "test": facts["test_loss"]}
-            )  # fmt: skip
+            losses = {"val": facts["val_loss"], "test": facts["test_loss"]}
+            rows.append({"run": run.name, **match.groupdict(), **losses})
     return rows
 
 
@@ -47,10 +45,8 @@ def latency(bench: Path) -> dict[str, dict]:
         name = "area" if record["setting"].endswith("area filter") else "lanczos"
         out[name] = {
             "preprocess_p50": record["preprocess"]["step_ms"]["p50"],
-            "preprocess_p99": record["preprocess"]["step_ms"]["p99"],
             "e2e_p50": record["memory"]["total_ms"]["p50"],
             "e2e_p99": record["memory"]["total_ms"]["p99"],
-            "cpu": record["cpu"],
         }
     return out
 
