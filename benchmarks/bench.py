@@ -532,9 +532,12 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> t
             models[setting.name], int8_errors[setting.name] = int8_variant(path, 16)
     chunks = {setting.name: [] for setting in settings}
     paper, default = [], []
-    # The preprocessing alone, per filter the settings use (edge-run's first), in the same turns.
-    filters = {setting.filter: setting for setting in reversed(settings)}
-    preprocess = {name: [] for name in filters}
+    # The preprocessing alone, once per filter the settings use (with the first setting that
+    # uses it: edge-run's for Lanczos), in the same turns.
+    first: dict[str, Setting] = {}
+    for setting in settings:
+        first.setdefault(setting.filter, setting)
+    preprocess = {name: [] for name in first}
     steps, baseline_steps = max(1, args.steps // args.rounds), max(2, args.baseline_steps // args.rounds)
     for _ in range(args.rounds):
         for setting in settings:
@@ -542,7 +545,7 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> t
         paper += paper_baseline(architecture, baseline_steps)
         default += default_session_baseline(path, baseline_steps)
         for name in preprocess:
-            preprocess[name] += preprocess_alone(uses_depth, steps, filters[name])
+            preprocess[name] += preprocess_alone(uses_depth, steps, first[name])
     records = []
     for setting in settings:
         macs = count_macs(models[setting.name])
@@ -555,7 +558,7 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> t
             record["paced_60"] = loop_record([run_loop(path, args.paced_frames, 60, setting)])
         if setting.name in int8_errors:
             record["int8_steering_max_abs_error_rad"] = int8_errors[setting.name]
-        if filters[setting.filter] is setting:
+        if first[setting.filter] is setting:
             record["preprocess"] = {"step_ms": percentiles(preprocess[setting.filter])}
         records.append(record)
     edge_run = records[0]
