@@ -72,6 +72,7 @@ EXPLORE = [
     Setting(f"{setting_name(ModelSettings.threads, False)}, pinned", pinned=True),
     Setting(f"{setting_name(ModelSettings.threads, False)}, depth aligned to color", aligned=True),
     Setting(f"{setting_name(ModelSettings.threads, False)}, area filter", filter="area"),
+    Setting(f"{setting_name(ModelSettings.threads, False)}, area filter, int8", int8=True, filter="area"),
 ]
 WITH_DASHBOARD = Setting(EDGE_RUN.name + " + dashboard, a browser polling", dashboard=True)
 
@@ -529,7 +530,7 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> t
         if setting.filter != "lanczos":
             (models[setting.name],) = export_models([architecture], path.parent, 2, setting.filter).values()
         if setting.int8:
-            models[setting.name], int8_errors[setting.name] = int8_variant(path, 16)
+            models[setting.name], int8_errors[setting.name] = int8_variant(models[setting.name], 16)
     chunks = {setting.name: [] for setting in settings}
     paper, default = [], []
     # The preprocessing alone, once per filter the settings use (with the first setting that
@@ -549,7 +550,12 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> t
     records = []
     for setting in settings:
         macs = count_macs(models[setting.name])
-        record = {"setting": setting.name, "macs": macs["total"], "macs_int8": macs["int8"]}
+        record = {
+            "setting": setting.name,
+            "filter": setting.filter,
+            "macs": macs["total"],
+            "macs_int8": macs["int8"],
+        }
         record["bytes"] = count_bytes(models[setting.name])
         record["memory"] = loop_record(chunks[setting.name])
         # At the camera's pace, where a spinning thread competes with the camera's own.

@@ -1,6 +1,7 @@
 """Work per step, counted from the ONNX graph itself (so preprocessing counts too):
 multiply-accumulates of Conv, DeformConv, MatMul, Gemm and the integer matmuls of the
-downscale (MatMulInteger, QLinearMatMul), element-wise work left out; and the bytes a step must
+downscale (MatMulInteger, QLinearMatMul) and the convolutions of an int8 (QDQ) file, which
+onnxruntime runs as QLinearConv, element-wise work left out; and the bytes a step must
 read at least once (its inputs and the weights)."""
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ def count_macs(path) -> dict[str, int]:
     """{"total": all multiply-accumulates, "int8": those of them in integer matmuls}."""
     model = onnx.load(str(path))
     shapes = _shapes(model)
+    dequantized = {node.output[0] for node in model.graph.node if node.op_type == "DequantizeLinear"}
     total = integer = 0
     for node in model.graph.node:
         out = shapes.get(node.output[0])
@@ -34,7 +36,9 @@ def count_macs(path) -> dict[str, int]:
             continue
         if node.op_type in ("Conv", "DeformConv"):
             weight = shapes[node.input[1]]  # [O, C/group, kh, kw]
-            total += math.prod(out) * math.prod(weight[1:])
+            macs = math.prod(out) * math.prod(weight[1:])
+            total += macs
+            integer += macs if node.op_type == "Conv" and node.input[0] in dequantized else 0
         elif node.op_type in ("MatMul", "MatMulInteger", "QLinearMatMul"):
             macs = math.prod(out) * shapes[node.input[0]][-1]
             total += macs

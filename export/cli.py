@@ -30,8 +30,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument(
         "--calibration",
-        metavar="FRAMES.npz",
-        help="raw frames for --int8: rgb uint8 [N,H,W,3] (and depth uint16 [N,H,W]), in driving order",
+        metavar="FRAMES",
+        nargs="+",
+        help="frames for --int8: recorded episode directories, or .npz files of raw rgb uint8 [N,H,W,3] "
+        "(and depth uint16 [N,H,W]) in driving order; the first 256 of each; cover the conditions "
+        "the car will drive in",
     )
     args = parser.parse_args(argv)
 

@@ -42,7 +42,8 @@ def latency(bench: Path) -> dict[str, dict]:
     for record in json.loads(bench.read_text()):
         if "preprocess" not in record or record["model"] != "early-lstm":
             continue
-        name = "area" if record["setting"].endswith("area filter") else "lanczos"
+        # (records from before edge-bench wrote the filter are told by the setting's name)
+        name = record.get("filter") or ("area" if record["setting"].endswith("area filter") else "lanczos")
         out[name] = {
             "preprocess_p50": record["preprocess"]["step_ms"]["p50"],
             "e2e_p50": record["memory"]["total_ms"]["p50"],

@@ -102,6 +102,23 @@ def test_the_area_filter_setting_runs_its_own_model_and_measures_its_own_preproc
     assert "early-lstm, 2 threads, no spin, area filter: the preprocessing alone p50" in line
 
 
+def test_the_int8_area_setting_quantizes_the_area_model(tmp_path):
+    from argparse import Namespace
+
+    from benchmarks.bench import EDGE_RUN, EXPLORE, bench_model
+    from edge.metadata import read_metadata
+    from export.onnx_export import export_untrained
+
+    setting = next(setting for setting in EXPLORE if setting.filter == "area" and setting.int8)
+    model = export_untrained("early-lstm", tmp_path, 2)
+    args = Namespace(steps=10, rounds=1, baseline_steps=4, paced_frames=6)
+    (_, record), _ = bench_model("early-lstm", model, [EDGE_RUN, setting], args)
+    int8 = read_metadata(tmp_path / "early-lstm-area.int8.onnx")
+    assert int8.frame.filter == "area" and int8.precision == "int8"
+    assert record["filter"] == "area" and record["int8_steering_max_abs_error_rad"] < 1e-2
+    assert record["macs_int8"] > 0.5 * record["macs"]  # the inner convolutions run in int8
+
+
 def test_the_openvino_comparison_says_what_to_install_when_the_plugin_is_missing(monkeypatch, tmp_path):
     from benchmarks.openvino import main
 
@@ -147,3 +164,21 @@ def test_the_filter_comparison_reads_runs_study_and_bench_into_one_table(tmp_pat
     assert "| dark hall | — | — | lapped, then a crash | crash at 0.25 laps |" in table
     assert "| **conditions lapped** | **1 of 2** | **1 of 2** | **2 of 2** | **1 of 2** |" in table
     assert (tmp_path / "comparison.png").stat().st_size > 1000
+
+
+def test_the_int8_comparison_prints_both_latencies_and_the_held_out_steering_error(tmp_path, capsys):
+    from benchmarks.int8 import main
+    from edge.preprocess import FrameSpec
+    from export.onnx_export import export_untrained
+    from tests.support import record_episode
+
+    model = export_untrained("rgb-lstm", tmp_path, 2, FrameSpec(raw_width=424, raw_height=240, downscale=2))
+    episode, _ = record_episode(tmp_path / "episodes", 6, seed=1)
+    frames = ["--frames", "3", "--steps", "8"]
+    assert main([str(model), "--calibration", str(episode), "--held-out", str(episode), *frames]) == 0
+    (row,) = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| rgb-lstm")]
+    _, _, fp32, int8, ratio, calibration, held_out, _ = row.split("|")
+    for cell in (fp32, int8, calibration, held_out):
+        first, second = (float(value) for value in cell.split("/"))
+        assert 0 <= second and (first >= second if cell in (calibration, held_out) else first <= second)
+    assert float(ratio) > 0

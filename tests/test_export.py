@@ -23,8 +23,10 @@ from edge.synthetic_frames import synthetic_frames
 from edge.verify import verify_model
 from export.cli import main as export_main
 from export.onnx_export import ExportError, export_checkpoint
+from export.quantize import quantize_model
 from runtime.frames import Frameset
 from runtime.inference import OnnxPolicy
+from tests.support import record_episode
 
 # Half the camera's resolution, downscaled 2× to the same 212×120 model input: the full
 # preprocessing path at a quarter of the pixels, so that all 20 exports stay quick.
@@ -300,6 +302,82 @@ def test_int8_calibration_of_the_wrong_resolution_is_refused(tmp_path, capsys, i
         calibration,
     )
     assert_one_line_error(code, err, "'rgb' is uint8[2, 480, 848, 3], the model takes uint8[N, 240, 424, 3]")
+
+
+def optimized_ops(path, tmp_path) -> list[str]:
+    """The node types onnxruntime runs for the model at `path`, after its graph optimizations."""
+    options = ort.SessionOptions()
+    options.optimized_model_filepath = str(tmp_path / "optimized.onnx")
+    ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    return [node.op_type for node in onnx.load(options.optimized_model_filepath).graph.node]
+
+
+@pytest.mark.parametrize("architecture, heads", [("early-lstm", 1), ("late-cfc", 2)])
+def test_int8_runs_each_head_in_uint8_from_its_second_layer_to_its_last(
+    tmp_path, intrinsics, architecture, heads
+):
+    """Layers 2–6 of every head become fused integer convolutions with nothing float between
+    them; the first layer, which reads the scaled frames, stays float (quantized, it moved the
+    scaling onto onnxruntime's channels-last layout and cost more than it saved)."""
+    fp32, int8 = tmp_path / "m.onnx", tmp_path / "m.int8.onnx"
+    export_checkpoint(checkpoint(tmp_path, architecture, intrinsics), fp32, parity_steps=2)
+    frames = list(synthetic_frames(HALF, 4, seed=5))
+    calibration = tmp_path / "calibration.npz"
+    np.savez(calibration, rgb=np.stack([f[0] for f in frames]), depth=np.stack([f[1] for f in frames]))
+    report = quantize_model(fp32, int8, calibration)
+    ops = optimized_ops(int8, tmp_path)
+    assert ops.count("QLinearConv") == 5 * heads
+    assert ops.count("DequantizeLinear") == heads  # back to float once per head, after its last layer
+    assert ops.count("Conv") == heads and "Relu" not in ops
+    assert report.frames == 4 and report.steering_max_abs_error_rad < 1e-2
+
+
+def test_int8_calibrates_on_recorded_episodes(tmp_path, capsys, intrinsics):
+    first, _ = record_episode(tmp_path / "episodes", 5, seed=1)
+    second, _ = record_episode(tmp_path / "episodes", 5, seed=2)
+    path = checkpoint(tmp_path, "early-lstm", intrinsics)
+    code = export_main(
+        [
+            str(path),
+            "-o",
+            str(tmp_path / "m.onnx"),
+            "--steps",
+            "2",
+            "--int8",
+            "--calibration",
+            str(first),
+            str(second),
+        ]
+    )
+    assert code == 0 and "int8 vs fp32 over 10 calibration frames" in capsys.readouterr().out
+    report = quantize_model(tmp_path / "m.onnx", tmp_path / "three.int8.onnx", [first, second], frames=3)
+    assert report.frames == 6  # the first 3 of each
+    verify_model(tmp_path / "three.int8.onnx")
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"has_depth": False}, "recorded without depth; the model takes depth frames"),
+        (
+            {"depth_aligned_to_color": False},
+            "depth unaligned in units of 1 mm, the model takes depth aligned to color in units of 1 mm",
+        ),
+        ({"format": "something else"}, "not a version 1 edge-episode"),
+    ],
+)
+def test_int8_calibration_episode_that_does_not_match_the_model_is_refused(
+    tmp_path, capsys, intrinsics, change, message
+):
+    episode, _ = record_episode(tmp_path / "episodes", 3, seed=1)
+    meta_path = episode / "episode.json"
+    meta_path.write_text(json.dumps({**json.loads(meta_path.read_text()), **change}))
+    path = checkpoint(tmp_path, "early-lstm", intrinsics)
+    code, err = run_cli(
+        capsys, path, "-o", tmp_path / "m.onnx", "--steps", "2", "--int8", "--calibration", episode
+    )
+    assert_one_line_error(code, err, message)
+    assert not (tmp_path / "m.int8.onnx").exists()
 
 
 def test_a_model_re_exports_from_its_own_weights(tmp_path, intrinsics, capsys):
