@@ -336,19 +336,8 @@ def test_int8_calibrates_on_recorded_episodes(tmp_path, capsys, intrinsics):
     first, _ = record_episode(tmp_path / "episodes", 5, seed=1)
     second, _ = record_episode(tmp_path / "episodes", 5, seed=2)
     path = checkpoint(tmp_path, "early-lstm", intrinsics)
-    code = export_main(
-        [
-            str(path),
-            "-o",
-            str(tmp_path / "m.onnx"),
-            "--steps",
-            "2",
-            "--int8",
-            "--calibration",
-            str(first),
-            str(second),
-        ]
-    )
+    options = ["-o", str(tmp_path / "m.onnx"), "--steps", "2", "--int8", "--calibration"]
+    code = export_main([str(path), *options, str(first), str(second)])
     assert code == 0 and "int8 vs fp32 over 10 calibration frames" in capsys.readouterr().out
     report = quantize_model(tmp_path / "m.onnx", tmp_path / "three.int8.onnx", [first, second], frames=3)
     assert report.frames == 6  # the first 3 of each
