@@ -6,8 +6,8 @@ uint8 [N, H, W, 3] and, for depth models, `depth` uint16 [N, H, W], in driving o
 recurrent state is carried from frame to frame, as on the car). The first 256 of each are
 used; the activations' ranges are those the calibration frames reach, so calibrate on drives
 in the conditions the car will meet and check the error on one it did not see
-(`python -m benchmarks.int8`): for the bundled RGB-LSTM the held-out error moved by two
-orders of magnitude with the choice of calibration episodes (docs/benchmarks.md).
+(`python -m benchmarks.int8`): for the bundled RGB-LSTM the held-out error moved by up to
+40× with the choice of calibration episodes (docs/benchmarks.md).
 
 What is quantized, and why (measured with onnxruntime on 2 cores, docs/benchmarks.md): the
 convolutions that read another convolution's ReLU, with those ReLUs, so that onnxruntime
