@@ -355,16 +355,17 @@ def roofline(record: dict, peaks: dict) -> dict:
     }
 
 
-def int8_variant(model: Path, frames: int) -> tuple[Path, float]:
-    """A QDQ int8 copy calibrated on synthetic frames; its steering error against fp32."""
+def int8_variant(model: Path, frames: int, output: Path | None = None):
+    """A QDQ int8 copy of `model` (`output`, or beside it) calibrated on synthetic frames of its
+    camera; returns its path and the quantizer's report (steering error against fp32)."""
+    from edge.metadata import read_metadata
     from export.quantize import quantize_model
 
-    calibration = model.with_suffix(".calibration.npz")
-    pairs = list(synthetic_frames(SPEC, frames, seed=6))
+    int8 = output or model.with_suffix(".int8.onnx")
+    calibration = int8.with_suffix(".calibration.npz")
+    pairs = list(synthetic_frames(read_metadata(model).frame, frames, seed=6))
     np.savez(calibration, rgb=np.stack([p[0] for p in pairs]), depth=np.stack([p[1] for p in pairs]))
-    int8 = model.with_suffix(".int8.onnx")
-    report = quantize_model(model, int8, calibration)
-    return int8, report.steering_max_abs_error_rad
+    return int8, quantize_model(model, int8, calibration)
 
 
 def markdown(records: list[dict], cpu: str) -> str:
@@ -530,7 +531,8 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> t
         if setting.filter != "lanczos":
             (models[setting.name],) = export_models([architecture], path.parent, 2, setting.filter).values()
         if setting.int8:
-            models[setting.name], int8_errors[setting.name] = int8_variant(models[setting.name], 16)
+            models[setting.name], report = int8_variant(models[setting.name], 16)
+            int8_errors[setting.name] = report.steering_max_abs_error_rad
     chunks = {setting.name: [] for setting in settings}
     paper, default = [], []
     # The preprocessing alone, once per filter the settings use (with the first setting that

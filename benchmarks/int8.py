@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
+from benchmarks.bench import int8_variant
 from edge.metadata import read_metadata
 from edge.preprocess import frame_feeds
 from edge.synthetic_frames import synthetic_frames
@@ -66,15 +67,11 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as scratch:
         for model in args.models:
             meta = read_metadata(model)
-            calibration = args.calibration
-            if not calibration:
-                pairs = list(synthetic_frames(meta.frame, 16, seed=6))
-                calibration = [Path(scratch) / f"{model.stem}.npz"]
-                np.savez(
-                    calibration[0], rgb=np.stack([p[0] for p in pairs]), depth=np.stack([p[1] for p in pairs])
-                )
             int8_path = Path(scratch) / f"{model.stem}.int8.onnx"
-            report = quantize_model(model, int8_path, calibration, args.frames)
+            if args.calibration:
+                report = quantize_model(model, int8_path, args.calibration, args.frames)
+            else:
+                _, report = int8_variant(model, 16, int8_path)
             sessions = {
                 name: ort.InferenceSession(
                     str(path), session_options(args.threads), providers=["CPUExecutionProvider"]
