@@ -280,9 +280,10 @@ def _largest_divisor(n: int, at_most: int) -> int:
     return max(d for d in range(1, max(at_most, 1) + 1) if n % d == 0)
 
 
-def _box_piece(spec: FrameSpec) -> int:
-    """Outputs per piece of the box filter's row pass: pieces of ≤ 32 pixels ran fastest."""
-    return _largest_divisor(spec.raw_height * spec.model_width, 32 // spec.downscale)
+def _box_piece(spec: FrameSpec, channels: int) -> int:
+    """Outputs per piece of the box filter's row pass: pieces of ≤ 64 bytes ran fastest (at 4×:
+    the validity mask 16 outputs, 9 % faster than 8; RGB and depth bytes alike within noise)."""
+    return _largest_divisor(spec.raw_height * spec.model_width, 64 // (spec.downscale * channels))
 
 
 def _box_row_pass(b: _Builder, x: str, spec: FrameSpec, channels: int) -> str:
@@ -290,7 +291,7 @@ def _box_row_pass(b: _Builder, x: str, spec: FrameSpec, channels: int) -> str:
     int32 [H, w × channels], interleaved too: pieces of q outputs, each one row of one matmul
     (uint8 × int8 ones, exact). Pieces may span rows, as no block does (W is a multiple of
     the factor)."""
-    f, q = spec.downscale, _box_piece(spec)
+    f, q = spec.downscale, _box_piece(spec, channels)
     taps = np.zeros((q * f, channels, q, channels), np.int8)
     for j in range(q):
         for c in range(channels):
@@ -314,10 +315,14 @@ def _rgb_area(b: _Builder, spec: FrameSpec, planar: bool) -> str:
     h, w, n = spec.model_height, spec.model_width, spec.downscale**2
     sums = _box_row_pass(b, b.reshape("rgb", [spec.raw_height, spec.raw_width * 3]), spec, 3)
     sums = _box_column_pass(b, b.op("Cast", [sums], to=TensorProto.FLOAT), spec)  # [h, 3w]
-    # round half up: floor((sum + n/2) / n), exact (a correctly rounded division of small integers)
-    half_up = b.op("Add", [sums, b.const(np.float32(n / 2))])
-    mean = b.op("Floor", [b.op("Div", [half_up, b.const(np.float32(n))])])
-    small = b.reshape(b.op("Cast", [mean], to=TensorProto.UINT8), [h, w, 3])
+    # Round half up in one node: QuantizeLinear rounds (sum + 1/4) / n half to even, and the
+    # quarter moves every tie (a multiple of 1/2) up and nothing else across one (other
+    # fractions are at least 1/(2n) from 1/2, 1/4n is far above float32 error here).
+    mean = b.op(
+        "QuantizeLinear",
+        [b.op("Add", [sums, b.const(np.float32(0.25))]), b.const(np.float32(n)), b.const(np.uint8(0))],
+    )
+    small = b.reshape(mean, [h, w, 3])
     if planar:
         small = b.transpose(small, [2, 0, 1])
     return b.op("Reshape", [small, b.const(np.array(_rgb_shape(spec, planar), np.int64))], RGB_SMALL)
@@ -337,7 +342,8 @@ def _depth_area(b: _Builder, spec: FrameSpec) -> str:
     valid = b.op("Cast", [b.op("Cast", ["depth"], to=TensorProto.BOOL)], to=TensorProto.UINT8)
     count = _box_row_pass(b, b.reshape(valid, [height, spec.raw_width]), spec, 1)
     weight = _box_column_pass(b, b.op("Cast", [count], to=TensorProto.FLOAT), spec)  # [h, w]
-    mean = b.op("Round", [b.op("Div", [total, b.op("Max", [weight, b.const(np.float32(1.0))])])])
+    # An empty block's 0 / 0 is NaN, and Where drops it: usable blocks have ≥ 1 valid pixel.
+    mean = b.op("Round", [b.op("Div", [total, weight])])
     usable = b.op("GreaterOrEqual", [weight, b.const(np.float32(DEPTH_VALID_WEIGHT * spec.downscale**2))])
     depth = b.op("Where", [usable, mean, b.const(np.float32(0.0))])
     return b.op("Cast", [b.reshape(depth, [1, h, w])], DEPTH_SMALL, to=TensorProto.UINT16)

@@ -171,6 +171,23 @@ def test_area_rgb_rounds_the_block_mean_half_up():
     assert downscale_rgb(rgb, spec).tolist() == [[[0, 1, 1], [200, 200, 200]]]
 
 
+@pytest.mark.parametrize("factor", [2, 3, 4, 8])
+def test_the_area_graph_rounds_every_block_sum_as_the_definition(factor):
+    """Every sum a block can have (0 … 255·n), ties included: the graph's rounding is not
+    the definition's arithmetic, so it is held to it on all of them."""
+    n, columns = factor**2, 64
+    sums = np.arange(255 * n + 1)
+    sums = np.pad(sums, (0, -len(sums) % columns)).reshape(-1, columns)  # one block per sum
+    rows = sums.shape[0]
+    rank = np.arange(n).reshape(factor, factor)  # pixel k of a block holds sum // n + (k < sum % n)
+    blocks = sums[:, None, :, None] // n + (rank[None, :, None, :] < sums[:, None, :, None] % n)
+    image = np.repeat(blocks.reshape(rows * factor, columns * factor)[..., None], 3, axis=2).astype(np.uint8)
+    spec = FrameSpec(raw_width=columns * factor, raw_height=rows * factor, downscale=factor, filter="area")
+    expected = downscale_rgb(image, spec)
+    assert np.array_equal(expected[..., 0], (2 * sums + n) // (2 * n))
+    assert np.array_equal(Downscaler(spec, with_depth=False)(image)[0], expected)
+
+
 def test_area_depth_averages_valid_pixels_and_needs_half_of_the_block():
     spec = FrameSpec(raw_width=16, raw_height=4, downscale=4, filter="area")
     depth = np.full((4, 16), 1000, np.uint16)
