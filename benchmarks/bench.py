@@ -4,7 +4,7 @@ for the VESC), beside the paper-style pipeline (Pillow + torch eager) and onnxru
 default options, measured in the same process.
 
 Writes `results.json` (one record per model × setting), `results.md` (every figure),
-`summary.md` (edge-run's setting per model) and `latency.png`.
+`summary.md` (each model's first setting: edge-run's, or `--setting`'s) and `latency.png`.
 """
 
 from __future__ import annotations
@@ -61,7 +61,7 @@ class Setting:
     filter: str = "lanczos"  # the model's antialiasing filter (edge.preprocess.FILTERS)
 
 
-EDGE_RUN = Setting(setting_name(ModelSettings.threads, False) + " (edge-run)")  # always first
+EDGE_RUN = Setting(setting_name(ModelSettings.threads, False) + " (edge-run)")  # first unless --setting
 EXPLORE = [
     Setting(setting_name(threads, spinning), threads, spinning)
     for threads in (1, 2)
@@ -73,8 +73,14 @@ EXPLORE = [
     Setting(f"{setting_name(ModelSettings.threads, False)}, depth aligned to color", aligned=True),
     Setting(f"{setting_name(ModelSettings.threads, False)}, area filter", filter="area"),
     Setting(f"{setting_name(ModelSettings.threads, False)}, area filter, int8", int8=True, filter="area"),
+    Setting(f"{setting_name(1, False)}, area filter, int8", 1, int8=True, filter="area"),
 ]
-WITH_DASHBOARD = Setting(EDGE_RUN.name + " + dashboard, a browser polling", dashboard=True)
+SETTINGS = {setting.name: setting for setting in [EDGE_RUN, *EXPLORE]}
+DASHBOARD = " + dashboard, a browser polling"
+
+
+def with_dashboard(setting: Setting) -> Setting:
+    return dataclasses.replace(setting, name=setting.name + DASHBOARD, dashboard=True)
 
 
 def pin_workers(options: ort.SessionOptions, cpus: list[int]) -> ort.SessionOptions:
@@ -410,15 +416,16 @@ def markdown(records: list[dict], cpu: str) -> str:
 
 
 def roofline_table(records: list[dict]) -> list[str]:
-    """Per model (edge-run's setting): the step's work, what it achieved, and its floor."""
+    """Per model (its first setting): the step's work, what it achieved, and its floor."""
     rows = [r for r in records if "roofline" in r]
     if not rows:
         return []
     peaks = rows[0]["peaks"]
     lines = [
         "",
-        f"Roofline (edge-run's setting): this CPU's peaks, measured in the same run with onnxruntime "
-        f"on {rows[0]['setting'].split(' (')[0]}: float32 matmul {peaks['float32_gflops']:.0f} GFLOP/s, "
+        f"Roofline ({rows[0]['setting']}): this CPU's peaks, measured in the same run with onnxruntime "
+        f"on {setting_name(ModelSettings.threads, False)}: "
+        f"float32 matmul {peaks['float32_gflops']:.0f} GFLOP/s, "
         f"uint8×int8 matmul {peaks['int8_gops']:.0f} GOP/s, memory copy {peaks['copy_gbps']:.1f} GB/s. "
         "The floor is the larger of the compute and the memory time the step's work needs at those "
         "peaks; `preprocess` is the preprocessing graph alone.",
@@ -444,8 +451,8 @@ def dashboard_cost(records: list[dict]) -> list[str]:
     lines = []
     by = {(r["model"], r["setting"]): r for r in records}
     for (model, name), served in by.items():
-        plain = by.get((model, EDGE_RUN.name))
-        if name != WITH_DASHBOARD.name or plain is None:
+        plain = by.get((model, name.removesuffix(DASHBOARD)))
+        if not name.endswith(DASHBOARD) or plain is None:
             continue
         p50 = served["memory"]["total_ms"]["p50"] - plain["memory"]["total_ms"]["p50"]
         p99 = served["memory"]["total_ms"]["p99"] - plain["memory"]["total_ms"]["p99"]
@@ -476,15 +483,17 @@ def filter_cost(records: list[dict]) -> list[str]:
 
 
 def summary(records: list[dict]) -> str:
-    """edge-run's own setting per model, in a few columns: the table the documentation shows."""
-    lines = [
+    """Each model's first setting (edge-run's unless --setting), in a few columns: the table the
+    documentation shows."""
+    firsts = [r for r in records if "paper" in r]  # only each model's first setting carries the baselines
+    names = sorted({r["setting"] for r in firsts} - {EDGE_RUN.name})
+    lines = [f"Setting: {', '.join(names)}.", ""] if names else []
+    lines += [
         "| model | preprocess p50 | e2e p50 | e2e p99 | unthrottled fps | paper-style p50 | × paper "
         "| drops @30 / @60 |",
         "|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    for r in records:
-        if "paper" not in r:  # only edge-run's setting carries the baselines
-            continue
+    for r in firsts:
         loop, paper = r["memory"]["total_ms"], r["paper"]["step_ms"]["p50"]
         drops = f"{r['paced_30']['drops']} / {r['paced_60']['drops']}"
         preprocess = r["preprocess"]["step_ms"]["p50"]
@@ -516,7 +525,8 @@ def plot(latencies: dict[str, np.ndarray], path: Path) -> None:
 
 
 def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> tuple[list[dict], np.ndarray]:
-    """One record per setting, and edge-run's e2e latencies for the plot.
+    """One record per setting, and the first setting's e2e latencies for the plot. The first
+    setting (edge-run's unless --setting) is the one measured against both baselines.
 
     The settings and both baselines take turns, `args.rounds` times, so that a slow spell of
     this shared machine falls on all of them alike and the ratios between them hold; the paced
@@ -562,17 +572,16 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> t
         record["memory"] = loop_record(chunks[setting.name])
         # At the camera's pace, where a spinning thread competes with the camera's own.
         record["paced_30"] = loop_record([run_loop(models[setting.name], args.paced_frames, 30, setting)])
-        if setting in (EDGE_RUN, WITH_DASHBOARD):
-            record["paced_60"] = loop_record([run_loop(path, args.paced_frames, 60, setting)])
+        if setting is settings[0] or setting.dashboard:
+            record["paced_60"] = loop_record([run_loop(models[setting.name], args.paced_frames, 60, setting)])
         if setting.name in int8_errors:
             record["int8_steering_max_abs_error_rad"] = int8_errors[setting.name]
         if first[setting.filter] is setting:
             record["preprocess"] = {"step_ms": percentiles(preprocess[setting.filter])}
         records.append(record)
-    edge_run = records[0]
-    edge_run["paper"] = {"step_ms": percentiles(paper)}
-    edge_run["ort_default"] = {"step_ms": percentiles(default)}
-    return records, np.concatenate([chunk["rows"]["total_ms"] for chunk in chunks[EDGE_RUN.name]])
+    records[0]["paper"] = {"step_ms": percentiles(paper)}
+    records[0]["ort_default"] = {"step_ms": percentiles(default)}
+    return records, np.concatenate([chunk["rows"]["total_ms"] for chunk in chunks[settings[0].name]])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -584,6 +593,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--paced-frames", type=int, default=300, help="frames offered at 30 and at 60 fps")
     parser.add_argument("--baseline-steps", type=int, default=100, help="steps for each baseline")
     parser.add_argument("--explore", nargs="*", default=["early-lstm"], help="models for the settings sweep")
+    parser.add_argument(
+        "--setting",
+        default=EDGE_RUN.name,
+        metavar="NAME",
+        help="the setting every model is measured in first, against both baselines (default: "
+        "edge-run's; e.g. '2 threads, no spin, area filter, int8')",
+    )
     parser.add_argument(
         "--rounds", type=int, default=4, help="turns a model's settings and baselines take (against noise)"
     )
@@ -599,6 +615,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.quick:
         args.models, args.explore = ["early-lstm"], []
         args.steps, args.paced_frames, args.baseline_steps, args.rounds = 100, 60, 20, 2
+    if args.setting not in SETTINGS:
+        parser.error(f"unknown setting {args.setting!r}; choose from: " + "; ".join(map(repr, SETTINGS)))
     unknown = sorted(set(args.models + args.explore) - set(ARCHITECTURES))
     if unknown:
         parser.error(f"unknown architectures {', '.join(unknown)}; choose from {', '.join(ARCHITECTURES)}")
@@ -627,8 +645,10 @@ def main(argv: list[str] | None = None) -> int:
     peaks = machine_peaks()
     records, latencies = [], {}
     for architecture in tqdm(list(dict.fromkeys(args.models + args.explore)), desc="bench", unit="model"):
-        settings = [EDGE_RUN] + ([WITH_DASHBOARD] if args.dashboard else [])
-        settings += EXPLORE if architecture in args.explore else []
+        first = SETTINGS[args.setting]
+        settings = [first] + ([with_dashboard(first)] if args.dashboard else [])
+        if architecture in args.explore:
+            settings += [setting for setting in SETTINGS.values() if setting is not first]
         measured, latencies[architecture] = bench_model(architecture, paths[architecture], settings, args)
         measured[0].update(peaks=peaks, roofline=roofline(measured[0], peaks))
         records += [{"model": architecture, **record, **environment} for record in measured]

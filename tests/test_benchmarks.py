@@ -13,6 +13,7 @@ from onnx import TensorProto, helper, numpy_helper
 
 from benchmarks.bench import main as bench_main
 from benchmarks.macs import count_macs
+from export.onnx_export import export_untrained
 
 
 def test_macs_are_counted_per_conv_matmul_and_gemm(tmp_path):
@@ -67,7 +68,6 @@ def test_quick_run_writes_json_table_and_plot(tmp_path, capsys):
 
 def test_pinning_puts_each_onnxruntime_worker_on_its_own_cpu_and_the_loop_gets_its_cores_back(tmp_path):
     from benchmarks.bench import EXPLORE, pin_workers, run_loop
-    from export.onnx_export import export_untrained
     from runtime.inference import session_options
 
     # onnxruntime numbers processors from 1 and pins only its workers (threads - 1 of them).
@@ -88,7 +88,6 @@ def test_the_area_filter_setting_runs_its_own_model_and_measures_its_own_preproc
 
     from benchmarks.bench import EDGE_RUN, EXPLORE, bench_model, filter_cost
     from edge.metadata import read_metadata
-    from export.onnx_export import export_untrained
 
     area = next(setting for setting in EXPLORE if setting.filter == "area")
     model = export_untrained("early-lstm", tmp_path, 2)
@@ -107,7 +106,6 @@ def test_the_int8_area_setting_quantizes_the_area_model(tmp_path):
 
     from benchmarks.bench import EDGE_RUN, EXPLORE, bench_model
     from edge.metadata import read_metadata
-    from export.onnx_export import export_untrained
 
     setting = next(setting for setting in EXPLORE if setting.filter == "area" and setting.int8)
     model = export_untrained("early-lstm", tmp_path, 2)
@@ -117,6 +115,24 @@ def test_the_int8_area_setting_quantizes_the_area_model(tmp_path):
     assert int8.frame.filter == "area" and int8.precision == "int8"
     assert record["filter"] == "area" and record["int8_steering_max_abs_error_rad"] < 1e-2
     assert record["macs_int8"] > 0.5 * record["macs"]  # the inner convolutions run in int8
+
+
+def test_another_first_setting_is_the_one_measured_against_the_baselines(tmp_path):
+    from argparse import Namespace
+
+    from benchmarks.bench import SETTINGS, bench_model, summary
+
+    setting = SETTINGS["1 thread, no spin, area filter, int8"]
+    model = export_untrained("early-lstm", tmp_path, 2)
+    args = Namespace(steps=10, rounds=1, baseline_steps=4, paced_frames=6)
+    (record,), latencies = bench_model("early-lstm", model, [setting], args)
+    assert record["setting"] == setting.name and record["filter"] == "area"
+    assert record["paper"]["step_ms"]["p50"] > 0 and record["paced_60"]["offered_fps"] == 60
+    assert len(latencies) == 10
+    table = summary([{"model": "early-lstm", **record}])
+    assert table.startswith(f"Setting: {setting.name}.") and "| EARLY-LSTM |" in table
+    with pytest.raises(SystemExit):
+        bench_main(["--setting", "3 threads", "--out", str(tmp_path)])
 
 
 def test_the_openvino_comparison_says_what_to_install_when_the_plugin_is_missing(monkeypatch, tmp_path):
@@ -169,7 +185,6 @@ def test_the_filter_comparison_reads_runs_study_and_bench_into_one_table(tmp_pat
 def test_the_int8_comparison_prints_both_latencies_and_the_held_out_steering_error(tmp_path, capsys):
     from benchmarks.int8 import main
     from edge.preprocess import FrameSpec
-    from export.onnx_export import export_untrained
     from tests.support import record_episode
 
     model = export_untrained("rgb-lstm", tmp_path, 2, FrameSpec(raw_width=424, raw_height=240, downscale=2))
