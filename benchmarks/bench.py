@@ -377,13 +377,14 @@ def int8_variant(model: Path, frames: int, output: Path | None = None):
 def markdown(records: list[dict], cpu: str) -> str:
     lines = [
         f"Loop latency on {cpu}, {len(os.sched_getaffinity(0))} cores, mocked camera and VESC "
-        "(ms; `infer` = preprocessing + inference in one onnxruntime call; `e2e` = frameset ready "
+        "(ms; `preprocess` = the preprocessing graph alone, once per filter and session options; "
+        "`infer` = preprocessing + inference in one onnxruntime call; `e2e` = frameset ready "
         "→ command bytes written; `frame→cmd` = frameset handed to librealsense → bytes written).",
         "",
-        "| model | setting | MMAC (int8) | infer p50 | e2e p50 | e2e p99 | e2e max | fps (unthrottled) | "
-        "GOP/s | paper-style p50 | × paper | ORT default p50 | × default | drops @30 | drops @60 "
-        "| frame→cmd p50 / p99 @30 |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| model | setting | MMAC (int8) | preprocess p50 | infer p50 | e2e p50 | e2e p99 | e2e max "
+        "| fps (unthrottled) | GOP/s | paper-style p50 | × paper | ORT default p50 | × default "
+        "| drops @30 | drops @60 | frame→cmd p50 / p99 @30 |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in records:
         loop = r["memory"]
@@ -391,6 +392,7 @@ def markdown(records: list[dict], cpu: str) -> str:
             r["model"],
             r["setting"],
             f"{r['macs'] / 1e6:.0f} ({r['macs_int8'] / 1e6:.0f})",
+            f"{r['preprocess']['step_ms']['p50']:.2f}" if "preprocess" in r else "",
             f"{loop['infer_ms']['p50']:.2f}",
             f"{loop['total_ms']['p50']:.2f}",
             f"{loop['total_ms']['p99']:.2f}",
@@ -470,7 +472,7 @@ def filter_cost(records: list[dict]) -> list[str]:
     by = {(r["model"], r["setting"]): r for r in records}
     for (model, name), other in by.items():
         plain = by.get((model, EDGE_RUN.name))
-        if plain is None or other is plain or "preprocess" not in other:
+        if plain is None or other["filter"] == plain["filter"] or "preprocess" not in other:
             continue
         alone = other["preprocess"]["step_ms"]["p50"], plain["preprocess"]["step_ms"]["p50"]
         e2e = other["memory"]["total_ms"], plain["memory"]["total_ms"]
@@ -545,20 +547,24 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> t
             int8_errors[setting.name] = report.steering_max_abs_error_rad
     chunks = {setting.name: [] for setting in settings}
     paper, default = [], []
-    # The preprocessing alone, once per filter the settings use (with the first setting that
-    # uses it: edge-run's for Lanczos), in the same turns.
-    first: dict[str, Setting] = {}
+
+    # The preprocessing alone, once per filter and session options the settings use (with the
+    # first setting that uses them), in the same turns.
+    def alone(setting: Setting) -> tuple:
+        return setting.filter, setting.threads, setting.spinning
+
+    first: dict[tuple, Setting] = {}
     for setting in settings:
-        first.setdefault(setting.filter, setting)
-    preprocess = {name: [] for name in first}
+        first.setdefault(alone(setting), setting)
+    preprocess = {key: [] for key in first}
     steps, baseline_steps = max(1, args.steps // args.rounds), max(2, args.baseline_steps // args.rounds)
     for _ in range(args.rounds):
         for setting in settings:
             chunks[setting.name].append(run_loop(models[setting.name], steps, None, setting))
         paper += paper_baseline(architecture, baseline_steps)
         default += default_session_baseline(path, baseline_steps)
-        for name in preprocess:
-            preprocess[name] += preprocess_alone(uses_depth, steps, first[name])
+        for key in preprocess:
+            preprocess[key] += preprocess_alone(uses_depth, steps, first[key])
     records = []
     for setting in settings:
         macs = count_macs(models[setting.name])
@@ -576,8 +582,8 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> t
             record["paced_60"] = loop_record([run_loop(models[setting.name], args.paced_frames, 60, setting)])
         if setting.name in int8_errors:
             record["int8_steering_max_abs_error_rad"] = int8_errors[setting.name]
-        if first[setting.filter] is setting:
-            record["preprocess"] = {"step_ms": percentiles(preprocess[setting.filter])}
+        if first[alone(setting)] is setting:
+            record["preprocess"] = {"step_ms": percentiles(preprocess[alone(setting)])}
         records.append(record)
     records[0]["paper"] = {"step_ms": percentiles(paper)}
     records[0]["ort_default"] = {"step_ms": percentiles(default)}

@@ -107,14 +107,16 @@ def test_the_int8_area_setting_quantizes_the_area_model(tmp_path):
     from benchmarks.bench import EDGE_RUN, EXPLORE, bench_model
     from edge.metadata import read_metadata
 
-    setting = next(setting for setting in EXPLORE if setting.filter == "area" and setting.int8)
+    two, one = (setting for setting in EXPLORE if setting.filter == "area" and setting.int8)
     model = export_untrained("early-lstm", tmp_path, 2)
     args = Namespace(steps=10, rounds=1, baseline_steps=4, paced_frames=6)
-    (_, record), _ = bench_model("early-lstm", model, [EDGE_RUN, setting], args)
+    (_, record, single), _ = bench_model("early-lstm", model, [EDGE_RUN, two, one], args)
     int8 = read_metadata(tmp_path / "early-lstm-area.int8.onnx")
     assert int8.frame.filter == "area" and int8.precision == "int8"
     assert record["filter"] == "area" and record["int8_steering_max_abs_error_rad"] < 1e-2
     assert record["macs_int8"] > 0.5 * record["macs"]  # the inner convolutions run in int8
+    # the preprocessing alone is measured again where the session options differ
+    assert (two.threads, one.threads) == (2, 1) and "preprocess" in record and "preprocess" in single
 
 
 def test_another_first_setting_is_the_one_measured_against_the_baselines(tmp_path):
