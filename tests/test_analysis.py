@@ -323,6 +323,24 @@ def tiny_rgb_checkpoint(tmp_path):
     return save_checkpoint(tmp_path / "tiny.pt", model, facts={"frame_spec": spec.to_dict()})
 
 
+def test_the_study_drives_each_model_in_int8_too(tmp_path):
+    pytest.importorskip("pybullet")
+    from edge.analysis.__main__ import main
+    from edge.metadata import read_metadata
+
+    checkpoint = tiny_rgb_checkpoint(tmp_path)
+    frames = np.random.default_rng(0).integers(0, 256, (8, 96, 128, 3), np.uint8)
+    np.savez(tmp_path / "calibration.npz", rgb=frames)
+    out = tmp_path / "study"
+    argv = [str(checkpoint), "--out", str(out), "--laps", "0.01", "--conditions", "clean"]
+    assert main(["closed-loop", *argv, "--int8", str(tmp_path / "missing.npz")]) == 2
+    assert main(["closed-loop", *argv, "--int8", str(tmp_path / "calibration.npz")]) == 0
+    assert read_metadata(out / "tiny-int8.onnx").precision == "int8"
+    assert (out / "table.md").read_text().splitlines()[0] == "| condition | tiny | tiny-int8 |"
+    runs = json.loads((out / "study.json").read_text())
+    assert sorted(run["model"] for run in runs) == ["tiny", "tiny-int8"]
+
+
 def test_the_study_drives_as_ray_tasks(tmp_path):
     pytest.importorskip("pybullet")
     pytest.importorskip("ray")

@@ -106,6 +106,9 @@ def closed_loop(args) -> int:
     for path in checkpoints + ([args.lidar] if args.lidar else []):
         if not path.is_file():
             raise AnalysisError(f"{path}: no such file")
+    for path in args.int8 or []:
+        if not path.exists():
+            raise AnalysisError(f"--int8 {path}: no such episode or .npz file")
     conditions = CONDITIONS + (DROPS_CURVE if args.drops_curve else ())
     if args.conditions:
         everything = CONDITIONS + DROPS_CURVE
@@ -117,7 +120,9 @@ def closed_loop(args) -> int:
     if args.on_unseen_layouts:
         conditions += tuple(c for c in on_unseen_layouts(conditions) if c not in conditions)
     try:
-        report = run_study(checkpoints, args.out, args.laps, args.duty, args.lidar, conditions, args.ray)
+        report = run_study(
+            checkpoints, args.out, args.laps, args.duty, args.lidar, conditions, args.ray, args.int8
+        )
     except StudyError as error:
         raise AnalysisError(str(error)) from None
     print(f"wrote {report}")
@@ -186,6 +191,13 @@ def main(argv: list[str] | None = None) -> int:
         "--drops-curve",
         action="store_true",
         help="also drive at 25, 20, 15, 10 of 30 fps (a curve in the report)",
+    )
+    command.add_argument(
+        "--int8",
+        type=Path,
+        nargs="+",
+        metavar="CALIBRATION",
+        help="also drive each model's int8 export, calibrated on these episodes or .npz files",
     )
     command.add_argument(
         "--on-unseen-layouts",

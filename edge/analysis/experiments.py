@@ -14,6 +14,7 @@ attention figures (VisualBackProp, clean and noisy).
 
 from __future__ import annotations
 
+import itertools
 import json
 import signal
 from dataclasses import dataclass
@@ -248,12 +249,16 @@ def run_study(
     lidar: Path | None = None,
     conditions=CONDITIONS,
     ray_address: str | None = None,
+    int8_calibration: list[Path] | None = None,
 ) -> Path:
     """Drives every model in every condition (one after another, or as Ray tasks with
-    `ray_address`: `local`, `auto` or `host:port`, as edge-sweep), then writes the report."""
+    `ray_address`: `local`, `auto` or `host:port`, as edge-sweep), then writes the report.
+    With `int8_calibration` (episodes or .npz files, as `edge-export --calibration`) each
+    model is also driven as its int8 export, named `<name>-int8`."""
     from edge.baselines.tinylidarnet import OnnxLidarPolicy, drive_lidar
     from edge.sim.track import Track
     from export.onnx_export import export_checkpoint
+    from export.quantize import quantize_model
 
     out = out.resolve()  # Ray workers start elsewhere
     out.mkdir(parents=True, exist_ok=True)
@@ -280,12 +285,20 @@ def run_study(
         onnx = out / f"{name}.onnx"
         if not onnx.exists():
             export_checkpoint(checkpoint, onnx)
-        for condition, track, overrides in conditions:
-            if (name, condition) in done:
-                runs.append(done[(name, condition)])
+        models = [(name, onnx)]
+        if int8_calibration:
+            int8 = out / f"{name}-int8.onnx"
+            if not int8.exists():
+                quantized = quantize_model(onnx, int8, int8_calibration)
+                print(f"{int8.name}: {quantized}")
+            models.append((f"{name}-int8", int8))
+            names.append(f"{name}-int8")
+        for (model, path), (condition, track, overrides) in itertools.product(models, conditions):
+            if (model, condition) in done:
+                runs.append(done[(model, condition)])
             else:
                 where = track_file(out, condition, track)
-                jobs.append((onnx, name, condition, where, laps, duty, dict(overrides), out))
+                jobs.append((path, model, condition, where, laps, duty, dict(overrides), out))
     for run in _drive_all(jobs, ray_address):
         runs.append(run)
         save()
@@ -447,7 +460,7 @@ def outcome_table(runs: list[Run], names: list[str], conditions: list[str], laps
         cells = []
         for name in names:
             cell = _cell(by[(name, condition)], laps) if (name, condition) in by else "—"
-            paper = paper_outcome(name, condition)
+            paper = paper_outcome(name.removesuffix("-int8"), condition)  # the same architecture
             cells.append(f"{cell} ({paper})" if paper else cell)
         lines.append(f"| {condition} | " + " | ".join(cells) + " |")
     return lines
