@@ -506,7 +506,7 @@ def summary(records: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot(latencies: dict[str, np.ndarray], path: Path) -> None:
+def plot(latencies: dict[str, np.ndarray], path: Path, setting: str = EDGE_RUN.name) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -519,7 +519,7 @@ def plot(latencies: dict[str, np.ndarray], path: Path) -> None:
     axis.axhline(1000 / 30, color="tab:red", linestyle="--", linewidth=1, label="33.3 ms (30 fps)")
     axis.axhline(1000 / 60, color="tab:orange", linestyle=":", linewidth=1, label="16.7 ms (60 fps)")
     axis.set_ylabel("end-to-end latency per step (ms)")
-    axis.set_title("edge-run loop, mocked devices (whiskers p1–p99)")
+    axis.set_title(f"edge-run loop, mocked devices, {setting} (whiskers p1–p99)")
     axis.legend(loc="upper left", fontsize=8)
     figure.tight_layout()
     figure.savefig(path, dpi=120)
@@ -662,7 +662,7 @@ def main(argv: list[str] | None = None) -> int:
     table = markdown(records, cpu)
     (args.out / "results.md").write_text(table)
     (args.out / "summary.md").write_text(summary(records))
-    plot(latencies, args.out / "latency.png")
+    plot(latencies, args.out / "latency.png", args.setting)
     print(table)
     print(f"wrote results.json, results.md, summary.md and latency.png in {args.out}")
     return 0
