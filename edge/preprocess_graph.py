@@ -315,9 +315,9 @@ def _rgb_area(b: _Builder, spec: FrameSpec, planar: bool) -> str:
     h, w, n = spec.model_height, spec.model_width, spec.downscale**2
     sums = _box_row_pass(b, b.reshape("rgb", [spec.raw_height, spec.raw_width * 3]), spec, 3)
     sums = _box_column_pass(b, b.op("Cast", [sums], to=TensorProto.FLOAT), spec)  # [h, 3w]
-    # Round half up in one node: QuantizeLinear rounds (sum + 1/4) / n half to even, and the
-    # quarter moves every tie (a multiple of 1/2) up and nothing else across one (other
-    # fractions are at least 1/(2n) from 1/2, 1/4n is far above float32 error here).
+    # Round half up in one node: QuantizeLinear rounds half to even; (sum + 1/4) / n lifts an
+    # exact half by 1/(4n) and leaves every other mean on its side of the half (it is at least
+    # 1/(2n) away); 1/(4n) is far above float32's error at these magnitudes.
     mean = b.op(
         "QuantizeLinear",
         [b.op("Add", [sums, b.const(np.float32(0.25))]), b.const(np.float32(n)), b.const(np.uint8(0))],
