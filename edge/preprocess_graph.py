@@ -322,10 +322,11 @@ def _rgb_area(b: _Builder, spec: FrameSpec, planar: bool) -> str:
         "QuantizeLinear",
         [b.op("Add", [sums, b.const(np.float32(0.25))]), b.const(np.float32(n)), b.const(np.uint8(0))],
     )
-    small = b.reshape(mean, [h, w, 3])
-    if planar:
-        small = b.transpose(small, [2, 0, 1])
-    return b.op("Reshape", [small, b.const(np.array(_rgb_shape(spec, planar), np.int64))], RGB_SMALL)
+    small = b.op("Reshape", [mean, b.const(np.array([1, h, w, 3], np.int64))], None if planar else RGB_SMALL)
+    # Planar by one 4-D transpose: onnxruntime's layout optimizer cancels it against its own
+    # channels-last transposes cleanly (a 3-D one before the reshape left the network's input
+    # scaling on a [h, w, 1, 3] tensor, where its `Div` took 0.5 ms instead of 0.04).
+    return b.op("Transpose", [small], RGB_SMALL, perm=[0, 3, 1, 2]) if planar else small
 
 
 def _depth_area(b: _Builder, spec: FrameSpec) -> str:

@@ -8,6 +8,7 @@ import json
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import numpy as np
 import onnx
@@ -310,6 +311,34 @@ def optimized_ops(path, tmp_path) -> list[str]:
     options.optimized_model_filepath = str(tmp_path / "optimized.onnx")
     ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
     return [node.op_type for node in onnx.load(options.optimized_model_filepath).graph.node]
+
+
+def division_inputs(path, tmp_path) -> list[tuple[str, list[int]]]:
+    """The name and first input's shape of each `Div` onnxruntime runs in one step of `path`."""
+    options = ort.SessionOptions()
+    options.enable_profiling, options.profile_file_prefix = True, str(tmp_path / "profile")
+    session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    policy = OnnxPolicy(path)
+    rgb, depth = next(synthetic_frames(policy.metadata.frame, 1))
+    feeds = {spec.input: np.zeros(spec.shape, np.float32) for spec in policy.metadata.state}
+    session.run(None, {**feeds, **frame_feeds(rgb, depth, {i.name for i in session.get_inputs()})})
+    events = json.loads(Path(session.end_profiling()).read_text())
+    return [
+        (event["name"], next(iter(event["args"]["input_type_shape"][0].values())))
+        for event in events
+        if event.get("cat") == "Node" and event["args"].get("op_name") == "Div"
+    ]
+
+
+@pytest.mark.parametrize("spec", [HALF, dataclasses.replace(HALF, filter="area")], ids=["lanczos", "area"])
+def test_the_network_scales_its_frames_batch_first(tmp_path, intrinsics, spec):
+    """onnxruntime's layout optimizer moves its channels-last transposes into the preprocessing;
+    once it left ZACN's input scaling on a [h, w, 1, 3] tensor, where a `Div` by 255 took
+    0.5 ms instead of 0.04 (docs/benchmarks.md)."""
+    path = tmp_path / "zacn.onnx"
+    export_checkpoint(checkpoint(tmp_path, "zacn-lstm", intrinsics, spec=spec), path, parity_steps=2)
+    network = [(name, shape) for name, shape in division_inputs(path, tmp_path) if "preprocess/" not in name]
+    assert network and all(shape[0] == 1 for _, shape in network), network
 
 
 @pytest.mark.parametrize("architecture, heads", [("early-lstm", 1), ("late-cfc", 2)])
