@@ -216,22 +216,34 @@ class Vesc:
         (or, when given, the ERPM); zero duty otherwise. The Command sent, or None while the
         port is down. For calibration, which sets positions before there is a mapping."""
         with self._lock:
-            if self._guard is not None and self._guard.fired != self._guard_fired_seen:
-                self._guard_fired_seen = self._guard.fired
-                self._latch("the guard stopped the car: edge-run was frozen")
+            now = self.clock()
+            tail = encode_servo(servo)
+            if self.values_period_s and now >= self._next_values_s:
+                tail += REQUEST_VALUES
+                self._next_values_s = now + self.values_period_s
+            # A driving command is encoded before the last checks, so that as little as can be
+            # lies between them and the write: a process frozen there (SIGSTOP, a stalled VM)
+            # wakes up to send what it had decided before the guard stopped the car.
+            drive = (encode_erpm(erpm) if erpm else encode_duty(duty)) + tail if moving else b""
+            self._heed_guard()
             moving = moving and self._may_move and not self._refused
             duty, erpm = (duty, erpm) if moving else (0.0, 0.0)
-            payload = encode_erpm(erpm) if erpm else encode_duty(duty)
-            payload += encode_servo(servo)
-            now = self.clock()
-            if self.values_period_s and now >= self._next_values_s:
-                payload += REQUEST_VALUES
-                self._next_values_s = now + self.values_period_s
-            if not self._write(payload):
+            if not self._write(drive if moving else encode_duty(0.0) + tail):
                 return None
+            if moving and self._heed_guard():  # it fired while the command was on its way out
+                self._write(self._stop_bytes, force=True)
+                moving, duty, erpm = False, 0.0, 0.0
             self.last_command_s = now
             self.stopped = not moving
         return Command(servo=servo, duty=duty, erpm=erpm, time_s=now)
+
+    def _heed_guard(self) -> bool:
+        """Latches the stop when the guard process stopped the car since we last looked."""
+        if self._guard is None or self._guard.fired == self._guard_fired_seen:
+            return False
+        self._guard_fired_seen = self._guard.fired
+        self._latch("the guard stopped the car: edge-run was frozen")
+        return True
 
     def stop(self, reason: str = "stop") -> bool:
         """The stop bytes, now; latched: nothing moves the car until `allow_motion`. True when

@@ -117,9 +117,14 @@ MUTATIONS = (
     ),
     Mutation(
         "after the guard stopped the car, no command moves it",
-        "runtime/vesc.py", '                self._latch("the guard stopped the car: edge-run was frozen")\n',
-        "                pass\n",
+        "runtime/vesc.py", '        self._latch("the guard stopped the car: edge-run was frozen")\n',
+        "        pass\n",
         (VESC + "test_after_the_guard_stopped_the_car_no_command_moves_it",),
+    ),
+    Mutation(
+        "a command that crossed the guard's stop is followed by a stop",
+        "runtime/vesc.py", "            if moving and self._heed_guard():", "            if False:",
+        (VESC + "test_a_command_that_crossed_the_guards_stop_is_followed_by_a_stop",),
     ),
     Mutation(
         "every stop latches",

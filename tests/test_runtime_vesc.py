@@ -139,6 +139,35 @@ def test_after_the_guard_stopped_the_car_no_command_moves_it(wire):
         assert not vesc.allow_motion(vesc.stops - 1) and vesc.drive(0.0, moving=True).duty == 0.0
 
 
+def test_a_command_that_crossed_the_guards_stop_is_followed_by_a_stop(wire):
+    """Frozen between its last check and the write, edge-run wakes up to send a driving command
+    after the guard's stop: it looks again once the bytes are out, and stops the car behind it."""
+    import struct
+
+    with Vesc(wire.port, SteeringSettings(), SpeedSettings(duty=0.1), guard_stale_ms=100) as vesc:
+        vesc.allow_motion(vesc.stops)
+        guard, write = vesc._guard, vesc._write
+
+        def write_then_the_guard_fires(payload, force=False):
+            delivered = write(payload, force)
+            if payload != vesc._stop_bytes:
+                struct.pack_into("<I", guard._shared, 0, guard.fired + 1)  # as the guard counts a stop
+            return delivered
+
+        vesc._write = write_then_the_guard_fires
+        assert vesc.drive(0.0, moving=True).duty == 0.0  # what reached the car in the end
+        assert vesc.last_stop_reason == "the guard stopped the car: edge-run was frozen"
+        assert not vesc.may_move and vesc.stopped
+
+        def after_the_command(w) -> list[float]:
+            duties = [duty for _, duty in w.of("duty")]
+            moving = [i for i, duty in enumerate(duties) if duty > 0]
+            return duties[moving[0] + 1 :] if moving else []
+
+        assert wire.wait_for(lambda w: len(after_the_command(w)) >= 1, 1.0)
+        assert after_the_command(wire)[0] == 0.0  # the stop, right behind it
+
+
 def test_a_second_holder_of_the_port_is_refused_by_name(wire):
     with open_vesc(wire):
         with pytest.raises(ActuatorError, match="is held by another program"):
