@@ -224,17 +224,17 @@ class Vesc:
             # A driving command is encoded before the last checks, so that as little as can be
             # lies between them and the write: a process frozen there (SIGSTOP, a stalled VM)
             # wakes up to send what it had decided before the guard stopped the car.
-            drive = (encode_erpm(erpm) if erpm else encode_duty(duty)) + tail if moving else b""
+            drive = ((encode_erpm(erpm) if erpm else encode_duty(duty)) + tail) if moving else b""
             self._heed_guard()
             moving = moving and self._may_move and not self._refused
             duty, erpm = (duty, erpm) if moving else (0.0, 0.0)
             if not self._write(drive if moving else encode_duty(0.0) + tail):
                 return None
+            stopped = not moving
             if moving and self._heed_guard():  # it fired while the command was on its way out
-                self._write(self._stop_bytes, force=True)
-                moving, duty, erpm = False, 0.0, 0.0
+                stopped, duty, erpm = self._write(self._stop_bytes, force=True), 0.0, 0.0
             self.last_command_s = now
-            self.stopped = not moving
+            self.stopped = stopped  # the last bytes that reached the port were a stop
         return Command(servo=servo, duty=duty, erpm=erpm, time_s=now)
 
     def _heed_guard(self) -> bool:

@@ -318,9 +318,9 @@ def division_inputs(path, tmp_path) -> list[tuple[str, list[int]]]:
     options = ort.SessionOptions()
     options.enable_profiling, options.profile_file_prefix = True, str(tmp_path / "profile")
     session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-    policy = OnnxPolicy(path)
-    rgb, depth = next(synthetic_frames(policy.metadata.frame, 1))
-    feeds = {spec.input: np.zeros(spec.shape, np.float32) for spec in policy.metadata.state}
+    metadata = read_metadata(path)
+    rgb, depth = next(synthetic_frames(metadata.frame, 1))
+    feeds = {spec.input: np.zeros(spec.shape, np.float32) for spec in metadata.state}
     session.run(None, {**feeds, **frame_feeds(rgb, depth, {i.name for i in session.get_inputs()})})
     events = json.loads(Path(session.end_profiling()).read_text())
     return [
