@@ -302,24 +302,29 @@ def preprocess_alone(uses_depth: bool, steps: int, setting: Setting = EDGE_RUN) 
     return times[min(WARMUP_STEPS, steps // 10) :]
 
 
+def _matmul_session(op: str, a: np.ndarray, b: np.ndarray, options: ort.SessionOptions):
+    """An onnxruntime session of one matmul, `a` fed and `b` a constant."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    kind = TensorProto.FLOAT if op == "MatMul" else TensorProto.INT32
+    graph = helper.make_graph(
+        [helper.make_node(op, ["a", "b"], ["c"])],
+        "matmul",
+        [helper.make_tensor_value_info("a", helper.np_dtype_to_tensor_dtype(a.dtype), list(a.shape))],
+        [helper.make_tensor_value_info("c", kind, [a.shape[0], b.shape[1]])],
+        [numpy_helper.from_array(b, "b")],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    return ort.InferenceSession(model.SerializeToString(), options)
+
+
 def machine_peaks(threads: int = ModelSettings.threads) -> dict[str, float]:
     """What this CPU does at best, with the library the models run on: a large float32 and a
     large uint8 × int8 matmul in onnxruntime, and a 64 MB memory copy."""
-    from onnx import TensorProto, helper, numpy_helper
-
     size, rng = 1024, np.random.default_rng(0)
 
     def matmul_rate(op: str, a: np.ndarray, b: np.ndarray) -> float:
-        kind = TensorProto.FLOAT if op == "MatMul" else TensorProto.INT32
-        graph = helper.make_graph(
-            [helper.make_node(op, ["a", "b"], ["c"])],
-            "peak",
-            [helper.make_tensor_value_info("a", helper.np_dtype_to_tensor_dtype(a.dtype), list(a.shape))],
-            [helper.make_tensor_value_info("c", kind, [size, size])],
-            [numpy_helper.from_array(b, "b")],
-        )
-        model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-        session = ort.InferenceSession(model.SerializeToString(), session_options(threads))
+        session = _matmul_session(op, a, b, session_options(threads))
         for _ in range(3):
             session.run(None, {"a": a})
         best = min(_seconds(lambda: session.run(None, {"a": a})) for _ in range(10))
@@ -336,6 +341,18 @@ def machine_peaks(threads: int = ModelSettings.threads) -> dict[str, float]:
         ),
         "copy_gbps": 2 * source.nbytes / copy_s / 1e9,  # read and write
     }
+
+
+def constant_job(steps: int, setting: Setting = EDGE_RUN) -> list[float]:
+    """One and the same float32 matmul ([128, 1024] × [1024, 1024]: 268 MFLOP, about a step here), timed
+    `steps` times with the setting's session options (ms per call): how far this machine alone
+    spreads a job that never changes. Timed in the same turns as the loop, its p99 / p50 is
+    the yardstick for a step's tail: a step cannot spread less than the machine under it."""
+    rng = np.random.default_rng(1)
+    a, b = rng.random((128, 1024), np.float32), rng.random((1024, 1024), np.float32)
+    session = _matmul_session("MatMul", a, b, session_options(setting.threads, setting.spinning))
+    times = [1e3 * _seconds(lambda: session.run(None, {"a": a})) for _ in range(steps)]
+    return times[min(WARMUP_STEPS, steps // 10) :]
 
 
 def _seconds(call) -> float:
@@ -430,11 +447,13 @@ def roofline_table(records: list[dict]) -> list[str]:
         f"float32 matmul {peaks['float32_gflops']:.0f} GFLOP/s, "
         f"uint8×int8 matmul {peaks['int8_gops']:.0f} GOP/s, memory copy {peaks['copy_gbps']:.1f} GB/s. "
         "The floor is the larger of the compute and the memory time the step's work needs at those "
-        "peaks; `preprocess` is the preprocessing graph alone.",
+        "peaks; `preprocess` is the preprocessing graph alone. The tail: `constant job` is one "
+        "and the same float32 matmul (268 MFLOP) timed in the same turns as the loop, so its p99 / p50 "
+        "is how far this machine alone spreads a job that never changes.",
         "",
         "| model | MMAC (int8) | MB read | preprocess p50 | infer p50 | GOP/s | GB/s | compute floor "
-        "| memory floor | floor | × floor |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| memory floor | floor | × floor | e2e p99 / p50 | constant job p99 / p50 |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         roof, infer = r["roofline"], r["memory"]["infer_ms"]["p50"]
@@ -443,9 +462,20 @@ def roofline_table(records: list[dict]) -> list[str]:
             f"| {r['model']} | {r['macs'] / 1e6:.0f} ({r['macs_int8'] / 1e6:.0f}) | {r['bytes'] / 1e6:.2f} "
             f"| {preprocess:.2f} | {infer:.2f} | {roof['gops']:.1f} | {roof['gbps']:.2f} "
             f"| {roof['compute_floor_ms']:.2f} | {roof['memory_floor_ms']:.2f} | {roof['floor_ms']:.2f} "
-            f"| {infer / roof['floor_ms']:.1f} |"
+            f"| {infer / roof['floor_ms']:.1f} | {spread(r['memory']['total_ms']):.2f} "
+            f"| {spread(r['constant_job']['step_ms']):.2f} |"
         )
     return lines
+
+
+def spread(times: dict[str, float]) -> float:
+    """p99 / p50: how far the tail lies from the middle."""
+    return times["p99"] / times["p50"]
+
+
+def _span(values) -> str:
+    low, high = min(values := list(values)), max(values)
+    return f"{low:.2f}" if f"{low:.2f}" == f"{high:.2f}" else f"{low:.2f}–{high:.2f}"
 
 
 def dashboard_cost(records: list[dict]) -> list[str]:
@@ -503,6 +533,13 @@ def summary(records: list[dict]) -> str:
             f"| {r['model'].upper()} | {preprocess:.2f} | {loop['p50']:.2f} | {loop['p99']:.2f} "
             f"| {r['memory']['fps']:.0f} | {paper:.1f} | {paper / loop['p50']:.1f} | {drops} |"
         )
+    jobs = [r["constant_job"]["step_ms"] for r in firsts]
+    lines += [
+        "",
+        f"The machine's own spread, in the same turns: a constant job (a float32 matmul, p50 "
+        f"{_span(job['p50'] for job in jobs)} ms) had p99 / p50 {_span(map(spread, jobs))}; the loop's "
+        f"e2e p99 / p50 was {_span(spread(r['memory']['total_ms']) for r in firsts)}.",
+    ]
     return "\n".join(lines) + "\n"
 
 
@@ -546,7 +583,7 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> t
             models[setting.name], report = int8_variant(models[setting.name], 16)
             int8_errors[setting.name] = report.steering_max_abs_error_rad
     chunks = {setting.name: [] for setting in settings}
-    paper, default = [], []
+    paper, default, constant = [], [], []
 
     # The preprocessing alone, once per filter and session options the settings use (with the
     # first setting that uses them), in the same turns.
@@ -565,6 +602,7 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> t
         default += default_session_baseline(path, baseline_steps)
         for key in preprocess:
             preprocess[key] += preprocess_alone(uses_depth, steps, first[key])
+        constant += constant_job(steps, settings[0])
     records = []
     for setting in settings:
         macs = count_macs(models[setting.name])
@@ -587,6 +625,7 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> t
         records.append(record)
     records[0]["paper"] = {"step_ms": percentiles(paper)}
     records[0]["ort_default"] = {"step_ms": percentiles(default)}
+    records[0]["constant_job"] = {"step_ms": percentiles(constant)}
     return records, np.concatenate([chunk["rows"]["total_ms"] for chunk in chunks[settings[0].name]])
 
 
