@@ -303,12 +303,11 @@ def _box_row_pass(b: _Builder, x: str, spec: FrameSpec, channels: int) -> str:
 
 def _box_column_pass(b: _Builder, x: str, spec: FrameSpec) -> str:
     """Block sums down the rows of float `x` ([H, columns], integer-valued) → [h, columns]:
-    one batched matmul of [q, q × factor] ones over pieces of q outputs."""
+    a `ReduceSum` over each block's rows (exact: every sum stays below 2²⁴; it ran 25–30 %
+    faster than a batched matmul of ones, docs/benchmarks.md)."""
     f, h = spec.downscale, spec.model_height
-    q = _largest_divisor(h, 16 // f)
-    taps = np.kron(np.eye(q, dtype=np.float32), np.ones((1, f), np.float32))
-    out = b.op("MatMul", [b.const(taps, "taps"), b.reshape(x, [h // q, q * f, -1])])
-    return b.reshape(out, [h, -1])
+    axis = b.const(np.array([1], np.int64), "axis")
+    return b.op("ReduceSum", [b.reshape(x, [h, f, -1]), axis], keepdims=0)
 
 
 def _rgb_area(b: _Builder, spec: FrameSpec, planar: bool) -> str:
