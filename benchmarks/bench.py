@@ -346,8 +346,8 @@ def machine_peaks(threads: int = ModelSettings.threads) -> dict[str, float]:
 def constant_job(steps: int, setting: Setting = EDGE_RUN) -> list[float]:
     """One and the same float32 matmul ([128, 1024] × [1024, 1024]: 268 MFLOP, about a step here), timed
     `steps` times with the setting's session options (ms per call): how far this machine alone
-    spreads a job that never changes. Timed in the same turns as the loop, its p99 / p50 is
-    the yardstick for a step's tail: a step cannot spread less than the machine under it."""
+    stretches the tail of a job that never changes. Timed in the same turns as the loop, its
+    p99 − p50 is the yardstick for a step's: a step's tail can hardly be shorter than that."""
     rng = np.random.default_rng(1)
     a, b = rng.random((128, 1024), np.float32), rng.random((1024, 1024), np.float32)
     session = _matmul_session("MatMul", a, b, session_options(setting.threads, setting.spinning))
@@ -448,12 +448,12 @@ def roofline_table(records: list[dict]) -> list[str]:
         f"uint8×int8 matmul {peaks['int8_gops']:.0f} GOP/s, memory copy {peaks['copy_gbps']:.1f} GB/s. "
         "The floor is the larger of the compute and the memory time the step's work needs at those "
         "peaks; `preprocess` is the preprocessing graph alone. The tail: `constant job` is one "
-        "and the same float32 matmul (268 MFLOP) timed in the same turns as the loop, so its p99 / p50 "
-        "is how far this machine alone spreads a job that never changes.",
+        "and the same float32 matmul (268 MFLOP) timed in the same turns as the loop, so its p99 − p50 "
+        "is how far this machine alone stretches the tail of a job that never changes.",
         "",
         "| model | MMAC (int8) | MB read | preprocess p50 | infer p50 | GOP/s | GB/s | compute floor "
-        "| memory floor | floor | × floor | e2e p99 / p50 | constant job p99 / p50 |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| memory floor | floor | × floor | e2e p99 − p50 | constant job p50 | constant job p99 − p50 |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         roof, infer = r["roofline"], r["memory"]["infer_ms"]["p50"]
@@ -462,15 +462,15 @@ def roofline_table(records: list[dict]) -> list[str]:
             f"| {r['model']} | {r['macs'] / 1e6:.0f} ({r['macs_int8'] / 1e6:.0f}) | {r['bytes'] / 1e6:.2f} "
             f"| {preprocess:.2f} | {infer:.2f} | {roof['gops']:.1f} | {roof['gbps']:.2f} "
             f"| {roof['compute_floor_ms']:.2f} | {roof['memory_floor_ms']:.2f} | {roof['floor_ms']:.2f} "
-            f"| {infer / roof['floor_ms']:.1f} | {spread(r['memory']['total_ms']):.2f} "
-            f"| {spread(r['constant_job']['step_ms']):.2f} |"
+            f"| {infer / roof['floor_ms']:.1f} | {tail(r['memory']['total_ms']):.2f} "
+            f"| {r['constant_job']['step_ms']['p50']:.2f} | {tail(r['constant_job']['step_ms']):.2f} |"
         )
     return lines
 
 
-def spread(times: dict[str, float]) -> float:
-    """p99 / p50: how far the tail lies from the middle."""
-    return times["p99"] / times["p50"]
+def tail(times: dict[str, float]) -> float:
+    """p99 − p50 (ms): how far the tail lies beyond the middle."""
+    return times["p99"] - times["p50"]
 
 
 def _span(values) -> str:
@@ -536,9 +536,9 @@ def summary(records: list[dict]) -> str:
     jobs = [r["constant_job"]["step_ms"] for r in firsts]
     lines += [
         "",
-        f"The machine's own spread, in the same turns: a constant job (a float32 matmul, p50 "
-        f"{_span(job['p50'] for job in jobs)} ms) had p99 / p50 {_span(map(spread, jobs))}; the loop's "
-        f"e2e p99 / p50 was {_span(spread(r['memory']['total_ms']) for r in firsts)}.",
+        f"The machine's own tail, in the same turns: a constant job (a float32 matmul, p50 "
+        f"{_span(job['p50'] for job in jobs)} ms) had p99 − p50 = {_span(map(tail, jobs))} ms; the "
+        f"loop's e2e p99 − p50 was {_span(tail(r['memory']['total_ms']) for r in firsts)} ms.",
     ]
     return "\n".join(lines) + "\n"
 

@@ -61,15 +61,16 @@ def test_quick_run_writes_json_table_and_plot(tmp_path, capsys):
     assert record["paced_30"]["offered_fps"] == 30 and record["paced_30"]["drops"] >= 0
     assert record["paced_30"]["frame_to_command_ms"]["p50"] >= record["paced_30"]["total_ms"]["p50"]
     assert record["paper"]["step_ms"]["p50"] > 0 and record["ort_default"]["step_ms"]["p50"] > 0
-    constant = record["constant_job"]["step_ms"]  # the machine's own spread, in the same turns
+    constant = record["constant_job"]["step_ms"]  # the machine's own tail, in the same turns
     assert 0 < constant["p50"] <= constant["p99"] <= constant["max"]
     assert (tmp_path / "latency.png").stat().st_size > 1000
     table = (tmp_path / "results.md").read_text()
-    assert "| early-lstm |" in table and "| e2e p99 / p50 | constant job p99 / p50 |" in table
+    assert "| early-lstm |" in table
+    assert "| e2e p99 − p50 | constant job p50 | constant job p99 − p50 |" in table
     summary = (tmp_path / "summary.md").read_text()
-    spread = constant["p99"] / constant["p50"]
     assert "| EARLY-LSTM |" in summary
-    assert f"p50 {constant['p50']:.2f} ms) had p99 / p50 {spread:.2f};" in summary
+    excess = constant["p99"] - constant["p50"]
+    assert f"p50 {constant['p50']:.2f} ms) had p99 − p50 = {excess:.2f} ms;" in summary
 
 
 def test_pinning_puts_each_onnxruntime_worker_on_its_own_cpu_and_the_loop_gets_its_cores_back(tmp_path):
