@@ -271,7 +271,7 @@ def _depth(b: _Builder, spec: FrameSpec, filters: IntegerFilter) -> str:
     total = b.op("Add", [low, b.op("Mul", [high, b.const(np.float32(256.0))])])
     mean = b.op("Div", [total, b.op("Max", [weight, b.const(np.float32(1.0))])])
     usable = b.op("GreaterOrEqual", [weight, b.const(np.float32(filters.depth_valid_weight))])
-    depth = b.op("Where", [usable, b.op("Round", [mean]), b.const(np.float32(0.0))])
+    depth = b.op("Mul", [b.op("Round", [mean]), b.op("Cast", [usable], to=TensorProto.FLOAT)])  # not Where
     depth = b.op("Clip", [depth, b.const(np.float32(0.0)), b.const(np.float32(65535.0))])
     return b.op("Cast", [b.transpose(depth, [0, 2, 1])], DEPTH_SMALL, to=TensorProto.UINT16)
 
@@ -286,42 +286,39 @@ def _box_piece(spec: FrameSpec, channels: int) -> int:
     return _largest_divisor(spec.raw_height * spec.model_width, 64 // (spec.downscale * channels))
 
 
-def _box_row_pass(b: _Builder, x: str, spec: FrameSpec, channels: int) -> str:
-    """Block sums along the rows of `x` (uint8 [H, W × channels], channels interleaved) →
-    int32 [H, w × channels], interleaved too: pieces of q outputs, each one row of one matmul
-    (uint8 × int8 ones, exact). Pieces may span rows, as no block does (W is a multiple of
-    the factor)."""
+def _box_sums(b: _Builder, x: str, spec: FrameSpec, channels: int, inner: list[int]) -> str:
+    """Block sums of `x` (uint8 [H, W × channels], channels interleaved) as float
+    [1, h, *inner], `inner` any split of each block row's w × channels sums (interleaved too).
+
+    Along the rows, pieces of q outputs, each one row of one matmul (uint8 × int8 ones, exact;
+    pieces may span rows, as no block does: W is a multiple of the factor); down them, a
+    `ReduceSum` over each block's rows, exact as every sum stays below 2²⁴ (it ran 25–30 %
+    faster than a batched matmul of ones, docs/benchmarks.md). Shaped by one reshape between
+    the two, with no other: each node, even a free reshape, costs a few µs to run."""
     f, q = spec.downscale, _box_piece(spec, channels)
     taps = np.zeros((q * f, channels, q, channels), np.int8)
     for j in range(q):
         for c in range(channels):
             taps[j * f : (j + 1) * f, c, j, c] = 1
     pieces = b.reshape(x, [spec.raw_height * spec.model_width // q, q * f * channels])
-    sums = b.matmul_i32(pieces, taps.reshape(q * f * channels, q * channels))
-    return b.reshape(sums, [spec.raw_height, spec.model_width * channels])
-
-
-def _box_column_pass(b: _Builder, x: str, spec: FrameSpec) -> str:
-    """Block sums down the rows of float `x` ([H, columns], integer-valued) → [h, columns]:
-    a `ReduceSum` over each block's rows (exact: every sum stays below 2²⁴; it ran 25–30 %
-    faster than a batched matmul of ones, docs/benchmarks.md)."""
-    f, h = spec.downscale, spec.model_height
-    axis = b.const(np.array([1], np.int64), "axis")
-    return b.op("ReduceSum", [b.reshape(x, [h, f, -1]), axis], keepdims=0)
+    sums = b.op(
+        "Cast", [b.matmul_i32(pieces, taps.reshape(q * f * channels, q * channels))], to=TensorProto.FLOAT
+    )
+    blocks = b.reshape(sums, [1, spec.model_height, f, *inner])
+    return b.op("ReduceSum", [blocks, b.const(np.array([2], np.int64), "axis")], keepdims=0)
 
 
 def _rgb_area(b: _Builder, spec: FrameSpec, planar: bool) -> str:
-    h, w, n = spec.model_height, spec.model_width, spec.downscale**2
-    sums = _box_row_pass(b, b.reshape("rgb", [spec.raw_height, spec.raw_width * 3]), spec, 3)
-    sums = _box_column_pass(b, b.op("Cast", [sums], to=TensorProto.FLOAT), spec)  # [h, 3w]
+    w, n = spec.model_width, spec.downscale**2
+    sums = _box_sums(b, b.reshape("rgb", [spec.raw_height, spec.raw_width * 3]), spec, 3, [w, 3])
     # Round half up in one node: QuantizeLinear rounds half to even; (sum + 1/4) / n lifts an
     # exact half by 1/(4n) and leaves every other mean on its side of the half (it is at least
     # 1/(2n) away); 1/(4n) is far above float32's error at these magnitudes.
-    mean = b.op(
+    small = b.op(
         "QuantizeLinear",
         [b.op("Add", [sums, b.const(np.float32(0.25))]), b.const(np.float32(n)), b.const(np.uint8(0))],
-    )
-    small = b.op("Reshape", [mean, b.const(np.array([1, h, w, 3], np.int64))], None if planar else RGB_SMALL)
+        None if planar else RGB_SMALL,
+    )  # [1, h, w, 3]
     # Planar by one 4-D transpose: onnxruntime's layout optimizer cancels it against its own
     # channels-last transposes cleanly (a 3-D one before the reshape left the network's input
     # scaling on a [h, w, 1, 3] tensor, where its `Div` took 0.5 ms instead of 0.04).
@@ -330,22 +327,21 @@ def _rgb_area(b: _Builder, spec: FrameSpec, planar: bool) -> str:
 
 def _depth_area(b: _Builder, spec: FrameSpec) -> str:
     height, (h, w) = spec.raw_height, (spec.model_height, spec.model_width)
+    # Pixels in pieces of q (the last axis of everything below): low + 256 · high, exact below
+    # 2²⁴, is then a small matmul per piece (a matrix-vector product per pixel, or Split +
+    # Mul + Add, ran several times slower).
+    q = _largest_divisor(w, 8)
     # The Z16 frame's low and high bytes summed apart (exact), and the valid pixels counted.
-    sums = _box_row_pass(b, b.reshape("depth_bytes", [height, spec.raw_width * 2]), spec, 2)
-    sums = _box_column_pass(b, b.op("Cast", [sums], to=TensorProto.FLOAT), spec)  # [h, 2w]: low, high
-    # low + 256 · high, exact below 2²⁴, as a small matmul over pieces of q pixels (a
-    # matrix-vector product per pixel, or Split + Mul + Add, ran several times slower)
-    q = _largest_divisor(h * w, 8)
+    sums = _box_sums(b, b.reshape("depth_bytes", [height, spec.raw_width * 2]), spec, 2, [w // q, 2 * q])
     bytes_to_depth = np.kron(np.eye(q, dtype=np.float32), np.array([[1.0], [256.0]], np.float32))
-    total = b.op("MatMul", [b.reshape(sums, [h * w // q, 2 * q]), b.const(bytes_to_depth, "bytes")])
-    total = b.reshape(total, [h, w])
+    total = b.op("MatMul", [sums, b.const(bytes_to_depth, "bytes")])  # [1, h, w / q, q]
     valid = b.op("Cast", [b.op("Cast", ["depth"], to=TensorProto.BOOL)], to=TensorProto.UINT8)
-    count = _box_row_pass(b, b.reshape(valid, [height, spec.raw_width]), spec, 1)
-    weight = _box_column_pass(b, b.op("Cast", [count], to=TensorProto.FLOAT), spec)  # [h, w]
-    # An empty block's 0 / 0 is NaN, and Where drops it: usable blocks have ≥ 1 valid pixel.
-    mean = b.op("Round", [b.op("Div", [total, weight])])
+    weight = _box_sums(b, b.reshape(valid, [height, spec.raw_width]), spec, 1, [w // q, q])
+    # Blocks with fewer than half their pixels valid are multiplied by 0 (onnxruntime's `Where`
+    # with a scalar took 40 µs here, four elementwise nodes' worth); Max keeps 0 / 0 away.
+    mean = b.op("Round", [b.op("Div", [total, b.op("Max", [weight, b.const(np.float32(1.0))])])])
     usable = b.op("GreaterOrEqual", [weight, b.const(np.float32(DEPTH_VALID_WEIGHT * spec.downscale**2))])
-    depth = b.op("Where", [usable, mean, b.const(np.float32(0.0))])
+    depth = b.op("Mul", [mean, b.op("Cast", [usable], to=TensorProto.FLOAT)])
     return b.op("Cast", [b.reshape(depth, [1, h, w])], DEPTH_SMALL, to=TensorProto.UINT16)
 
 
