@@ -26,8 +26,8 @@ and transposes along the inner axis cost most. So:
 
 The `area` filter (block means) is the same idea with less to do: a block touches no
 neighbour, so each row pass is one matmul of ones over pieces of a few blocks, with no border
-or seam outputs and no reordering; RGB is rounded once, after the column pass, and depth's two
-bytes are added at model resolution.
+or seam outputs and no reordering, and each column pass a `ReduceSum`; RGB is rounded once,
+after the column pass, and depth's two bytes are added at model resolution.
 
 Every integer product stays exact on every x86 kernel: where one output column meets two
 adjacent bytes of one channel (the RGB vertical pass), taps are at most 64, so a pair of
