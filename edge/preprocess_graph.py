@@ -271,7 +271,8 @@ def _depth(b: _Builder, spec: FrameSpec, filters: IntegerFilter) -> str:
     total = b.op("Add", [low, b.op("Mul", [high, b.const(np.float32(256.0))])])
     mean = b.op("Div", [total, b.op("Max", [weight, b.const(np.float32(1.0))])])
     usable = b.op("GreaterOrEqual", [weight, b.const(np.float32(filters.depth_valid_weight))])
-    depth = b.op("Mul", [b.op("Round", [mean]), b.op("Cast", [usable], to=TensorProto.FLOAT)])  # not Where
+    # Unusable pixels multiplied by 0: onnxruntime's `Where` with a scalar is slower.
+    depth = b.op("Mul", [b.op("Round", [mean]), b.op("Cast", [usable], to=TensorProto.FLOAT)])
     depth = b.op("Clip", [depth, b.const(np.float32(0.0)), b.const(np.float32(65535.0))])
     return b.op("Cast", [b.transpose(depth, [0, 2, 1])], DEPTH_SMALL, to=TensorProto.UINT16)
 
