@@ -263,7 +263,12 @@ def paper_baseline(architecture: str, steps: int) -> list[float]:
             steering, state = model.step(torch.cat(channels)[None], state)
             float(steering[0])
             times.append((time.perf_counter() - start) * 1e3)
-    return times[min(WARMUP_STEPS, steps // 10) :]
+    return _steady(times)
+
+
+def _steady(times: list[float]) -> list[float]:
+    """The times without the first few calls: a session's first calls are slower."""
+    return times[min(WARMUP_STEPS, len(times) // 10) :]
 
 
 def default_session_baseline(model: Path, steps: int) -> list[float]:
@@ -280,7 +285,7 @@ def default_session_baseline(model: Path, steps: int) -> list[float]:
         start = time.perf_counter()
         session.run(None, feeds)
         times.append((time.perf_counter() - start) * 1e3)
-    return times[min(WARMUP_STEPS, steps // 10) :]
+    return _steady(times)
 
 
 def preprocess_alone(uses_depth: bool, steps: int, setting: Setting = EDGE_RUN) -> list[float]:
@@ -299,7 +304,7 @@ def preprocess_alone(uses_depth: bool, steps: int, setting: Setting = EDGE_RUN) 
         start = time.perf_counter()
         session.run(None, frames[index % len(frames)])
         times.append((time.perf_counter() - start) * 1e3)
-    return times[min(WARMUP_STEPS, steps // 10) :]
+    return _steady(times)
 
 
 def _matmul_session(op: str, a: np.ndarray, b: np.ndarray, options: ort.SessionOptions):
@@ -351,8 +356,7 @@ def constant_job(steps: int, setting: Setting = EDGE_RUN) -> list[float]:
     rng = np.random.default_rng(1)
     a, b = rng.random((128, 1024), np.float32), rng.random((1024, 1024), np.float32)
     session = _matmul_session("MatMul", a, b, session_options(setting.threads, setting.spinning))
-    times = [1e3 * _seconds(lambda: session.run(None, {"a": a})) for _ in range(steps)]
-    return times[min(WARMUP_STEPS, steps // 10) :]
+    return _steady([1e3 * _seconds(lambda: session.run(None, {"a": a})) for _ in range(steps)])
 
 
 def _seconds(call) -> float:

@@ -269,12 +269,19 @@ def _depth(b: _Builder, spec: FrameSpec, filters: IntegerFilter) -> str:
     planes = b.reshape(b.gather_rows(filtered, _inverse(np.concatenate(order))), [3, w, h])
     low, high, weight = b.op("Split", [planes, b.const(np.array([1, 1, 1], np.int64))], outputs=3, axis=0)
     total = b.op("Add", [low, b.op("Mul", [high, b.const(np.float32(256.0))])])
-    mean = b.op("Div", [total, b.op("Max", [weight, b.const(np.float32(1.0))])])
-    usable = b.op("GreaterOrEqual", [weight, b.const(np.float32(filters.depth_valid_weight))])
-    # Unusable pixels multiplied by 0: onnxruntime's `Where` with a scalar is slower.
-    depth = b.op("Mul", [b.op("Round", [mean]), b.op("Cast", [usable], to=TensorProto.FLOAT)])
+    depth = _valid_mean(b, total, weight, filters.depth_valid_weight)
     depth = b.op("Clip", [depth, b.const(np.float32(0.0)), b.const(np.float32(65535.0))])
     return b.op("Cast", [b.transpose(depth, [0, 2, 1])], DEPTH_SMALL, to=TensorProto.UINT16)
+
+
+def _valid_mean(b: _Builder, total: str, weight: str, least_weight: float) -> str:
+    """round(total / weight) where the valid pixels weigh at least `least_weight`, else 0: a
+    normalized convolution's depth. Unusable pixels are multiplied by 0 (onnxruntime's `Where`
+    with a scalar took 40 µs for 25 K values, four elementwise nodes' worth); Max keeps 0 / 0
+    away."""
+    mean = b.op("Round", [b.op("Div", [total, b.op("Max", [weight, b.const(np.float32(1.0))])])])
+    usable = b.op("GreaterOrEqual", [weight, b.const(np.float32(least_weight))])
+    return b.op("Mul", [mean, b.op("Cast", [usable], to=TensorProto.FLOAT)])
 
 
 def _largest_divisor(n: int, at_most: int) -> int:
@@ -338,11 +345,7 @@ def _depth_area(b: _Builder, spec: FrameSpec) -> str:
     total = b.op("MatMul", [sums, b.const(bytes_to_depth, "bytes")])  # [1, h, w / q, q]
     valid = b.op("Cast", [b.op("Cast", ["depth"], to=TensorProto.BOOL)], to=TensorProto.UINT8)
     weight = _box_sums(b, b.reshape(valid, [height, spec.raw_width]), spec, 1, [w // q, q])
-    # Blocks with fewer than half their pixels valid are multiplied by 0 (onnxruntime's `Where`
-    # with a scalar took 40 µs here, four elementwise nodes' worth); Max keeps 0 / 0 away.
-    mean = b.op("Round", [b.op("Div", [total, b.op("Max", [weight, b.const(np.float32(1.0))])])])
-    usable = b.op("GreaterOrEqual", [weight, b.const(np.float32(DEPTH_VALID_WEIGHT * spec.downscale**2))])
-    depth = b.op("Mul", [mean, b.op("Cast", [usable], to=TensorProto.FLOAT)])
+    depth = _valid_mean(b, total, weight, DEPTH_VALID_WEIGHT * spec.downscale**2)
     return b.op("Cast", [b.reshape(depth, [1, h, w])], DEPTH_SMALL, to=TensorProto.UINT16)
 
 

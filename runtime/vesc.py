@@ -41,6 +41,7 @@ READ_TIMEOUT_S = 0.1  # the reader thread's wait for the VESC's replies
 DRAIN_S = 0.2  # at close: how long the last bytes may take to leave
 BUSY_RETRY_S = 1.0  # at open: a previous edge-run's guard may hold the port for a moment
 REQUEST_VALUES = encode_request(GET_VALUES)
+ZERO_DUTY = encode_duty(0.0)  # sent with the servo on every step the car may not move
 SINK = "no VESC: commands recorded, not sent"
 
 
@@ -56,7 +57,7 @@ class Command:
 
 def stop_bytes(steering: SteeringSettings, speed: SpeedSettings) -> bytes:
     """Zero duty and the neutral servo; with `speed.stop = "brake"`, a brake current after."""
-    stop = encode_duty(0.0) + encode_servo(steering.neutral_servo)
+    stop = ZERO_DUTY + encode_servo(steering.neutral_servo)
     return stop + encode_brake(speed.brake_current_a) if speed.stop == "brake" else stop
 
 
@@ -228,7 +229,7 @@ class Vesc:
             self._heed_guard()
             moving = moving and self._may_move and not self._refused
             duty, erpm = (duty, erpm) if moving else (0.0, 0.0)
-            if not self._write(drive if moving else encode_duty(0.0) + tail):
+            if not self._write(drive if moving else ZERO_DUTY + tail):
                 return None
             stopped = not moving
             if moving and self._heed_guard():  # it fired while the command was on its way out
