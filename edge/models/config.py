@@ -6,11 +6,11 @@ from dataclasses import asdict, dataclass, fields
 
 from edge.camera import Intrinsics
 from edge.errors import EdgeError
+from edge.metadata import NORMALIZATIONS  # an exported model states it: the base owns the names
 
 EXTRACTORS = ("rgb", "early", "late", "dcn", "zacn")
 CORES = ("lstm", "ltc", "cfc", "lrc")
 ARCHITECTURES = tuple(f"{extractor}-{core}" for extractor in EXTRACTORS for core in CORES)
-NORMALIZATIONS = ("none", "minmax", "zscore", "both")
 ELASTANCES = ("asymmetric", "symmetric")
 # How ZACN gets its offsets (edge.models.zacn): "paper" as its text (metric depth of the whole
 # frame, the camera's intrinsics, every window), "authors" as their public code, "aligned" ours
