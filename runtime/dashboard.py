@@ -21,12 +21,15 @@ import hmac
 import io
 import ipaddress
 import json
+import os
 import secrets
+import selectors
 import socket
+import sys
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from http import HTTPStatus
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
 import numpy as np
@@ -35,8 +38,16 @@ from runtime.config import parse_address
 from runtime.errors import ConfigError
 
 PAGE = Path(__file__).with_name("dashboard.html")
-MAX_CLIENTS = 16
+MAX_CONNECTIONS = 128  # open at once; the oldest is closed to make room for a new one
+WORKERS = 4  # threads answering requests other than STOP
+QUEUED = 16  # requests waiting for a worker; more are answered 503 at once
 CONNECTION_S = 5.0  # a connection lives at most this long
+MAX_REQUEST_BYTES = 8192
+MAX_BODY_BYTES = 1024
+STATE_EVERY_S = 0.1  # /state is made at most this often, whoever asks
+# ARM guesses: after ARM_GUESSES wrong tokens within ARM_LOCKOUT_S, ARM is refused for ARM_LOCKOUT_S.
+ARM_GUESSES = 5
+ARM_LOCKOUT_S = 60.0
 PREVIEW_EVERY_S = 0.2  # at most 5 previews a second
 PREVIEW_WIDTH = 320
 SERIES_ROWS = 600  # 20 s at 30 fps
@@ -60,7 +71,14 @@ class Preview:
 
 
 class Dashboard:
-    """Entering starts the server (and says where, and the ARM token); leaving stops it."""
+    """Entering starts the server (and says where); leaving stops it.
+
+    ARM needs the token, from a client in `arm_from`, in a same-origin JSON request (a page
+    elsewhere cannot send one: no CORS, and the Host must be an address, so a DNS-rebinding
+    name is refused), and at most ARM_GUESSES wrong tokens a minute. A token edge-run makes is
+    one-time: each ARM replaces it. It is never written to the journal: it is shown on a
+    terminal, and written to `token_file` (mode 0600) for a person to read.
+    """
 
     def __init__(
         self,
@@ -72,11 +90,13 @@ class Dashboard:
         token: str = "",
         arm_from: tuple[str, ...] = ("127.0.0.0/8", "::1/128"),
         say=print,
+        token_file: Path | None = None,
     ):
         self.host, self.port = parse_address(address)
         self.control, self.telemetry, self.preview, self.about = control, telemetry, preview, about
         self.token = token or secrets.token_urlsafe(9)
         self.token_given = bool(token)
+        self.token_file = token_file
         try:
             self.arm_from = tuple(ipaddress.ip_network(network, strict=False) for network in arm_from)
         except ValueError as error:
@@ -84,39 +104,66 @@ class Dashboard:
         self.say = say
         self._images: dict[str, tuple[float, bytes]] = {}
         self._images_lock = threading.Lock()
-        self._slots = threading.BoundedSemaphore(MAX_CLIENTS)
+        self._state_lock = threading.Lock()
+        self._state: tuple[float, int, bytes] = (-1.0, -1, b"")
+        self._arm_lock = threading.Lock()
+        self._wrong_guesses: list[float] = []
+        self.stop_ms: float | None = None  # the last STOP: request read → stop written to the VESC
 
     def __enter__(self) -> Dashboard:
-        dashboard = self
-
-        class Handler(_Handler):
-            owner = dashboard
-
-        server_class = _Server6 if ":" in self.host else _Server
         try:
-            self.server = server_class((self.host, self.port), Handler)
+            self.server = _Server(self.host, self.port, self)
         except OSError as error:
             raise ConfigError(
                 f"dashboard: cannot listen on {self.host}:{self.port} ({error.strerror})"
             ) from None
-        self.server.slots = self._slots
         self.port = self.server.server_address[1]
-        self._thread = threading.Thread(target=self.server.serve_forever, name="dashboard", daemon=True)
+        self._thread = threading.Thread(target=self.server.serve, name="dashboard", daemon=True)
         self._thread.start()
-        token = "" if self.token_given else f"; ARM token {self.token}"
-        self.say(f"edge-run: dashboard on http://{self.host}:{self.port}/ (STOP for anyone{token})")
+        self.say(f"edge-run: dashboard on http://{self.host}:{self.port}/ (STOP for anyone)")
+        if not self.token_given:
+            self._show_token()
         return self
 
     def __exit__(self, *exc) -> None:
         self.server.shutdown()
-        self.server.server_close()
         self._thread.join(timeout=2)
+        if self.token_file is not None and not self.token_given:
+            self.token_file.unlink(missing_ok=True)
+
+    def _show_token(self) -> None:
+        """The made token, to a person and not to the journal: on the terminal, and in
+        `token_file` (0600), whose path alone is said."""
+        if sys.stdout.isatty():
+            print(f"edge-run: dashboard ARM token {self.token} (one-time)", flush=True)
+        if self.token_file is not None:
+            self.token_file.parent.mkdir(parents=True, exist_ok=True)
+            temporary = self.token_file.with_suffix(".new")
+            descriptor = os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+            with os.fdopen(descriptor, "w") as file:
+                file.write(self.token + "\n")
+            os.replace(temporary, self.token_file)
+            if not sys.stdout.isatty():
+                self.say(f"edge-run: the dashboard's ARM token is in {self.token_file} (one-time)")
 
     @property
     def url(self) -> str:
         return f"http://{self.host}:{self.port}/"
 
     # what the page asks
+
+    def state_json(self, since: int) -> bytes:
+        """`state(since)` as JSON, made at most every STATE_EVERY_S for the same `since` and
+        the same rows (every page polling at once costs one serialization)."""
+        now = time.monotonic()
+        with self._state_lock:
+            made_s, key, body = self._state
+            wanted = (since, self.telemetry.count)
+            if now - made_s < STATE_EVERY_S and key == wanted:
+                return body
+            body = json.dumps(self.state(since)).encode()
+            self._state = (now, wanted, body)
+            return body
 
     def state(self, since: int) -> dict:
         """The arming state, the VESC's report and the telemetry rows after `since`."""
@@ -146,6 +193,7 @@ class Dashboard:
             "series": series,
             "vesc": report,
             "about": self.about,
+            "stop_ms": self.stop_ms,
             **self.control.status(),
         }
 
@@ -163,8 +211,34 @@ class Dashboard:
             self._images[kind] = (now, jpeg)
             return jpeg
 
+    def arm(self, request: _Request) -> tuple[HTTPStatus, dict]:
+        """ARM from the page, if `may_arm` allows it; a made token is then replaced."""
+        if request.headers.get("content-type", "").split(";")[0].strip() != "application/json":
+            return HTTPStatus.UNSUPPORTED_MEDIA_TYPE, {"ok": False, "message": "not armed: send JSON"}
+        refused = _cross_origin(request.headers, self.port)
+        if refused:
+            return HTTPStatus.FORBIDDEN, {"ok": False, "message": f"not armed: {refused}"}
+        try:
+            token = json.loads(request.body or b"{}").get("token", "")
+        except (json.JSONDecodeError, UnicodeDecodeError, AttributeError):
+            token = ""
+        with self._arm_lock:
+            refused = self.may_arm(request.client, token if isinstance(token, str) else "")
+            if refused:
+                return HTTPStatus.FORBIDDEN, {"ok": False, "message": f"not armed: {refused}"}
+            if not self.token_given:
+                self.token = secrets.token_urlsafe(9)
+                self._show_token()
+        return HTTPStatus.OK, self.control.arm("the dashboard")
+
     def may_arm(self, client: str, token: str) -> str:
-        """ "" when this client may arm with this token, else why not."""
+        """ "" when this client may arm with this token, else why not (and a wrong token
+        counts against the guesses allowed)."""
+        now = time.monotonic()
+        self._wrong_guesses = [at for at in self._wrong_guesses if now - at < ARM_LOCKOUT_S]
+        if len(self._wrong_guesses) >= ARM_GUESSES:
+            wait_s = ARM_LOCKOUT_S - (now - self._wrong_guesses[0])
+            return f"too many wrong ARM tokens; try again in {wait_s:.0f} s"
         try:
             address = ipaddress.ip_address(client.split("%")[0])
         except ValueError:
@@ -174,8 +248,43 @@ class Dashboard:
         if not any(address in network for network in self.arm_from):
             return f"ARM is not allowed from {address} (dashboard.arm_from)"
         if not hmac.compare_digest(token.encode(), self.token.encode()):
+            self._wrong_guesses.append(now)
             return "wrong ARM token"
         return ""
+
+    def answer(self, request: _Request) -> tuple[HTTPStatus, bytes, str]:
+        """(status, body, content type) for any request but STOP (which `_Server` answers)."""
+        if request.method == "GET" and request.path == "/":
+            return HTTPStatus.OK, PAGE.read_bytes(), "text/html; charset=utf-8"
+        if request.method == "GET" and request.path == "/state":
+            since = request.query.partition("since=")[2].partition("&")[0]
+            return HTTPStatus.OK, self.state_json(int(since) if since.isdigit() else 0), "application/json"
+        if request.method == "GET" and request.path in ("/rgb.jpg", "/depth.jpg"):
+            jpeg = self.image(request.path[1:].split(".")[0])
+            return (HTTPStatus.OK if jpeg else HTTPStatus.NO_CONTENT), jpeg or b"", "image/jpeg"
+        if request.method == "POST" and request.path == "/arm":
+            status, reply = self.arm(request)
+            return status, _json_bytes(reply), "application/json"
+        return HTTPStatus.NOT_FOUND, _json_bytes({"ok": False, "message": "not found"}), "application/json"
+
+
+def _cross_origin(headers: dict, port: int) -> str:
+    """Why a request did not come from this dashboard's own page ("" if it did): its Host must
+    be an address (or localhost) and this port, and its Origin, when a browser sends one, that
+    same host."""
+    host = headers.get("host", "")
+    name, _, given_port = host.rpartition(":") if not host.endswith("]") else (host, "", "")
+    name = name.strip("[]")
+    try:
+        literal = name == "localhost" or ipaddress.ip_address(name) is not None
+    except ValueError:
+        literal = False
+    if not literal or given_port != str(port):
+        return f"Host {host!r:.80} is not this dashboard's address"
+    origin = headers.get("origin")
+    if origin is not None and origin != f"http://{host}":
+        return f"a page from {origin!r:.80} may not arm the car"
+    return ""
 
 
 def _preview(frameset, kind: str) -> np.ndarray:
@@ -196,109 +305,194 @@ def _jpeg(pixels: np.ndarray) -> bytes:
     return buffer.getvalue()
 
 
-class _Server(ThreadingHTTPServer):
-    daemon_threads = True
-    request_queue_size = MAX_CLIENTS
+class _Connection:
+    __slots__ = ("sock", "address", "opened_s", "buffer")
 
-    def process_request(self, request, client_address):
-        if not self.slots.acquire(blocking=False):  # full: refuse, do not queue
-            self.shutdown_request(request)
-            return
-        request.settimeout(CONNECTION_S)
-        threading.Timer(CONNECTION_S, _close_quietly, (request,)).start()  # however slow it is
-        super().process_request(request, client_address)
+    def __init__(self, sock: socket.socket, address, opened_s: float):
+        self.sock, self.address, self.opened_s, self.buffer = sock, address, opened_s, b""
 
-    def process_request_thread(self, request, client_address):
+
+class _Request:
+    __slots__ = ("method", "path", "query", "headers", "body", "client")
+
+    def __init__(self, method: str, target: str, headers: dict, body: bytes, client: str):
+        self.method, self.headers, self.body, self.client = method, headers, body, client
+        self.path, _, self.query = target.partition("?")
+
+
+class _Server:
+    """One thread owns every connection (a selector: accepting, reading, deadlines); a small
+    pool of workers answers what takes time (the page, state, previews, ARM).
+
+    STOP is answered first, by the selector thread itself, as soon as a request line starts
+    with `POST /stop`: before its headers and body arrive, whatever they hold, and whatever the
+    workers are doing. No client can hold a slot for long: a connection gets CONNECTION_S to
+    send its request, at most MAX_REQUEST_BYTES, and when MAX_CONNECTIONS are open the oldest
+    is closed to make room (so a flood of idle connections never keeps a STOP out).
+    """
+
+    def __init__(self, host: str, port: int, owner: Dashboard):
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        self.listener = socket.socket(family, socket.SOCK_STREAM)
+        self.listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
-            super().process_request_thread(request, client_address)
+            self.listener.bind((host, port))
+        except OSError:
+            self.listener.close()
+            raise
+        self.listener.listen(MAX_CONNECTIONS)
+        self.listener.setblocking(False)
+        self.server_address = self.listener.getsockname()
+        self.owner = owner
+        self.selector = selectors.DefaultSelector()
+        self.selector.register(self.listener, selectors.EVENT_READ)
+        self._wake_read, self._wake_write = socket.socketpair()
+        self.selector.register(self._wake_read, selectors.EVENT_READ)
+        self.connections: dict[socket.socket, _Connection] = {}
+        self.pool = ThreadPoolExecutor(WORKERS, thread_name_prefix="dashboard-worker")
+        self._queued = threading.BoundedSemaphore(WORKERS + QUEUED)
+        self._running = True
+
+    def serve(self) -> None:
+        try:
+            while self._running:
+                for key, _ in self.selector.select(timeout=0.25):
+                    if key.fileobj is self.listener:
+                        self._accept()
+                    elif key.fileobj is not self._wake_read:
+                        self._read(self.connections[key.fileobj])
+                self._expire(time.monotonic())
         finally:
-            self.slots.release()
+            for connection in list(self.connections.values()):
+                self._drop(connection)
+            self.selector.close()
+            self.listener.close()
+
+    def shutdown(self) -> None:
+        self._running = False
+        self._wake_write.send(b"x")
+        self.pool.shutdown(wait=False, cancel_futures=True)
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                sock, address = self.listener.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:  # out of descriptors, say: the connections below make room
+                return
+            if len(self.connections) >= MAX_CONNECTIONS:
+                self._drop(min(self.connections.values(), key=lambda c: c.opened_s))
+            sock.setblocking(False)
+            connection = _Connection(sock, address, time.monotonic())
+            self.connections[sock] = connection
+            self.selector.register(sock, selectors.EVENT_READ)
+
+    def _read(self, connection: _Connection) -> None:
+        try:
+            data = connection.sock.recv(4096)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            data = b""
+        if not data:
+            self._drop(connection)
+            return
+        received_s = time.monotonic()
+        connection.buffer += data
+        buffer = connection.buffer
+        if buffer.startswith(b"POST /stop") and buffer[10:11] in (b" ", b"?"):  # before anything else
+            self._release(connection)
+            reply = self.owner.control.stop("the dashboard")
+            self.owner.stop_ms = (time.monotonic() - received_s) * 1e3
+            _reply(connection.sock, HTTPStatus.OK, _json_bytes(reply))
+            _close(connection.sock)
+            return
+        request = _parse(buffer, str(connection.address[0]))
+        if request is None and len(buffer) < MAX_REQUEST_BYTES:
+            return  # not all here yet
+        self._release(connection)
+        if not isinstance(request, _Request):
+            _refuse(connection.sock, HTTPStatus.BAD_REQUEST, request or "request too large")
+        elif not self._queued.acquire(blocking=False):
+            _refuse(connection.sock, HTTPStatus.SERVICE_UNAVAILABLE, "busy; try again")
+        else:
+            self.pool.submit(self._answer, connection.sock, request)
+
+    def _answer(self, sock: socket.socket, request: _Request) -> None:
+        try:
+            sock.setblocking(True)
+            sock.settimeout(CONNECTION_S)
+            status, body, content_type = self.owner.answer(request)
+            _reply(sock, status, body, content_type)
+        except Exception as error:  # noqa: BLE001 - one request's bug must not end the dashboard
+            self.owner.say(f"edge-run: dashboard: {request.method} {request.path} failed: {error!r}")
+        finally:
+            _close(sock)
+            self._queued.release()
+
+    def _expire(self, now: float) -> None:
+        for connection in [c for c in self.connections.values() if now - c.opened_s > CONNECTION_S]:
+            self._drop(connection)
+
+    def _release(self, connection: _Connection) -> None:
+        """Hands the socket over: the selector no longer watches it."""
+        self.selector.unregister(connection.sock)
+        del self.connections[connection.sock]
+
+    def _drop(self, connection: _Connection) -> None:
+        self._release(connection)
+        _close(connection.sock)
 
 
-class _Server6(_Server):
-    address_family = socket.AF_INET6
-
-
-def _close_quietly(request) -> None:
+def _parse(buffer: bytes, client: str):
+    """A whole request (`_Request`), None while it is incomplete, or why it is refused (str)."""
+    head, separator, rest = buffer.partition(b"\r\n\r\n")
+    if not separator:
+        return None
     try:
-        request.shutdown(socket.SHUT_RDWR)
+        lines = head.decode("latin-1").split("\r\n")
+        method, target, version = lines[0].split(" ")
+        headers = {}
+        for line in lines[1:]:
+            name, _, value = line.partition(":")
+            headers[name.strip().lower()] = value.strip()
+    except ValueError:
+        return "malformed request"
+    if not version.startswith("HTTP/1.") or not target.startswith("/"):
+        return "malformed request"
+    length = headers.get("content-length", "0")
+    if not length.isdigit() or int(length) > MAX_BODY_BYTES:
+        return "Content-Length must be a number of at most 1024 bytes"
+    if len(rest) < int(length):
+        return None
+    return _Request(method, target, headers, rest[: int(length)], client)
+
+
+def _json_bytes(data: dict) -> bytes:
+    return json.dumps(data).encode()
+
+
+def _refuse(sock: socket.socket, status: HTTPStatus, message: str) -> None:
+    _reply(sock, status, _json_bytes({"ok": False, "message": message}))
+    _close(sock)
+
+
+def _reply(sock: socket.socket, status: HTTPStatus, body: bytes, content_type="application/json") -> None:
+    head = (
+        f"HTTP/1.1 {status.value} {status.phrase}\r\nContent-Type: {content_type}\r\n"
+        f"Content-Length: {len(body)}\r\nCache-Control: no-store\r\nConnection: close\r\n"
+        "X-Content-Type-Options: nosniff\r\n\r\n"
+    )
+    try:  # MSG_NOSIGNAL: a client that hangs up is never a SIGPIPE (edge-run stops the car on it)
+        sock.sendall(head.encode() + body, socket.MSG_NOSIGNAL)
+    except OSError:
+        pass  # the client went away: nothing to answer
+
+
+def _close(sock: socket.socket) -> None:
+    try:
+        sock.shutdown(socket.SHUT_RDWR)
     except OSError:
         pass
-
-
-class _NoSignalWriter(io.BufferedIOBase):
-    """Writes with MSG_NOSIGNAL: a browser that hangs up mid-answer is an error for this
-    connection, never a SIGPIPE (edge-run stops the car on SIGPIPE)."""
-
-    def __init__(self, connection: socket.socket):
-        self.connection = connection
-
-    def writable(self) -> bool:
-        return True
-
-    def write(self, data) -> int:
-        self.connection.sendall(data, socket.MSG_NOSIGNAL)
-        return len(data)
-
-
-class _Handler(BaseHTTPRequestHandler):
-    owner: Dashboard
-    server_version = "edge-run"
-
-    def setup(self) -> None:
-        super().setup()
-        self.wfile = _NoSignalWriter(self.connection)
-
-    def handle(self) -> None:
-        try:
-            super().handle()
-        except OSError:
-            pass  # the client went away (or was cut off): nothing to answer
-
-    def log_message(self, *args) -> None:
-        pass  # the journal is for the car, not for every poll
-
-    def _send(self, status: HTTPStatus, body: bytes, content_type: str) -> None:
-        self.send_response(status)
-        self.send_header("Content-Type", content_type)
-        self.send_header("Content-Length", str(len(body)))
-        self.send_header("Cache-Control", "no-store")
-        self.end_headers()
-        self.wfile.write(body)
-
-    def _json(self, data: dict, status: HTTPStatus = HTTPStatus.OK) -> None:
-        self._send(status, json.dumps(data).encode(), "application/json")
-
-    def do_GET(self) -> None:  # noqa: N802 - the standard library's name
-        path, _, query = self.path.partition("?")
-        if path == "/":
-            self._send(HTTPStatus.OK, PAGE.read_bytes(), "text/html; charset=utf-8")
-        elif path == "/state":
-            since = int(query.partition("since=")[2] or 0) if query.partition("since=")[2].isdigit() else 0
-            self._json(self.owner.state(since))
-        elif path in ("/rgb.jpg", "/depth.jpg"):
-            jpeg = self.owner.image(path[1:].split(".")[0])
-            if jpeg is None:
-                self._send(HTTPStatus.NO_CONTENT, b"", "image/jpeg")
-            else:
-                self._send(HTTPStatus.OK, jpeg, "image/jpeg")
-        else:
-            self._json({"ok": False, "message": "not found"}, HTTPStatus.NOT_FOUND)
-
-    def do_POST(self) -> None:  # noqa: N802
-        length = int(self.headers.get("Content-Length") or 0)
-        body = self.rfile.read(min(length, 1024)) if length > 0 else b""
-        if self.path == "/stop":  # never refused
-            self._json(self.owner.control.stop("the dashboard"))
-        elif self.path == "/arm":
-            try:
-                token = str(json.loads(body or b"{}").get("token", ""))
-            except (json.JSONDecodeError, AttributeError):
-                token = ""
-            refused = self.owner.may_arm(self.client_address[0], token)
-            if refused:
-                self._json({"ok": False, "message": f"not armed: {refused}"}, HTTPStatus.FORBIDDEN)
-            else:
-                self._json(self.owner.control.arm("the dashboard"))
-        else:
-            self._json({"ok": False, "message": "not found"}, HTTPStatus.NOT_FOUND)
+    sock.close()

@@ -203,8 +203,10 @@ def run_session(
                 preview = Preview()
                 about = _about(config, driver, gamepad, source)
                 settings = config.dashboard
+                control_path = socket_path(safety.control_socket)
+                token_file = control_path.with_name(f"{control_path.stem}.dashboard-token")
                 dashboard = Dashboard(settings.address, control, telemetry, preview, about, settings.token,
-                                      tuple(settings.arm_from), say)  # fmt: skip
+                                      tuple(settings.arm_from), say, token_file)  # fmt: skip
                 stack.enter_context(dashboard)
             info = source.info
             say(f"edge-run: {_who(config, driver, gamepad)} on {info.name} {info.width}x{info.height}"
