@@ -91,7 +91,9 @@ class ModelMetadata:
         metadata = cls(
             architecture=fields.name("architecture"),
             inputs=tuple(_tensor(item, f"inputs[{i}]") for i, item in enumerate(fields.get("inputs", list))),
-            outputs=tuple(_tensor(item, f"outputs[{i}]") for i, item in enumerate(fields.get("outputs", list))),
+            outputs=tuple(
+                _tensor(item, f"outputs[{i}]") for i, item in enumerate(fields.get("outputs", list))
+            ),
             state=tuple(_state(item, f"state[{i}]") for i, item in enumerate(fields.get("state", list))),
             frame=_frame(fields.get("frame", dict)),
             steering_limits_rad=_steering_limits(fields.get("steering_limits_rad", list)),
@@ -141,9 +143,13 @@ class ModelMetadata:
             raise MetadataError("metadata outputs: no float32 [1] steering output")
         for state in self.state:
             if state.input not in inputs or state.output not in outputs:
-                raise MetadataError(f"metadata state {state.name}: no {state.input} input or {state.output} output")
+                raise MetadataError(
+                    f"metadata state {state.name}: no {state.input} input or {state.output} output"
+                )
             if (outputs[state.output].shape, outputs[state.output].dtype) != (state.shape, "float32"):
-                raise MetadataError(f"metadata state {state.name}: output {state.output} is not float32{list(state.shape)}")
+                raise MetadataError(
+                    f"metadata state {state.name}: output {state.output} is not float32{list(state.shape)}"
+                )
         if len({state.input for state in self.state}) != len(self.state):
             raise MetadataError("metadata state: two states share an input")
         configured = self.model_config.get("architecture", self.architecture)
@@ -221,7 +227,9 @@ class _Fields:
 
     def shape(self, key: str) -> tuple[int, ...]:
         value = self.get(key, list)
-        if not 1 <= len(value) <= 4 or any(type(side) is not int or not 1 <= side <= 2 * MAX_SIDE for side in value):
+        if not 1 <= len(value) <= 4 or any(
+            type(side) is not int or not 1 <= side <= 2 * MAX_SIDE for side in value
+        ):
             raise self.fail(key, f"{value!r:.60} is not a shape (1 to 4 whole numbers ≥ 1)")
         return tuple(value)
 
@@ -235,7 +243,10 @@ def _object(item, where: str) -> _Fields:
 def _tensor(item, where: str) -> TensorSpec:
     fields = _object(item, where)
     return TensorSpec(
-        fields.name("name"), fields.shape("shape"), fields.choice("dtype", DTYPES), fields.get("units", str, "")
+        fields.name("name"),
+        fields.shape("shape"),
+        fields.choice("dtype", DTYPES),
+        fields.get("units", str, ""),
     )
 
 

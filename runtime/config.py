@@ -80,6 +80,9 @@ class SafetySettings:
     max_duty: float = 0.2  # speed.duty above this is refused
     max_speed_m_s: float = 3.0  # speed.speed_m_s above this is refused
     guard: bool = True  # the guard process that stops the car when edge-run dies or freezes
+    # Why this car may go past the caps of docs/car.md (higher duty or ERPM, a VESC timeout that
+    # cannot be confirmed, no teleop dead-man timeout); empty = the caps hold. Said at start.
+    beyond_caps: str = ""
     control_socket: str = ""  # edge-run arm / stop / status; empty = see runtime.control.socket_path
 
 
@@ -163,15 +166,24 @@ class RunConfig:
             raise ConfigError("steering.servo_gain = 0 would never steer; allowed -10.0 … 10.0 but not 0")
         _range("steering.servo_offset", steering.servo_offset, steering.servo_min, steering.servo_max)
         _range("steering.max_rate_rad_s", steering.max_rate_rad_s, 0.0, 100.0)
-        _range("safety.max_duty", safety.max_duty, 0.0, 1.0)
-        _range("safety.max_speed_m_s", safety.max_speed_m_s, 0.0, 20.0)
+        beyond = bool(safety.beyond_caps.strip())
+        caps = "the caps of docs/car.md; safety.beyond_caps says why a car goes past them"
+        if beyond:
+            _range("safety.max_duty", safety.max_duty, 0.0, 1.0)
+            _range("safety.max_speed_m_s", safety.max_speed_m_s, 0.0, 20.0)
+            _range("speed.erpm_per_m_s", speed.erpm_per_m_s, 1.0, 100_000.0)
+        else:
+            _range("safety.max_duty", safety.max_duty, 0.0, CAP_DUTY, caps)
+            _range("safety.max_speed_m_s", safety.max_speed_m_s, 0.0, CAP_SPEED_M_S, caps)
+            _range("speed.erpm_per_m_s", speed.erpm_per_m_s, *CAP_ERPM_PER_M_S, caps)
+            _range("safety.max_speed_m_s × speed.erpm_per_m_s", safety.max_speed_m_s * speed.erpm_per_m_s,
+                   0.0, CAP_ERPM, caps)  # fmt: skip
         _choice("speed.mode", speed.mode, ("duty", "erpm"))
         _choice("speed.stop", speed.stop, ("coast", "brake"))
         low_duty, low_speed = (-safety.max_duty, -safety.max_speed_m_s) if speed.allow_reverse else (0.0, 0.0)
         _range("speed.duty", speed.duty, low_duty, safety.max_duty, "safety.max_duty and speed.allow_reverse")
         _range("speed.speed_m_s", speed.speed_m_s, low_speed, safety.max_speed_m_s,
                "safety.max_speed_m_s and speed.allow_reverse")  # fmt: skip
-        _range("speed.erpm_per_m_s", speed.erpm_per_m_s, 1.0, 100_000.0)
         _range("speed.brake_current_a", speed.brake_current_a, 0.0, 50.0)
         # Above the F1TENTH mux's 0.2 s the watchdog would act later than the mux does; below a
         # frame period it would stop the car between two frames.
@@ -179,8 +191,11 @@ class RunConfig:
         _range("safety.arm_frames", safety.arm_frames, 1, 1000)
         _range("output.summary_s", self.output.summary_s, 0.0, 3600.0)
         _range("teleop.max_steering_rad", self.teleop.max_steering_rad, 0.0, 1.0)
-        if self.teleop.stale_ms:
-            _range("teleop.stale_ms", self.teleop.stale_ms, max(30, frame_ms), 5000)
+        if beyond:
+            if self.teleop.stale_ms:
+                _range("teleop.stale_ms", self.teleop.stale_ms, max(30, frame_ms), 5000)
+        else:
+            _range("teleop.stale_ms", self.teleop.stale_ms, max(30, frame_ms), CAP_TELEOP_STALE_MS, caps)
         _range("teleop.override_deadzone", self.teleop.override_deadzone, 0.0, 1.0)
         if self.dashboard.address:
             parse_address(self.dashboard.address)
@@ -254,6 +269,15 @@ def _set(config: RunConfig, dotted: str, value: object) -> None:
     if type(value) is not expected:
         raise ConfigError(f"{dotted} = {value!r}: expected a {expected.__name__}")
     setattr(section, key, value)
+
+
+# The caps (docs/car.md, "Limits"): a 1/10-scale car indoors. Past them only with a reason in
+# safety.beyond_caps.
+CAP_DUTY = 0.35  # F1TENTH's Traxxas/VESC cars pass 5 m/s above it
+CAP_SPEED_M_S = 3.0
+CAP_ERPM_PER_M_S = (1000.0, 10_000.0)  # F1TENTH: 4614; other gearings and motors within ~2×
+CAP_ERPM = 15_000.0  # the fastest ERPM speed.mode = "erpm" may ask for (3.25 m/s at 4614)
+CAP_TELEOP_STALE_MS = 300  # a gamepad that says nothing for longer has lost its person
 
 
 def _range(key: str, value: float, low: float, high: float, limits: str = "") -> None:

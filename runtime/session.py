@@ -110,9 +110,16 @@ def stop_on_signals(stop: StopRequest, vesc: Vesc):
         sender.join(timeout=1.0)
 
 
-def check_vesc_timeout(vesc: Vesc, say, warn) -> None:
+def check_vesc_timeout(vesc: Vesc, say, warn, beyond_caps: str = "") -> None:
     """The VESC's own communication timeout is the last line of defence (a hung computer, a
-    lost USB link): say what it is, and warn loudly when it cannot be confirmed or is long."""
+    lost USB link): say what it is; when it cannot be confirmed, is 0 (never) or long, refuse
+    the car (ConfigError), or only warn where `beyond_caps` (safety.beyond_caps) says why."""
+
+    def refuse(problem: str) -> None:
+        if not beyond_caps:
+            raise ConfigError(f"{problem}; edge-run does not drive this car: {advice}")
+        warn(f"edge-run: WARNING: {problem} (safety.beyond_caps: {beyond_caps}): {advice}")
+
     deadline = time.monotonic() + FIRMWARE_WAIT_S
     while (vesc.firmware is None or vesc.app_timeout is None) and time.monotonic() < deadline:
         time.sleep(0.01)
@@ -122,20 +129,15 @@ def check_vesc_timeout(vesc: Vesc, say, warn) -> None:
         "in VESC Tool (docs/car.md)"
     )
     if firmware is None:
-        warn(
-            f"edge-run: WARNING: the VESC did not tell its firmware version; timeout not confirmed: {advice}"
-        )
-        return
+        return refuse("the VESC did not tell its firmware version, so its timeout is not confirmed")
     if timeout is None or (firmware.major, firmware.minor) < APPCONF_LAYOUT_SINCE:
-        warn(
-            f"edge-run: WARNING: VESC firmware {firmware.version} did not report its communication timeout "
-            f"in a layout this version reads; not confirmed: {advice}"
+        return refuse(
+            f"VESC firmware {firmware.version} did not report its communication timeout in a layout this "
+            "version reads"
         )
-        return
     if not 0 < timeout.timeout_ms <= SAFE_VESC_TIMEOUT_MS:
         keeps = "forever" if timeout.timeout_ms == 0 else f"for {timeout.timeout_ms} ms"
-        warn(f"edge-run: WARNING: the VESC keeps its last command {keeps} when commands stop: {advice}")
-        return
+        return refuse(f"the VESC keeps its last command {keeps} when commands stop")
     say(
         f"edge-run: VESC firmware {firmware.version} {firmware.hardware}, communication timeout "
         f"{timeout.timeout_ms} ms, brake {timeout.brake_current_a:g} A"
@@ -175,6 +177,13 @@ def run_session(
                     f"safety.require_arm = false is for the simulator and benchmarks only; a VESC on "
                     f"{port} moves only when a person arms it"
                 )
+            if not safety.guard and not practice:
+                raise ConfigError(
+                    f"safety.guard = false is for the simulator and benchmarks only; a VESC on {port} "
+                    "is driven only with the guard process watching edge-run"
+                )
+            if safety.beyond_caps.strip():
+                warn(f"edge-run: WARNING: past the caps of docs/car.md: {safety.beyond_caps.strip()}")
             # A source played frame by frame (a recording, the simulator in lockstep) is not bound
             # to the wall clock: a frame slow to render or decode is not a hung loop, and a stop
             # there would reach the simulated car. Never so for a real VESC.
@@ -188,7 +197,7 @@ def run_session(
             if notice:
                 warn(notice)
             if port is not None:
-                check_vesc_timeout(vesc, say, warn)
+                check_vesc_timeout(vesc, say, warn, safety.beyond_caps.strip())
             stack.enter_context(stop_on_signals(stop, vesc))
             arming = Arming(safety.require_arm, safety.arm_frames, deadman=gamepad is not None)
             control = Control(arming, vesc)

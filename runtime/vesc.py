@@ -12,6 +12,8 @@ allows motion again, which it does only when a person arms it. `stops` counts th
 from __future__ import annotations
 
 import collections
+import fcntl
+import termios
 import threading
 import time
 from dataclasses import dataclass
@@ -155,9 +157,17 @@ class Vesc:
         self._stop_guard()
 
     def _open(self) -> serial.Serial:
-        return serial.Serial(
+        port = serial.Serial(
             self.port_name, self.baud, timeout=READ_TIMEOUT_S, write_timeout=WRITE_TIMEOUT_S, exclusive=True
         )
+        # pyserial's `exclusive` is an advisory flock, which a program that does not ask for it
+        # ignores; TIOCEXCL makes the kernel refuse every other open of the tty (but root's).
+        try:
+            fcntl.ioctl(port.fd, termios.TIOCEXCL)
+        except OSError as error:
+            port.close()
+            raise serial.SerialException(f"cannot take the port exclusively: {error}") from None
+        return port
 
     def _open_for_good(self) -> serial.Serial:
         deadline = self.clock() + BUSY_RETRY_S
@@ -376,6 +386,16 @@ class Vesc:
     # what the VESC says
 
     def _read(self) -> None:
+        """The reader thread; should it fail, the car stops for the rest of the run: without it
+        nobody sees a VESC fault or a low battery."""
+        try:
+            self._read_replies()
+        except BaseException as error:  # noqa: BLE001 - whatever it was, the car must not drive on
+            self.refuse_motion()
+            self.stop(f"the VESC reader failed ({error!r:.80}); faults and the battery were unwatched")
+            raise
+
+    def _read_replies(self) -> None:
         buffer = b""
         while not self._closed:
             port = self._port

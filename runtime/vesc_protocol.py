@@ -206,13 +206,29 @@ def decode(buffer: bytes) -> tuple[list[Message], int]:
     Corrupt bytes are skipped (pyvesc resynchronizes on the next start byte)."""
     messages, used = [], 0
     while used < len(buffer):
-        payload, consumed = unframe(buffer[used:])
+        payload, consumed = _unframe(buffer[used:])
         if consumed == 0:
             break
         used += consumed
         if payload:
             messages.append(_message(payload))
     return messages, used
+
+
+# pyvesc looks at most this far ahead (the VESC's longest packet, COMM_GET_APPCONF, is shorter).
+MAX_FRAME_BYTES = 2048
+
+
+def _unframe(buffer: bytes) -> tuple[bytes | None, int]:
+    """pyvesc's unframe, bounded: on a corrupt packet it resynchronizes by calling itself once
+    per start byte ahead, so a run of them (noise on the line, b"\\x02" * 1000) raised
+    RecursionError and ended the reader. It sees at most MAX_FRAME_BYTES here, and what made it
+    recurse too deep is dropped (noise, with nothing to recover in it)."""
+    window = buffer[:MAX_FRAME_BYTES]
+    try:
+        return unframe(window)
+    except RecursionError:
+        return None, len(window)
 
 
 def _message(payload: bytes) -> Message:

@@ -57,14 +57,14 @@ def test_toml_then_overrides(tmp_path):
             "safety.stale_ms = 100 is out of range; allowed 166.7 … 200",
         ),
         ("[camera]\ntimeout_ms = 20\n", "camera.timeout_ms = 20 is out of range; allowed 33.33 … 5000"),
-        ("[teleop]\nstale_ms = 10\n", "teleop.stale_ms = 10 is out of range; allowed 33.33 … 5000"),
+        ("[teleop]\nstale_ms = 10\n", "teleop.stale_ms = 10 is out of range; allowed 33.33 … 300"),
         ("[steering]\nservo_gain = 0.0\n", "steering.servo_gain = 0 would never steer"),
         (
             "[steering]\nservo_offset = 0.9\n",
             "steering.servo_offset = 0.9 is out of range; allowed 0.15 … 0.85",
         ),
         ("[speed]\nstop = 'skid'\n", "speed.stop = 'skid' is not allowed; choose one of coast, brake"),
-        ("[safety]\nmax_duty = 1.5\n", "safety.max_duty = 1.5 is out of range; allowed 0 … 1"),
+        ("[safety]\nmax_duty = 1.5\n", "safety.max_duty = 1.5 is out of range; allowed 0 … 0.35"),
         ("[camera]\nfps = 45\n", "camera.fps = 45 is not allowed; choose one of 6, 15, 30, 60, 90"),
         ("[camera]\nframe_rate = 30\n", "unknown config key camera.frame_rate"),
         ("[engine]\nx = 1\n", "unknown config section [engine]"),
@@ -89,8 +89,25 @@ def test_errors_name_the_key_the_value_and_what_is_allowed(tmp_path, text, messa
 def test_reverse_and_faster_speeds_need_their_own_keys():
     config = load_config(None, {"speed.allow_reverse": True, "speed.duty": -0.1})
     assert config.speed.duty == -0.1
-    config = load_config(None, {"safety.max_duty": 0.5, "speed.duty": 0.4})
-    assert config.speed.duty == 0.4
+    config = load_config(None, {"safety.max_duty": 0.3, "speed.duty": 0.3})
+    assert config.speed.duty == 0.3
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        {"speed.erpm_per_m_s": 100_000.0},  # 21× the default: speed_m_s ≤ 3 would mean ~65 m/s
+        {"safety.max_duty": 1.0},
+        {"safety.max_speed_m_s": 3.0, "speed.erpm_per_m_s": 9000.0},  # 27,000 ERPM
+        {"teleop.stale_ms": 0},  # the dead-man's timeout off
+        {"teleop.stale_ms": 5000},
+    ],
+)
+def test_limits_past_the_caps_need_a_reason_in_safety_beyond_caps(overrides):
+    with pytest.raises(ConfigError, match="the caps of docs/car.md"):
+        load_config(None, overrides)
+    config = load_config(None, {**overrides, "safety.beyond_caps": "a race track, marshals at the fence"})
+    assert config.safety.beyond_caps
 
 
 def test_missing_config_file_is_named(tmp_path):

@@ -76,3 +76,30 @@ def test_a_source_the_driver_refuses_never_opens_the_vesc(wire):
         run_session(config, Refusing([0.0]), FakeSource(SPEC), wire.port, say=lambda *a: None)
     time.sleep(0.05)
     assert wire.messages == []
+
+
+@pytest.mark.parametrize("timeout_ms", [0, 5000])
+def test_a_vesc_whose_own_timeout_is_never_or_long_is_refused_unless_a_reason_is_given(timeout_ms):
+    from runtime.errors import ConfigError
+    from tests.support import RawVesc
+
+    with RawVesc() as wire:
+        wire.timeout_ms = timeout_ms
+        config = load_config(None, {"safety.require_arm": False})
+        with pytest.raises(ConfigError, match="the VESC keeps its last command"):
+            run_session(config, ScriptedPolicy([0.0]), FakeSource(SPEC), wire.port, max_steps=3, say=print)
+        said = []
+        config = load_config(None, {"safety.require_arm": False, "safety.beyond_caps": "bench test"})
+        run_session(config, ScriptedPolicy([0.0]), FakeSource(SPEC), wire.port, max_steps=3,
+                    say=lambda *a: None, warn=said.append)  # fmt: skip
+        assert any("safety.beyond_caps: bench test" in line for line in said)
+        assert wire.ends_stopped()
+
+
+def test_no_guard_is_refused_on_a_real_port(monkeypatch, wire):
+    from runtime.errors import ConfigError
+
+    monkeypatch.setattr("runtime.session.is_pseudo_terminal", lambda port: False)
+    config = load_config(None, {"safety.guard": False})
+    with pytest.raises(ConfigError, match="safety.guard = false is for the simulator"):
+        run_session(config, ScriptedPolicy([0.0]), FakeSource(SPEC), wire.port, max_steps=3, say=print)

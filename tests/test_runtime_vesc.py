@@ -3,6 +3,9 @@ latch, reconnects, write timeouts, an exclusive port, the VESC's own report, the
 
 from __future__ import annotations
 
+import fcntl
+import os
+import struct
 import time
 
 import pytest
@@ -229,3 +232,45 @@ def test_the_sink_opens_no_port_and_keeps_what_would_have_been_sent(monkeypatch)
     opening, drive, closing = vesc.sent
     assert drive.startswith(bytes.fromhex("02050500002710ae1703"))  # duty 0.1, then the servo
     assert opening == closing and opening.startswith(bytes.fromhex("020505000000000000"[:14]))
+
+
+def test_noise_on_the_line_does_not_end_the_reader(wire):
+    """pyvesc's resync recursed once per start byte: b"\\x02" * 1000 raised RecursionError."""
+    with Vesc(wire.port, SteeringSettings(), SpeedSettings(), values_hz=20.0) as vesc:
+        os.write(wire.master, b"\x02" * 3000)
+        wire.voltage_v = 11.5
+        time.sleep(0.1)
+        vesc.request_values()
+        deadline = time.monotonic() + 5
+        while (vesc.values is None or vesc.values.voltage_in_v != 11.5) and time.monotonic() < deadline:
+            vesc.request_values()
+            time.sleep(0.05)
+        assert vesc.values is not None and vesc.values.voltage_in_v == 11.5  # still reading
+        assert vesc._reader.is_alive()
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # the reader re-raises
+def test_a_reader_that_dies_stops_the_car_for_the_rest_of_the_run(wire, monkeypatch):
+    def broken(buffer):
+        raise MemoryError("a bug in decoding")
+
+    with open_vesc(wire) as vesc:
+        assert vesc.allow_motion(vesc.stops) and vesc.drive(0.0, moving=True).duty == 0.1
+        monkeypatch.setattr("runtime.vesc.decode", broken)
+        since = time.monotonic()
+        vesc.request_values()  # the reply reaches the broken reader
+        vesc._reader.join(timeout=5)
+        assert "the VESC reader failed" in vesc.last_stop_reason
+        assert wire.stop_delay(since) < 2.0
+        assert not vesc.allow_motion(vesc.stops) and vesc.drive(0.0, moving=True).duty == 0.0
+
+
+def test_the_port_is_taken_with_tiocexcl_not_only_an_advisory_lock(wire):
+    tiocgexcl = 0x80045440  # Linux: reads the tty's exclusive flag
+    with open_vesc(wire):
+        other = os.open(os.ttyname(wire._slave), os.O_RDWR | os.O_NOCTTY)  # root may still open it
+        try:
+            flag = fcntl.ioctl(other, tiocgexcl, b"\0\0\0\0")
+        finally:
+            os.close(other)
+    assert struct.unpack("i", flag)[0] == 1
