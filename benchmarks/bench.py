@@ -35,6 +35,7 @@ from runtime.inference import OnnxPolicy, session_options
 from runtime.loop import DriveLoop, StopRequest
 from runtime.synthetic_camera import SyntheticCamera
 from runtime.telemetry import Telemetry
+from runtime.versions import cpu
 from runtime.vesc import Vesc
 
 SPEC = FrameSpec()  # the car's camera: 848×480, 4× down to 212×120
@@ -101,16 +102,6 @@ def percentiles(values: np.ndarray) -> dict[str, float]:
         "p99": float(np.percentile(values, 99)),
         "max": float(values.max()),
     }
-
-
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def export_models(
@@ -523,7 +514,13 @@ def summary(records: list[dict]) -> str:
     documentation shows."""
     firsts = [r for r in records if "paper" in r]  # only each model's first setting carries the baselines
     names = sorted({r["setting"] for r in firsts} - {EDGE_RUN.name})
-    lines = [f"Setting: {', '.join(names)}.", ""] if names else []
+    where = firsts[0] if firsts else {}
+    lines = [
+        f"Measured on {where.get('cpu', '?')} ({where.get('cpu_class', '?')}: "
+        f"{' '.join(where.get('isa', []))}), onnxruntime {where.get('onnxruntime', '?')}.",
+        "",
+    ]
+    lines += [f"Setting: {', '.join(names)}.", ""] if names else []
     lines += [
         "| model | preprocess p50 | e2e p50 | e2e p99 | unthrottled fps | paper-style p50 | × paper "
         "| drops @30 / @60 |",
@@ -676,9 +673,12 @@ def main(argv: list[str] | None = None) -> int:
     paths = export_models(
         sorted(set(args.models + args.explore)), args.out / "models", 2 if args.quick else 32
     )
-    cpu = cpu_name()
+    here = cpu()
+    cpu_label = f"{here['model']} ({here['cpu_class']}: {' '.join(here['isa'])})"
     environment = {
-        "cpu": cpu,
+        "cpu": here["model"],
+        "cpu_class": here["cpu_class"],
+        "isa": here["isa"],
         "cores": sorted(os.sched_getaffinity(0)),
         "python": platform.python_version(),
         "onnxruntime": ort.__version__,
@@ -702,7 +702,7 @@ def main(argv: list[str] | None = None) -> int:
         measured[0].update(peaks=peaks, roofline=roofline(measured[0], peaks))
         records += [{"model": architecture, **record, **environment} for record in measured]
     (args.out / "results.json").write_text(json.dumps(records, indent=2))
-    table = markdown(records, cpu)
+    table = markdown(records, cpu_label)
     (args.out / "results.md").write_text(table)
     (args.out / "summary.md").write_text(summary(records))
     plot(latencies, args.out / "latency.png", args.setting)

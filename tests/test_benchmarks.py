@@ -14,6 +14,7 @@ from onnx import TensorProto, helper, numpy_helper
 from benchmarks.bench import main as bench_main
 from benchmarks.macs import count_macs
 from export.onnx_export import export_untrained
+from runtime.versions import cpu
 
 
 def test_macs_are_counted_per_conv_matmul_and_gemm(tmp_path):
@@ -52,6 +53,8 @@ def test_quick_run_writes_json_table_and_plot(tmp_path, capsys):
     assert bench_main(["--quick", "--out", str(tmp_path)]) == 0
     (record,) = json.loads((tmp_path / "results.json").read_text())
     assert record["model"] == "early-lstm" and record["cpu"]
+    here = cpu()  # every figure says where it was measured: the CPU class and its ISA features
+    assert record["cpu_class"] == here["cpu_class"] and record["isa"] == here["isa"]
     loop = record["memory"]
     assert (
         loop["steps"] == 100
@@ -69,6 +72,7 @@ def test_quick_run_writes_json_table_and_plot(tmp_path, capsys):
     assert "| e2e p99 − p50 | constant job p50 | constant job p99 − p50 |" in table
     summary = (tmp_path / "summary.md").read_text()
     assert "| EARLY-LSTM |" in summary
+    assert f"({here['cpu_class']}: {' '.join(here['isa'])}), onnxruntime {record['onnxruntime']}" in summary
     excess = constant["p99"] - constant["p50"]
     assert f"p50 {constant['p50']:.2f} ms) had p99 − p50 = {excess:.2f} ms;" in summary
 

@@ -20,6 +20,7 @@ from edge.preprocess import FrameSpec
 from runtime.cli import main as run_main
 from runtime.control import ask
 from runtime.telemetry import read_telemetry
+from runtime.versions import cpu
 from tests.support import assert_stopped_for_good
 
 SPEC = FrameSpec(raw_width=424, raw_height=240, downscale=2)
@@ -325,6 +326,7 @@ def test_version_names_what_matters_on_the_car(capsys):
     out = capsys.readouterr().out
     for name in ("edge-drive", "onnxruntime", "pyrealsense2", "pyvesc", "numpy"):
         assert f"\n{name} " in "\n" + out
+    assert f"\ncpu {cpu()['model']} ({cpu()['cpu_class']}: " in "\n" + out  # speed depends on it
 
 
 def test_depth_is_aligned_for_models_that_read_it_and_for_recordings_only():
