@@ -110,7 +110,7 @@ def raw(dashboard, request: bytes, timeout: float = 5.0) -> bytes:
 
 
 def test_stop_is_answered_with_128_idle_slow_and_busy_clients_connected(dashboard):
-    hogs = []
+    hogs, threads_before = [], threading.active_count()
     try:
         for index in range(128):  # idle, and slowloris: a request that never ends
             hog = socket.create_connection(("127.0.0.1", dashboard.port))
@@ -121,8 +121,7 @@ def test_stop_is_answered_with_128_idle_slow_and_busy_clients_connected(dashboar
             hog = socket.create_connection(("127.0.0.1", dashboard.port))
             hog.sendall(b"POST /arm HTTP/1.1\r\nContent-Length: 1000\r\n\r\n{")
             hogs.append(hog)
-        threads = threading.active_count()
-        assert threads < 16  # no thread (nor timer) per connection
+        assert threading.active_count() - threads_before <= 4  # the workers; no thread a connection
         reply = raw(dashboard, b"POST /stop HTTP/1.1\r\nContent-Length: not-a-number\r\n\r\n")
     finally:
         for hog in hogs:
