@@ -514,13 +514,14 @@ def summary(records: list[dict]) -> str:
     documentation shows."""
     firsts = [r for r in records if "paper" in r]  # only each model's first setting carries the baselines
     names = sorted({r["setting"] for r in firsts} - {EDGE_RUN.name})
+    lines = [f"Setting: {', '.join(names)}.", ""] if names else []
     where = firsts[0] if firsts else {}
-    lines = [
-        f"Measured on {where.get('cpu', '?')} ({where.get('cpu_class', '?')}: "
-        f"{' '.join(where.get('isa', []))}), onnxruntime {where.get('onnxruntime', '?')}.",
-        "",
-    ]
-    lines += [f"Setting: {', '.join(names)}.", ""] if names else []
+    if "cpu_class" in where:
+        lines += [
+            f"Measured on {where['cpu']} ({where['cpu_class']}: {' '.join(where['isa'])}), "
+            f"onnxruntime {where['onnxruntime']}.",
+            "",
+        ]
     lines += [
         "| model | preprocess p50 | e2e p50 | e2e p99 | unthrottled fps | paper-style p50 | × paper "
         "| drops @30 / @60 |",
