@@ -92,8 +92,8 @@ class Calibration:
         self.position = centre
 
     def tick(self, moving: bool = False) -> None:
+        self.vesc.beat(driving=moving)  # the guard hears it before the command goes out
         self.vesc.send(self.position, duty=self.duty, moving=moving)
-        self.vesc.beat(driving=moving)
 
     def wait_key(self, moving: bool = False) -> str | None:
         key = self.terminal.key(TICK_S)

@@ -2,6 +2,7 @@
 
     edge-run [--config car.toml] [--model M.onnx] …   drive (the car waits for a person to arm)
     edge-run arm | stop | status [--config car.toml] [--socket PATH]   talk to the running edge-run
+    edge-run stop --vesc [--config car.toml] [--port PORT]   the stop written to the VESC itself
 
 Exit codes: 0 after SIGINT/SIGTERM, `--max-steps` or the end of a recording; 1 when driving
 failed (a non-finite steering angle, an error, a lost safety layer, another signal, a final
@@ -12,6 +13,7 @@ which case the motor was never commanded.
 from __future__ import annotations
 
 import argparse
+import errno
 import faulthandler
 import json
 import sys
@@ -128,6 +130,31 @@ def run(config: RunConfig, max_steps: int | None = None, port_given: bool = Fals
     return 0
 
 
+def stop_vesc(args) -> int:
+    """`edge-run stop --vesc`: zero duty and the neutral servo written to the VESC port itself,
+    for when edge-run and its guard are gone (systemd runs it after the unit's last process,
+    whatever killed them). A port still held (TIOCEXCL, EBUSY) is held by a guard that is alive,
+    and stops the car itself."""
+    import serial
+
+    from runtime.vesc import stop_bytes
+
+    config = load_config(args.config, {"vesc.port": args.port})
+    try:
+        with serial.Serial(config.vesc.port, config.vesc.baud, write_timeout=0.5) as port:
+            port.write(stop_bytes(config.steering, config.speed))
+            port.flush()
+    except (serial.SerialException, OSError) as error:
+        busy = "busy" in str(error).lower() or getattr(error, "errno", None) == errno.EBUSY
+        if busy:
+            print(f"edge-run stop --vesc: {config.vesc.port} is held (by the guard, which stops the car)")
+            return 0
+        print(f"edge-run: error: stop --vesc: cannot write to {config.vesc.port} ({error})", file=sys.stderr)
+        return 1
+    print(f"edge-run stop --vesc: zero duty and the neutral servo written to {config.vesc.port}")
+    return 0
+
+
 def control(args) -> int:
     """`edge-run arm | stop | status`: one request to the running edge-run."""
     from runtime.control import ask, socket_path
@@ -150,8 +177,17 @@ def main(argv: list[str] | None = None) -> int:
         parser.add_argument("request", choices=("arm", "stop", "status"))
         parser.add_argument("--config", help="the running edge-run's TOML file (for safety.control_socket)")
         parser.add_argument("--socket", help="its control socket (default: see safety.control_socket)")
+        parser.add_argument(
+            "--vesc", action="store_true", help="with stop: write it to the VESC port (edge-run is gone)"
+        )
+        parser.add_argument("--port", help="with stop --vesc: the VESC port (overrides vesc.port)")
         try:
-            return control(parser.parse_args(argv))
+            arguments = parser.parse_args(argv)
+            if arguments.vesc:
+                if arguments.request != "stop":
+                    parser.error("--vesc goes with stop only")
+                return stop_vesc(arguments)
+            return control(arguments)
         except RuntimeFault as error:
             print(f"edge-run: error: {error}", file=sys.stderr, flush=True)
             return error.exit_code

@@ -7,8 +7,11 @@ them when
 - its heartbeat pipe from edge-run reaches end of file (edge-run is gone, however it ended), or
 - the last heartbeat said "driving" and is older than `stale_ms` (edge-run is frozen).
 It counts every stop of the second kind in a shared word that edge-run reads before each
-command it writes: once the guard has stopped the car, edge-run does not drive again until a
-person arms it.
+command it writes (counted before the stop is written, so that edge-run sees it as early as it
+can): once the guard has stopped the car, edge-run does not drive again until a person arms it.
+A second word says whether the last heartbeat the guard read was "driving": edge-run writes no
+driving command until the guard has acknowledged so (`heard_driving`), so there is never a
+moving car that the guard does not watch.
 
 This file is also the guard's program: it runs as `python -I guard.py …` and imports nothing
 but the standard library, so it starts in a few tens of milliseconds and needs no memory to
@@ -28,7 +31,7 @@ import termios
 import time
 
 DRIVING, IDLE = b"D", b"I"  # heartbeats: the car may move / the car is stopped and stays so
-SHARED_SIZE = 8  # uint32 fired count, uint32 ready flag
+SHARED_SIZE = 12  # uint32 fired count, uint32 ready flag, uint32 "the last beat said driving"
 START_TIMEOUT_S = 3.0
 
 
@@ -101,6 +104,20 @@ class Guard:
         return struct.unpack_from("<I", self._shared, 0)[0]
 
     @property
+    def heard_driving(self) -> bool:
+        """The guard has read a "driving" heartbeat as the last one (and watches for a freeze)."""
+        return struct.unpack_from("<I", self._shared, 8)[0] == 1
+
+    def wait_heard_driving(self, within_s: float) -> bool:
+        """After `beat(True)`: whether the guard acknowledged it within `within_s`."""
+        deadline = time.monotonic() + within_s
+        while not self.heard_driving:
+            if time.monotonic() > deadline or not self.alive:
+                return False
+            time.sleep(0.0002)
+        return True
+
+    @property
     def alive(self) -> bool:
         return self.process is not None and self.process.poll() is None
 
@@ -148,12 +165,14 @@ def _guard(serial_fd: int, pipe: int, shared: mmap.mmap, stale_s: float, stop: b
                 _send_stop(serial_fd, stop)
                 return
             last_beat_s, driving, stopped_at_s = now, data[-1:] == DRIVING, None
+            struct.pack_into("<I", shared, 8, 1 if driving else 0)
             continue
         if not driving or now - last_beat_s <= stale_s:
             continue
-        if stopped_at_s is None:  # frozen while the car may move: stop it, and say so
-            _send_stop(serial_fd, stop)
+        if stopped_at_s is None:  # frozen while the car may move: say so, and stop it
+            struct.pack_into("<I", shared, 8, 0)
             struct.pack_into("<I", shared, 0, struct.unpack_from("<I", shared, 0)[0] + 1)
+            _send_stop(serial_fd, stop)
             stopped_at_s = now
         elif now - stopped_at_s > stale_s:  # still frozen: again, in case a byte was lost
             _send_stop(serial_fd, stop)

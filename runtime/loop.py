@@ -228,6 +228,8 @@ class DriveLoop:
         """Servo always; duty only while armed. None while the port is down."""
         armed = self._update_arming(valid_step=True, pad=pad)
         throttle = pad.throttle if pad is not None and pad.override else self.policy.throttle
+        if armed and not self._armed:  # the guard hears that the car drives before it does
+            self.vesc.beat(driving=True)
         command = self.vesc.drive(steering, moving=armed, throttle=throttle)
         self._armed = armed and command is not None and self.vesc.may_move
         self.vesc.beat(driving=self._armed)

@@ -42,6 +42,7 @@ WRITE_TIMEOUT_S = 0.05  # a write blocked this long raises: the watchdog's stop 
 READ_TIMEOUT_S = 0.1  # the reader thread's wait for the VESC's replies
 DRAIN_S = 0.2  # at close: how long the last bytes may take to leave
 BUSY_RETRY_S = 1.0  # at open: a previous edge-run's guard may hold the port for a moment
+GUARD_ACK_S = 0.005  # how long a first driving command waits for the guard to have read "driving"
 REQUEST_VALUES = encode_request(GET_VALUES)
 ZERO_DUTY = encode_duty(0.0)  # sent with the servo on every step the car may not move
 SINK = "no VESC: commands recorded, not sent"
@@ -105,6 +106,7 @@ class Vesc:
         self._may_move = False
         self._refused = False  # for good: the run is ending (a signal)
         self._guard_fired_seen = 0
+        self.guard_failure = ""  # why the guard could not start, while it could not
         self._stop_bytes = stop_bytes(steering, speed)
         self.last_command_s = 0.0  # clock time of the last fresh command (not stops)
         self.stopped = False  # the last bytes that reached the port were a stop
@@ -132,6 +134,11 @@ class Vesc:
             with self._lock:
                 self._port = self._open_for_good()
                 self._start_guard()
+                if self.guard_failure:
+                    self._port.write(self._stop_bytes)
+                    self._port.close()
+                    self._port = None
+                    raise ActuatorError(f"{self.guard_failure}; edge-run does not drive without it")
             self._reader = threading.Thread(target=self._read, name="vesc-reader", daemon=True)
             self._reader.start()
             self._write(encode_request(FW_VERSION) + encode_request(GET_APPCONF))
@@ -190,9 +197,20 @@ class Vesc:
                 ) from None
 
     def _start_guard(self) -> None:
-        if self.guard_stale_ms is not None:
+        """The guard for the port just opened. One that cannot start (fork's EAGAIN, a guard
+        that dies at once) leaves `guard_failure` set: no driving command is written then, and
+        the loop's next heartbeat ends the run (SafetyFault), whichever thread reconnected."""
+        if self.guard_stale_ms is None:
+            return
+        try:
             self._guard = Guard(self._port.fd, self._stop_bytes, self.guard_stale_ms).__enter__()
-            self._guard_fired_seen = self._guard.fired
+        except (GuardLost, OSError) as error:
+            self._guard = None
+            self.guard_failure = f"the guard process could not start ({error})"
+            self._latch(self.guard_failure)
+            return
+        self.guard_failure = ""
+        self._guard_fired_seen = self._guard.fired
 
     def _stop_guard(self) -> None:
         guard, self._guard = self._guard, None
@@ -237,7 +255,7 @@ class Vesc:
             # wakes up to send what it had decided before the guard stopped the car.
             drive = ((encode_erpm(erpm) if erpm else encode_duty(duty)) + tail) if moving else b""
             self._heed_guard()
-            moving = moving and self._may_move and not self._refused
+            moving = moving and self._may_move and not self._refused and self._guard_watches()
             duty, erpm = (duty, erpm) if moving else (0.0, 0.0)
             if not self._write(drive if moving else ZERO_DUTY + tail):
                 return None
@@ -247,6 +265,14 @@ class Vesc:
             self.last_command_s = now
             self.stopped = stopped  # the last bytes that reached the port were a stop
         return Command(servo=servo, duty=duty, erpm=erpm, time_s=now)
+
+    def _guard_watches(self) -> bool:
+        """A driving command may go out: no guard is wanted here, or a live one has read that
+        the car drives (`beat(True)` before the command; it answers within GUARD_ACK_S)."""
+        if self.guard_stale_ms is None:
+            return True
+        guard = self._guard
+        return guard is not None and guard.wait_heard_driving(GUARD_ACK_S)
 
     def _heed_guard(self) -> bool:
         """Latches the stop when the guard process stopped the car since we last looked."""
@@ -302,7 +328,10 @@ class Vesc:
         return self._may_move and not self._refused
 
     def beat(self, driving: bool) -> None:
-        """The guard's heartbeat, once per loop step (raises GuardLost when it is gone)."""
+        """The guard's heartbeat: before a driving command (`driving`) and after each step.
+        Raises SafetyFault when the guard is gone or could not start again."""
+        if self.guard_failure:
+            raise SafetyFault(f"{self.guard_failure}; the car was stopped")
         guard = self._guard
         if guard is None:
             return

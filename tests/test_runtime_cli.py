@@ -3,12 +3,14 @@ decoded from the raw bytes; who may arm it; sources that are not the car's camer
 
 from __future__ import annotations
 
+import shutil
 import signal
 import socket
 import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -344,3 +346,28 @@ def test_depth_is_aligned_for_models_that_read_it_and_for_recordings_only():
     assert not aligns_depth(plain, rgbd, unaligned)
     assert make_source(plain, aligned, align=False)._align is None
     assert make_source(plain, aligned, align=True)._align is not None
+
+
+def test_stop_vesc_writes_the_stop_to_the_port_itself(wire, capsys):
+    """systemd's ExecStopPost: after the unit's last process, killed by whatever, the stop."""
+    since = time.monotonic()
+    assert run_main(["stop", "--vesc", "--port", wire.port]) == 0
+    assert "zero duty and the neutral servo written to" in capsys.readouterr().out
+    assert wire.wait_for(lambda w: w.first_stop_after(since) is not None, 2.0) and wire.ends_stopped()
+
+
+def test_the_unit_stops_the_vesc_after_its_last_process_and_keeps_the_oom_killer_away():
+    unit = (Path(__file__).resolve().parent.parent / "runtime/deploy/edge-run.service").read_text()
+    lines = [line.strip() for line in unit.splitlines() if not line.lstrip().startswith("#")]
+    assert any(line.startswith("ExecStopPost=") and line.endswith("stop --vesc --config /etc/edge/car.toml")
+               for line in lines)  # fmt: skip
+    assert "ManagedOOMPreference=avoid" in lines and "OOMScoreAdjust=-900" in lines
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze is not installed")
+def test_the_unit_stays_safe_by_systemd_analyze_security():
+    unit = Path(__file__).resolve().parent.parent / "runtime/deploy/edge-run.service"
+    report = subprocess.run(["systemd-analyze", "security", "--offline=yes", str(unit)],
+                            capture_output=True, text=True, timeout=60).stdout  # fmt: skip
+    exposure = float(report.split("Overall exposure level for edge-run.service:")[1].split()[0])
+    assert exposure <= 1.0, report

@@ -64,3 +64,51 @@ def test_a_guard_that_is_gone_is_noticed_at_the_next_beat(port):
             for _ in range(3):  # the first write may still fit in the pipe's buffer
                 guard.beat(driving=True)
                 time.sleep(0.01)
+
+
+def test_the_guard_acknowledges_driving_beats_and_forgets_them_when_idle(port):
+    with Guard(port, STOP, stale_ms=100) as guard:
+        assert not guard.heard_driving
+        guard.beat(driving=True)
+        assert guard.wait_heard_driving(1.0)
+        guard.beat(driving=False)
+        deadline = time.monotonic() + 1.0
+        while guard.heard_driving and time.monotonic() < deadline:
+            time.sleep(0.001)
+        assert not guard.heard_driving
+
+
+def test_the_guard_counts_its_stop_before_it_writes_it(monkeypatch):
+    """edge-run reads the count after each write: counted first, a command that crossed the
+    stop is followed by another at once, however long the stop takes to get out."""
+    import mmap
+    import struct
+    import threading
+
+    from runtime.guard import SHARED_SIZE, _guard
+
+    serial_read, serial_write = os.pipe()
+    os.set_blocking(serial_write, False)
+    try:
+        while True:
+            os.write(serial_write, b"x" * 4096)  # full: the stop waits (up to 0.5 s) to get out
+    except BlockingIOError:
+        pass
+    beats_read, beats_write = os.pipe()
+    shared = mmap.mmap(-1, SHARED_SIZE)
+    monkeypatch.setattr("runtime.guard.signal.signal", lambda *args: None)  # a thread here, not a process
+    arguments = (serial_write, beats_read, shared, 0.05, STOP)
+    watcher = threading.Thread(target=_guard, args=arguments, daemon=True)
+    watcher.start()
+    os.write(beats_write, b"D")  # driving, then silence: frozen
+    deadline = time.monotonic() + 2.0
+    while struct.unpack_from("<I", shared, 0)[0] == 0 and time.monotonic() < deadline:
+        time.sleep(0.001)
+    counted_at = time.monotonic()
+    assert struct.unpack_from("<I", shared, 0)[0] == 1
+    assert not struct.unpack_from("<I", shared, 8)[0]  # no longer watching a moving car
+    os.close(beats_write)  # end of file: the guard's last stop, then it returns
+    watcher.join(timeout=3.0)
+    assert time.monotonic() - counted_at > 0.3  # it was counted while the stop still waited
+    for fd in (serial_read, serial_write, beats_read):
+        os.close(fd)

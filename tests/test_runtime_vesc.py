@@ -134,6 +134,7 @@ def test_after_the_guard_stopped_the_car_no_command_moves_it(wire):
 
     with Vesc(wire.port, SteeringSettings(), SpeedSettings(duty=0.1), guard_stale_ms=100) as vesc:
         vesc.allow_motion(vesc.stops)
+        vesc.beat(driving=True)  # the guard hears that the car drives before it does
         assert vesc.drive(0.0, moving=True).duty == 0.1
         guard = vesc._guard
         struct.pack_into("<I", guard._shared, 0, guard.fired + 1)  # as the guard counts a stop
@@ -149,6 +150,7 @@ def test_a_command_that_crossed_the_guards_stop_is_followed_by_a_stop(wire):
 
     with Vesc(wire.port, SteeringSettings(), SpeedSettings(duty=0.1), guard_stale_ms=100) as vesc:
         vesc.allow_motion(vesc.stops)
+        vesc.beat(driving=True)  # the guard hears that the car drives before it does
         guard, write = vesc._guard, vesc._write
 
         def write_then_the_guard_fires(payload, force=False):
@@ -274,3 +276,53 @@ def test_the_port_is_taken_with_tiocexcl_not_only_an_advisory_lock(wire):
         finally:
             os.close(other)
     assert struct.unpack("i", flag)[0] == 1
+
+
+def test_no_driving_command_reaches_the_wire_before_a_live_guard_heard_that_the_car_drives(wire):
+    import signal
+
+    with Vesc(wire.port, SteeringSettings(), SpeedSettings(duty=0.1), guard_stale_ms=100) as vesc:
+        assert vesc.allow_motion(vesc.stops)
+        assert vesc.drive(0.0, moving=True).duty == 0.0  # no "driving" heartbeat yet
+        os.kill(vesc._guard.process.pid, signal.SIGSTOP)  # the guard cannot read it
+        try:
+            vesc.beat(driving=True)
+            assert vesc.drive(0.0, moving=True).duty == 0.0
+        finally:
+            os.kill(vesc._guard.process.pid, signal.SIGCONT)
+        assert vesc._guard.wait_heard_driving(2.0) and vesc.drive(0.0, moving=True).duty == 0.1
+    assert wire.wait_for(lambda w: len(w.of("duty")) >= 4)
+    assert [duty for _, duty in wire.of("duty")][:3] == [0.0, 0.0, 0.0]
+
+
+def test_a_guard_that_cannot_start_again_after_a_reconnect_refuses_motion_and_ends_the_run(wire, monkeypatch):
+    from runtime.errors import SafetyFault
+    from runtime.guard import Guard
+
+    with Vesc(wire.port, SteeringSettings(), SpeedSettings(duty=0.1), guard_stale_ms=100,
+              reconnect_interval_s=0.0) as vesc:  # fmt: skip
+
+        def no_fork(self):
+            raise BlockingIOError(11, "Resource temporarily unavailable")  # fork's EAGAIN
+
+        monkeypatch.setattr(Guard, "__enter__", no_fork)
+        wire.vanish()
+        wire.replug()
+        for _ in range(3):  # the first write finds the old port gone, a later one reconnects
+            vesc.stop("from the control thread")  # and the guard cannot start
+        assert vesc.connected and "the guard process could not start" in vesc.guard_failure
+        assert vesc.allow_motion(vesc.stops) and vesc.drive(0.0, moving=True).duty == 0.0
+        with pytest.raises(SafetyFault, match="the guard process could not start"):
+            vesc.beat(driving=True)
+
+
+def test_a_guard_that_cannot_start_at_open_is_refused_with_one_line(wire, monkeypatch):
+    from runtime.guard import Guard, GuardLost
+
+    def dies(self):
+        raise GuardLost("the guard process did not start")
+
+    monkeypatch.setattr(Guard, "__enter__", dies)
+    with pytest.raises(ActuatorError, match="could not start .*; edge-run does not drive without it"):
+        Vesc(wire.port, SteeringSettings(), SpeedSettings(), guard_stale_ms=100).__enter__()
+    assert wire.wait_for(lambda w: w.of("duty"), 2.0) and wire.ends_stopped()
