@@ -1,9 +1,12 @@
-"""Shows that every stop path is proven by a test: each stop call in the runtime is disabled in
-turn (in a copy of the sources: the file edited, the tests that cover it run, the file put
-back), and the tests must fail for each one. A stop whose removal leaves the tests green is a
-layer nothing proves. `make test` runs it after the suite.
+"""Shows that every stop path and safety refusal is proven by a test: each is disabled in turn
+(in a copy of the sources: the file edited, the tests run, the file put back), and the tests
+must fail for each one. The named tests run first (fast when they catch it); when they pass,
+the whole safety set runs (every runtime test and the metadata fuzz), so a mutation counts as
+a survivor only when no safety test at all catches it. A run that times out is not "caught"
+unless the mutation says why a hang is the expected failure. `make test` runs it after the
+suite.
 
-    python scripts/mutate_stops.py            # all of them (about 90 s)
+    python scripts/mutate_stops.py            # all of them (a few minutes)
     python scripts/mutate_stops.py guard      # those whose name contains "guard"
 """
 
@@ -18,7 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-TIMEOUT_S = 180
+TIMEOUT_S = 240
 LOOP = "tests/test_runtime_loop.py::"
 GAMEPAD = "tests/test_runtime_gamepad.py::"
 SESSION = "tests/test_runtime_session.py::"
@@ -27,6 +30,13 @@ GUARD = "tests/test_runtime_guard.py::"
 CLI = "tests/test_runtime_cli.py::"
 CONTROL = "tests/test_runtime_control.py::"
 ARMING = "tests/test_runtime_arming.py::"
+DASHBOARD = "tests/test_runtime_dashboard.py::"
+CONFIG = "tests/test_runtime_config.py::"
+METADATA = "tests/test_metadata.py::"
+# What "the whole safety set" is: every test of the car's runtime and of what a model file may say.
+SAFETY_TESTS = tuple(
+    sorted(str(path.relative_to(ROOT)) for path in (ROOT / "tests").glob("test_runtime_*.py"))
+) + ("tests/test_metadata.py",)
 
 
 @dataclass(frozen=True)
@@ -35,7 +45,8 @@ class Mutation:
     path: str
     original: str  # must occur exactly once in the file
     replacement: str
-    tests: tuple[str, ...]
+    tests: tuple[str, ...]  # the tests meant to catch it (the safety set runs after them)
+    hangs: str = ""  # why a run that times out has caught it (a test that waits for a stop forever)
 
 
 MUTATIONS = (
@@ -144,9 +155,8 @@ MUTATIONS = (
     Mutation(
         "the guard stops the car when edge-run freezes",
         "runtime/guard.py",
-        "        if stopped_at_s is None:  # frozen while the car may move: stop it, and say so\n"
-        "            _send_stop(serial_fd, stop)\n",
-        "        if stopped_at_s is None:  # frozen while the car may move: stop it, and say so\n",
+        "[0] + 1)\n            _send_stop(serial_fd, stop)\n            stopped_at_s = now\n",
+        "[0] + 1)\n            stopped_at_s = now\n",
         (GUARD + "test_a_stale_heartbeat_while_driving_stops_the_car_and_is_counted",),
     ),
     Mutation(
@@ -161,12 +171,153 @@ MUTATIONS = (
         (ARMING + "test_a_person_arms_and_every_stop_then_needs_the_person_again",
          LOOP + "test_after_the_watchdog_a_car_that_needs_a_person_stays_stopped"),
     ),
+    Mutation(
+        "the Vesc stops the car when the port opens",
+        "runtime/vesc.py", '        self.stop("start")\n', "        pass\n",
+        (VESC + "test_drive_returns_what_was_sent_after_clamping",),
+    ),
+    Mutation(
+        "a stop is tried before a lost port is let go",
+        "runtime/vesc.py", "self._port.write(self._stop_bytes)  # try a stop before letting the port go", "pass",
+        (VESC + "test_a_failing_write_tries_a_stop_before_the_port_is_let_go",),
+    ),
+    Mutation(
+        "the watchdog repeats its stop while the loop stays silent",
+        "runtime/watchdog.py", "                self.vesc.repeat_stop()\n", "                pass\n",
+        (LOOP + "test_the_watchdog_says_its_stop_again_while_the_loop_stays_silent",),
+    ),
+    Mutation(
+        "the guard repeats its stop while edge-run stays frozen",
+        "runtime/guard.py", "a byte was lost\n            _send_stop(serial_fd, stop)\n", "a byte was lost\n            pass\n",
+        (GUARD + "test_a_guard_whose_edge_run_stays_frozen_says_the_stop_again",),
+    ),
+    Mutation(
+        "the guard throws away queued commands before its stop",
+        "runtime/guard.py", "        termios.tcflush(fd, termios.TCOFLUSH)\n", "        pass\n",
+        (GUARD + "test_the_guards_stop_overtakes_commands_still_queued_for_the_vesc",),
+    ),
+    Mutation(
+        "the guard counts its stop",
+        "runtime/guard.py", 'struct.pack_into("<I", shared, 0, struct.unpack_from("<I", shared, 0)[0] + 1)', "pass",
+        (GUARD + "test_a_stale_heartbeat_while_driving_stops_the_car_and_is_counted",),
+    ),
+    Mutation(
+        "edge-run looks at the guard before each driving command",
+        "runtime/vesc.py", "            self._heed_guard()\n            moving = moving and", "            moving = moving and",
+        (VESC + "test_after_the_guard_stopped_the_car_no_command_moves_it",),
+    ),
+    Mutation(
+        "no driving command before a live guard heard that the car drives",
+        "runtime/vesc.py", "not self._refused and self._guard_watches()", "not self._refused",
+        (VESC + "test_no_driving_command_reaches_the_wire_before_a_live_guard_heard_that_the_car_drives",),
+    ),
+    Mutation(
+        "a guard that is gone ends the run",
+        "runtime/vesc.py", 'raise SafetyFault(f"{error}; the car was stopped") from None', "pass",
+        (VESC + "test_a_guard_that_is_gone_ends_the_run_at_the_next_heartbeat",),
+    ),
+    Mutation(
+        "a guard that cannot start again ends the run",
+        "runtime/vesc.py", "        if self.guard_failure:\n            raise SafetyFault", "        if False:\n            raise SafetyFault",
+        (VESC + "test_a_guard_that_cannot_start_again_after_a_reconnect_refuses_motion_and_ends_the_run",),
+    ),
+    Mutation(
+        "a guard that cannot start at open is refused",
+        "runtime/vesc.py", "                if self.guard_failure:\n", "                if False:\n",
+        (VESC + "test_a_guard_that_cannot_start_at_open_is_refused_with_one_line",),
+    ),
+    Mutation(
+        "allow_motion refuses after a stop the caller has not seen",
+        "runtime/vesc.py", "if self.stops != stops_seen or self._closed", "if self._closed",
+        (VESC + "test_nothing_moves_before_motion_is_allowed_and_every_stop_latches",),
+    ),
+    Mutation(
+        "a failed reader stops the car",
+        "runtime/vesc.py", 'self.stop(f"the VESC reader failed', 'str(f"the VESC reader failed',
+        (VESC + "test_a_reader_that_dies_stops_the_car_for_the_rest_of_the_run",),
+    ),
+    Mutation(
+        "the port is taken with TIOCEXCL",
+        "runtime/vesc.py", "            fcntl.ioctl(port.fd, termios.TIOCEXCL)\n", "            pass\n",
+        (VESC + "test_the_port_is_taken_with_tiocexcl_not_only_an_advisory_lock",),
+    ),
+    Mutation(
+        "a stop warms the model up again",
+        "runtime/arming.py", "                self._warm = 0\n", "                pass\n",
+        (ARMING + "test_a_stop_starts_the_warm_up_again",),
+    ),
+    Mutation(
+        "after a stop the dead-man must be pressed again",
+        "runtime/arming.py", "                self._need_release = True\n", "                pass\n",
+        (ARMING + "test_the_deadman_arms_only_when_pressed_after_the_start_and_after_every_stop",),
+    ),
+    Mutation(
+        "a VESC fault disarms",
+        "runtime/arming.py", "            if self.armed and not_ready:\n                self._disarm(not_ready)\n",
+        "            if self.armed and not_ready:\n                pass\n",
+        (ARMING + "test_a_fault_while_armed_disarms",),
+    ),
+    Mutation(
+        "a car that arms itself is refused on a real port",
+        "runtime/session.py", "            if not safety.require_arm and not practice:\n", "            if False:\n",
+        (CLI + "test_a_car_that_arms_itself_is_refused_on_a_real_port",),
+    ),
+    Mutation(
+        "a car without a guard is refused on a real port",
+        "runtime/session.py", "            if not safety.guard and not practice:\n", "            if False:\n",
+        (SESSION + "test_no_guard_is_refused_on_a_real_port",),
+    ),
+    Mutation(
+        "a VESC whose own timeout is off or long is refused",
+        "runtime/session.py", "        if not beyond_caps:\n            raise ConfigError", "        if False:\n            raise ConfigError",
+        (SESSION + "test_a_vesc_whose_own_timeout_is_never_or_long_is_refused_unless_a_reason_is_given",),
+    ),
+    Mutation(
+        "the dashboard's STOP stops the car",
+        "runtime/dashboard.py", 'reply = self.owner.control.stop("the dashboard")', "reply = self.owner.control.status()",
+        (DASHBOARD + "test_stop_acts_on_its_request_line_before_headers_or_body_arrive",),
+    ),
+    Mutation(
+        "the dashboard's ARM wants an allowed network",
+        "runtime/dashboard.py", "        if not any(address in network for network in self.arm_from):\n", "        if False:\n",
+        (DASHBOARD + "test_arm_needs_the_token_and_an_allowed_network_and_stop_needs_nothing",),
+    ),
+    Mutation(
+        "the dashboard's ARM wants the token",
+        "runtime/dashboard.py", "        if not hmac.compare_digest(token.encode(), self.token.encode()):\n", "        if False:\n",
+        (DASHBOARD + "test_arm_needs_the_token_and_an_allowed_network_and_stop_needs_nothing",),
+    ),
+    Mutation(
+        "the dashboard's ARM wants its own page",
+        "runtime/dashboard.py", "        refused = _cross_origin(request.headers, self.port)\n", '        refused = ""\n',
+        (DASHBOARD + "test_arm_from_another_origin_a_rebound_name_or_a_simple_form_post_is_refused",),
+    ),
+    Mutation(
+        "the dashboard limits ARM guesses",
+        "runtime/dashboard.py", "        if len(self._wrong_guesses) >= ARM_GUESSES:\n", "        if False:\n",
+        (DASHBOARD + "test_arm_guesses_are_limited",),
+    ),
+    Mutation(
+        "edge-run stop --vesc writes the stop",
+        "runtime/cli.py", "            port.write(stop_bytes(config.steering, config.speed))\n", "            pass\n",
+        (CLI + "test_stop_vesc_writes_the_stop_to_the_port_itself",),
+    ),
+    Mutation(
+        "the caps hold",
+        "runtime/config.py", '            _range("safety.max_duty", safety.max_duty, 0.0, CAP_DUTY, caps)\n', "            pass\n",
+        (CONFIG + "test_limits_past_the_caps_need_a_reason_in_safety_beyond_caps",),
+    ),
+    Mutation(
+        "a model's steering limits must limit",
+        "edge/metadata.py", "        or not -MAX_STEERING_LIMIT_RAD <= value[0] < 0 < value[1] <= MAX_STEERING_LIMIT_RAD\n",
+        "        or False\n",
+        (METADATA + "test_a_model_file_with_steering_limits_that_do_not_limit_is_refused",),
+    ),
 )  # fmt: skip
 
 
-def run(mutation: Mutation, tree: Path) -> tuple[bool, float]:
-    """(the tests failed, seconds) in the copy `tree`: True is what we want. Tests that hang
-    past TIMEOUT_S did not pass either."""
+def run(mutation: Mutation, tree: Path) -> tuple[str, float]:
+    """(what caught it, seconds) in the copy `tree`: "" when nothing did."""
     path = tree / mutation.path
     original = path.read_text()
     # (a copy: a kill halfway leaves the working tree as it was)
@@ -177,16 +328,32 @@ def run(mutation: Mutation, tree: Path) -> tuple[bool, float]:
     started = time.monotonic()
     try:
         path.write_text(original.replace(mutation.original, mutation.replacement))
-        result = subprocess.run(
-            [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *mutation.tests],
-            cwd=tree, capture_output=True, text=True, timeout=TIMEOUT_S,
-        )  # fmt: skip
-        failed = result.returncode != 0
-    except subprocess.TimeoutExpired:
-        failed = True
+        caught = ""
+        for label, tests in (("the named test", mutation.tests), ("the safety set", SAFETY_TESTS)):
+            outcome = _pytest(tree, tests)
+            if outcome == "timed out" and mutation.hangs:
+                caught = f"{label} (a hang: {mutation.hangs})"
+            elif outcome == "failed":
+                caught = label
+            if caught or outcome == "timed out":
+                break
     finally:
         path.write_text(original)  # whatever happened, the source is put back
-    return failed, time.monotonic() - started
+    return caught, time.monotonic() - started
+
+
+def _pytest(tree: Path, tests: tuple[str, ...]) -> str:
+    """ "failed", "passed" or "timed out": the tests, run in `tree`, stopping at the first failure."""
+    try:
+        result = subprocess.run(
+            [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *tests],
+            cwd=tree, capture_output=True, text=True, timeout=TIMEOUT_S,
+        )  # fmt: skip
+    except subprocess.TimeoutExpired:
+        return "timed out"
+    if result.returncode == 4:  # a test id that does not exist: the script is out of date
+        raise SystemExit(f"{' '.join(tests)}: no such test; update this script\n{result.stdout[-500:]}")
+    return "failed" if result.returncode != 0 else "passed"
 
 
 def copy_of_the_sources(into: Path) -> Path:
@@ -205,15 +372,17 @@ def main(argv: list[str] | None = None) -> int:
     wanted = " ".join(argv if argv is not None else sys.argv[1:])
     chosen = [m for m in MUTATIONS if wanted in m.name]
     survivors = []
-    print("| stop path disabled | tests fail? | s |\n|---|---|---:|", flush=True)
+    print("| stop path or refusal disabled | caught by | s |\n|---|---|---:|", flush=True)
     with tempfile.TemporaryDirectory(prefix="mutate-stops-") as directory:
         tree = copy_of_the_sources(Path(directory))
         for mutation in chosen:
             caught, seconds = run(mutation, tree)
-            print(f"| {mutation.name} | {'yes' if caught else '**NO**'} | {seconds:.0f} |", flush=True)
+            print(f"| {mutation.name} | {caught or '**nothing**'} | {seconds:.0f} |", flush=True)
             if not caught:
                 survivors.append(mutation.name)
-    print(f"\n{len(chosen) - len(survivors)} of {len(chosen)} stop paths are proven by a failing test")
+    print(
+        f"\n{len(chosen) - len(survivors)} of {len(chosen)} stop paths and refusals are proven by a failing test"
+    )
     return 1 if survivors else 0
 
 

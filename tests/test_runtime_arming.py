@@ -94,3 +94,19 @@ def test_a_deadman_of_unknown_state_disarms_and_does_not_count_as_released():
 def test_the_control_channel_cannot_arm_a_car_armed_by_its_deadman():
     arming = Arming(require_person=True, warmup_steps=0, deadman=True)
     assert arming.request("a person") == (False, "not armed: this car arms by its gamepad's dead-man button")
+
+
+def test_a_stop_starts_the_warm_up_again():
+    """After a stop the model's state is fresh again: it must warm up before the car moves."""
+    arming = Arming(require_person=False, warmup_steps=3)
+    assert steps(arming, 5)[-1]
+    assert not arming.update(True, "camera stalled", None, "")
+    assert steps(arming, 4) == [False, False, True, True]  # the stop's step counted as none
+
+
+def test_a_fault_while_armed_disarms():
+    arming = Arming(require_person=True, warmup_steps=0)
+    steps(arming, 2)
+    assert request_during_steps(arming)[0] and steps(arming, 1) == [True]
+    assert steps(arming, 1, fault="VESC fault: over voltage") == [False]
+    assert arming.status.startswith("disarmed: VESC fault: over voltage")

@@ -112,3 +112,45 @@ def test_the_guard_counts_its_stop_before_it_writes_it(monkeypatch):
     assert time.monotonic() - counted_at > 0.3  # it was counted while the stop still waited
     for fd in (serial_read, serial_write, beats_read):
         os.close(fd)
+
+
+def test_a_guard_whose_edge_run_stays_frozen_says_the_stop_again(wire, port):
+    with Guard(port, STOP, stale_ms=50) as guard:
+        guard.beat(driving=True)
+        os.write(port, DRIVE)
+        frozen_at = time.monotonic()
+        time.sleep(0.6)
+        stops = [when for when, duty in wire.of("duty") if duty == 0 and when > frozen_at]
+        assert guard.fired == 1 and len(stops) >= 3  # counted once, said again while it lasts
+
+
+def test_the_guards_stop_overtakes_commands_still_queued_for_the_vesc(monkeypatch):
+    """What edge-run queued before it froze is thrown away first (TCOFLUSH), so the stop is the
+    next thing a VESC that reads again gets. (A pseudo-terminal hands bytes over at once, so
+    the flush is shown by when it happens, in the guard's own code run in this process.)"""
+    import mmap
+    import select
+    import termios
+    import threading
+
+    from runtime.guard import SHARED_SIZE, _guard
+
+    serial_read, serial_write = os.pipe()
+    beats_read, beats_write = os.pipe()
+    flushes = []
+
+    def flush(fd, queue):
+        flushes.append((fd, queue, bool(select.select([serial_read], [], [], 0)[0])))
+
+    monkeypatch.setattr("runtime.guard.termios.tcflush", flush)
+    monkeypatch.setattr("runtime.guard.signal.signal", lambda *args: None)  # a thread here, not a process
+    arguments = (serial_write, beats_read, mmap.mmap(-1, SHARED_SIZE), 0.05, STOP)
+    watcher = threading.Thread(target=_guard, args=arguments, daemon=True)
+    watcher.start()
+    os.write(beats_write, b"I")
+    os.close(beats_write)  # edge-run is gone: the guard's stop
+    watcher.join(timeout=3.0)
+    assert flushes == [(serial_write, termios.TCOFLUSH, False)]  # before a byte of the stop
+    assert os.read(serial_read, 100) == STOP
+    for fd in (serial_read, serial_write, beats_read):
+        os.close(fd)

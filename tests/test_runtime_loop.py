@@ -206,3 +206,14 @@ def test_the_loop_stops_when_the_watchdog_is_gone_without_a_word(wire, monkeypat
         assert errors and isinstance(errors[0], SafetyFault)
         assert "the watchdog thread is gone" in str(errors[0])
         assert wire.wait_for(lambda w: w.ends_stopped(), 1.0) and not wire.moving()
+
+
+def test_the_watchdog_says_its_stop_again_while_the_loop_stays_silent(wire):
+    policy = ScriptedPolicy([0.1], hang_at=10, hang_s=0.9)
+    loop, vesc = make_loop(wire, FakeSource(SPEC), policy, **{"safety.stale_ms": 100})
+    with vesc:
+        loop.run(max_steps=12)
+    duty = wire.of("duty")
+    hang_started = max(when for when, d in duty if d > 0 and when < duty[0][0] + 0.9)
+    stops = [when for when, d in duty if d == 0 and hang_started < when < hang_started + 0.85]
+    assert len(stops) >= 3  # the first stop, then the same again every stale_ms or so

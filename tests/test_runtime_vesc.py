@@ -326,3 +326,35 @@ def test_a_guard_that_cannot_start_at_open_is_refused_with_one_line(wire, monkey
     with pytest.raises(ActuatorError, match="could not start .*; edge-run does not drive without it"):
         Vesc(wire.port, SteeringSettings(), SpeedSettings(), guard_stale_ms=100).__enter__()
     assert wire.wait_for(lambda w: w.of("duty"), 2.0) and wire.ends_stopped()
+
+
+def test_a_failing_write_tries_a_stop_before_the_port_is_let_go(wire):
+    with open_vesc(wire) as vesc:
+        real, stops = vesc._port, []
+
+        class Unplugging:  # a drive command fails as on a cable being pulled; a stop still gets out
+            def write(self, data):
+                if data != vesc._stop_bytes:
+                    raise OSError(5, "Input/output error")
+                stops.append(data)
+                return real.write(data)
+
+            def close(self):
+                real.close()
+
+        vesc.allow_motion(vesc.stops)
+        vesc._port = Unplugging()
+        assert vesc.drive(0.0, moving=True) is None
+        assert stops == [vesc._stop_bytes] and "VESC port lost" in vesc.last_stop_reason
+
+
+def test_a_guard_that_is_gone_ends_the_run_at_the_next_heartbeat(wire):
+    from runtime.errors import SafetyFault
+
+    with Vesc(wire.port, SteeringSettings(), SpeedSettings(), guard_stale_ms=100) as vesc:
+        vesc._guard.process.kill()
+        vesc._guard.process.wait()
+        with pytest.raises(SafetyFault, match="the guard process is gone; the car was stopped"):
+            for _ in range(3):  # the first beats may still fit in the pipe
+                vesc.beat(driving=False)
+                time.sleep(0.01)
