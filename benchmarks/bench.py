@@ -658,6 +658,15 @@ def main(argv: list[str] | None = None) -> int:
         help="also each model with the dashboard served and a browser polling",
     )
     parser.add_argument("--quick", action="store_true", help="CI smoke: EARLY-LSTM, few steps, < 1 minute")
+    parser.add_argument(
+        "--tune",
+        nargs="?",
+        const="",
+        metavar="MODEL.onnx",
+        help="measure the loop's threads and spinning here and pick the fastest (for MODEL.onnx, "
+        "default: an EARLY-LSTM at the car's resolution); --config CAR.toml gets the winner",
+    )
+    parser.add_argument("--config", type=Path, help="with --tune: the car's config to write the winner into")
     args = parser.parse_args(argv)
     if args.quick:
         args.models, args.explore = ["early-lstm"], []
@@ -671,6 +680,13 @@ def main(argv: list[str] | None = None) -> int:
     os.sched_setaffinity(0, cores & set(range(os.cpu_count() or 1)) or cores)
     warnings.simplefilter("ignore")
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.tune is not None:
+        from benchmarks.tune import tune
+
+        model = Path(args.tune) if args.tune else None
+        model = model or export_models(["early-lstm"], args.out / "models", 32)["early-lstm"]
+        tune(model, args.config, max(1, args.steps // args.rounds), args.rounds)
+        return 0
     paths = export_models(
         sorted(set(args.models + args.explore)), args.out / "models", 2 if args.quick else 32
     )

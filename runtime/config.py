@@ -19,6 +19,7 @@ from runtime.errors import ConfigError
 class ModelSettings:
     path: str = ""
     threads: int = 2  # onnxruntime intra-op threads (see runtime.inference.session_options)
+    spinning: bool = False  # its workers spin between steps; `edge-bench --tune` says if that pays here
 
 
 @dataclass

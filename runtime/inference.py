@@ -18,10 +18,11 @@ from runtime.frames import Frameset, SourceInfo
 def session_options(threads: int, spinning: bool = False) -> ort.SessionOptions:
     """Options for a small graph on 2 cores, next to the camera's and the watchdog's threads.
 
-    edge-run uses 2 intra-op threads without spinning (`model.threads`): in edge-bench on
-    2 cores that beat 1 thread both unthrottled and at the camera's 30 fps (README,
-    Benchmarks), and a thread that does not spin leaves its core to the camera driver and the
-    watchdog between steps. Full graph optimization, sequential execution.
+    edge-run's default is 2 intra-op threads without spinning (`model.threads`,
+    `model.spinning`): a thread that does not spin leaves its core to the camera driver and the
+    watchdog between steps. What is fastest depends on the CPU: `edge-bench --tune` measures
+    the choices on the car and writes the winner into its config. Full graph optimization,
+    sequential execution.
     """
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
@@ -46,6 +47,7 @@ class OnnxPolicy:
         path: str | Path,
         threads: int = ModelSettings.threads,
         options: ort.SessionOptions | None = None,
+        spinning: bool = ModelSettings.spinning,
     ):
         path = Path(path)
         try:
@@ -53,7 +55,7 @@ class OnnxPolicy:
         except MetadataError as error:
             raise ModelError(f"model: {error}") from None
         self.session = ort.InferenceSession(
-            str(path), options or session_options(threads), providers=["CPUExecutionProvider"]
+            str(path), options or session_options(threads, spinning), providers=["CPUExecutionProvider"]
         )
         try:  # the graph must be what its metadata says, before anything is opened
             check_graph(self.metadata, self.session, f"model {path}")

@@ -75,7 +75,7 @@ def open_driver(config: RunConfig):
             return HumanDriver(gamepad), FrameSpec(), gamepad
     if not config.model.path:
         raise ConfigError("model.path: give the exported model (--model model.onnx), or --teleop DEVICE")
-    policy = OnnxPolicy(config.model.path, threads=config.model.threads)
+    policy = OnnxPolicy(config.model.path, threads=config.model.threads, spinning=config.model.spinning)
     return policy, policy.metadata.frame, gamepad
 
 

@@ -117,8 +117,8 @@ MUTATIONS = (
     Mutation(
         "a write timeout puts a stop in front",
         "runtime/vesc.py",
-        "self._port.write(self._stop_bytes)\n",
-        "pass\n",
+        "self._port.reset_output_buffer()\n                self._port.write(self._stop_bytes)\n",
+        "self._port.reset_output_buffer()\n",
         (VESC + "test_a_write_timeout_discards_queued_commands_puts_the_stop_first_and_latches",),
     ),
     Mutation(

@@ -210,3 +210,32 @@ def test_the_int8_comparison_prints_both_latencies_and_the_held_out_steering_err
         first, second = (float(value) for value in cell.split("/"))
         assert 0 <= second and (first >= second if cell in (calibration, held_out) else first <= second)
     assert float(ratio) > 0
+
+
+def test_tune_writes_the_fastest_loop_setting_into_the_cars_config_keeping_its_comments(tmp_path, capsys):
+    from runtime.config import load_config
+
+    config = tmp_path / "car.toml"
+    config.write_text('[model]\npath = "m.onnx"  # the car\'s model\nthreads = 2\n\n[speed]\nduty = 0.05\n')
+    model = export_untrained("early-lstm", tmp_path, 2)
+    arguments = ["--quick", "--tune", str(model), "--config", str(config), "--out", str(tmp_path)]
+    assert bench_main(arguments) == 0
+    out = capsys.readouterr().out
+    assert "**(chosen)**" in out and "| 2 threads, spin" in out  # onnxruntime's own default among them
+    text = config.read_text()
+    assert "# the car's model" in text and "edge-bench --tune" in text and cpu()["cpu_class"] in text
+    loaded = load_config(config)
+    assert loaded.model.threads in (1, 2) and isinstance(loaded.model.spinning, bool)
+    assert loaded.model.path == "m.onnx" and loaded.speed.duty == 0.05
+
+
+def test_tune_prefers_fewer_threads_and_no_spinning_when_they_are_as_fast():
+    from benchmarks.tune import candidates, choose
+
+    settings = candidates(2)
+    p50 = {"1 thread, no spin": 5.1, "1 thread, spin": 5.0, "2 threads, no spin": 3.05,
+           "2 threads, spin": 3.0}  # fmt: skip
+    records = {name: {"total_ms": {"p50": value}} for name, value in p50.items()}
+    assert choose(settings, records).name == "2 threads, no spin"  # within 3 % of the fastest
+    records["2 threads, no spin"]["total_ms"]["p50"] = 3.5
+    assert choose(settings, records).name == "2 threads, spin"
