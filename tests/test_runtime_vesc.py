@@ -137,10 +137,14 @@ def test_after_the_guard_stopped_the_car_no_command_moves_it(wire):
         vesc.beat(driving=True)  # the guard hears that the car drives before it does
         assert vesc.drive(0.0, moving=True).duty == 0.1
         guard = vesc._guard
+        assert wire.wait_for(lambda w: 0.1 in [duty for _, duty in w.of("duty")], 2.0)
         struct.pack_into("<I", guard._shared, 0, guard.fired + 1)  # as the guard counts a stop
+        fired_at = time.monotonic()
         assert vesc.drive(0.0, moving=True).duty == 0.0
         assert vesc.last_stop_reason == "the guard stopped the car: edge-run was frozen"
         assert not vesc.allow_motion(vesc.stops - 1) and vesc.drive(0.0, moving=True).duty == 0.0
+    assert wire.wait_for(lambda w: len(w.duty_after(fired_at)) >= 3, 2.0)
+    assert all(duty == 0 for duty in wire.duty_after(fired_at))  # not even one on its way out
 
 
 def test_a_command_that_crossed_the_guards_stop_is_followed_by_a_stop(wire):
