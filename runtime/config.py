@@ -92,6 +92,7 @@ class SimSettings:
     """The simulated car and track (camera.source = "sim"; needs the `sim` extra)."""
 
     track: str = "test-hall"  # a shipped layout or a track file
+    renderer: str = "gl"  # the camera: gl (OpenGL on EGL, where it opens) or tiny (pybullet's TinyRenderer)
     laps: float = 2.0  # end the run after this many laps (or at a crash)
     actuation_delay_ms: float = 0.0  # model latency injected as actuation delay
     plot: str = ""  # PNG of the trajectory over the track map; empty = none
@@ -207,6 +208,7 @@ class RunConfig:
                 raise ConfigError(
                     f"dashboard.arm_from: {network!r} is not a network; write e.g. '192.168.1.0/24'"
                 ) from None
+        _choice("sim.renderer", self.sim.renderer, ("gl", "tiny"))
         _range("sim.laps", self.sim.laps, 0.01, 1000.0)
         _range("sim.actuation_delay_ms", self.sim.actuation_delay_ms, 0.0, 1000.0)
         _range("sim.noise_variance", self.sim.noise_variance, 0.0, 1.0)

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Creates or updates the virtual environment with everything this project needs:
 # the system's libusb (pyrealsense2 loads it), the CPU build of torch, the project and extras,
-# and for development Debian's chromium (the dashboard's browser test).
+# for the simulator EGL and Mesa (its GL camera), and for development Debian's chromium (the
+# dashboard's browser test).
 # Usage: scripts/setup.sh [extras]   (default: train,sim,sweep,teleop,dev; the car: "car" or "teleop")
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -24,6 +25,12 @@ needed=()
 ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0' || needed+=(libusb-1.0-0)  # pyrealsense2 loads it
 if [[ ",$extras," == *",dev,"* ]] && ! command -v chromium >/dev/null; then
     needed+=(chromium)  # a real browser for the dashboard's test
+fi
+installed() { dpkg-query -W -f='${Status}' "$1" 2>/dev/null | grep -q 'ok installed'; }
+if [[ ",$extras," == *",sim,"* ]]; then  # the simulator's GL camera: EGL and Mesa's software rasterizer
+    for package in libegl1 libgl1-mesa-dri; do
+        installed "$package" || needed+=("$package")
+    done
 fi
 [ ${#needed[@]} -eq 0 ] || apt_install "${needed[@]}"
 

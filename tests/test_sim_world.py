@@ -282,3 +282,94 @@ def test_the_depth_camera_loses_and_misplaces_reflective_foil():
     holes, further = (seen == 0) & changed, (seen > truth) & changed
     assert holes.sum() > further.sum() > 0
     assert (seen[further] >= 1.29 * truth[further]).all()
+
+
+def gl_available() -> bool:
+    try:
+        from edge.sim.gl_camera import GLCamera
+
+        GLCamera(8, 8, 0.1, 15.0).close()
+        return True
+    except (ImportError, RuntimeError):
+        return False
+
+
+def raw_views(track, camera, state):
+    """Both renderers' (rgb, distance, body) of one pose, before the depth camera's model."""
+    views = {}
+    for renderer in ("tiny", "gl"):
+        with World(track, camera, seed=0, renderer=renderer) as world:
+            assert world.renderer == renderer
+            world.render(state)  # the scene is uploaded to GL at the first frame
+            view, eye = world.view(state)
+            if renderer == "gl":
+                views[renderer] = world._gl.render(view, world._projection, eye, world.light_direction)
+            else:
+                views[renderer] = world._tiny(view)
+            pipes = world.pipe_bodies["left"] + world.pipe_bodies["right"]
+    return views, pipes
+
+
+@pytest.mark.skipif(not gl_available(), reason="no EGL context (Debian's libegl1 and libgl1-mesa-dri)")
+def test_the_gl_camera_sees_the_scene_where_tinyrenderer_does_with_the_same_depth():
+    track = Track.load("test-hall")
+    camera = CameraModel(width=424, height=240)
+    state = CarState(*track.centreline[5], float(math.atan2(track.tangent[5][1], track.tangent[5][0])))
+    views, pipes = raw_views(track, camera, state)
+    (_, tiny_m, tiny_body), (rgb, gl_m, gl_body) = views["tiny"], views["gl"]
+    assert rgb.dtype == np.uint8 and rgb.shape == (240, 424, 3) and gl_m.shape == (240, 424)
+    same = (tiny_body == gl_body) & (tiny_body >= 0)
+    seen = (tiny_body >= 0) | (gl_body >= 0)
+    assert same.sum() / seen.sum() > 0.95  # the same surface under nearly every pixel either sees
+    relative = np.abs(gl_m - tiny_m)[same] / tiny_m[same]
+    assert np.median(relative) < 0.01
+    tiny_pipes, gl_pipes = np.isin(tiny_body, pipes), np.isin(gl_body, pipes)
+    assert (tiny_pipes & gl_pipes).sum() / (tiny_pipes | gl_pipes).sum() > 0.95  # where the pipes are
+    # The floor straight ahead where a pinhole camera puts it (TinyRenderer is ~1 % off there).
+    intrinsics = camera.intrinsics
+    for row in (130, 180, 230):
+        below = math.atan((row - intrinsics.cy) / intrinsics.fy)
+        expected = (
+            camera.mount_height_m / math.sin(math.radians(camera.pitch_down_deg) + below) * math.cos(below)
+        )
+        assert gl_m[row, 212] == pytest.approx(expected, rel=2e-3)
+
+
+@pytest.mark.skipif(not gl_available(), reason="no EGL context (Debian's libegl1 and libgl1-mesa-dri)")
+def test_a_box_added_after_the_start_is_drawn_by_the_gl_camera_too():
+    track = Track.load("oval")
+    camera = CameraModel(
+        width=212, height=120, pitch_down_deg=0.0, depth_noise_at_1m_m=0.0, hole_fraction=0.0
+    )
+    x, y = track.point_at(3.0)
+    heading = track.heading_at(3.0)
+    forward = np.array([math.cos(heading), math.sin(heading)])
+    with World(track, camera, renderer="gl") as world:
+        world.render(CarState(float(x), float(y), heading))
+        world.add_box(np.array([x, y]) + 2.0 * forward, (0.3, 0.3, 0.3))
+        car = np.array([x, y]) - camera.mount_forward_m * forward
+        _, depth = world.render(CarState(float(car[0]), float(car[1]), heading))
+    assert depth[60, 106] == pytest.approx(1850, rel=0.01)
+
+
+def test_without_egl_the_world_says_so_once_and_renders_with_tinyrenderer(monkeypatch, capsys):
+    import edge.sim.gl_camera as gl_camera
+
+    def no_context(*args, **kwargs):
+        raise RuntimeError("no EGL context (eglGetDisplay failed)")
+
+    monkeypatch.setattr(gl_camera, "GLCamera", no_context)
+    camera = CameraModel(width=64, height=36)
+    with World(Track.load("oval"), camera, renderer="gl") as world:
+        rgb, depth = world.render(CarState(0.0, 0.0, 0.0))
+        assert world.renderer == "tiny" and rgb.shape == (36, 64, 3)
+    assert "the GL renderer is not available (no EGL context" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not gl_available(), reason="no EGL context (Debian's libegl1 and libgl1-mesa-dri)")
+def test_the_renderer_benchmark_prints_both_renderers_and_the_ratio(capsys):
+    from benchmarks.renderers import main as renderers
+
+    assert renderers(["--track", "oval", "--size", "106x60", "--frames", "2", "--rounds", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "| renderer alone |" in out and "| World.render |" in out and "x |" in out

@@ -73,6 +73,7 @@ def _drive(config: RunConfig, max_steps: int | None, say) -> SimOutcome:
         car=CarParameters(actuation_delay_s=config.sim.actuation_delay_ms / 1000.0),
         camera_noise_variance=config.sim.camera_noise_variance,
         delivered_fps=config.sim.delivered_fps,
+        renderer=config.sim.renderer,
     )
     with simulation:
         outcome = run_session(config, driver, simulation.source, simulation.port, gamepad, max_steps, say)

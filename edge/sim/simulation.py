@@ -107,8 +107,10 @@ class Simulation:
         seed: int = 0,
         camera_noise_variance: float = 0.0,
         delivered_fps: float = 0.0,
+        renderer: str = "gl",
     ):
         self.track, self.camera_model, self.fps, self.target_laps = track, camera, fps, laps
+        self.renderer = renderer
         self.steering_settings = steering or SteeringSettings()
         self.car = Car(
             start_state(track), car or CarParameters(), self.steering_settings, speed or SpeedSettings()
@@ -125,7 +127,9 @@ class Simulation:
 
     def __enter__(self) -> Simulation:
         with ExitStack() as stack:
-            self.world = stack.enter_context(World(self.track, self.camera_model, seed=self.seed))
+            self.world = stack.enter_context(
+                World(self.track, self.camera_model, seed=self.seed, renderer=self.renderer)
+            )
             self.vesc = stack.enter_context(PtyVesc(on_message=self._on_message))
             self._resources = stack.pop_all()
         return self

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -52,18 +53,34 @@ class LidarModel:
     foil_spurious: float = 0.3  # share that return a wrong, shorter range
 
 
+RENDERERS = ("gl", "tiny")
+
+
 class World:
     """A pybullet scene of one track in a hall (the track file's, or `hall`), built on entering
     the context. `render(state) -> (rgb uint8 [H, W, 3], depth uint16 [H, W] in mm, 0 = no
-    return)`."""
+    return)`.
+
+    `renderer`: "gl" draws the camera with OpenGL on a headless EGL context (edge.sim.gl_camera,
+    several times faster), "tiny" with pybullet's TinyRenderer; where "gl" cannot open a
+    context, World says why once and uses "tiny". The LiDAR is ray-cast either way."""
 
     def __init__(
-        self, track: Track, camera: CameraModel | None = None, seed: int = 0, hall: Hall | None = None
+        self,
+        track: Track,
+        camera: CameraModel | None = None,
+        seed: int = 0,
+        hall: Hall | None = None,
+        renderer: str = "gl",
     ):
+        if renderer not in RENDERERS:
+            raise ValueError(f"renderer: {renderer!r} is not one of {', '.join(RENDERERS)}")
         self.track, self.camera = track, camera or CameraModel()
         self.hall = hall or Hall.of(track.extras)
         self.seed = seed
+        self.renderer = renderer
         self.client = None
+        self._gl = None
 
     def __enter__(self) -> World:
         """Connects a headless pybullet client and builds the scene."""
@@ -78,15 +95,37 @@ class World:
         self._projection = pybullet.computeProjectionMatrixFOV(
             cam.vertical_fov_deg, aspect, cam.near_m, cam.max_range_m * 1.5, physicsClientId=self.client
         )
+        if self.renderer == "gl":
+            self._open_gl()
         return self
 
+    def _open_gl(self) -> None:
+        try:
+            from edge.sim.gl_camera import GLCamera
+
+            cam = self.camera
+            self._gl = GLCamera(cam.width, cam.height, cam.near_m, cam.max_range_m * 1.5, self._floor_pixels)
+        except (ImportError, RuntimeError) as error:
+            _say_once(f"edge.sim: the GL renderer is not available ({error}); using pybullet's TinyRenderer")
+            self.renderer = "tiny"
+            return
+        self._gl_uploaded = -1  # how many of geometry's pieces the GL scene holds (render uploads)
+        self._gl_moving()
+
     def __exit__(self, *exc) -> None:
+        if self._gl is not None:
+            self._gl.close()
+            self._gl = None
         if self.client is not None:
             self.p.disconnect(self.client)
             self.client = None
 
     def _build(self) -> None:
         p, c = self.p, self.client
+        from edge.sim.gl_camera import SceneGeometry
+
+        self.geometry = SceneGeometry()  # the same scene as triangles, for the GL renderer
+        self._floor_pixels = None
         # The hall floor: the track's extent plus a margin (a texture covers it once).
         low, high = self.track.centreline.min(axis=0) - 4.0, self.track.centreline.max(axis=0) + 4.0
         centre, half = (low + high) / 2, (high - low) / 2
@@ -98,9 +137,14 @@ class World:
         )
         hall = self.hall
         texture = hall.floor or self.track.extras.get("floor", {}).get("texture", "concrete")
-        if texture != "plain":
+        textured = texture != "plain"
+        if textured:
             texture_id = self._floor_texture(texture, hall.floor_shade)
             p.changeVisualShape(floor_body, -1, textureUniqueId=texture_id, physicsClientId=c)
+        self.geometry.box(
+            [half[0], half[1], 0.01], (centre[0], centre[1], -0.01), 0.0, (1, 1, 1), floor_body,
+            uv_box=(tuple(low), tuple(high)) if textured else None,
+        )  # fmt: skip
         lights = self.track.extras.get("lights", [])
         position = np.asarray(lights[0]["position"], float) if lights else np.array([3.0, 2.0, 3.0])
         if hall.light_direction is not None:
@@ -158,8 +202,9 @@ class World:
         self.movers = []
         for mover in self.track.extras.get("dynamic_obstacles", []):
             half = [float(v) / 2 for v in mover.get("size", [0.5, 0.3, 0.2])]
-            body = self._body(half, (0, 0, half[2]), 0.0, mover.get("color", [0.1, 0.7, 0.7, 1]))
-            self.movers.append((body, mover, np.asarray(half[:2])))
+            colour = mover.get("color", [0.1, 0.7, 0.7, 1])
+            body = self._body(half, (0, 0, half[2]), 0.0, colour, static=False)
+            self.movers.append((body, mover, np.asarray(half[:2]), half, colour))
         self.clutter: list[tuple[np.ndarray, float]] = []  # (centre x, y; radius) of what stands around
         if hall.room:
             self._room(low, high)
@@ -226,13 +271,14 @@ class World:
                 p.GEOM_CYLINDER, radius=radius, length=tall, rgbaColor=colour, physicsClientId=c
             )
             collision = p.createCollisionShape(p.GEOM_CYLINDER, radius=radius, height=tall, physicsClientId=c)
-            p.createMultiBody(
+            body = p.createMultiBody(
                 baseMass=0,
                 baseCollisionShapeIndex=collision,
                 baseVisualShapeIndex=visual,
                 basePosition=[spot[0], spot[1], tall / 2],
                 physicsClientId=c,
             )
+            self.geometry.cylinder(radius, tall, (spot[0], spot[1], tall / 2), colour, body)
 
     def _floor_texture(self, kind: str, shade: float = 1.0) -> int:
         """A procedural floor (mottled concrete, tiles, carpet, linoleum), written once as a PNG
@@ -244,6 +290,7 @@ class World:
         shade_tag = "" if shade == 1.0 else f"-{shade:.2f}"
         path = Path(tempfile.gettempdir()) / f"edge-sim-floor-{kind}{shade_tag}-v1.png"
         if path.exists():  # the same seed makes the same picture: make it once per machine
+            self._floor_pixels = np.asarray(Image.open(path).convert("RGB"))
             return self.p.loadTexture(str(path), physicsClientId=self.client)
         rng = np.random.default_rng(7)
         size = 1024
@@ -265,16 +312,18 @@ class World:
             image = (150 + 15 * blotches + rng.normal(0, 12, (size, size)))[..., None].repeat(3, axis=2)
         image = image * shade
         partial = path.with_suffix(f".{os.getpid()}.png")
-        Image.fromarray(np.clip(image, 0, 255).astype(np.uint8)).save(partial)
+        self._floor_pixels = np.clip(image, 0, 255).astype(np.uint8)
+        Image.fromarray(self._floor_pixels).save(partial)
         partial.replace(path)
         return self.p.loadTexture(str(path), physicsClientId=self.client)
 
-    def _body(self, half_extents, position, yaw: float, color) -> int:
-        """A static box that is seen (camera) and hit (LiDAR rays)."""
+    def _body(self, half_extents, position, yaw: float, color, static: bool = True) -> int:
+        """A box that is seen (camera) and hit (LiDAR rays); a static one is drawn by the GL
+        renderer from `geometry`, a moving one from its pose each frame."""
         p, c = self.p, self.client
         visual = p.createVisualShape(p.GEOM_BOX, halfExtents=half_extents, rgbaColor=color, physicsClientId=c)
         collision = p.createCollisionShape(p.GEOM_BOX, halfExtents=half_extents, physicsClientId=c)
-        return p.createMultiBody(
+        body = p.createMultiBody(
             baseMass=0,
             baseCollisionShapeIndex=collision,
             baseVisualShapeIndex=visual,
@@ -282,6 +331,9 @@ class World:
             baseOrientation=p.getQuaternionFromEuler([0, 0, yaw]),
             physicsClientId=c,
         )
+        if static:
+            self.geometry.box(half_extents, position, yaw, color, body)
+        return body
 
     def add_box(self, position, size, color=(0.9, 0.6, 0.1, 1)) -> None:
         """A box resting on the floor: centre (x, y), size (x, y, z) in metres."""
@@ -292,7 +344,7 @@ class World:
     def update(self, time_s: float) -> None:
         """Moves the dynamic obstacles to where they are at `time_s`."""
         self._mover_poses = []
-        for body, mover, half in self.movers:
+        for body, mover, half, *_ in self.movers:
             s = float(mover.get("start_s", 0.0)) + float(mover.get("speed_m_s", 0.5)) * time_s
             heading = self.track.heading_at(s)
             lateral = float(mover.get("lateral_m", 0.0))
@@ -302,6 +354,17 @@ class World:
                 physicsClientId=self.client,
             )  # fmt: skip
             self._mover_poses.append((centre, heading, half))
+        if self._gl is not None:
+            self._gl_moving()
+
+    def _gl_moving(self) -> None:
+        from edge.sim.gl_camera import SceneGeometry
+
+        moving = SceneGeometry()
+        for mover, (centre, heading, _) in zip(self.movers, self._mover_poses, strict=True):
+            body, _, _, half, colour = mover
+            moving.box(half, (centre[0], centre[1], 0.1), heading, colour, body)
+        self._gl.set_moving(moving.array())
 
     def hits_obstacle(self, x: float, y: float, radius_m: float) -> bool:
         """Whether a circle of `radius_m` around (x, y) touches a box obstacle, still or moving."""
@@ -383,15 +446,50 @@ class World:
 
         return rgb, to_pixel
 
-    def render(self, state: CarState) -> tuple[np.ndarray, np.ndarray]:
-        p, cam = self.p, self.camera
+    def view(self, state: CarState) -> tuple[list, np.ndarray]:
+        """The car camera's view matrix (pybullet's, column-major) and its position."""
+        cam = self.camera
         forward = np.array([math.cos(state.yaw), math.sin(state.yaw)])
         eye = np.array([*(np.array([state.x, state.y]) + cam.mount_forward_m * forward), cam.mount_height_m])
         pitch = math.radians(cam.pitch_down_deg)
         direction = np.array([forward[0] * math.cos(pitch), forward[1] * math.cos(pitch), -math.sin(pitch)])
-        view = p.computeViewMatrix(
+        view = self.p.computeViewMatrix(
             eye.tolist(), (eye + direction).tolist(), [0, 0, 1], physicsClientId=self.client
         )
+        return view, eye
+
+    def render(self, state: CarState) -> tuple[np.ndarray, np.ndarray]:
+        cam = self.camera
+        view, eye = self.view(state)
+        if self._gl is not None:
+            if self._gl_uploaded != len(self.geometry.vertices):  # built, or a box added since
+                self._gl.set_scene(self.geometry.array())
+                self._gl_uploaded = len(self.geometry.vertices)
+            rgb, distance, segmentation = self._gl.render(
+                view, self._projection, eye, self.light_direction,
+                self._light.get("lightAmbientCoeff"), self._light.get("lightDiffuseCoeff"),
+                bodies=bool(self.foil_bodies),
+            )  # fmt: skip
+        else:
+            rgb, distance, segmentation = self._tiny(view)
+        if self._gain is not None:  # the camera's exposure and white balance
+            rgb = np.clip(rgb * self._gain, 0, 255).astype(np.uint8)
+        # The depth camera, in float32 (this is a third of a GL frame): noise growing with the
+        # square of the distance, nothing beyond its range, and holes at random pixels.
+        distance = distance.astype(np.float32, copy=False)
+        noise = self.rng.standard_normal(distance.shape, dtype=np.float32)
+        noise *= np.float32(cam.depth_noise_at_1m_m) * distance * distance
+        depth_mm = np.rint((distance + noise) * np.float32(1000.0))
+        depth_mm[distance > cam.max_range_m] = 0
+        holes = self.rng.integers(0, depth_mm.size, self.rng.binomial(depth_mm.size, cam.hole_fraction))
+        depth_mm.flat[holes] = 0
+        if self.foil_bodies:
+            self._foil_depth(depth_mm, segmentation)
+        return rgb, np.clip(depth_mm, 0, 65535).astype(np.uint16)
+
+    def _tiny(self, view) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """pybullet's TinyRenderer: (rgb, distance along the optical axis in metres, body ids)."""
+        p, cam = self.p, self.camera
         _, _, rgba, depth_buffer, segmentation = p.getCameraImage(
             cam.width,
             cam.height,
@@ -403,17 +501,10 @@ class World:
             **self._light,
         )
         rgb = np.ascontiguousarray(np.reshape(rgba, (cam.height, cam.width, 4))[:, :, :3], dtype=np.uint8)
-        if self._gain is not None:  # the camera's exposure and white balance
-            rgb = np.clip(rgb * self._gain, 0, 255).astype(np.uint8)
         near, far = cam.near_m, cam.max_range_m * 1.5
         buffer = np.reshape(depth_buffer, (cam.height, cam.width))
-        distance = far * near / (far - (far - near) * buffer)  # along the optical axis (z), metres
-        noise = self.rng.normal(0.0, 1.0, distance.shape) * cam.depth_noise_at_1m_m * distance**2
-        depth_mm = np.rint((distance + noise) * 1000.0)
-        depth_mm[(distance > cam.max_range_m) | (self.rng.random(distance.shape) < cam.hole_fraction)] = 0
-        if self.foil_bodies:
-            self._foil_depth(depth_mm, np.reshape(segmentation, (cam.height, cam.width)))
-        return rgb, np.clip(depth_mm, 0, 65535).astype(np.uint16)
+        distance = far * near / (far - (far - near) * buffer)
+        return rgb, distance, np.reshape(segmentation, (cam.height, cam.width))
 
     def _foil_depth(self, depth_mm: np.ndarray, segmentation: np.ndarray) -> None:
         """What an active-IR stereo camera (the D435) makes of a mirror-like surface: the
@@ -435,3 +526,12 @@ class World:
         values[values > cam.max_range_m * 1000.0] = 0
         values[draw < cam.foil_depth_missing] = 0
         depth_mm[foil] = values
+
+
+_SAID: set[str] = set()
+
+
+def _say_once(message: str) -> None:
+    if message not in _SAID:
+        _SAID.add(message)
+        print(message, file=sys.stderr, flush=True)
