@@ -368,7 +368,7 @@ def test_without_egl_the_world_says_so_once_and_renders_with_tinyrenderer(monkey
 
 @pytest.mark.skipif(not gl_available(), reason="no EGL context (Debian's libegl1 and libgl1-mesa-dri)")
 def test_the_renderer_benchmark_prints_both_renderers_and_the_ratio(capsys):
-    from benchmarks.renderers import main as renderers
+    from edge.sim.render_bench import main as renderers
 
     assert renderers(["--track", "oval", "--size", "106x60", "--frames", "2", "--rounds", "1"]) == 0
     out = capsys.readouterr().out

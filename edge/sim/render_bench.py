@@ -1,4 +1,4 @@
-"""The simulator's two cameras side by side: `python -m benchmarks.renderers`.
+"""The simulator's two cameras side by side: `python -m edge.sim.render_bench`.
 
 Renders the same poses of a shipped track (the hall as the study drives it) with pybullet's
 TinyRenderer and with the GL camera, in turns, and prints ms per frame and the ratio, with the
@@ -42,7 +42,7 @@ def raw(world: World):
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m benchmarks.renderers", description=__doc__.splitlines()[0]
+        prog="python -m edge.sim.render_bench", description=__doc__.splitlines()[0]
     )
     parser.add_argument("--track", default="test-hall")
     parser.add_argument("--size", default="424x240", help="WIDTHxHEIGHT (the bundled models' camera)")
