@@ -137,6 +137,24 @@ def test_the_authors_offsets_follow_their_code():
     assert (ours[:, 0] == 0).all() and (ours[:, :, -1] == 0).all()  # the border: padding
 
 
+def test_the_authors_offsets_match_their_codes_own_numbers_in_float32():
+    """tests/data/zacn_authors_reference.npz: Wu et al.'s `computeOffset` (Zongwei97/
+    Depth-Adapted-CNN, aCNN.py at 543bd61, run on the CPU with `.cuda()` as the identity) on a
+    12×24 depth map like the padded head's (a floor nearing downwards, a wall, 3 cm noise), in
+    metres and z-scored as their normalization hands it over; their offsets for the interior
+    windows. float32 input, as the model runs."""
+    from pathlib import Path
+
+    from edge.models.zacn import zacn_offsets_authors
+
+    reference = np.load(Path(__file__).parent / "data" / "zacn_authors_reference.npz")
+    for depth, theirs in (("depth", "offsets"), ("depth_zscore", "offsets_zscore")):
+        frame = torch.from_numpy(reference[depth])[None, None]
+        ours = zacn_offsets_authors(frame)
+        assert ours.dtype == torch.float32
+        assert np.abs(ours.numpy()[:, :, 1:-1, 1:-1] - reference[theirs]).max() <= 1e-3
+
+
 def test_the_authors_offsets_are_zero_where_their_arithmetic_has_no_value():
     """Constant depth makes their u₃ = ẑ − n/|n|² the zero vector (their code: NaN); depth 0
     puts a kernel point at the camera (their code: ∞). Both give zero offsets here."""

@@ -111,10 +111,17 @@ def zacn_offsets_authors(depth: torch.Tensor) -> torch.Tensor:
     4. only interior windows get offsets; the border is padded with zeros;
     5. their intrinsics (AUTHORS_FOCAL, AUTHORS_PRINCIPAL), not the camera's.
     Their kernel points are the window centre back-projected plus the steps along u₃, v₃ (not
-    projected onto the plane first). One change: where their arithmetic has no value (a window
-    whose fit or axes are degenerate, e.g. constant depth, or a point at depth 0), their code
-    gives NaN or ∞; this gives zero offsets.
+    projected onto the plane first). As theirs, the geometry runs in float64: the principal
+    point (250) lies far outside a 5×16 or 12×24 map, and in float32 the plane fit cancels
+    (offsets 1e-2 px from theirs on realistic depth, 1.7 px under z-score; 4e-5 px in float64,
+    tests/data/zacn_authors_reference.npz). One change: where their arithmetic has no value (a
+    window whose fit or axes are degenerate, e.g. constant depth, or a point at depth 0), their
+    code gives NaN or ∞; this gives zero offsets.
     """
+    return _zacn_offsets_authors(depth.double()).to(depth.dtype)
+
+
+def _zacn_offsets_authors(depth: torch.Tensor) -> torch.Tensor:
     batch, _, height, width = depth.shape
     rows, cols = height - 2, width - 2
     dtype, device = depth.dtype, depth.device
