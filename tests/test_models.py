@@ -80,6 +80,36 @@ def test_padded_heads_build_and_step(intrinsics):
         assert steering.shape == (1,)
 
 
+@pytest.mark.parametrize("architecture", ["dcn-lstm", "zacn-lrc"])
+def test_the_authors_padding_gives_their_12_by_24_map_and_linear(intrinsics, architecture):
+    """Their padded DCN/ZACN (multimodal-rgbd-agents, deformable_model_builder.py): a TF-"same"
+    PaddingLayer for the nominal size before conv1-3 and padding=1 in conv1-5 (their DCN
+    offset net: padding=1 from conv3 on), so at 120×212 the map is 12×24 and the readout
+    Linear(8·12·24, 32); ours (TF-"same" only) gives 15×27 and Linear(3240)."""
+    from edge.models.extractors import HEAD_LAYERS, authors_pads
+
+    theirs = build_model(
+        architecture,
+        padded=True,
+        authors_padding=True,
+        intrinsics=intrinsics,
+        **({"dcn_offset_relu": True} if architecture.startswith("dcn") else {"zacn_offsets": "authors"}),
+    )
+    ours = build_model(architecture, padded=True, intrinsics=intrinsics)
+    extractor = theirs.extractor
+    assert extractor.map_hw == (12, 24) and extractor.fc.in_features == 8 * 12 * 24
+    assert ours.extractor.map_hw == (15, 27) and ours.extractor.fc.in_features == 3240
+    # Layer by layer: the pads their layers add up to at 120×212 ((left, right, top, bottom)).
+    assert authors_pads(HEAD_LAYERS[:5], (120, 212), doubled=0) == [
+        (2, 3, 2, 3), (2, 3, 2, 3), (2, 2, 1, 2), (1, 1, 1, 1), (1, 1, 1, 1)
+    ]  # fmt: skip
+    steering, _ = theirs.step(frames_for(theirs, 1, 1)[:, 0], theirs.initial_state(1))
+    assert steering.shape == (1,) and torch.isfinite(steering).all()
+    # Unpadded heads are the same either way.
+    plain = build_model(architecture, authors_padding=True, intrinsics=intrinsics)
+    assert plain.extractor.map_hw == (5, 16)
+
+
 def test_early_lstm_parameter_count_is_the_authors():
     assert parameter_count(build_model("early-lstm")) == 259_541
 

@@ -21,11 +21,21 @@ AUTHORS_WIRING_SEED = 20240109  # the NCP wiring seed in the authors' public cod
 # Where the authors' public code differs from the paper's text, as named presets (edge-train
 # --fidelity): "paper" follows the text (signed DCN offsets, as deformable convolutions have
 # them; our own wiring seed), "authors" their code (ReLU on the DCN offsets, as Table I was
-# made; their wiring seed; their ZACN offsets). Only DCN, ZACN and the NCP cores (LTC, CfC)
-# are affected.
+# made; their wiring seed; their ZACN offsets; their padding of padded DCN/ZACN heads). Only
+# DCN, ZACN and the NCP cores (LTC, CfC) are affected.
 FIDELITY_PRESETS = {
-    "paper": {"dcn_offset_relu": False, "wiring_seed": WIRING_SEED, "zacn_offsets": "paper"},
-    "authors": {"dcn_offset_relu": True, "wiring_seed": AUTHORS_WIRING_SEED, "zacn_offsets": "authors"},
+    "paper": {
+        "dcn_offset_relu": False,
+        "wiring_seed": WIRING_SEED,
+        "zacn_offsets": "paper",
+        "authors_padding": False,
+    },
+    "authors": {
+        "dcn_offset_relu": True,
+        "wiring_seed": AUTHORS_WIRING_SEED,
+        "zacn_offsets": "authors",
+        "authors_padding": True,
+    },
 }
 
 
@@ -50,6 +60,9 @@ class ModelConfig:
     intrinsics: Intrinsics | None = None
     # The authors put a ReLU on DCN offsets (offsets ≥ 0 only); signed offsets are the default.
     dcn_offset_relu: bool = False
+    # Padded DCN/ZACN as the authors' code pads them (layers 1-3 twice: a 12×24 map at 120×212,
+    # Linear(8·12·24)); ours is TF-"same" (15×27). Only with `padded`; other heads agree.
+    authors_padding: bool = False
     zacn_offsets: str = "paper"  # ZACN_OFFSETS
     lrc_elastance: str = "asymmetric"
     ltc_ode_unfolds: int = 6

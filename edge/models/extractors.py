@@ -38,8 +38,29 @@ def conv_output_size(size: int, kernel: int, stride: int, padded: bool) -> int:
     return (size - kernel) // stride + 1
 
 
+def authors_pads(
+    layers: tuple[tuple[int, int, int], ...], input_hw: tuple[int, int], doubled: int
+) -> list[tuple[int, int, int, int]]:
+    """(left, right, top, bottom) per layer as the authors' padded DCN/ZACN code pads: before
+    each stride-2 layer a TF-"same" pad computed for the nominal size (the input halved once
+    per stride-2 layer before it, not the size that arrives), and from layer `doubled` on the
+    convolution's own padding of 1 on every side as well (the RGB path: every layer, so layers
+    1-3 are padded twice; their DCN offset net: from the third)."""
+    pads, (height, width), halvings = [], input_hw, 0
+    for index, (_, kernel, stride) in enumerate(layers):
+        top = bottom = left = right = 0
+        if stride > 1:
+            top, bottom = same_padding(height // 2**halvings, kernel, stride)
+            left, right = same_padding(width // 2**halvings, kernel, stride)
+            halvings += 1
+        extra = 1 if index >= doubled else 0
+        pads.append((left + extra, right + extra, top + extra, bottom + extra))
+    return pads
+
+
 class ConvStack(nn.Module):
-    """Conv + ReLU layers, unpadded or TF-"same" padded for a fixed input size."""
+    """Conv + ReLU layers, unpadded, TF-"same" padded for a fixed input size, or padded as
+    `pads` says ((left, right, top, bottom) per layer, `authors_pads`)."""
 
     def __init__(
         self,
@@ -48,21 +69,28 @@ class ConvStack(nn.Module):
         input_hw: tuple[int, int],
         padded: bool,
         relu_last: bool = True,
+        pads: list[tuple[int, int, int, int]] | None = None,
     ):
         super().__init__()
         modules: list[nn.Module] = []
         height, width = input_hw
         channels = in_channels
         for index, (filters, kernel, stride) in enumerate(layers):
-            if padded:
-                top, bottom = same_padding(height, kernel, stride)
-                left, right = same_padding(width, kernel, stride)
+            if pads is not None:
+                left, right, top, bottom = pads[index]
                 modules.append(nn.ZeroPad2d((left, right, top, bottom)))
+                height = (height + top + bottom - kernel) // stride + 1
+                width = (width + left + right - kernel) // stride + 1
+            else:
+                if padded:
+                    top, bottom = same_padding(height, kernel, stride)
+                    left, right = same_padding(width, kernel, stride)
+                    modules.append(nn.ZeroPad2d((left, right, top, bottom)))
+                height = conv_output_size(height, kernel, stride, padded)
+                width = conv_output_size(width, kernel, stride, padded)
             modules.append(nn.Conv2d(channels, filters, kernel, stride))
             if relu_last or index < len(layers) - 1:
                 modules.append(nn.ReLU())
-            height = conv_output_size(height, kernel, stride, padded)
-            width = conv_output_size(width, kernel, stride, padded)
             if height < 1 or width < 1:
                 raise ValueError(f"input {input_hw} is too small for the convolution stack")
             channels = filters
@@ -139,7 +167,9 @@ class DepthAdapted(nn.Module):
         super().__init__()
         input_hw = (config.input_height, config.input_width)
         self.normalize = PerImageNormalization(config.normalization)
-        self.rgb_convs = ConvStack(3, HEAD_LAYERS[:5], input_hw, config.padded)
+        authors = config.padded and config.authors_padding  # their doubled padding: a 12×24 map
+        rgb_pads = authors_pads(HEAD_LAYERS[:5], input_hw, doubled=0) if authors else None
+        self.rgb_convs = ConvStack(3, HEAD_LAYERS[:5], input_hw, config.padded, pads=rgb_pads)
         channels, height, width = self.rgb_convs.output_shape
         self.map_hw = (height, width)
         self.deform = DeformConv2d(channels, 8, kernel_size=3, stride=1, padding=1)
@@ -147,8 +177,14 @@ class DepthAdapted(nn.Module):
         self.features = FEATURES
         self.kind = config.extractor
         if self.kind == "dcn":
+            offset_pads = authors_pads(DCN_OFFSET_LAYERS, input_hw, doubled=2) if authors else None
             self.offset_net = ConvStack(
-                1, DCN_OFFSET_LAYERS, input_hw, config.padded, relu_last=config.dcn_offset_relu
+                1,
+                DCN_OFFSET_LAYERS,
+                input_hw,
+                config.padded,
+                relu_last=config.dcn_offset_relu,
+                pads=offset_pads,
             )
             if self.offset_net.output_shape[1:] != self.map_hw:
                 raise ValueError("DCN offset map does not match the feature map")
