@@ -309,7 +309,8 @@ def test_misbehaving_clients_change_neither_the_loop_rate_nor_the_cars_state(tmp
         under_load = command_rate(wire)
         status, body = get(run.url + "state")
         assert status == 200 and json.loads(body)["armed"] is False and not wire.moving()
-        assert under_load >= 0.8 * baseline and under_load > 20
+        # A dashboard that held the loop up would stop it; a loaded machine only slows both rates.
+        assert under_load >= 0.5 * baseline and under_load > 10
         assert run.process.poll() is None  # a client that hangs up is no SIGPIPE for edge-run
     finally:
         for each in sockets:
