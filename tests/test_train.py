@@ -3,6 +3,7 @@ early stopping triggers, the best checkpoint exports, and bad input is refused p
 
 from __future__ import annotations
 
+import itertools
 import json
 
 import pytest
@@ -173,3 +174,45 @@ def test_the_papers_protocol_is_72_runs_per_architecture_with_a_split_per_seed()
     assert len(cells) == 72 and len(set(cells)) == 72
     assert all(cell.split_seed == cell.seed for cell in cells)
     assert {cell.learning_rate for cell in cells} == {1e-3, 1e-4, 1e-5}
+
+
+def test_the_authors_fidelity_trains_with_their_defaults_in_order_and_tests_the_last_epoch(
+    tiny_dataset, tmp_path
+):
+    import argparse
+
+    from edge.train.__main__ import add_training_options, settings_from
+
+    parser = argparse.ArgumentParser()
+    add_training_options(parser)
+    theirs = settings_from(parser.parse_args(["--fidelity", "authors"]), "early-lstm", None, None)
+    assert (theirs.learning_rate, theirs.seed) == (5e-4, 20250703)
+    ours = settings_from(parser.parse_args([]), "early-lstm", None, None)
+    assert (ours.learning_rate, ours.seed) == (1e-3, 0)
+    given = settings_from(parser.parse_args(["--fidelity", "authors", "--lr", "1e-4"]), "early-lstm", 3, 1e-4)
+    assert (given.learning_rate, given.seed) == (1e-4, 3)  # what is given wins
+
+    from edge.data.loader import SequenceDataset
+
+    seen, original = [], SequenceDataset.__getitem__
+
+    def recording(self, index):
+        seen.append((id(self), index))
+        return original(self, index)
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(SequenceDataset, "__getitem__", recording)
+        result = train(
+            tiny_dataset,
+            tmp_path / "authors",
+            TrainSettings(**dict(TINY, epochs=2), fidelity="authors"),
+            progress=False,
+        )
+    training = seen[0][0]  # the first windows read are the training set's, in epoch 1
+    first_epoch = [index for _, index in itertools.takewhile(lambda read: read[0] == training, seen)]
+    assert len(first_epoch) > 3 and first_epoch == sorted(first_epoch)  # in order, not shuffled
+    assert result.tested_checkpoint.name == "final.pt"
+    final = load_checkpoint(result.tested_checkpoint)
+    assert final.facts["epoch"] == result.epochs_run and final.facts["test_loss"] == pytest.approx(
+        result.test_loss
+    )

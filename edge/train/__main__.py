@@ -14,12 +14,17 @@ from pathlib import Path
 import torch
 
 from edge.models.config import ARCHITECTURES, FIDELITY_PRESETS, NORMALIZATIONS, ZACN_OFFSETS, ModelConfigError
-from edge.train.trainer import TrainingError, TrainSettings, train
+from edge.train.trainer import AUTHORS_TRAINING_DEFAULTS, TrainingError, TrainSettings, train
 
 
 def add_training_options(parser: argparse.ArgumentParser) -> None:
     defaults = TrainSettings()
-    parser.add_argument("--lr", type=float, default=defaults.learning_rate, help="Adam learning rate")
+    parser.add_argument(
+        "--lr",
+        type=float,
+        default=None,
+        help=f"Adam learning rate (default {defaults.learning_rate}; authors: 5e-4)",
+    )
     parser.add_argument("--normalization", choices=NORMALIZATIONS, default=defaults.normalization)
     parser.add_argument("--padded", action="store_true", help="TF-'same' padded convolutions")
     parser.add_argument(
@@ -27,7 +32,7 @@ def add_training_options(parser: argparse.ArgumentParser) -> None:
         choices=list(FIDELITY_PRESETS),
         default=defaults.fidelity,
         help="paper: as its text (signed DCN offsets); authors: as their code (ReLU'd, their NCP seed, "
-        "their ZACN offsets)",
+        "their ZACN offsets and padding; lr 5e-4, seed 20250703, windows in order, the last epoch tested)",
     )
     parser.add_argument(
         "--zacn-offsets",
@@ -47,12 +52,21 @@ def add_training_options(parser: argparse.ArgumentParser) -> None:
 
 
 def settings_from(
-    args: argparse.Namespace, architecture: str, seed: int, learning_rate: float
+    args: argparse.Namespace, architecture: str, seed: int | None, learning_rate: float | None
 ) -> TrainSettings:
+    """The settings of the command line; a seed or learning rate not given is the fidelity's
+    default (ours, or the authors' with --fidelity authors)."""
     values = {
         field.name: getattr(args, field.name) for field in fields(TrainSettings) if hasattr(args, field.name)
     }
-    values.update(architecture=architecture, seed=seed, learning_rate=learning_rate)
+    defaults = AUTHORS_TRAINING_DEFAULTS if values.get("fidelity") == "authors" else {}
+    values.update(
+        architecture=architecture,
+        seed=seed if seed is not None else defaults.get("seed", TrainSettings.seed),
+        learning_rate=learning_rate
+        if learning_rate is not None
+        else defaults.get("learning_rate", TrainSettings.learning_rate),
+    )
     return TrainSettings(**values)
 
 
@@ -61,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("dataset", type=Path, help="a dataset built with edge-data build")
     parser.add_argument("--out", type=Path, required=True, help="the run directory")
     parser.add_argument("--arch", choices=ARCHITECTURES, default="early-lstm")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=None, help="default 0 (authors: 20250703)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out")
     add_training_options(parser)
     args = parser.parse_args(argv)
@@ -80,7 +94,8 @@ def main(argv: list[str] | None = None) -> int:
     test = f", test MSE {result.test_loss:.3e}" if result.test_loss is not None else ""
     print(
         f"{result.epochs_run} epochs ({'stopped early' if result.stopped_early else 'epoch limit'}); "
-        f"best epoch {result.best_epoch}: val MSE {result.best_val_loss:.3e}{test} → {result.best_checkpoint}"
+        f"best epoch {result.best_epoch}: val MSE {result.best_val_loss:.3e} → {result.best_checkpoint}"
+        f"{test} ({result.tested_checkpoint.name})"
     )
     return 0
 

@@ -38,6 +38,12 @@ class TrainingError(EdgeError):
     """Training cannot start or continue; the message says why and what to do."""
 
 
+# Where the authors' training differs from ours (`--fidelity authors`): their learning rate and
+# seed are edge-train's defaults then; the training windows are taken in order every epoch, and
+# the last epoch's model is the one tested (`final.pt`; ours: shuffled, the best on validation).
+AUTHORS_TRAINING_DEFAULTS = {"learning_rate": 5e-4, "seed": 20250703}
+
+
 @dataclass(frozen=True)
 class TrainSettings:
     architecture: str = "early-lstm"
@@ -65,6 +71,7 @@ class TrainResult:
     best_val_loss: float
     test_loss: float | None
     stopped_early: bool
+    tested_checkpoint: Path | None = None  # whose test_loss it is: best.pt, or final.pt (authors)
 
 
 def _device(name: str) -> torch.device:
@@ -186,6 +193,7 @@ def train(
         state = json.loads(saved["state"])
         torch.set_rng_state(saved["torch_rng"])
 
+    authors = settings.fidelity == "authors"
     with_depth = config.uses_depth
     train_set = SequenceDataset(dataset, split["train"], settings.sequence, with_depth=with_depth)
     val_set = SequenceDataset(dataset, split["val"], settings.sequence, with_depth=with_depth)
@@ -215,6 +223,8 @@ def train(
             order = torch.randperm(len(train_set), generator=generator)
             if settings.max_train_windows:
                 order = order[: settings.max_train_windows]
+            if authors:  # their loader: not shuffled
+                order = order.sort().values
             loader = torch.utils.data.DataLoader(
                 torch.utils.data.Subset(train_set, order.tolist()),
                 batch_size=settings.batch_size,
@@ -279,14 +289,24 @@ def train(
     finally:
         writer.close()
 
-    test_loss = None
+    test_loss, tested = None, best_path
     if len(test_set):
         from edge.models.checkpoint import load_checkpoint
 
-        best = load_checkpoint(best_path)
         test_loader = torch.utils.data.DataLoader(test_set, batch_size=settings.batch_size)
-        test_loss = _evaluate(best.model.to(device), test_loader, device)
-        save_checkpoint(best_path, best.model, {**best.facts, "test_loss": test_loss})
+        if authors:  # the last epoch's model, as their code tests it
+            tested = run_dir / "final.pt"
+            test_loss = _evaluate(model, test_loader, device)
+            last = state["history"][-1] if state["history"] else {}
+            losses = {key: last[key] for key in ("train_loss", "val_loss") if key in last}
+            save_checkpoint(
+                tested, model, {**facts, "epoch": state["epoch"], **losses, "test_loss": test_loss}
+            )
+        else:
+            tested = best_path
+            best = load_checkpoint(best_path)
+            test_loss = _evaluate(best.model.to(device), test_loader, device)
+            save_checkpoint(best_path, best.model, {**best.facts, "test_loss": test_loss})
     return TrainResult(
         run_dir,
         best_path,
@@ -295,4 +315,5 @@ def train(
         state["best_val_loss"],
         test_loss,
         stopped_early or state["bad_epochs"] >= settings.patience,
+        tested,
     )
