@@ -55,30 +55,21 @@ void main() {
 
 _FRAGMENT = """
 #version 330
+{uniforms}
 in vec3 v_colour;
 in vec2 v_uv;
 flat in int v_body;
 layout(location = 0) out vec4 colour;
 layout(location = 1) out int body;
-void main() {
-    colour = vec4(v_colour, 1.0);
+void main() {{
+    colour = vec4({albedo}, 1.0);
     body = v_body;
-}
+}}
 """
-
-_FRAGMENT_TEXTURED = """
-#version 330
-uniform sampler2D floor_texture;
-in vec3 v_colour;
-in vec2 v_uv;
-flat in int v_body;
-layout(location = 0) out vec4 colour;
-layout(location = 1) out int body;
-void main() {
-    colour = vec4(texture(floor_texture, v_uv).rgb * v_colour, 1.0);
-    body = v_body;
-}
-"""
+_FLAT = _FRAGMENT.format(uniforms="", albedo="v_colour")
+_TEXTURED = _FRAGMENT.format(
+    uniforms="uniform sampler2D floor_texture;", albedo="texture(floor_texture, v_uv).rgb * v_colour"
+)
 
 
 @dataclass
@@ -165,8 +156,8 @@ class GLCamera:
         self.width, self.height, self.near_m, self.far_m = width, height, near_m, far_m
         ctx = self.ctx
         self.programs = [
-            ctx.program(vertex_shader=_VERTEX, fragment_shader=_FRAGMENT),
-            ctx.program(vertex_shader=_VERTEX, fragment_shader=_FRAGMENT_TEXTURED),
+            ctx.program(vertex_shader=_VERTEX, fragment_shader=_FLAT),
+            ctx.program(vertex_shader=_VERTEX, fragment_shader=_TEXTURED),
         ]
         self.colour = ctx.renderbuffer((width, height), components=4)
         self.body = ctx.renderbuffer((width, height), components=1, dtype="i4")
