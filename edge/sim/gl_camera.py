@@ -1,9 +1,10 @@
-"""The simulator's camera drawn with OpenGL: the World's own boxes and cylinders in one vertex
-buffer, on a headless EGL context (moderngl; Mesa's llvmpipe on a machine without a GPU, the
+"""The simulator's camera drawn with OpenGL: the World's own boxes, cylinders and floor as
+triangles, on a headless EGL context (moderngl; Mesa's llvmpipe on a machine without a GPU, the
 GPU's driver where there is one).
 
 It draws what pybullet's TinyRenderer draws from the same scene, in as few draw calls as
-possible (the static scene in one, the moving obstacles in another): flat-coloured boxes and
+possible (the static scene in two, one a shader: flat and textured; the moving obstacles in
+their own buffer, rewritten each frame): flat-coloured boxes and
 cylinders lit by one directional light (ambient + diffuse, and a little specular as
 TinyRenderer has it), the floor's texture mipmapped. It reads back RGB, the distance along the
 optical axis and the body under each pixel (for the foil's depth); World applies the exposure,
@@ -170,8 +171,8 @@ class GLCamera:
         self.texture.build_mipmaps()
         # Trilinear; anisotropic filtering would sharpen the floor far ahead, at 3-4× the cost.
         self.texture.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
-        self._arrays: list = []  # (vertex array, buffer, vertices, program index): the static scene
-        self._moving: list = []
+        self._arrays: list = []  # (vertex array, buffer, vertex count) of the static scene
+        self._moving: list = []  # the same of the moving obstacles
 
     def close(self) -> None:
         self.ctx.release()
@@ -197,12 +198,12 @@ class GLCamera:
                     layout = (buffer, "3f 3f 3f 2f 1f", "position", "normal", "colour", "uv", "body")
                 else:  # the flat program reads no uv: skip its 8 bytes
                     layout = (buffer, "3f 3f 3f 2x4 1f", "position", "normal", "colour", "body")
-                arrays.append((self.ctx.vertex_array(program, [layout]), buffer, len(rows), program))
+                arrays.append((self.ctx.vertex_array(program, [layout]), buffer, len(rows)))
         return arrays
 
     @staticmethod
     def _release(arrays: list) -> None:
-        for vertex_array, buffer, *_ in arrays:
+        for vertex_array, buffer, _ in arrays:
             vertex_array.release()
             buffer.release()
 
@@ -228,7 +229,7 @@ class GLCamera:
         self.frame.use()
         ctx.enable(ctx.DEPTH_TEST)
         self.frame.clear(1.0, 1.0, 1.0, 1.0, depth=1.0)  # TinyRenderer's background is white
-        for vertex_array, _, count, _ in self._arrays + self._moving:
+        for vertex_array, _, count in self._arrays + self._moving:
             vertex_array.render(vertices=count)
         width, height = self.width, self.height
         rgb = np.frombuffer(self.frame.read(components=3, attachment=0), np.uint8).reshape(height, width, 3)
