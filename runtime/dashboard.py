@@ -357,10 +357,13 @@ class _Server:
         try:
             while self._running:
                 for key, _ in self.selector.select(timeout=0.25):
-                    if key.fileobj is self.listener:
-                        self._accept()
-                    elif key.fileobj is not self._wake_read:
-                        self._read(self.connections[key.fileobj])
+                    try:
+                        if key.fileobj is self.listener:
+                            self._accept()
+                        elif key.fileobj in self.connections:  # not closed earlier in this round
+                            self._read(self.connections[key.fileobj])
+                    except Exception as error:  # noqa: BLE001 - STOP must outlive any one bug
+                        self.owner.say(f"edge-run: dashboard: {error!r}")
                 self._expire(time.monotonic())
         finally:
             for connection in list(self.connections.values()):
