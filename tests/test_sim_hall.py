@@ -118,3 +118,25 @@ def test_randomized_drives_record_their_hall_and_use_training_layouts_only(tmp_p
     assert metas[0]["hall"] != metas[1]["hall"]
     assert metas[0]["camera"] != metas[1]["camera"]
     assert all(meta["frames"] > 0 for meta in metas)
+
+
+def stadium(radius_m: float, straight_m: float = 4.0) -> np.ndarray:
+    """Control points of two half circles of `radius_m` joined by straights (anti-clockwise)."""
+    angles = np.linspace(-np.pi / 2, np.pi / 2, 24, endpoint=False)
+    right = np.stack((straight_m / 2 + radius_m * np.cos(angles), radius_m * np.sin(angles)), axis=1)
+    return np.concatenate((right, -right))
+
+
+def test_the_layouts_tightest_bend_is_the_cars_turning_limit_at_the_training_speed():
+    from edge.sim.expert import ExpertDrive
+    from edge.sim.layouts import MIN_BEND_RADIUS_M, WALL
+    from edge.sim.track import SAMPLE_M, _catmull_rom_closed
+
+    def laps(radius_m: float) -> bool:  # left-hand hairpins, the car's tighter side
+        track = Track("stadium", _catmull_rom_closed(stadium(radius_m), SAMPLE_M), 1.2, dict(WALL), {})
+        drive = ExpertDrive(track, seed=0)
+        for _ in drive.steps(drive.steps_for(1.05)):
+            pass
+        return not drive.progress.crashed and drive.progress.laps >= 1.0
+
+    assert laps(MIN_BEND_RADIUS_M) and not laps(MIN_BEND_RADIUS_M - 0.1)

@@ -20,7 +20,12 @@ from edge.sim.track import SAMPLE_M, Track, _catmull_rom_closed
 TEST_SEEDS = (1, 2, 3)
 TRAINING_SEEDS = 1000  # training layouts use seeds from here on
 WIDTH_RANGE_M = (0.9, 1.5)
-MIN_BEND_RADIUS_M = 1.0  # the tightest shipped layout bends on 0.9 m; the expert must then lap it
+# The car's turning limit at the training speed: the perturbed expert laps left-hand hairpins
+# down to 0.9 m of centreline radius (tracks ≥ 1.2 m wide), right-hand ones down to ~1.1 m (the
+# F1TENTH servo mapping's clamp gives +0.31 / −0.26 rad). Bends are drawn down to it; a layout is
+# kept only when the expert laps it both ways (`_expert_laps`), which the right-hand limit then
+# decides. (The shipped unseen layouts, drawn when this was 1.0 m, are the same draws.)
+MIN_BEND_RADIUS_M = 0.9
 ATTEMPTS = 200
 WALL = {"style": "pipe", "height_m": 0.25, "radius_m": 0.05}
 
