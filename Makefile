@@ -9,6 +9,7 @@ PYTHON := $(VENV)/bin/python
 setup:
 	@VENV=$(VENV) scripts/setup.sh train,sim,sweep,teleop,dev
 
+# --duty: the speed the bundled models were trained at (edge.sim.expert.TRAINING_DUTY)
 run: setup
 	$(PYTHON) -m edge.models
 	$(VENV)/bin/edge-run --model edge/sim/models/early-lstm.onnx --sim test-hall --laps 2 --duty 0.09 \

@@ -25,13 +25,15 @@ def main() -> int:
     args = parser.parse_args()
     from playwright.sync_api import sync_playwright
 
+    from edge.sim.expert import TRAINING_DUTY
+
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
     model = ROOT / "edge" / "sim" / "models" / "early-lstm.onnx"
     run = subprocess.Popen(
         [sys.executable, "-m", "runtime.cli", "--model", str(model), "--sim", "test-hall", "--laps", "1",
-         "--duty", "0.09", "--dashboard", str(port)],
+         "--duty", str(TRAINING_DUTY), "--dashboard", str(port)],
         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip
     try:

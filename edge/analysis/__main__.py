@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from edge.analysis.inputs import AnalysisError, load_frames, load_model
+from edge.sim.expert import TRAINING_DUTY
 
 
 def attention(args) -> int:
@@ -184,7 +185,9 @@ def main(argv: list[str] | None = None) -> int:
     command.add_argument("--lidar", type=Path, help="an exported TinyLidarNet to drive beside them")
     command.add_argument("--out", type=Path, required=True)
     command.add_argument("--laps", type=float, default=5.0)
-    command.add_argument("--duty", type=float, default=0.09, help="the speed the models were trained at")
+    command.add_argument(
+        "--duty", type=float, default=TRAINING_DUTY, help="the speed the models were trained at"
+    )
     command.add_argument("--conditions", nargs="+", help="a subset, e.g. clean 'noise 0.1'")
     command.add_argument("--ray", metavar="ADDRESS", help="drive as Ray tasks (local | auto | host:port)")
     command.add_argument(

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from edge.input_noise import PAPER_VARIANCES
+from edge.sim.expert import TRAINING_DUTY
 from edge.sim.layouts import TEST_SEEDS
 
 PAPER_DELIVERED_FPS = 23.0  # "about 7 of 30 fps dropped"
@@ -245,7 +246,7 @@ def run_study(
     checkpoints: list[Path],
     out: Path,
     laps: float = 5.0,
-    duty: float = 0.09,
+    duty: float = TRAINING_DUTY,
     lidar: Path | None = None,
     conditions=CONDITIONS,
     ray_address: str | None = None,

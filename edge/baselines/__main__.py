@@ -10,6 +10,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from edge.sim.expert import TRAINING_DUTY
+
 TRAINING = ["oval", "kidney", "hairpin", "chicane", "technical"]
 
 
@@ -29,7 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     drive.add_argument("model", type=Path)
     drive.add_argument("--track", default="test-hall")
     drive.add_argument("--laps", type=float, default=2.0)
-    drive.add_argument("--duty", type=float, default=0.09)
+    drive.add_argument("--duty", type=float, default=TRAINING_DUTY)
     drive.add_argument("--plot", type=Path)
     args = parser.parse_args(argv)
 

@@ -20,6 +20,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from edge.sim.expert import TRAINING_DUTY
 from edge.sim.world import LidarModel
 
 MAX_STEERING_RAD = 0.4
@@ -58,7 +59,7 @@ class TinyLidarNet(nn.Module):
         return self.dense(self.convs(ranges)) * self.scale
 
 
-def expert_scans(track, laps: float = 1.0, seed: int = 0, every: int = 2, duty: float = 0.09):
+def expert_scans(track, laps: float = 1.0, seed: int = 0, every: int = 2, duty: float = TRAINING_DUTY):
     """The expert's perturbed drive (the one behind `edge.sim.generate`'s episodes), recording
     LiDAR scans instead of frames: (ranges [n, 1081] float32, steering labels [n] rad, speed [n]
     m/s)."""
@@ -165,7 +166,7 @@ def drive_lidar(
     track,
     policy: OnnxLidarPolicy,
     laps: float = 2.0,
-    duty: float = 0.09,
+    duty: float = TRAINING_DUTY,
     seed: int = 0,
     timeout_s: float | None = None,
 ):

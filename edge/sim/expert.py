@@ -20,6 +20,11 @@ from edge.sim.progress import Progress, start_state
 from edge.sim.track import Track
 from runtime.config import SteeringSettings
 
+# The speed every training drive of the simulator is driven at (0.9 m/s at the car model's 10 m/s
+# per unit duty; the paper's human driver held ≤ 0.9 m/s): the one place the simulator, the data
+# generation, the baselines and the study take it from. `edge-run --sim` is told it (`--duty`).
+TRAINING_DUTY = 0.09
+
 
 class PurePursuit:
     """`steering(state) -> rad`: the arc through a point `lookahead_m` ahead on the
@@ -86,7 +91,7 @@ class ExpertDrive:
     def __init__(
         self,
         track: Track,
-        duty: float = 0.09,
+        duty: float = TRAINING_DUTY,
         dt: float = 1 / 30,
         seed: int = 0,
         perturbation_rad: float = 0.06,

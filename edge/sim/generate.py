@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from edge.sim.expert import ExpertDrive
+from edge.sim.expert import TRAINING_DUTY, ExpertDrive
 from edge.sim.hall import Hall
 from edge.sim.layouts import TRAINING_SEEDS, random_layout
 from edge.sim.track import Track
@@ -36,7 +36,7 @@ def expert_episode(
     out: Path,
     camera: CameraModel,
     laps: float = 1.0,
-    duty: float = 0.09,
+    duty: float = TRAINING_DUTY,
     fps: float = 30.0,
     seed: int = 0,
     perturbation_rad: float = 0.06,
