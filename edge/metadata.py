@@ -298,28 +298,35 @@ def _intrinsics(item) -> Intrinsics:
         raise MetadataError(f"metadata {error}; re-export the model") from None
 
 
-def read_metadata(source) -> ModelMetadata:
-    """Metadata of an ONNX file (path) or of an open onnxruntime InferenceSession."""
-    if isinstance(source, str | Path):
-        import onnxruntime as ort
+def load_session(path: str | Path, options=None):
+    """An onnxruntime session of the ONNX file at `path` (CPU), with `options`; MetadataError
+    names the file when it is missing or not a loadable model."""
+    import onnxruntime as ort
 
-        path = Path(source)
-        if not path.is_file():
-            raise MetadataError(f"{path}: no such model file")
-        try:
-            session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-        except Exception as error:  # onnxruntime raises its own exception types
-            message = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-            raise MetadataError(f"{path}: not a loadable ONNX model: {message}") from None
+    path = Path(path)
+    if not path.is_file():
+        raise MetadataError(f"{path}: no such model file")
+    try:
+        return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    except Exception as error:  # onnxruntime raises its own exception types
+        message = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise MetadataError(f"{path}: not a loadable ONNX model: {message}") from None
+
+
+def read_metadata(source, name: str = "model") -> ModelMetadata:
+    """Metadata of an ONNX file (path) or of an open onnxruntime InferenceSession (called
+    `name` in messages)."""
+    if isinstance(source, str | Path):
+        session, name = load_session(source), str(source)
     else:
-        session, path = source, "model"
+        session = source
     props = session.get_modelmeta().custom_metadata_map
     if METADATA_KEY not in props:
-        raise MetadataError(f"{path}: no '{METADATA_KEY}' metadata; was it made by edge-export?")
+        raise MetadataError(f"{name}: no '{METADATA_KEY}' metadata; was it made by edge-export?")
     try:
         return ModelMetadata.from_json(props[METADATA_KEY])
     except MetadataError as error:
-        raise MetadataError(f"{path}: {error}") from None
+        raise MetadataError(f"{name}: {error}") from None
 
 
 _ONNX_TYPES = {"uint8": "tensor(uint8)", "uint16": "tensor(uint16)", "float32": "tensor(float)"}

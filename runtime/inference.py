@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from edge.metadata import MetadataError, ModelMetadata, check_graph, read_metadata
+from edge.metadata import MetadataError, ModelMetadata, check_graph, load_session, read_metadata
 from edge.preprocess import depth_bytes
 from runtime.config import ModelSettings
 from runtime.errors import ModelError, ModelMismatch
@@ -50,13 +50,11 @@ class OnnxPolicy:
         spinning: bool = ModelSettings.spinning,
     ):
         path = Path(path)
-        try:
-            self.metadata: ModelMetadata = read_metadata(path)
+        try:  # one session: its metadata is read and checked before anything else is opened
+            self.session = load_session(path, options or session_options(threads, spinning))
+            self.metadata: ModelMetadata = read_metadata(self.session, str(path))
         except MetadataError as error:
             raise ModelError(f"model: {error}") from None
-        self.session = ort.InferenceSession(
-            str(path), options or session_options(threads, spinning), providers=["CPUExecutionProvider"]
-        )
         try:  # the graph must be what its metadata says, before anything is opened
             check_graph(self.metadata, self.session, f"model {path}")
         except MetadataError as error:
