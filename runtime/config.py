@@ -178,8 +178,6 @@ class RunConfig:
             _range("safety.max_duty", safety.max_duty, 0.0, CAP_DUTY, caps)
             _range("safety.max_speed_m_s", safety.max_speed_m_s, 0.0, CAP_SPEED_M_S, caps)
             _range("speed.erpm_per_m_s", speed.erpm_per_m_s, *CAP_ERPM_PER_M_S, caps)
-            _range("safety.max_speed_m_s × speed.erpm_per_m_s", safety.max_speed_m_s * speed.erpm_per_m_s,
-                   0.0, CAP_ERPM, caps)  # fmt: skip
         _choice("speed.mode", speed.mode, ("duty", "erpm"))
         _choice("speed.stop", speed.stop, ("coast", "brake"))
         low_duty, low_speed = (-safety.max_duty, -safety.max_speed_m_s) if speed.allow_reverse else (0.0, 0.0)
@@ -278,8 +276,9 @@ def _set(config: RunConfig, dotted: str, value: object) -> None:
 # safety.beyond_caps.
 CAP_DUTY = 0.35  # F1TENTH's Traxxas/VESC cars pass 5 m/s above it
 CAP_SPEED_M_S = 3.0
-CAP_ERPM_PER_M_S = (1000.0, 10_000.0)  # F1TENTH: 4614; other gearings and motors within ~2×
-CAP_ERPM = 15_000.0  # the fastest ERPM speed.mode = "erpm" may ask for (3.25 m/s at 4614)
+# F1TENTH: 4614; other gearings and motors within ~2×. A factor outside (a typo: 100,000) would
+# turn max_speed_m_s into any speed; inside, edge-calibrate's measurement is what it is.
+CAP_ERPM_PER_M_S = (1000.0, 10_000.0)
 CAP_TELEOP_STALE_MS = 300  # a gamepad that says nothing for longer has lost its person
 
 

@@ -98,7 +98,6 @@ def test_reverse_and_faster_speeds_need_their_own_keys():
     [
         {"speed.erpm_per_m_s": 100_000.0},  # 21× the default: speed_m_s ≤ 3 would mean ~65 m/s
         {"safety.max_duty": 1.0},
-        {"safety.max_speed_m_s": 3.0, "speed.erpm_per_m_s": 9000.0},  # 27,000 ERPM
         {"teleop.stale_ms": 0},  # the dead-man's timeout off
         {"teleop.stale_ms": 5000},
     ],
