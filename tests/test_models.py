@@ -128,3 +128,28 @@ def test_frames_of_the_wrong_shape_are_refused():
     model = build_model("rgb-lstm")
     with pytest.raises(ValueError, match=r"expected frames of shape \[B, T, 3, 120, 212\]"):
         model(torch.zeros(1, 2, 4, 120, 212))
+
+
+@pytest.mark.parametrize("architecture", ["dcn-cfc", "zacn-lrc", "early-lstm"])
+def test_the_authors_initialization_is_xavier_with_bias_001_and_zero_for_the_deformable_conv(
+    intrinsics, architecture
+):
+    """Their BaseModel._initialize_weights: every Conv2d and Linear (heads, DCN's offset CNN,
+    the CfC/LRC linears, readouts) Xavier-uniform, bias 0.01; DeformByDepthConv2d Xavier, bias 0."""
+    from torch import nn
+
+    from edge.models.deform import DeformConv2d
+
+    torch.manual_seed(0)
+    theirs = build_model(architecture, authors_init=True, intrinsics=intrinsics)
+    torch.manual_seed(0)
+    ours = build_model(architecture, intrinsics=intrinsics)
+    layers = [m for m in theirs.modules() if isinstance(m, nn.Conv2d | nn.Linear | DeformConv2d)]
+    assert len(layers) >= 7
+    for module in layers:
+        fan_out, fan_in = module.weight.shape[0], module.weight[0].numel()
+        receptive = module.weight[0, 0].numel()
+        bound = (6.0 / (fan_in + fan_out * receptive)) ** 0.5  # Xavier-uniform's
+        assert module.weight.abs().max() <= bound and module.weight.abs().max() > 0.8 * bound
+        assert torch.all(module.bias == (0.0 if isinstance(module, DeformConv2d) else 0.01))
+    assert not all(torch.all(m.bias == 0.01) for m in ours.modules() if isinstance(m, nn.Linear))

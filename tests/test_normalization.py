@@ -41,3 +41,23 @@ def test_none_is_identity_and_unknown_mode_is_refused():
     assert torch.equal(PerImageNormalization("none")(x), x)
     with pytest.raises(ValueError, match="minmax"):
         PerImageNormalization("l2")
+
+
+def test_the_authors_zscore_divides_by_the_unbiased_std_as_their_code_does():
+    """Their PerImageNormalization.zscore_normalization (multimodal-rgbd-agents, model_builder.py),
+    written as they wrote it: torch's default (unbiased) std over C×H×W, floored at 1/√numel."""
+    x = frames()
+
+    def theirs(img):
+        mean = img.mean(dim=(1, 2, 3), keepdim=True)
+        stddev = img.std(dim=(1, 2, 3), keepdim=True)
+        min_stddev = 1.0 / torch.sqrt(torch.tensor(img[0].numel(), dtype=torch.float32))
+        return (img - mean) / torch.maximum(stddev, min_stddev)
+
+    expected = torch.cat((theirs(x[:, :3]), theirs(x[:, 3:])), dim=1)
+    authors = PerImageNormalization("zscore", zscore_unbiased=True)(x)
+    assert torch.allclose(authors, expected, atol=1e-6)
+    ours = PerImageNormalization("zscore")(x)
+    assert not torch.allclose(ours, expected, atol=1e-3)  # the population std: 42 values a part here
+    both = PerImageNormalization("both", zscore_unbiased=True)(x)
+    assert torch.allclose(both[:, 3:].flatten(1).std(dim=1), torch.ones(2), atol=1e-5)

@@ -29,12 +29,16 @@ FIDELITY_PRESETS = {
         "wiring_seed": WIRING_SEED,
         "zacn_offsets": "paper",
         "authors_padding": False,
+        "authors_init": False,
+        "zscore_unbiased": False,
     },
     "authors": {
         "dcn_offset_relu": True,
         "wiring_seed": AUTHORS_WIRING_SEED,
         "zacn_offsets": "authors",
         "authors_padding": True,
+        "authors_init": True,
+        "zscore_unbiased": True,
     },
 }
 
@@ -63,6 +67,15 @@ class ModelConfig:
     # Padded DCN/ZACN as the authors' code pads them (layers 1-3 twice: a 12×24 map at 120×212,
     # Linear(8·12·24)); ours is TF-"same" (15×27). Only with `padded`; other heads agree.
     authors_padding: bool = False
+    # The authors' initialization (their BaseModel._initialize_weights): Xavier-uniform weights
+    # and bias 0.01 for every Conv2d and Linear (the heads, DCN's offset CNN, the readouts, the
+    # CfC/LRC internal linears), Xavier with zero bias for the deformable convolution; otherwise
+    # torch's own defaults. Only the starting weights differ: the trained model runs the same.
+    authors_init: bool = False
+    # z-score with the unbiased std (their `img.std`); ours, tf.image.per_image_standardization's
+    # population std. (Their min-max divides without an epsilon: the same numbers, but NaN for
+    # a constant image, where ours gives zeros; we keep ours.)
+    zscore_unbiased: bool = False
     zacn_offsets: str = "paper"  # ZACN_OFFSETS
     lrc_elastance: str = "asymmetric"
     ltc_ode_unfolds: int = 6

@@ -135,7 +135,7 @@ class SingleHead(nn.Module):
 
     def __init__(self, config: ModelConfig):
         super().__init__()
-        self.normalize = PerImageNormalization(config.normalization)
+        self.normalize = PerImageNormalization(config.normalization, config.zscore_unbiased)
         self.head = ConvHead(config.in_channels, (config.input_height, config.input_width), config.padded)
         self.features = FEATURES
 
@@ -149,7 +149,7 @@ class LateFusion(nn.Module):
     def __init__(self, config: ModelConfig):
         super().__init__()
         input_hw = (config.input_height, config.input_width)
-        self.normalize = PerImageNormalization(config.normalization)
+        self.normalize = PerImageNormalization(config.normalization, config.zscore_unbiased)
         self.rgb_head = ConvHead(3, input_hw, config.padded)
         self.depth_head = ConvHead(1, input_hw, config.padded)
         self.features = 2 * FEATURES
@@ -166,7 +166,7 @@ class DepthAdapted(nn.Module):
     def __init__(self, config: ModelConfig):
         super().__init__()
         input_hw = (config.input_height, config.input_width)
-        self.normalize = PerImageNormalization(config.normalization)
+        self.normalize = PerImageNormalization(config.normalization, config.zscore_unbiased)
         authors = config.padded and config.authors_padding  # their doubled padding: a 12×24 map
         rgb_pads = authors_pads(HEAD_LAYERS[:5], input_hw, doubled=0) if authors else None
         self.rgb_convs = ConvStack(3, HEAD_LAYERS[:5], input_hw, config.padded, pads=rgb_pads)

@@ -7,6 +7,7 @@ from torch import nn
 
 from edge.models.config import ModelConfig
 from edge.models.cores import build_core
+from edge.models.deform import DeformConv2d
 from edge.models.extractors import build_extractor
 
 State = tuple[torch.Tensor, ...]
@@ -25,6 +26,8 @@ class Policy(nn.Module):
         self.config = config
         self.extractor = build_extractor(config)
         self.core = build_core(config, self.extractor.features)
+        if config.authors_init:
+            authors_initialization(self)
 
     @property
     def state_names(self) -> tuple[str, ...]:
@@ -55,6 +58,21 @@ class Policy(nn.Module):
     def step(self, frame: torch.Tensor, state: State) -> tuple[torch.Tensor, State]:
         self._check_frames(frame, 4)
         return self.core.step(self.extractor(frame), state)
+
+
+def authors_initialization(model: nn.Module) -> None:
+    """The authors' initialization (`BaseModel._initialize_weights` and `DeformByDepthConv2d`
+    in clementlarisa/multimodal-rgbd-agents): every Conv2d and Linear Xavier-uniform with bias
+    0.01, the deformable convolution Xavier-uniform with bias 0. LSTM weights, the LTC's and
+    the LRC's own parameters keep their initialization, as in theirs."""
+    for module in model.modules():
+        if isinstance(module, nn.Conv2d | nn.Linear):
+            nn.init.xavier_uniform_(module.weight)
+            if module.bias is not None:
+                nn.init.constant_(module.bias, 0.01)
+        elif isinstance(module, DeformConv2d):
+            nn.init.xavier_uniform_(module.weight)
+            nn.init.zeros_(module.bias)
 
 
 def build_model(architecture: str | ModelConfig = "early-lstm", **options) -> Policy:
