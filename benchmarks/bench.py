@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 import edge
 from edge.models import ARCHITECTURES
-from edge.preprocess import FrameSpec, frame_feeds
+from edge.preprocess import DATASET_FILTER, FrameSpec, frame_feeds
 from edge.synthetic_frames import synthetic_frames
 from runtime.config import ModelSettings, load_config
 from runtime.inference import OnnxPolicy, session_options
@@ -38,7 +38,7 @@ from runtime.telemetry import Telemetry
 from runtime.versions import cpu
 from runtime.vesc import Vesc
 
-SPEC = FrameSpec()  # the car's camera: 848×480, 4× down to 212×120
+SPEC = FrameSpec(filter=DATASET_FILTER)  # the car's camera: 848×480, 4× down to 212×120, as new data
 STAGES = ("wait_ms", "infer_ms", "write_ms", "total_ms")
 WARMUP_STEPS = 5  # left out of each measurement: a session's first calls are slower
 
@@ -59,7 +59,7 @@ class Setting:
     dashboard: bool = False
     pinned: bool = False  # onnxruntime's worker on the second core, the loop thread on the first
     aligned: bool = False  # librealsense aligns depth to color in the paced runs, as on the car
-    filter: str = "lanczos"  # the model's antialiasing filter (edge.preprocess.FILTERS)
+    filter: str = SPEC.filter  # the model's antialiasing filter (edge.preprocess.FILTERS)
 
 
 EDGE_RUN = Setting(setting_name(ModelSettings.threads, False) + " (edge-run)")  # first unless --setting
@@ -72,9 +72,8 @@ EXPLORE = [
     Setting(f"int8, {setting_name(ModelSettings.threads, False)}", int8=True),
     Setting(f"{setting_name(ModelSettings.threads, False)}, pinned", pinned=True),
     Setting(f"{setting_name(ModelSettings.threads, False)}, depth aligned to color", aligned=True),
-    Setting(f"{setting_name(ModelSettings.threads, False)}, area filter", filter="area"),
-    Setting(f"{setting_name(ModelSettings.threads, False)}, area filter, int8", int8=True, filter="area"),
-    Setting(f"{setting_name(1, False)}, area filter, int8", 1, int8=True, filter="area"),
+    Setting(f"{setting_name(ModelSettings.threads, False)}, lanczos filter", filter="lanczos"),
+    Setting(f"{setting_name(1, False)}, int8", 1, int8=True),
 ]
 SETTINGS = {setting.name: setting for setting in [EDGE_RUN, *EXPLORE]}
 DASHBOARD = " + dashboard, a browser polling"
@@ -105,7 +104,7 @@ def percentiles(values: np.ndarray) -> dict[str, float]:
 
 
 def export_models(
-    architectures, directory: Path, parity_steps: int, filter: str = "lanczos"
+    architectures, directory: Path, parity_steps: int, filter: str = SPEC.filter
 ) -> dict[str, Path]:
     """Untrained, seeded models (latency does not depend on the weights), cached on disk."""
     from export.onnx_export import export_untrained
@@ -492,7 +491,8 @@ def dashboard_cost(records: list[dict]) -> list[str]:
 
 
 def filter_cost(records: list[dict]) -> list[str]:
-    """What another antialiasing filter changes against Lanczos, model by model (in turns)."""
+    """What another antialiasing filter changes against edge-run's setting's, model by model
+    (in turns)."""
     lines = []
     by = {(r["model"], r["setting"]): r for r in records}
     for (model, name), other in by.items():
@@ -503,8 +503,8 @@ def filter_cost(records: list[dict]) -> list[str]:
         e2e = other["memory"]["total_ms"], plain["memory"]["total_ms"]
         lines.append(
             f"\n{model}, {name}: the preprocessing alone p50 {alone[0]:.2f} ms against {alone[1]:.2f} "
-            f"(Lanczos, edge-run's setting); e2e p50 {e2e[0]['p50']:.2f} against {e2e[1]['p50']:.2f}, "
-            f"p99 {e2e[0]['p99']:.2f} against {e2e[1]['p99']:.2f}."
+            f"({plain['filter']}, edge-run's setting); e2e p50 {e2e[0]['p50']:.2f} against "
+            f"{e2e[1]['p50']:.2f}, p99 {e2e[0]['p99']:.2f} against {e2e[1]['p99']:.2f}."
         )
     return lines
 
@@ -575,11 +575,12 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> t
     from benchmarks.macs import count_bytes, count_macs
     from edge.metadata import read_metadata
 
-    uses_depth = read_metadata(path).uses_depth
+    metadata = read_metadata(path)
+    uses_depth = metadata.uses_depth
     models, int8_errors = {}, {}
     for setting in settings:
         models[setting.name] = path
-        if setting.filter != "lanczos":
+        if setting.filter != metadata.frame.filter:
             (models[setting.name],) = export_models([architecture], path.parent, 2, setting.filter).values()
         if setting.int8:
             models[setting.name], report = int8_variant(models[setting.name], 16)
@@ -645,7 +646,7 @@ def main(argv: list[str] | None = None) -> int:
         default=EDGE_RUN.name,
         metavar="NAME",
         help="the setting every model is measured in first, against both baselines (default: "
-        "edge-run's; e.g. '2 threads, no spin, area filter, int8')",
+        "edge-run's; e.g. 'int8, 2 threads, no spin')",
     )
     parser.add_argument(
         "--rounds", type=int, default=4, help="turns a model's settings and baselines take (against noise)"

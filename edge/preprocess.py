@@ -3,10 +3,10 @@
 Raw camera frames (RGB8 and Z16 depth) are downscaled by an integer factor with one of two
 antialiasing filters, named by the frame spec's `filter`:
 
-`lanczos` (the default, the paper's): Pillow's Lanczos-3 (`Image.resize(..., LANCZOS)`: for
-each output pixel a window of 3·factor input pixels on each side, clipped at the image border
-and renormalized), its taps quantized to integers so that the car computes it exactly
-(`integer_filters`):
+`lanczos` (the paper's; a frame spec that names no filter means it): Pillow's Lanczos-3
+(`Image.resize(..., LANCZOS)`: for each output pixel a window of 3·factor input pixels on each
+side, clipped at the image border and renormalized), its taps quantized to integers so that
+the car computes it exactly (`integer_filters`):
 
 - RGB: the horizontal pass, rounded back to 8 bits, then the vertical pass, rounded to 8 bits;
   each rounding is round(sum / scale), half to even, of exact integer sums.
@@ -14,12 +14,13 @@ and renormalized), its taps quantized to integers so that the car computes it ex
   filtered depth over filtered validity, rounded to the camera's units; 0 where less than half
   of the filter weight saw valid depth.
 
-`area`, the fast option: the mean of each factor × factor block (a box filter, OpenCV's
-INTER_AREA at integer factors). RGB: round(sum / n) half up, which is Pillow's
-`Image.reduce(factor)` bit for bit at factors 2, 4 and 8. Depth: the same normalized mean over
-the block's valid pixels, 0 where fewer than half are valid. No window reaches a neighbouring
-block, so depth edges do not ring and the car's graph does a fraction of the work
-(docs/benchmarks.md).
+`area` (what new datasets are built with, `DATASET_FILTER`): the mean of each factor × factor
+block (a box filter, OpenCV's INTER_AREA at integer factors). RGB: round(sum / n) half up,
+which is Pillow's `Image.reduce(factor)` bit for bit at factors 2, 4 and 8. Depth: the same
+normalized mean over the block's valid pixels, 0 where fewer than half are valid. No window reaches a neighbouring
+block, so depth edges do not ring and the car's graph does a fraction of the work: on CPUs
+without integer matrix units (AVX2-only x86-64, the car's class) the Lanczos graph costs
+several milliseconds a frame and the area graph under one (docs/benchmarks.md).
 
 `edge.preprocess_graph` builds the ONNX graph that computes this; the dataset builder and the
 exported models both run that graph, and `downscale_rgb`/`downscale_depth` here are the
@@ -35,6 +36,9 @@ import numpy as np
 
 LANCZOS_LOBES = 3
 FILTERS = ("lanczos", "area")
+# The filter `edge-data build` gives a new dataset unless told (and so its models, the bundled
+# ones and edge-bench's headline): the one that is fast on every CPU class.
+DATASET_FILTER = "area"
 # The area filter's depth mean is exact in float32 up to this factor (docs in `downscale_depth`).
 AREA_MAX_DOWNSCALE = 8
 # Below this share of filter weight on valid depth, an output depth pixel is "no data".

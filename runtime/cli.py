@@ -19,6 +19,7 @@ import json
 import sys
 from importlib.metadata import entry_points
 
+from edge.errors import EdgeError
 from edge.preprocess import FrameSpec
 from runtime.config import RunConfig, load_config
 from runtime.errors import ConfigError, RuntimeFault
@@ -29,6 +30,21 @@ from runtime.session import REQUESTED_STOPS, open_driver, run_session
 # entry-point group: each is `run(config, max_steps) -> SessionOutcome`. The car's runtime
 # names none of them.
 RIGS = "edge_drive.rigs"
+
+
+def trained_duty(config: RunConfig) -> float:
+    """The duty a simulated drive goes at without --duty: the one the model was trained at
+    (its metadata's training facts, from the dataset's recordings), else speed.duty. It passes
+    the same checks as any speed.duty (safety.max_duty)."""
+    from edge.metadata import read_metadata
+
+    try:
+        duty = read_metadata(config.model.path).training.get("duty")
+    except EdgeError:
+        return config.speed.duty  # the model is refused with its own message when it opens
+    if isinstance(duty, bool) or not isinstance(duty, int | float):
+        return config.speed.duty  # not said (trained before the fact existed, or a real car's mixed drives)
+    return float(duty)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -47,7 +63,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--plot", metavar="PNG", help="with --sim: the trajectory over the track map")
     parser.add_argument("--bag", help="replay a RealSense recording (.bag/.db3); implies --source bag")
     parser.add_argument("--fps", type=int, help="camera frame rate (30 or 60)")
-    parser.add_argument("--duty", type=float, help="constant duty cycle while armed (speed.mode duty)")
+    parser.add_argument(
+        "--duty",
+        type=float,
+        help="constant duty cycle while armed (speed.mode duty); with --sim, default: the model's "
+        "training duty",
+    )
     parser.add_argument("--record", metavar="DIR", help="record episodes (frames + commands) under DIR")
     parser.add_argument("--telemetry", metavar="FILE", help="per-step log (read with runtime.telemetry)")
     parser.add_argument(
@@ -215,6 +236,8 @@ def main(argv: list[str] | None = None) -> int:
     }
     try:
         config = load_config(args.config, overrides)
+        if config.camera.source == "sim" and args.duty is None:
+            config = load_config(args.config, {**overrides, "speed.duty": trained_duty(config)})
         return run(config, args.max_steps, port_given=args.port is not None)
     except RuntimeFault as error:
         print(f"edge-run: error: {error}", file=sys.stderr, flush=True)

@@ -94,40 +94,42 @@ def test_pinning_puts_each_onnxruntime_worker_on_its_own_cpu_and_the_loop_gets_i
     assert len(chunk["rows"]) == 10 and os.sched_getaffinity(0) == cores
 
 
-def test_the_area_filter_setting_runs_its_own_model_and_measures_its_own_preprocessing(tmp_path):
+def test_the_lanczos_setting_runs_its_own_model_and_measures_its_own_preprocessing(tmp_path):
     from argparse import Namespace
 
-    from benchmarks.bench import EDGE_RUN, EXPLORE, bench_model, filter_cost
+    from benchmarks.bench import EDGE_RUN, EXPLORE, SPEC, bench_model, filter_cost
     from edge.metadata import read_metadata
 
-    area = next(setting for setting in EXPLORE if setting.filter == "area")
-    model = export_untrained("early-lstm", tmp_path, 2)
+    assert EDGE_RUN.filter == SPEC.filter == "area"  # edge-run's headline is the data new models get
+    lanczos = next(setting for setting in EXPLORE if setting.filter == "lanczos")
+    model = export_untrained("early-lstm", tmp_path, 2, SPEC)
     args = Namespace(steps=10, rounds=1, baseline_steps=4, paced_frames=6)
-    (lanczos, boxed), _ = bench_model("early-lstm", model, [EDGE_RUN, area], args)
-    assert read_metadata(tmp_path / "early-lstm-area.onnx").frame.filter == "area"
-    assert boxed["macs_int8"] < lanczos["macs_int8"] / 2  # its own file, with far fewer integer MACs
-    assert boxed["preprocess"]["step_ms"]["p50"] > 0 and lanczos["preprocess"]["step_ms"]["p50"] > 0
-    records = [{"model": "early-lstm", **record} for record in (lanczos, boxed)]
+    (boxed, paper), _ = bench_model("early-lstm", model, [EDGE_RUN, lanczos], args)
+    assert read_metadata(tmp_path / "early-lstm.onnx").frame.filter == "lanczos"
+    assert boxed["macs_int8"] < paper["macs_int8"] / 2  # its own file, with far more integer MACs
+    assert boxed["preprocess"]["step_ms"]["p50"] > 0 and paper["preprocess"]["step_ms"]["p50"] > 0
+    records = [{"model": "early-lstm", **record} for record in (boxed, paper)]
     (line,) = filter_cost(records)
-    assert "early-lstm, 2 threads, no spin, area filter: the preprocessing alone p50" in line
+    assert "early-lstm, 2 threads, no spin, lanczos filter: the preprocessing alone p50" in line
+    assert "(area, edge-run's setting)" in line
 
 
-def test_the_int8_area_setting_quantizes_the_area_model(tmp_path):
+def test_the_int8_settings_quantize_the_area_model(tmp_path):
     from argparse import Namespace
 
-    from benchmarks.bench import EDGE_RUN, EXPLORE, bench_model
+    from benchmarks.bench import EDGE_RUN, EXPLORE, SPEC, bench_model
     from edge.metadata import read_metadata
 
     two, one = (setting for setting in EXPLORE if setting.filter == "area" and setting.int8)
-    model = export_untrained("early-lstm", tmp_path, 2)
+    model = export_untrained("early-lstm", tmp_path, 2, SPEC)
     args = Namespace(steps=10, rounds=1, baseline_steps=4, paced_frames=6)
     (_, record, single), _ = bench_model("early-lstm", model, [EDGE_RUN, two, one], args)
     int8 = read_metadata(tmp_path / "early-lstm-area.int8.onnx")
     assert int8.frame.filter == "area" and int8.precision == "int8"
     assert record["filter"] == "area" and record["int8_steering_max_abs_error_rad"] < 1e-2
     assert record["macs_int8"] > 0.5 * record["macs"]  # the inner convolutions run in int8
-    # the preprocessing alone is measured again where the session options differ
-    assert (two.threads, one.threads) == (2, 1) and "preprocess" in record and "preprocess" in single
+    # the preprocessing alone is measured again only where the filter or session options differ
+    assert (two.threads, one.threads) == (2, 1) and "preprocess" not in record and "preprocess" in single
 
 
 def test_another_first_setting_is_the_one_measured_against_the_baselines(tmp_path):
@@ -135,7 +137,7 @@ def test_another_first_setting_is_the_one_measured_against_the_baselines(tmp_pat
 
     from benchmarks.bench import SETTINGS, bench_model, summary
 
-    setting = SETTINGS["1 thread, no spin, area filter, int8"]
+    setting = SETTINGS["1 thread, no spin, int8"]
     model = export_untrained("early-lstm", tmp_path, 2)
     args = Namespace(steps=10, rounds=1, baseline_steps=4, paced_frames=6)
     (record,), latencies = bench_model("early-lstm", model, [setting], args)

@@ -26,6 +26,7 @@ def test_episodes_become_downscaled_labelled_shards_with_a_manifest(tmp_path, fi
     manifest = json.loads((tmp_path / "dataset" / "manifest.json").read_text())
     (recording,) = manifest["recordings"]
     assert recording["frames"] == 40 and recording["track"] == "t1" and recording["driver"] == "expert"
+    assert recording["duty"] == 0.05  # the speed it was driven at, for the model's metadata
     spec = dataclasses.replace(SPEC, filter=filter)
     assert FrameSpec.from_dict(recording["frame_spec"]) == spec  # what training hands to the export
     with np.load(tmp_path / "dataset" / manifest["shards"][0]["file"]) as shard:

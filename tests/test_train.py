@@ -53,6 +53,13 @@ def test_validation_loss_falls_and_the_best_checkpoint_exports(tiny_dataset, tmp
     assert list((tmp_path / "run" / "tensorboard").glob("events.out.tfevents.*"))
     report = export_checkpoint(result.best_checkpoint, tmp_path / "model.onnx", parity_steps=4)
     assert report.ok and report.steps == 4
+    # The speed the drives went at travels dataset → checkpoint → model file → edge-run --sim.
+    from edge.sim.expert import TRAINING_DUTY
+    from runtime.cli import trained_duty
+    from runtime.config import load_config
+
+    assert facts["duty"] == TRAINING_DUTY != load_config().speed.duty
+    assert trained_duty(load_config(None, {"model.path": str(tmp_path / "model.onnx")})) == TRAINING_DUTY
     from edge.train.plot import main as plot
 
     assert plot([str(tmp_path / "run"), "--out", str(tmp_path / "curves.png")]) == 0
@@ -140,6 +147,9 @@ def test_the_authors_fidelity_preset_reaches_the_trained_model(tiny_dataset, tmp
     assert (paper.dcn_offset_relu, authors.dcn_offset_relu) == (False, True)
     assert authors.wiring_seed == AUTHORS_WIRING_SEED != paper.wiring_seed
     assert (paper.zacn_offsets, authors.zacn_offsets) == ("paper", "authors")
+    assert (paper.authors_init, authors.authors_init) == (paper.zscore_unbiased, authors.zscore_unbiased) == (
+        False, True
+    )  # fmt: skip
     aligned = train(
         tiny_dataset, tmp_path / "aligned", TrainSettings(**settings, zacn_offsets="aligned"), progress=False
     )

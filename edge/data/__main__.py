@@ -16,7 +16,7 @@ from pathlib import Path
 from edge.data.build import DatasetError, build_dataset
 from edge.data.formats.episode import episode_recording
 from edge.data.recording import SourceDataError, with_laps
-from edge.preprocess import FILTERS
+from edge.preprocess import DATASET_FILTER, FILTERS
 
 
 def _recordings(args: argparse.Namespace) -> list:
@@ -74,9 +74,9 @@ def main(argv: list[str] | None = None) -> int:
     build.add_argument("--out", type=Path, required=True)
     build.add_argument("--downscale", type=int, default=4)
     build.add_argument(
-        "--filter", choices=FILTERS, default="lanczos",
-        help="antialiasing filter: lanczos (the paper's) or area (block means: about half the car's "
-        "RGB-D preprocessing time; see docs/benchmarks.md)",
+        "--filter", choices=FILTERS, default=DATASET_FILTER,
+        help="antialiasing filter: area (block means, the default: fast on every CPU) or lanczos "
+        "(the paper's; several ms a frame on the car without integer matrix units; docs/benchmarks.md)",
     )  # fmt: skip
     build.add_argument("--steering-log", type=Path, help="for a RealSense recording: CSV of commands")
     build.add_argument("--color-topic", help="ROS bag: sensor_msgs/Image color topic")

@@ -26,7 +26,7 @@ from tqdm import tqdm
 
 from edge.data.recording import Recording, SourceDataError
 from edge.errors import EdgeError
-from edge.preprocess import FrameSpec
+from edge.preprocess import DATASET_FILTER, FrameSpec
 from edge.preprocess_graph import Downscaler
 
 SHARD_FRAMES = 256
@@ -88,7 +88,7 @@ def _laps_ms(meta: dict, first_frame_ms: float) -> list[list[float]] | None:
 
 
 def build_dataset(
-    recordings: list[Recording], out: Path, downscale: int = 4, filter: str = "lanczos"
+    recordings: list[Recording], out: Path, downscale: int = 4, filter: str = DATASET_FILTER
 ) -> BuildReport:
     """Writes every recording's frames inside its lap intervals as shards (each shard: one
     lap's consecutive frames) and the manifest; returns what was written. `filter` names the
@@ -107,6 +107,7 @@ def build_dataset(
         pending: dict[str, list] = {key: [] for key in SHARD_KEYS}
         shards_before = len(manifest["shards"])
         frames_per_lap: dict[int, int] = {}
+        duties: list[np.ndarray] = []  # the speed it was driven at, where the recording has it
         current_lap = None
         try:
             for number, chunk in enumerate(recording.chunks()):
@@ -128,6 +129,8 @@ def build_dataset(
                     for key in ("steering_rad", "frame_number", "timestamp_ms"):
                         pending[key].append(chunk[key][keep])
                     pending["lap"].append(lap[keep])
+                    if "duty" in chunk:
+                        duties.append(np.asarray(chunk["duty"])[keep])
                     frames_per_lap[current_lap] = frames_per_lap.get(current_lap, 0) + int(keep.sum())
                     if sum(len(part) for part in pending["rgb"]) >= SHARD_FRAMES:
                         _flush(out, manifest, pending, recording_index)
@@ -149,6 +152,7 @@ def build_dataset(
                 "shards": list(range(shards_before, len(manifest["shards"]))),
                 "frame_spec": spec.to_dict(),
                 "intrinsics": meta.get("intrinsics"),
+                "duty": round(float(np.median(np.concatenate(duties))), 4) if duties else None,
                 "notes": recording.notes,
             }
         )

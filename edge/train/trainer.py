@@ -88,6 +88,14 @@ def _seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+def _training_duty(manifest: dict) -> float | None:
+    """The duty the training drives went at (the median of the recordings'; None when a
+    recording does not say): the speed the model learnt to steer at, carried into its metadata
+    for whatever drives it (`edge-run --sim` drives at it)."""
+    duties = [recording.get("duty") for recording in manifest["recordings"]]
+    return None if None in duties else round(float(np.median(duties)), 4)
+
+
 def _dataset_facts(manifest: dict, dataset: Path) -> tuple[dict, Intrinsics | None]:
     """The one frame spec every recording shares (the model's input), and its intrinsics."""
     recordings = manifest["recordings"]
@@ -210,6 +218,7 @@ def train(
     facts = {
         "frame_spec": frame_spec,
         "dataset": str(dataset),
+        "duty": _training_duty(manifest),
         "split": split,
         "training": asdict(settings),
         "device": str(device),

@@ -11,7 +11,7 @@ import numpy as np
 from edge.data.recording import Frame, Recording, SourceDataError
 from edge.episodes import EpisodeError, iter_chunks, read_episode_meta
 
-KEYS = ("rgb", "depth", "steering_rad", "frame_number", "timestamp_ms")
+KEYS = ("rgb", "depth", "steering_rad", "duty", "frame_number", "timestamp_ms")
 
 
 def episode_recording(directory: Path) -> Recording:
