@@ -221,10 +221,25 @@ def test_the_closed_loop_report_builds_on_a_tiny_configuration(tmp_path):
         ("tinylidarnet", "clean"), ("tinylidarnet", "out of distribution"),
     }  # fmt: skip
     assert list(out.glob("*.onnx")) == [out / "tiny.onnx"]  # the noisy copy is the simulator's, gone
+    assert "9 of 9 drives finished; " in report and all(r["wall_s"] > 0 for r in runs)
     before = (out / "tiny-clean.png").stat().st_mtime_ns
     assert main(["closed-loop", *argv, "--conditions", *conditions]) == 0
     assert (out / "tiny-clean.png").stat().st_mtime_ns == before  # finished runs are not driven again
     assert main(["closed-loop", "--out", str(out), "--sweep", str(tmp_path)]) == 2
+    # Interrupted at its first drive: the report is of what has finished, and says what has not.
+    import edge.analysis.experiments as experiments
+
+    (out / "tiny-noise-0-1.png").unlink()
+
+    def interrupted(*job):
+        raise experiments.StudyError("stopped by a signal")
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(experiments, "drive_row", interrupted)
+        assert main(["closed-loop", *argv, "--conditions", *conditions]) != 0
+    report = (out / "report.md").read_text()
+    assert "8 of 9 drives finished (— : not yet driven; the same command continues the study)" in report
+    assert "| noise 0.1 | — | — |" in report and "| clean | " in report and "| clean | — |" not in report
 
 
 def test_the_car_is_tracked_in_an_overhead_video_where_the_true_path_is_known(tmp_path, capsys):
@@ -306,10 +321,10 @@ def test_the_papers_scale_puts_its_noise_and_drops_on_every_unseen_layout():
     crossed = on_unseen_layouts(CONDITIONS + DROPS_CURVE)
     by_name = {name: (track, overrides) for name, track, overrides in crossed}
     assert by_name["noise 0.2, unseen layout 3"] == ("gen-test-3", {"sim.noise_variance": 0.2})
-    assert by_name["drops (10 of 30 fps), unseen layout 1"] == ("gen-test-1", {"sim.delivered_fps": 10.0})
-    perturbed = [c for c in CONDITIONS + DROPS_CURVE if c[0].startswith(("noise", "drops"))]
-    assert len(crossed) == 3 * len(perturbed)
-    assert not any(name.startswith(("clean", "carpet", "out of")) for name in by_name)
+    assert by_name["drops (23 of 30 fps), unseen layout 1"] == ("gen-test-1", {"sim.delivered_fps": 23.0})
+    assert len(crossed) == 3 * 4  # noise 0.1/0.2/0.3 and 23 of 30 fps on each of three layouts
+    assert not any(name.startswith(("clean", "carpet", "out of")) or "unclipped" in name for name in by_name)
+    assert not any(name.startswith("drops (10") for name in by_name)  # the drops curve: test-hall
 
 
 def tiny_rgb_checkpoint(tmp_path):

@@ -17,6 +17,7 @@ from __future__ import annotations
 import itertools
 import json
 import signal
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -67,14 +68,19 @@ CONDITIONS = (
 DROPS_CURVE = tuple(_drops(fps) for fps in DROPS_CURVE_FPS)
 
 
+# The paper's own perturbations: its input noise (clipped) and its frame drops.
+PAPER_PERTURBATIONS = (*(f"noise {v:g}" for v in PAPER_VARIANCES), _drops(PAPER_DELIVERED_FPS)[0])
+
+
 def on_unseen_layouts(conditions) -> tuple:
-    """The paper's perturbations (noise, drops) of `conditions` again on each unseen layout:
-    the study at the paper's scale, its conditions on test-hall and on three layouts nobody
-    trained on. (Clean on each layout is already a condition: `unseen layout N`.)"""
+    """The paper's perturbations (noise 0.1/0.2/0.3, 23 of 30 fps) among `conditions` again on
+    each unseen layout: the study at the paper's scale, its conditions on test-hall and on three
+    layouts nobody trained on. (Clean on each layout is already a condition: `unseen layout N`;
+    the unclipped noise and the drops curve stay on test-hall.)"""
     return tuple(
         (f"{name}, unseen layout {seed}", f"gen-test-{seed}", overrides)
         for name, track, overrides in conditions
-        if track == "test-hall" and (name.startswith(("noise ", "drops (")))
+        if track == "test-hall" and name in PAPER_PERTURBATIONS
         for seed in TEST_SEEDS
     )
 
@@ -139,6 +145,7 @@ class Run:
     # reconnect) and stalls: where the car lost time other than by steering.
     unarmed_steps: int | None = None
     stalls: int | None = None
+    wall_s: float | None = None  # what the drive took on this machine (rendering included)
 
 
 def _run_row(
@@ -273,9 +280,13 @@ def run_study(
     runs: list[Run] = []
     figures: list[Path] = []
     names = []
+    names_of_conditions = [c for c, _, _ in conditions]
 
     def save() -> None:
+        """The rows, and the report of what has finished (the rest marked as not yet driven):
+        after every drive, so an interrupted study has its report."""
         (out / "study.json").write_text(json.dumps([run.__dict__ for run in runs], indent=2))
+        write_report(out, runs, names, names_of_conditions, laps, figures, expected)
 
     jobs = []
     for checkpoint in checkpoints:
@@ -300,30 +311,43 @@ def run_study(
             else:
                 where = track_file(out, condition, track)
                 jobs.append((path, model, condition, where, laps, duty, dict(overrides), out))
+    # TinyLidarNet (its own loop, in this process) drives the clean test layout and the foil hall.
+    lidar_drives = [
+        (condition, track)
+        for condition, track in (("clean", "test-hall"), ("out of distribution", "ood-hall"))
+        if lidar is not None and condition in names_of_conditions
+    ]
+    if lidar_drives:
+        names.append("tinylidarnet")
+        runs += [done[key] for c, _ in lidar_drives if (key := ("tinylidarnet", c)) in done]
+    expected = len(runs) + len(jobs) + sum(("tinylidarnet", c) not in done for c, _ in lidar_drives)
+    save()  # the report of the runs kept, before the first drive
     for run in _drive_all(jobs, ray_address):
         runs.append(run)
         save()
     for checkpoint in checkpoints:
         figures.append(attention_figure(checkpoint, out))
-    if lidar is not None:
+    for condition, track in lidar_drives:
+        if ("tinylidarnet", condition) in done:
+            continue
         policy = OnnxLidarPolicy(lidar)
-        for condition, track in (("clean", "test-hall"), ("out of distribution", "ood-hall")):
-            if not any(c == condition for c, _, _ in conditions):
-                continue
-            plot = out / f"tinylidarnet-{_slug(condition)}.png"
-            if ("tinylidarnet", condition) in done:
-                runs.append(done[("tinylidarnet", condition)])
-                continue
-            report = drive_lidar(Track.load(track), policy, laps, duty)
-            report.plot(Track.load(track), plot)
-            runs.append(_run_row("tinylidarnet", condition, track, report, plot, laps))
-            save()
-        names.append("tinylidarnet")
+        plot = out / f"tinylidarnet-{_slug(condition)}.png"
+        started = time.monotonic()
+        report = drive_lidar(Track.load(track), policy, laps, duty)
+        report.plot(Track.load(track), plot)
+        runs.append(_run_row("tinylidarnet", condition, track, report, plot, laps))
+        runs[-1].wall_s = round(time.monotonic() - started, 1)
+        save()
     save()
     curve = drops_curve(runs, out)
-    report, names_of_conditions = out / "report.md", [c for c, _, _ in conditions]
-    report.write_text(_markdown(runs, names, names_of_conditions, laps, figures, curve))
-    (out / "table.md").write_text("\n".join(outcome_table(runs, names, names_of_conditions, laps)) + "\n")
+    return write_report(out, runs, names, names_of_conditions, laps, figures, expected, curve)
+
+
+def write_report(out: Path, runs, names, conditions, laps: float, figures, expected: int, curve=None) -> Path:
+    """report.md and table.md from the runs so far; `expected`: how many the study has."""
+    report = out / "report.md"
+    report.write_text(_markdown(runs, names, conditions, laps, figures, curve, expected))
+    (out / "table.md").write_text("\n".join(outcome_table(runs, names, conditions, laps)) + "\n")
     return report
 
 
@@ -369,8 +393,11 @@ def _drops_fps(condition: str) -> float | None:
 def drive_row(onnx: Path, name: str, condition: str, where: str, laps, duty, overrides, out: Path) -> Run:
     """One study run: the drive and its row (a Ray task, or called in this process)."""
     plot = out / f"{name}-{_slug(condition)}.png"
+    started = time.monotonic()
     outcome, telemetry = drive_model(onnx, where, laps, duty, overrides, plot)
-    return _run_row(name, condition, Path(where).stem, outcome.report, plot, laps, outcome, telemetry)
+    run = _run_row(name, condition, Path(where).stem, outcome.report, plot, laps, outcome, telemetry)
+    run.wall_s = round(time.monotonic() - started, 1)
+    return run
 
 
 def _drive_all(jobs: list[tuple], ray_address: str | None):
@@ -449,7 +476,7 @@ def paper_outcome(architecture: str, condition: str) -> str:
 def _cell(run: Run, laps: float) -> str:
     if run.crashed:
         return f"crash at {run.laps:.2f} laps ({100 * (run.crash_fraction or 0):.0f}% into the lap)"
-    return f"**{run.laps:.2f} laps**" if run.laps >= laps - 1e-6 else f"{run.laps:.2f} laps (time out)"
+    return f"**passed** ({run.laps:g} laps)" if run.laps >= laps - 1e-6 else f"{run.laps:.2f} laps (time out)"
 
 
 def outcome_table(runs: list[Run], names: list[str], conditions: list[str], laps: float) -> list[str]:
@@ -474,14 +501,23 @@ def _markdown(
     laps: float,
     figures: list[Path],
     curve: Path | None = None,
+    expected: int | None = None,
 ) -> str:
+    walls = [run.wall_s for run in runs if run.wall_s is not None]
+    finished = f"{len(runs)} of {expected} drives finished" if expected else f"{len(runs)} drives"
+    if expected and len(runs) < expected:
+        finished += " (— : not yet driven; the same command continues the study)"
+    if walls:
+        finished += f"; {sum(walls) / 3600:.2f} h of drive time (rendering included) on this machine"
     lines = [
         "# Closed-loop study in the simulator",
         "",
         f"Each model drives {laps:g} laps per condition through `edge-run --sim`: the exported model, "
-        "the real loop and serial bytes. A cell is the laps completed, or where the car crashed; "
-        "in brackets what the paper reports for that model on the real car (5 laps to pass), "
-        "where it reports anything.",
+        "the real loop and serial bytes. A cell is **passed** (all laps without a crash), or where "
+        "the car crashed; in brackets what the paper reports for that model on the real car (5 laps "
+        "to pass), where it reports anything.",
+        "",
+        finished + ".",
         "",
         *outcome_table(runs, names, conditions, laps),
     ]
