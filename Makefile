@@ -9,10 +9,10 @@ PYTHON := $(VENV)/bin/python
 setup:
 	@VENV=$(VENV) scripts/setup.sh train,sim,sweep,teleop,dev
 
-# --duty: the speed the bundled models were trained at (edge.sim.expert.TRAINING_DUTY)
+# The simulated car drives at the speed the model was trained at (its metadata says).
 run: setup
 	$(PYTHON) -m edge.models
-	$(VENV)/bin/edge-run --model edge/sim/models/early-lstm.onnx --sim test-hall --laps 2 --duty 0.09 \
+	$(VENV)/bin/edge-run --model edge/sim/models/early-lstm.onnx --sim test-hall --laps 2 \
 		--plot out/test-hall-early-lstm.png
 
 test: setup

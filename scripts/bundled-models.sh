@@ -1,8 +1,7 @@
 #!/usr/bin/env bash
 # Reproduces the bundled models in edge/sim/models/: the randomized simulator data
-# (scripts/sim-dataset.sh); EARLY-LSTM and RGB-LSTM trained side by
-# side with the paper's recipe (seed 0, lr 1e-3, early stop; half the training windows per
-# epoch, for time on 2 cores); exported with the parity check; then each drives the test layout
+# (scripts/sim-dataset.sh); EARLY-LSTM and RGB-LSTM trained side by side with the paper's recipe
+# (scripts/train-models.sh); exported with the parity check; then each drives the test layout
 # (the paper's hall, never trained on). About 1.5 hours on 2 cores (rendering ~20 min with two
 # generators at once, the two trainings ~45 min side by side).
 # Usage: scripts/bundled-models.sh [WORK_DIR]   (default out/bundled)
@@ -13,18 +12,10 @@ bin=${VENV:-.venv}/bin
 mkdir -p "$work" edge/sim/models
 
 "scripts/sim-dataset.sh" "$work"
-pids=()
-for arch in early-lstm rgb-lstm; do
-    resume=""
-    [ -f "$work/runs/$arch/last.pt" ] && resume="--resume"
-    OMP_NUM_THREADS=1 "$bin/edge-train" "$work/dataset" --arch "$arch" --out "$work/runs/$arch" --seed 0 \
-        --epochs 30 --max-train-windows 700 $resume &
-    pids+=("$!")
-done
-for pid in "${pids[@]}"; do wait "$pid"; done
+scripts/train-models.sh "$work" early-lstm rgb-lstm
 for arch in early-lstm rgb-lstm; do
     "$bin/edge-export" "$work/runs/$arch/best.pt" -o "edge/sim/models/$arch.onnx"
-    "$bin/edge-run" --model "edge/sim/models/$arch.onnx" --sim test-hall --laps 2 --duty 0.09 \
+    "$bin/edge-run" --model "edge/sim/models/$arch.onnx" --sim test-hall --laps 2 \
         --plot "$work/$arch-test-hall.png" || true  # a crash is a result, not a failure
 done
 "$bin/python" -m edge.train.plot "$work/runs/early-lstm" "$work/runs/rgb-lstm" --out results/training.png

@@ -2,8 +2,10 @@
 # The simulator's training data, as the bundled models and the study use it: expert drives with
 # domain randomization (every drive in a hall drawn afresh: pipe colour, floor, light, walls,
 # clutter, exposure, white balance; camera height and pitch jittered) on the five training
-# layouts and five procedural ones (training seeds only), both directions, 424×240 camera,
-# DART-style perturbations; then a dataset downscaled 2× to the paper's 212×120 input.
+# layouts and fifteen procedural ones (training seeds only, bends down to the car's turning
+# limit), both directions, 424×240 camera on the GL renderer,
+# DART-style perturbations; then a dataset downscaled 2× to the paper's 212×120 input with the
+# area filter (block means: a fraction of Lanczos's cost on the car's CPU; docs/benchmarks.md).
 # test-hall, ood-hall and the unseen layouts gen-test-1…3 stay out. About 25 minutes on 2 cores.
 # Usage: scripts/sim-dataset.sh WORK_DIR   (writes WORK_DIR/episodes and WORK_DIR/dataset; kept if there)
 set -euo pipefail
@@ -12,12 +14,16 @@ work=${1:?usage: scripts/sim-dataset.sh WORK_DIR}
 bin=${VENV:-.venv}/bin
 mkdir -p "$work"
 if [ ! -d "$work/episodes" ]; then
+    pids=()
     "$bin/python" -m edge.sim generate --out "$work/episodes.partial" --laps 1 --randomize --seed 0 &
-    shipped=$!
-    "$bin/python" -m edge.sim generate --out "$work/episodes.partial" --laps 1 --randomize --seed 1 \
-        --tracks --layouts 5 &
-    layouts=$!
-    wait "$shipped"; wait "$layouts"  # either failing stops the script (set -e)
+    pids+=("$!")
+    for seed in 1 2; do  # procedural layouts 1100-1104 and 1200-1209
+        "$bin/python" -m edge.sim generate --out "$work/episodes.partial" --laps 1 --randomize \
+            --seed "$seed" --tracks --layouts $((seed * 5)) &
+        pids+=("$!")
+    done
+    for pid in "${pids[@]}"; do wait "$pid"; done  # any failing stops the script (set -e)
     mv "$work/episodes.partial" "$work/episodes"
 fi
-[ -f "$work/dataset/manifest.json" ] || "$bin/edge-data" build "$work/episodes" --out "$work/dataset" --downscale 2
+[ -f "$work/dataset/manifest.json" ] || "$bin/edge-data" build "$work/episodes" --out "$work/dataset" --downscale 2 \
+    --filter area

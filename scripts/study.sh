@@ -17,20 +17,11 @@ cd "$(dirname "$0")/.."
 work=${1:-out/bundled}
 bin=${VENV:-.venv}/bin
 laps=${LAPS:-5}
-models=(early-lstm late-cfc rgb-lstm rgb-cfc)
+models=(early-lstm rgb-lstm late-cfc rgb-cfc)
 [ "${MODELS:-}" = paper ] && models+=(zacn-lrc dcn-lstm)
 
 scripts/sim-dataset.sh "$work"
-for arch in "${models[@]}"; do
-    [ -f "$work/runs/$arch/done" ] && continue
-    epochs=8
-    case $arch in early-lstm|rgb-lstm) epochs=30 ;; esac  # the bundled two: the full recipe
-    resume=""
-    [ -f "$work/runs/$arch/last.pt" ] && resume="--resume"
-    "$bin/edge-train" "$work/dataset" --arch "$arch" --out "$work/runs/$arch" --seed 0 \
-        --epochs "$epochs" --max-train-windows 700 $resume
-    touch "$work/runs/$arch/done"
-done
+scripts/train-models.sh "$work" "${models[@]}"
 if [ ! -f "$work/lidar/tinylidarnet.onnx" ]; then
     "$bin/python" -m edge.baselines lidar-data --out "$work/lidar/scans.npz"
     "$bin/python" -m edge.baselines lidar-train "$work/lidar/scans.npz" --out "$work/lidar"
