@@ -17,10 +17,10 @@ the car computes it exactly (`integer_filters`):
 `area` (what new datasets are built with, `DATASET_FILTER`): the mean of each factor × factor
 block (a box filter, OpenCV's INTER_AREA at integer factors). RGB: round(sum / n) half up,
 which is Pillow's `Image.reduce(factor)` bit for bit at factors 2, 4 and 8. Depth: the same
-normalized mean over the block's valid pixels, 0 where fewer than half are valid. No window reaches a neighbouring
-block, so depth edges do not ring and the car's graph does a fraction of the work: on CPUs
-without integer matrix units (AVX2-only x86-64, the car's class) the Lanczos graph costs
-several milliseconds a frame and the area graph under one (docs/benchmarks.md).
+normalized mean over the block's valid pixels, 0 where fewer than half are valid. No window
+reaches a neighbouring block, so depth edges do not ring and the car's graph does a fraction of
+the work: on CPUs without integer matrix units (AVX2-only x86-64, the car's class) the Lanczos
+graph costs several times the area graph (docs/benchmarks.md).
 
 `edge.preprocess_graph` builds the ONNX graph that computes this; the dataset builder and the
 exported models both run that graph, and `downscale_rgb`/`downscale_depth` here are the

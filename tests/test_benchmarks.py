@@ -241,3 +241,23 @@ def test_tune_prefers_fewer_threads_and_no_spinning_when_they_are_as_fast():
     assert choose(settings, records).name == "2 threads, no spin"  # within 3 % of the fastest
     records["2 threads, no spin"]["total_ms"]["p50"] = 3.5
     assert choose(settings, records).name == "2 threads, spin"
+
+
+def test_the_headline_by_cpu_class_is_one_row_per_run_with_the_range_over_its_models(tmp_path, capsys):
+    from benchmarks.by_cpu import main
+
+    def record(model, p50, p99, **extra):
+        loop = {"total_ms": {"p50": p50, "p99": p99}}
+        return {"model": model, "setting": "2 threads, no spin (edge-run)", "cpu": "AMD EPYC",
+                "cpu_class": "x86-64 AVX2", "filter": "area", "memory": loop, **extra}  # fmt: skip
+
+    paper = {"paper": {"step_ms": {"p50": 12.0}}}
+    run = [record("early-lstm", 1.5, 2.5, **paper), record("dcn-lstm", 3.0, 6.0, **paper), record("x", 9, 9)]
+    (tmp_path / "avx2.json").write_text(json.dumps(run))
+    assert main([str(tmp_path / "avx2.json")]) == 0
+    (row,) = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| x86-64")]
+    assert "| x86-64 AVX2 | AMD EPYC | 2 threads, no spin (edge-run), area filter " in row
+    assert "| 1.50 / 2.50 (8.0×) |" in row
+    assert "| 1.50–3.00 | 2.50–6.00 | 2 |" in row  # the record without baselines is not a model's first
+    (tmp_path / "empty.json").write_text("[]")
+    assert main([str(tmp_path / "empty.json")]) == 2 and "no edge-bench record" in capsys.readouterr().err
