@@ -131,6 +131,144 @@ def _save_state(path: Path, payload: dict) -> None:
     partial.replace(path)
 
 
+def _model_config(settings: TrainSettings, frame_spec: dict, intrinsics: Intrinsics | None) -> ModelConfig:
+    """The architecture at the dataset's model resolution, with the fidelity preset's options."""
+    fidelity = dict(FIDELITY_PRESETS[settings.fidelity])
+    if settings.zacn_offsets:
+        fidelity["zacn_offsets"] = settings.zacn_offsets
+    downscale = frame_spec["downscale"]
+    return ModelConfig(
+        settings.architecture,
+        normalization=settings.normalization,
+        padded=settings.padded,
+        input_height=frame_spec["raw_height"] // downscale,
+        input_width=frame_spec["raw_width"] // downscale,
+        intrinsics=intrinsics,
+        **fidelity,
+    )
+
+
+def _restore(last_path: Path, settings: TrainSettings, dataset: Path, model, optimizer) -> dict:
+    """A run's saved state (model, optimizer, RNG, history) back into place; refused when the
+    run was made with other settings (but `epochs` and `patience`) or other data."""
+    saved = torch.load(last_path, map_location="cpu", weights_only=True)  # RNG state stays on the CPU
+    if saved.get("format") != RUN_FORMAT:
+        raise TrainingError(f"{last_path}: not a training state file")
+    extendable = ("epochs", "patience")  # a finished run may be continued for longer
+    same = {k: v for k, v in saved["settings"].items() if k not in extendable}
+    if same != {k: v for k, v in asdict(settings).items() if k not in extendable} or saved["dataset"] != str(
+        dataset
+    ):
+        raise TrainingError(
+            f"{last_path.parent}: was trained with other settings or data "
+            f"({saved['settings']} on {saved['dataset']}); resume with the same ones"
+        )
+    model.load_state_dict(saved["model"])
+    optimizer.load_state_dict(saved["optimizer"])
+    torch.set_rng_state(saved["torch_rng"])
+    return json.loads(saved["state"])
+
+
+def _train_epoch(
+    model, optimizer, train_set, settings: TrainSettings, epoch: int, device, progress: bool
+) -> float:
+    """One epoch over the training windows (a seeded subset and offset per epoch; in order
+    under the authors' fidelity, as their loader); returns the mean training loss."""
+    generator = torch.Generator().manual_seed(settings.seed * 1000 + epoch)
+    train_set.set_offset(int(torch.randint(settings.sequence, (1,), generator=generator)))
+    order = torch.randperm(len(train_set), generator=generator)
+    if settings.max_train_windows:
+        order = order[: settings.max_train_windows]
+    if settings.fidelity == "authors":  # their loader: not shuffled
+        order = order.sort().values
+    pin = device.type == "cuda"
+    loader = torch.utils.data.DataLoader(
+        torch.utils.data.Subset(train_set, order.tolist()), batch_size=settings.batch_size, pin_memory=pin
+    )
+    total, count = 0.0, 0
+    bar = tqdm(loader, desc=f"epoch {epoch}", unit="batch", leave=False, disable=not progress)
+    for frames, steering in bar:
+        predicted, _ = model(frames.to(device, non_blocking=pin))
+        loss = torch.nn.functional.mse_loss(predicted, steering.to(device, non_blocking=pin))
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        total, count = total + loss.item() * len(steering), count + len(steering)
+        bar.set_postfix(loss=f"{total / count:.2e}")
+    return total / max(count, 1)
+
+
+def _test(model, test_set, run_dir: Path, settings: TrainSettings, facts: dict, state: dict, device):
+    """The test loss of the model the protocol tests: the best on validation (ours, written
+    into best.pt), or the last epoch's (the authors', written as final.pt). Returns (loss,
+    checkpoint); (None, best.pt) without test windows."""
+    from edge.models.checkpoint import load_checkpoint
+
+    best_path = run_dir / "best.pt"
+    if not len(test_set):
+        return None, best_path
+    test_loader = torch.utils.data.DataLoader(test_set, batch_size=settings.batch_size)
+    if settings.fidelity == "authors":  # the last epoch's model, as their code tests it
+        tested = run_dir / "final.pt"
+        test_loss = _evaluate(model, test_loader, device)
+        last = state["history"][-1] if state["history"] else {}
+        losses = {key: last[key] for key in ("train_loss", "val_loss") if key in last}
+        save_checkpoint(tested, model, {**facts, "epoch": state["epoch"], **losses, "test_loss": test_loss})
+        return test_loss, tested
+    best = load_checkpoint(best_path)
+    test_loss = _evaluate(best.model.to(device), test_loader, device)
+    save_checkpoint(best_path, best.model, {**best.facts, "test_loss": test_loss})
+    return test_loss, best_path
+
+
+def _fit(model, optimizer, data, settings: TrainSettings, state: dict, facts: dict, run_dir: Path, progress):
+    """Epochs until `settings.epochs` or early stopping: after each, the best model so far in
+    best.pt (with `facts`), the whole state in last.pt (a run resumes from it), history.json and
+    tensorboard's curves. `state` is updated in place."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    (train_set, val_loader), device = data, next(model.parameters()).device
+    writer = SummaryWriter(str(run_dir / "tensorboard"))
+    try:
+        while state["epoch"] < settings.epochs and state["bad_epochs"] < settings.patience:
+            epoch, started = state["epoch"] + 1, time.perf_counter()
+            train_loss = _train_epoch(model, optimizer, train_set, settings, epoch, device, progress)
+            val_loss = _evaluate(model, val_loader, device)
+            improved = val_loss < state["best_val_loss"]
+            if improved:
+                state.update(best_val_loss=val_loss, best_epoch=epoch, bad_epochs=0)
+                losses = {"val_loss": val_loss, "train_loss": train_loss}
+                save_checkpoint(run_dir / "best.pt", model, {**facts, "epoch": epoch, **losses})
+            else:
+                state["bad_epochs"] += 1
+            seconds = time.perf_counter() - started
+            state["history"].append(
+                {
+                    "epoch": epoch,
+                    "train_loss": train_loss,
+                    "val_loss": val_loss,
+                    "seconds": seconds,
+                    "best": improved,
+                }
+            )
+            state["epoch"] = epoch
+            writer.add_scalar("loss/train", train_loss, epoch)
+            writer.add_scalar("loss/val", val_loss, epoch)
+            writer.flush()
+            saved = {"format": RUN_FORMAT, "settings": asdict(settings), "dataset": facts["dataset"]}
+            saved.update(model=model.state_dict(), optimizer=optimizer.state_dict(), state=json.dumps(state))
+            _save_state(run_dir / "last.pt", {**saved, "torch_rng": torch.get_rng_state()})
+            (run_dir / "history.json").write_text(json.dumps(state["history"], indent=2))
+            if progress:
+                best = "  (best)" if improved else ""
+                print(
+                    f"epoch {epoch}: train {train_loss:.3e}  val {val_loss:.3e}{best}  {seconds:.0f} s",
+                    flush=True,
+                )
+    finally:
+        writer.close()
+
+
 def train(
     dataset: str | Path,
     run_dir: str | Path,
@@ -146,22 +284,9 @@ def train(
     except DatasetError as error:
         raise TrainingError(str(error)) from None
     frame_spec, intrinsics = _dataset_facts(manifest, dataset)
-    downscale = frame_spec["downscale"]
-    fidelity = dict(FIDELITY_PRESETS[settings.fidelity])
-    if settings.zacn_offsets:
-        fidelity["zacn_offsets"] = settings.zacn_offsets
-    config = ModelConfig(
-        settings.architecture,
-        normalization=settings.normalization,
-        padded=settings.padded,
-        input_height=frame_spec["raw_height"] // downscale,
-        input_width=frame_spec["raw_width"] // downscale,
-        intrinsics=intrinsics,
-        **fidelity,
-    )
+    config = _model_config(settings, frame_spec, intrinsics)
     split = split_recordings(len(manifest["recordings"]), settings.split_seed)
     device = _device(settings.device)
-
     last_path, best_path = run_dir / "last.pt", run_dir / "best.pt"
     if run_dir.exists() and any(run_dir.iterdir()) and not resume:
         raise TrainingError(
@@ -184,37 +309,19 @@ def train(
     optimizer = torch.optim.Adam(model.parameters(), lr=settings.learning_rate, eps=1e-7)
     state = {"epoch": 0, "best_val_loss": math.inf, "best_epoch": 0, "bad_epochs": 0, "history": []}
     if resume:
-        saved = torch.load(last_path, map_location="cpu", weights_only=True)  # RNG state stays on the CPU
-        if saved.get("format") != RUN_FORMAT:
-            raise TrainingError(f"{last_path}: not a training state file")
-        extendable = ("epochs", "patience")  # a finished run may be continued for longer
-        same = {k: v for k, v in saved["settings"].items() if k not in extendable}
-        if same != {k: v for k, v in asdict(settings).items() if k not in extendable} or saved[
-            "dataset"
-        ] != str(dataset):
-            raise TrainingError(
-                f"{run_dir}: was trained with other settings or data "
-                f"({saved['settings']} on {saved['dataset']}); resume with the same ones"
-            )
-        model.load_state_dict(saved["model"])
-        optimizer.load_state_dict(saved["optimizer"])
-        state = json.loads(saved["state"])
-        torch.set_rng_state(saved["torch_rng"])
+        state = _restore(last_path, settings, dataset, model, optimizer)
 
-    authors = settings.fidelity == "authors"
-    with_depth = config.uses_depth
-    train_set = SequenceDataset(dataset, split["train"], settings.sequence, with_depth=with_depth)
-    val_set = SequenceDataset(dataset, split["val"], settings.sequence, with_depth=with_depth)
-    test_set = SequenceDataset(dataset, split["test"], settings.sequence, with_depth=with_depth)
+    train_set, val_set, test_set = (
+        SequenceDataset(dataset, split[part], settings.sequence, with_depth=config.uses_depth)
+        for part in ("train", "val", "test")
+    )
     for name, part in (("training", train_set), ("validation", val_set)):
         if len(part) == 0:
             raise TrainingError(f"{dataset}: no {settings.sequence}-frame window in the {name} recordings")
-    pin = device.type == "cuda"
-    val_loader = torch.utils.data.DataLoader(val_set, batch_size=settings.batch_size, pin_memory=pin)
+    val_loader = torch.utils.data.DataLoader(
+        val_set, batch_size=settings.batch_size, pin_memory=device.type == "cuda"
+    )
 
-    from torch.utils.tensorboard import SummaryWriter
-
-    writer = SummaryWriter(str(run_dir / "tensorboard"))
     facts = {
         "frame_spec": frame_spec,
         "dataset": str(dataset),
@@ -223,99 +330,8 @@ def train(
         "training": asdict(settings),
         "device": str(device),
     }
-    stopped_early = False
-    try:
-        while state["epoch"] < settings.epochs:
-            epoch = state["epoch"] + 1
-            generator = torch.Generator().manual_seed(settings.seed * 1000 + epoch)
-            train_set.set_offset(int(torch.randint(settings.sequence, (1,), generator=generator)))
-            order = torch.randperm(len(train_set), generator=generator)
-            if settings.max_train_windows:
-                order = order[: settings.max_train_windows]
-            if authors:  # their loader: not shuffled
-                order = order.sort().values
-            loader = torch.utils.data.DataLoader(
-                torch.utils.data.Subset(train_set, order.tolist()),
-                batch_size=settings.batch_size,
-                pin_memory=pin,
-            )
-            started, total, count = time.perf_counter(), 0.0, 0
-            bar = tqdm(loader, desc=f"epoch {epoch}", unit="batch", leave=False, disable=not progress)
-            for frames, steering in bar:
-                predicted, _ = model(frames.to(device, non_blocking=pin))
-                loss = torch.nn.functional.mse_loss(predicted, steering.to(device, non_blocking=pin))
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                optimizer.step()
-                total, count = total + loss.item() * len(steering), count + len(steering)
-                bar.set_postfix(loss=f"{total / count:.2e}")
-            train_loss = total / max(count, 1)
-            val_loss = _evaluate(model, val_loader, device)
-            improved = val_loss < state["best_val_loss"]
-            if improved:
-                state.update(best_val_loss=val_loss, best_epoch=epoch, bad_epochs=0)
-                save_checkpoint(
-                    best_path,
-                    model,
-                    {**facts, "epoch": epoch, "val_loss": val_loss, "train_loss": train_loss},
-                )
-            else:
-                state["bad_epochs"] += 1
-            row = {
-                "epoch": epoch,
-                "train_loss": train_loss,
-                "val_loss": val_loss,
-                "seconds": time.perf_counter() - started,
-                "best": improved,
-            }
-            state["history"].append(row)
-            state["epoch"] = epoch
-            writer.add_scalar("loss/train", train_loss, epoch)
-            writer.add_scalar("loss/val", val_loss, epoch)
-            writer.flush()
-            _save_state(
-                last_path,
-                {
-                    "format": RUN_FORMAT,
-                    "settings": asdict(settings),
-                    "dataset": str(dataset),
-                    "model": model.state_dict(),
-                    "optimizer": optimizer.state_dict(),
-                    "state": json.dumps(state),
-                    "torch_rng": torch.get_rng_state(),
-                },
-            )
-            (run_dir / "history.json").write_text(json.dumps(state["history"], indent=2))
-            if progress:
-                print(
-                    f"epoch {epoch}: train {train_loss:.3e}  val {val_loss:.3e}"
-                    f"{'  (best)' if improved else ''}  {row['seconds']:.0f} s",
-                    flush=True,
-                )
-            if state["bad_epochs"] >= settings.patience:
-                stopped_early = True
-                break
-    finally:
-        writer.close()
-
-    test_loss, tested = None, best_path
-    if len(test_set):
-        from edge.models.checkpoint import load_checkpoint
-
-        test_loader = torch.utils.data.DataLoader(test_set, batch_size=settings.batch_size)
-        if authors:  # the last epoch's model, as their code tests it
-            tested = run_dir / "final.pt"
-            test_loss = _evaluate(model, test_loader, device)
-            last = state["history"][-1] if state["history"] else {}
-            losses = {key: last[key] for key in ("train_loss", "val_loss") if key in last}
-            save_checkpoint(
-                tested, model, {**facts, "epoch": state["epoch"], **losses, "test_loss": test_loss}
-            )
-        else:
-            tested = best_path
-            best = load_checkpoint(best_path)
-            test_loss = _evaluate(best.model.to(device), test_loader, device)
-            save_checkpoint(best_path, best.model, {**best.facts, "test_loss": test_loss})
+    _fit(model, optimizer, (train_set, val_loader), settings, state, facts, run_dir, progress)
+    test_loss, tested = _test(model, test_set, run_dir, settings, facts, state, device)
     return TrainResult(
         run_dir,
         best_path,
@@ -323,6 +339,6 @@ def train(
         state["best_epoch"],
         state["best_val_loss"],
         test_loss,
-        stopped_early or state["bad_epochs"] >= settings.patience,
+        state["bad_epochs"] >= settings.patience,
         tested,
     )
