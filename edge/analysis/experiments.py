@@ -263,23 +263,13 @@ def run_study(
     `ray_address`: `local`, `auto` or `host:port`, as edge-sweep), then writes the report.
     With `int8_calibration` (episodes or .npz files, as `edge-export --calibration`) each
     model is also driven as its int8 export, named `<name>-int8`."""
-    from edge.baselines.tinylidarnet import OnnxLidarPolicy, drive_lidar
-    from edge.sim.track import Track
-    from export.onnx_export import export_checkpoint
-    from export.quantize import quantize_model
-
     out = out.resolve()  # Ray workers start elsewhere
     out.mkdir(parents=True, exist_ok=True)
-    # Runs already in the study (same model, condition and laps) are kept, not driven again:
-    # a study can be interrupted, or extended by more models, and rerun.
-    done = {}
-    if (out / "study.json").is_file():
-        for row in json.loads((out / "study.json").read_text()):
-            if row.get("laps_target") == laps and (out / row["plot"]).exists():
-                done[(row["model"], row["condition"])] = Run(**row)
+    done = finished_runs(out, laps)
     runs: list[Run] = []
     figures: list[Path] = []
-    names = []
+    models = study_models(checkpoints, out, int8_calibration)
+    names = [name for name, _ in models]
     names_of_conditions = [c for c, _, _ in conditions]
 
     def save() -> None:
@@ -289,28 +279,13 @@ def run_study(
         write_report(out, runs, names, names_of_conditions, laps, figures, expected)
 
     jobs = []
-    for checkpoint in checkpoints:
-        name = checkpoint.parent.name if checkpoint.name == "best.pt" else checkpoint.stem
-        if name in names:
-            raise ValueError(f"{checkpoint}: two models named {name}; rename one run directory")
-        names.append(name)
-        onnx = out / f"{name}.onnx"
-        if not onnx.exists():
-            export_checkpoint(checkpoint, onnx)
-        models = [(name, onnx)]
-        if int8_calibration:
-            int8 = out / f"{name}-int8.onnx"
-            if not int8.exists():
-                quantized = quantize_model(onnx, int8, int8_calibration)
-                print(f"{int8.name}: {quantized}")
-            models.append((f"{name}-int8", int8))
-            names.append(f"{name}-int8")
-        for (model, path), (condition, track, overrides) in itertools.product(models, conditions):
-            if (model, condition) in done:
-                runs.append(done[(model, condition)])
-            else:
-                where = track_file(out, condition, track)
-                jobs.append((path, model, condition, where, laps, duty, dict(overrides), out))
+    for (model, path), (condition, track, overrides) in itertools.product(models, conditions):
+        if (model, condition) in done:
+            runs.append(done[(model, condition)])
+        else:
+            jobs.append(
+                (path, model, condition, track_file(out, condition, track), laps, duty, dict(overrides), out)
+            )
     # TinyLidarNet (its own loop, in this process) drives the clean test layout and the foil hall.
     lidar_drives = [
         (condition, track)
@@ -328,19 +303,60 @@ def run_study(
     for checkpoint in checkpoints:
         figures.append(attention_figure(checkpoint, out))
     for condition, track in lidar_drives:
-        if ("tinylidarnet", condition) in done:
-            continue
-        policy = OnnxLidarPolicy(lidar)
-        plot = out / f"tinylidarnet-{_slug(condition)}.png"
-        started = time.monotonic()
-        report = drive_lidar(Track.load(track), policy, laps, duty)
-        report.plot(Track.load(track), plot)
-        runs.append(_run_row("tinylidarnet", condition, track, report, plot, laps))
-        runs[-1].wall_s = round(time.monotonic() - started, 1)
-        save()
+        if ("tinylidarnet", condition) not in done:
+            runs.append(drive_lidar_row(lidar, condition, track, laps, duty, out))
+            save()
     save()
     curve = drops_curve(runs, out)
     return write_report(out, runs, names, names_of_conditions, laps, figures, expected, curve)
+
+
+def finished_runs(out: Path, laps: float) -> dict[tuple[str, str], Run]:
+    """Runs already in the study (same model, condition and laps, its crash map there), by
+    (model, condition): kept, not driven again, so a study can be interrupted, or extended by
+    more models, and rerun."""
+    done = {}
+    if (out / "study.json").is_file():
+        for row in json.loads((out / "study.json").read_text()):
+            if row.get("laps_target") == laps and (out / row["plot"]).exists():
+                done[(row["model"], row["condition"])] = Run(**row)
+    return done
+
+
+def study_models(checkpoints: list[Path], out: Path, int8_calibration=None) -> list[tuple[str, Path]]:
+    """(name, ONNX file) of each checkpoint, exported into `out` once (named by its run
+    directory), and its int8 export after it with `int8_calibration`."""
+    from export.onnx_export import export_checkpoint
+    from export.quantize import quantize_model
+
+    models: list[tuple[str, Path]] = []
+    for checkpoint in checkpoints:
+        name = checkpoint.parent.name if checkpoint.name == "best.pt" else checkpoint.stem
+        if any(name == known for known, _ in models):
+            raise ValueError(f"{checkpoint}: two models named {name}; rename one run directory")
+        onnx = out / f"{name}.onnx"
+        if not onnx.exists():
+            export_checkpoint(checkpoint, onnx)
+        models.append((name, onnx))
+        if int8_calibration:
+            int8 = out / f"{name}-int8.onnx"
+            if not int8.exists():
+                print(f"{int8.name}: {quantize_model(onnx, int8, int8_calibration)}")
+            models.append((f"{name}-int8", int8))
+    return models
+
+
+def drive_lidar_row(lidar: Path, condition: str, track: str, laps: float, duty: float, out: Path) -> Run:
+    """TinyLidarNet's drive (its own loop, in this process) and its row."""
+    from edge.baselines.tinylidarnet import OnnxLidarPolicy, drive_lidar
+    from edge.sim.track import Track
+
+    plot, started = out / f"tinylidarnet-{_slug(condition)}.png", time.monotonic()
+    report = drive_lidar(Track.load(track), OnnxLidarPolicy(lidar), laps, duty)
+    report.plot(Track.load(track), plot)
+    run = _run_row("tinylidarnet", condition, track, report, plot, laps)
+    run.wall_s = round(time.monotonic() - started, 1)
+    return run
 
 
 def write_report(out: Path, runs, names, conditions, laps: float, figures, expected: int, curve=None) -> Path:
