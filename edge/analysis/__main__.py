@@ -186,7 +186,10 @@ def main(argv: list[str] | None = None) -> int:
     command.add_argument("--out", type=Path, required=True)
     command.add_argument("--laps", type=float, default=5.0)
     command.add_argument(
-        "--duty", type=float, default=TRAINING_DUTY, help="the speed the models were trained at"
+        "--duty",
+        type=float,
+        help="drive every model at this duty (default: each at its own training duty, as edge-run "
+        f"--sim does; TinyLidarNet at the simulator's training speed, {TRAINING_DUTY})",
     )
     command.add_argument("--conditions", nargs="+", help="a subset, e.g. clean 'noise 0.1'")
     command.add_argument("--ray", metavar="ADDRESS", help="drive as Ray tasks (local | auto | host:port)")

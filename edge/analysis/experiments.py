@@ -179,29 +179,28 @@ def _run_row(
     )
 
 
-def drive_model(onnx: Path, track: str, laps: float, duty: float, overrides: dict, plot: Path):
+def drive_model(onnx: Path, track: str, laps: float, duty: float | None, overrides: dict, plot: Path):
     """One closed-loop run of an exported model through edge-run's own session (the simulator
-    rig); the whole run's telemetry is written beside the plot. Returns (outcome, telemetry)."""
+    rig), at `duty` or (None) the duty the model was trained at, as `edge-run --sim` drives it;
+    the whole run's telemetry is written beside the plot. Returns (outcome, telemetry)."""
     from edge.sim.closed_loop import drive
+    from runtime.cli import trained_duty
     from runtime.config import load_config
     from runtime.telemetry import read_telemetry
 
     telemetry = plot.with_suffix(".telemetry")
-
-    config = load_config(
-        None,
-        {
-            "model.path": str(onnx),
-            "camera.source": "sim",
-            "sim.track": track,
-            "sim.laps": laps,
-            "sim.plot": str(plot),
-            "speed.duty": duty,
-            "output.telemetry": str(telemetry),
-            **overrides,
-        },
-    )
-    outcome = drive(config)
+    settings = {
+        "model.path": str(onnx),
+        "camera.source": "sim",
+        "sim.track": track,
+        "sim.laps": laps,
+        "sim.plot": str(plot),
+        "output.telemetry": str(telemetry),
+        **overrides,
+    }
+    if duty is None:
+        duty = trained_duty(load_config(None, settings))
+    outcome = drive(load_config(None, {**settings, "speed.duty": duty}))
     if outcome.result.reason.startswith("signal "):
         # The session stopped the car for a signal sent to the study: that ends the study, it
         # is not the model's result (a run cut short would be kept as done).
@@ -253,15 +252,15 @@ def run_study(
     checkpoints: list[Path],
     out: Path,
     laps: float = 5.0,
-    duty: float = TRAINING_DUTY,
+    duty: float | None = None,
     lidar: Path | None = None,
     conditions=CONDITIONS,
     ray_address: str | None = None,
     int8_calibration: list[Path] | None = None,
 ) -> Path:
     """Drives every model in every condition (one after another, or as Ray tasks with
-    `ray_address`: `local`, `auto` or `host:port`, as edge-sweep), then writes the report.
-    With `int8_calibration` (episodes or .npz files, as `edge-export --calibration`) each
+    `ray_address`: `local`, `auto` or `host:port`, as edge-sweep), each at `duty` or (None) its
+    own training duty, then writes the report. With `int8_calibration` (episodes or .npz files, as `edge-export --calibration`) each
     model is also driven as its int8 export, named `<name>-int8`."""
     out = out.resolve()  # Ray workers start elsewhere
     out.mkdir(parents=True, exist_ok=True)
@@ -304,7 +303,7 @@ def run_study(
         figures.append(attention_figure(checkpoint, out))
     for condition, track in lidar_drives:
         if ("tinylidarnet", condition) not in done:
-            runs.append(drive_lidar_row(lidar, condition, track, laps, duty, out))
+            runs.append(drive_lidar_row(lidar, condition, track, laps, duty or TRAINING_DUTY, out))
             save()
     save()
     curve = drops_curve(runs, out)
