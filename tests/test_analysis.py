@@ -9,6 +9,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -405,3 +406,44 @@ def test_a_signal_ends_a_study_on_ray_at_once(tmp_path):
     errors = b"".join(chunks).decode()
     assert code == 2 and "stopped by a signal" in errors, errors
     assert not (out / "study.json").exists() or json.loads((out / "study.json").read_text()) == []
+
+
+def test_validation_drives_each_model_on_its_own_layouts_and_picks_the_most_laps(
+    tmp_path, monkeypatch, capsys
+):
+    """Two runs of one recipe, chosen between by closed loop on validation layouts: layouts of
+    neither training's nor the test's seeds, in halls outside the training palette."""
+    pytest.importorskip("pybullet")
+    import edge.analysis.experiments as experiments
+    from edge.analysis.__main__ import main
+    from edge.analysis.validation import VALIDATION_HALLS, VALIDATION_SEEDS
+    from edge.sim.hall import PIPE_COLOURS
+    from edge.sim.layouts import TEST_SEEDS, TRAINING_SEEDS
+    from edge.sim.simulation import SimReport
+
+    assert not set(VALIDATION_SEEDS) & set(TEST_SEEDS) and max(VALIDATION_SEEDS) < TRAINING_SEEDS
+    assert not {tuple(hall["pipe_rgb"]) for hall in VALIDATION_HALLS} & set(PIPE_COLOURS)
+    for name in ("a", "b"):
+        (tmp_path / name).mkdir()
+        tiny_rgb_checkpoint(tmp_path / name).rename(tmp_path / name / "best.pt")
+    driven = []
+
+    def drive(onnx, track, laps, duty, overrides, plot):
+        driven.append((Path(onnx).stem, Path(track).stem, duty))
+        report = SimReport(Path(track).stem)
+        report.laps, report.crashed = (laps, False) if Path(onnx).stem == "b" else (0.4 * laps, True)
+        return type("Outcome", (), {"report": report})(), None
+
+    monkeypatch.setattr(experiments, "drive_model", drive)
+    out = tmp_path / "validation"
+    argv = [str(tmp_path / "a" / "best.pt"), str(tmp_path / "b" / "best.pt"), "--out", str(out)]
+    assert main(["validate", *argv]) == 0
+    assert capsys.readouterr().out.endswith(f"chosen: {tmp_path / 'b' / 'best.pt'}\n")
+    assert {(model, track) for model, track, _ in driven} == {
+        (model, f"validation-{seed}") for model in "ab" for seed in VALIDATION_SEEDS
+    }
+    assert all(duty is None for *_, duty in driven)  # each at its own training duty
+    table = (out / "validation.md").read_text()
+    assert "| b **(chosen)** |" in table and "| a | crash at 0.40 |" in table
+    assert json.loads((out / "tracks" / "validation-700.json").read_text())["hall"] == VALIDATION_HALLS[0]
+    assert main(["validate", str(tmp_path / "missing.pt"), "--out", str(out)]) == 2

@@ -4,6 +4,7 @@
     python -m edge.analysis noise RUN/best.pt [MORE.pt …] --frames SOURCE --out DIR
     python -m edge.analysis smoothness RECORDING… [--posthoc M.onnx] --out smoothness.png
     python -m edge.analysis closed-loop [RUN/best.pt …] [--sweep SWEEP] [--lidar L.onnx] --out DIR [--laps 5]
+    python -m edge.analysis validate RUN/best.pt OTHER/best.pt … --out DIR [--laps 1]
     python -m edge.analysis overhead VIDEO --calibration points.json --out DIR [--track test-hall]
 
 SOURCE: a dataset (edge-data build), an episode directory (edge-run --record, the simulator's
@@ -130,6 +131,18 @@ def closed_loop(args) -> int:
     return 0
 
 
+def validate(args) -> int:
+    from edge.analysis.validation import validate as drive_validation
+
+    for checkpoint in args.checkpoints:
+        if not checkpoint.is_file():
+            raise AnalysisError(f"{checkpoint}: no such checkpoint")
+    winner = drive_validation(args.checkpoints, args.out, args.laps)
+    print((args.out / "validation.md").read_text(), end="")
+    print(f"chosen: {winner}")
+    return 0
+
+
 def overhead(args) -> int:
     from edge.analysis import overhead as tracking
 
@@ -210,6 +223,10 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="the noise and drops conditions also on the 3 unseen layouts (the paper's scale)",
     )
+    command = commands.add_parser("validate", help="choose between trained models on validation layouts")
+    command.add_argument("checkpoints", type=Path, nargs="+")
+    command.add_argument("--out", type=Path, required=True)
+    command.add_argument("--laps", type=float, default=1.0)
     command = commands.add_parser("overhead", help="the car's path from an overhead camera video")
     command.add_argument("video", type=Path)
     command.add_argument("--calibration", type=Path, required=True, help="JSON: pixels ↔ world_m points")
@@ -221,6 +238,7 @@ def main(argv: list[str] | None = None) -> int:
         "noise": noise,
         "smoothness": smoothness,
         "closed-loop": closed_loop,
+        "validate": validate,
         "overhead": overhead,
     }
     try:

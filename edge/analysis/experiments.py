@@ -260,8 +260,9 @@ def run_study(
 ) -> Path:
     """Drives every model in every condition (one after another, or as Ray tasks with
     `ray_address`: `local`, `auto` or `host:port`, as edge-sweep), each at `duty` or (None) its
-    own training duty, then writes the report. With `int8_calibration` (episodes or .npz files, as `edge-export --calibration`) each
-    model is also driven as its int8 export, named `<name>-int8`."""
+    own training duty, then writes the report. With `int8_calibration` (episodes or .npz files,
+    as `edge-export --calibration`) each model is also driven as its int8 export, named
+    `<name>-int8`."""
     out = out.resolve()  # Ray workers start elsewhere
     out.mkdir(parents=True, exist_ok=True)
     done = finished_runs(out, laps)
