@@ -2,8 +2,8 @@
 # Reproduces the bundled models in edge/sim/models/: the randomized simulator data
 # (scripts/sim-dataset.sh); EARLY-LSTM and RGB-LSTM trained side by side with the paper's recipe
 # (scripts/train-models.sh); exported with the parity check; then each drives the test layout
-# (the paper's hall, never trained on). About 1.5 hours on 2 cores (rendering ~20 min with two
-# generators at once, the two trainings ~45 min side by side).
+# (the paper's hall, never trained on). About 1 hour on 2 cores (the data ~20 min: rendering
+# with three generators at once, then the dataset build; the two trainings ~35 min side by side).
 # Usage: scripts/bundled-models.sh [WORK_DIR]   (default out/bundled)
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -6,7 +6,7 @@
 # limit), both directions, 424×240 camera on the GL renderer,
 # DART-style perturbations; then a dataset downscaled 2× to the paper's 212×120 input with the
 # area filter (block means: a fraction of Lanczos's cost on the car's CPU; docs/benchmarks.md).
-# test-hall, ood-hall and the unseen layouts gen-test-1…3 stay out. About 25 minutes on 2 cores.
+# test-hall, ood-hall and the unseen layouts gen-test-1…3 stay out. About 20 minutes on 2 cores.
 # Usage: scripts/sim-dataset.sh WORK_DIR   (writes WORK_DIR/episodes and WORK_DIR/dataset; kept if there)
 set -euo pipefail
 cd "$(dirname "$0")/.."
