@@ -255,8 +255,8 @@ def test_the_bundled_model_drives_the_unseen_test_layout(capsys):
     import edge.sim
 
     model = Path(edge.sim.__file__).parent / "models" / "early-lstm.onnx"
-    # A quarter lap with two bends (the whole 2 laps: `make run`, about 3 minutes here).
-    code = run_main(["--model", str(model), "--sim", "test-hall", "--laps", "0.25", "--duty", "0.09"])
+    # A quarter lap with two bends (the whole 2 laps: `make run`), at the duty it was trained at.
+    code = run_main(["--model", str(model), "--sim", "test-hall", "--laps", "0.25"])
     out = capsys.readouterr().out
     assert code == 0, out
     summary = next(line for line in out.splitlines() if line.startswith("sim test-hall:"))
