@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Lanczos against the area filter, end to end (docs/benchmarks.md, "A faster filter"): the
-# simulator's randomized data (scripts/sim-dataset.sh) built a second time with --filter area,
+# simulator's randomized data (scripts/sim-dataset.sh, the area filter) built a second time with
+# --filter lanczos,
 # EARLY-LSTM trained on each with the bundled models' recipe for seeds 0, 1, 2, the six driven
 # through the closed-loop study (1 lap per condition), both filters measured side by side by
 # edge-bench, and the comparison written to results/filters/. About 2.5 hours on 2 cores.
@@ -12,12 +13,12 @@ bin=${VENV:-.venv}/bin
 mkdir -p "$work"
 
 "scripts/sim-dataset.sh" "$work"
-[ -f "$work/dataset-area/manifest.json" ] ||
-    "$bin/edge-data" build "$work/episodes" --out "$work/dataset-area" --downscale 2 --filter area
+[ -f "$work/dataset-lanczos/manifest.json" ] ||
+    "$bin/edge-data" build "$work/episodes" --out "$work/dataset-lanczos" --downscale 2 --filter lanczos
 for seed in 0 1 2; do
     pids=()
     for filter in lanczos area; do
-        data="$work/dataset"; [ "$filter" = area ] && data="$work/dataset-area"
+        data="$work/dataset"; [ "$filter" = lanczos ] && data="$work/dataset-lanczos"
         run="$work/$filter-s$seed"
         [ -f "$run/done" ] && continue
         resume=""; [ -f "$run/last.pt" ] && resume="--resume"
