@@ -19,7 +19,6 @@ import threading
 import time
 import urllib.request
 import warnings
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -27,8 +26,10 @@ import onnxruntime as ort
 from tqdm import tqdm
 
 import edge
+from benchmarks.report import markdown, plot, summary
+from benchmarks.settings import EDGE_RUN, SETTINGS, SPEC, Setting, with_dashboard
 from edge.models import ARCHITECTURES
-from edge.preprocess import DATASET_FILTER, FrameSpec, frame_feeds
+from edge.preprocess import frame_feeds
 from edge.synthetic_frames import synthetic_frames
 from runtime.config import ModelSettings, load_config
 from runtime.inference import OnnxPolicy, session_options
@@ -38,49 +39,8 @@ from runtime.telemetry import Telemetry
 from runtime.versions import cpu
 from runtime.vesc import Vesc
 
-SPEC = FrameSpec(filter=DATASET_FILTER)  # the car's camera: 848×480, 4× down to 212×120, as new data
 STAGES = ("wait_ms", "infer_ms", "write_ms", "total_ms")
 WARMUP_STEPS = 5  # left out of each measurement: a session's first calls are slower
-
-
-def setting_name(threads: int, spinning: bool) -> str:
-    return f"{threads} thread{'s' if threads > 1 else ''}, {'spin' if spinning else 'no spin'}"
-
-
-@dataclass(frozen=True)
-class Setting:
-    """How the loop runs: onnxruntime threads and spinning, the int8 model, the dashboard
-    served with a browser polling it."""
-
-    name: str
-    threads: int = ModelSettings.threads
-    spinning: bool = False
-    int8: bool = False
-    dashboard: bool = False
-    pinned: bool = False  # onnxruntime's worker on the second core, the loop thread on the first
-    aligned: bool = False  # librealsense aligns depth to color in the paced runs, as on the car
-    filter: str = SPEC.filter  # the model's antialiasing filter (edge.preprocess.FILTERS)
-
-
-EDGE_RUN = Setting(setting_name(ModelSettings.threads, False) + " (edge-run)")  # first unless --setting
-EXPLORE = [
-    Setting(setting_name(threads, spinning), threads, spinning)
-    for threads in (1, 2)
-    for spinning in (False, True)
-    if (threads, spinning) != (ModelSettings.threads, False)
-] + [
-    Setting(f"int8, {setting_name(ModelSettings.threads, False)}", int8=True),
-    Setting(f"{setting_name(ModelSettings.threads, False)}, pinned", pinned=True),
-    Setting(f"{setting_name(ModelSettings.threads, False)}, depth aligned to color", aligned=True),
-    Setting(f"{setting_name(ModelSettings.threads, False)}, lanczos filter", filter="lanczos"),
-    Setting(f"{setting_name(1, False)}, int8", 1, int8=True),
-]
-SETTINGS = {setting.name: setting for setting in [EDGE_RUN, *EXPLORE]}
-DASHBOARD = " + dashboard, a browser polling"
-
-
-def with_dashboard(setting: Setting) -> Setting:
-    return dataclasses.replace(setting, name=setting.name + DASHBOARD, dashboard=True)
 
 
 def pin_workers(options: ort.SessionOptions, cpus: list[int]) -> ort.SessionOptions:
@@ -383,186 +343,6 @@ def int8_variant(model: Path, frames: int, output: Path | None = None):
     pairs = list(synthetic_frames(read_metadata(model).frame, frames, seed=6))
     np.savez(calibration, rgb=np.stack([p[0] for p in pairs]), depth=np.stack([p[1] for p in pairs]))
     return int8, quantize_model(model, int8, calibration)
-
-
-def markdown(records: list[dict], cpu: str) -> str:
-    lines = [
-        f"Loop latency on {cpu}, {len(os.sched_getaffinity(0))} cores, mocked camera and VESC "
-        "(ms; `preprocess` = the preprocessing graph alone, once per filter and session options; "
-        "`infer` = preprocessing + inference in one onnxruntime call; `e2e` = frameset ready "
-        "→ command bytes written; `frame→cmd` = frameset handed to librealsense → bytes written).",
-        "",
-        "| model | setting | MMAC (int8) | preprocess p50 | infer p50 | e2e p50 | e2e p99 | e2e max "
-        "| fps (unthrottled) | GOP/s | paper-style p50 | × paper | ORT default p50 | × default "
-        "| drops @30 | drops @60 | frame→cmd p50 / p99 @30 |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
-    ]
-    for r in records:
-        loop = r["memory"]
-        cells = [
-            r["model"],
-            r["setting"],
-            f"{r['macs'] / 1e6:.0f} ({r['macs_int8'] / 1e6:.0f})",
-            f"{r['preprocess']['step_ms']['p50']:.2f}" if "preprocess" in r else "",
-            f"{loop['infer_ms']['p50']:.2f}",
-            f"{loop['total_ms']['p50']:.2f}",
-            f"{loop['total_ms']['p99']:.2f}",
-            f"{loop['total_ms']['max']:.2f}",
-            f"{loop['fps']:.0f}",
-            f"{2 * r['macs'] / (loop['infer_ms']['p50'] * 1e6):.1f}",
-        ]
-        for key in ("paper", "ort_default"):
-            if key in r:
-                baseline = r[key]["step_ms"]["p50"]
-                cells += [f"{baseline:.2f}", f"{baseline / loop['total_ms']['p50']:.2f}"]
-            else:
-                cells += ["", ""]
-        for key in ("paced_30", "paced_60"):
-            cells.append(str(r[key]["drops"]) if key in r else "")
-        paced = r.get("paced_30", {}).get("frame_to_command_ms")
-        cells.append(f"{paced['p50']:.2f} / {paced['p99']:.2f}" if paced else "")
-        lines.append("| " + " | ".join(cells) + " |")
-    lines += dashboard_cost(records)
-    lines += filter_cost(records)
-    lines += roofline_table(records)
-    return "\n".join(lines) + "\n"
-
-
-def roofline_table(records: list[dict]) -> list[str]:
-    """Per model (its first setting): the step's work, what it achieved, and its floor."""
-    rows = [r for r in records if "roofline" in r]
-    if not rows:
-        return []
-    peaks = rows[0]["peaks"]
-    lines = [
-        "",
-        f"Roofline ({rows[0]['setting']}): this CPU's peaks, measured in the same run with onnxruntime "
-        f"on {setting_name(ModelSettings.threads, False)}: "
-        f"float32 matmul {peaks['float32_gflops']:.0f} GFLOP/s, "
-        f"uint8×int8 matmul {peaks['int8_gops']:.0f} GOP/s, memory copy {peaks['copy_gbps']:.1f} GB/s. "
-        "The floor is the larger of the compute and the memory time the step's work needs at those "
-        "peaks; `preprocess` is the preprocessing graph alone. The tail: `constant job` is one "
-        "and the same float32 matmul (268 MFLOP) timed in the same turns as the loop, so its p99 − p50 "
-        "is how far this machine alone stretches the tail of a job that never changes.",
-        "",
-        "| model | MMAC (int8) | MB read | preprocess p50 | infer p50 | GOP/s | GB/s | compute floor "
-        "| memory floor | floor | × floor | e2e p99 − p50 | constant job p50 | constant job p99 − p50 |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
-    ]
-    for r in rows:
-        roof, infer = r["roofline"], r["memory"]["infer_ms"]["p50"]
-        preprocess = r["preprocess"]["step_ms"]["p50"]
-        lines.append(
-            f"| {r['model']} | {r['macs'] / 1e6:.0f} ({r['macs_int8'] / 1e6:.0f}) | {r['bytes'] / 1e6:.2f} "
-            f"| {preprocess:.2f} | {infer:.2f} | {roof['gops']:.1f} | {roof['gbps']:.2f} "
-            f"| {roof['compute_floor_ms']:.2f} | {roof['memory_floor_ms']:.2f} | {roof['floor_ms']:.2f} "
-            f"| {infer / roof['floor_ms']:.1f} | {tail(r['memory']['total_ms']):.2f} "
-            f"| {r['constant_job']['step_ms']['p50']:.2f} | {tail(r['constant_job']['step_ms']):.2f} |"
-        )
-    return lines
-
-
-def tail(times: dict[str, float]) -> float:
-    """p99 − p50 (ms): how far the tail lies beyond the middle."""
-    return times["p99"] - times["p50"]
-
-
-def _span(values) -> str:
-    low, high = min(values := list(values)), max(values)
-    return f"{low:.2f}" if f"{low:.2f}" == f"{high:.2f}" else f"{low:.2f}–{high:.2f}"
-
-
-def dashboard_cost(records: list[dict]) -> list[str]:
-    """What serving the dashboard to a polling browser adds, model by model (measured in turns)."""
-    lines = []
-    by = {(r["model"], r["setting"]): r for r in records}
-    for (model, name), served in by.items():
-        plain = by.get((model, name.removesuffix(DASHBOARD)))
-        if not name.endswith(DASHBOARD) or plain is None:
-            continue
-        p50 = served["memory"]["total_ms"]["p50"] - plain["memory"]["total_ms"]["p50"]
-        p99 = served["memory"]["total_ms"]["p99"] - plain["memory"]["total_ms"]["p99"]
-        drops = [f"{served[k]['drops']} (without: {plain[k]['drops']})" for k in ("paced_30", "paced_60")]
-        lines.append(
-            f"\n{model}: the dashboard with a browser polling adds {p50:+.3f} ms at e2e p50, "
-            f"{p99:+.3f} ms at p99; drops at 30 fps {drops[0]}, at 60 fps {drops[1]}."
-        )
-    return lines
-
-
-def filter_cost(records: list[dict]) -> list[str]:
-    """What another antialiasing filter changes against edge-run's setting's, model by model
-    (in turns)."""
-    lines = []
-    by = {(r["model"], r["setting"]): r for r in records}
-    for (model, name), other in by.items():
-        plain = by.get((model, EDGE_RUN.name))
-        if plain is None or other["filter"] == plain["filter"] or "preprocess" not in other:
-            continue
-        alone = other["preprocess"]["step_ms"]["p50"], plain["preprocess"]["step_ms"]["p50"]
-        e2e = other["memory"]["total_ms"], plain["memory"]["total_ms"]
-        lines.append(
-            f"\n{model}, {name}: the preprocessing alone p50 {alone[0]:.2f} ms against {alone[1]:.2f} "
-            f"({plain['filter']}, edge-run's setting); e2e p50 {e2e[0]['p50']:.2f} against "
-            f"{e2e[1]['p50']:.2f}, p99 {e2e[0]['p99']:.2f} against {e2e[1]['p99']:.2f}."
-        )
-    return lines
-
-
-def summary(records: list[dict]) -> str:
-    """Each model's first setting (edge-run's unless --setting), in a few columns: the table the
-    documentation shows."""
-    firsts = [r for r in records if "paper" in r]  # only each model's first setting carries the baselines
-    names = sorted({r["setting"] for r in firsts} - {EDGE_RUN.name})
-    lines = [f"Setting: {', '.join(names)}.", ""] if names else []
-    where = firsts[0] if firsts else {}
-    if "cpu_class" in where:
-        lines += [
-            f"Measured on {where['cpu']} ({where['cpu_class']}: {' '.join(where['isa'])}), "
-            f"onnxruntime {where['onnxruntime']}.",
-            "",
-        ]
-    lines += [
-        "| model | preprocess p50 | e2e p50 | e2e p99 | unthrottled fps | paper-style p50 | × paper "
-        "| drops @30 / @60 |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|",
-    ]
-    for r in firsts:
-        loop, paper = r["memory"]["total_ms"], r["paper"]["step_ms"]["p50"]
-        drops = f"{r['paced_30']['drops']} / {r['paced_60']['drops']}"
-        preprocess = r["preprocess"]["step_ms"]["p50"]
-        lines.append(
-            f"| {r['model'].upper()} | {preprocess:.2f} | {loop['p50']:.2f} | {loop['p99']:.2f} "
-            f"| {r['memory']['fps']:.0f} | {paper:.1f} | {paper / loop['p50']:.1f} | {drops} |"
-        )
-    jobs = [r["constant_job"]["step_ms"] for r in firsts]
-    lines += [
-        "",
-        f"The machine's own tail, in the same turns: a constant job (a float32 matmul, p50 "
-        f"{_span(job['p50'] for job in jobs)} ms) had p99 − p50 = {_span(map(tail, jobs))} ms; the "
-        f"loop's e2e p99 − p50 was {_span(tail(r['memory']['total_ms']) for r in firsts)} ms.",
-    ]
-    return "\n".join(lines) + "\n"
-
-
-def plot(latencies: dict[str, np.ndarray], path: Path, setting: str = EDGE_RUN.name) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    labels = list(latencies)
-    figure, axis = plt.subplots(figsize=(max(6, 0.55 * len(labels) + 2), 4.5))
-    axis.boxplot([latencies[label] for label in labels], showfliers=True, whis=(1, 99))
-    axis.set_xticks(range(1, len(labels) + 1), labels, rotation=60, ha="right", fontsize=8)
-    axis.axhline(1000 / 30, color="tab:red", linestyle="--", linewidth=1, label="33.3 ms (30 fps)")
-    axis.axhline(1000 / 60, color="tab:orange", linestyle=":", linewidth=1, label="16.7 ms (60 fps)")
-    axis.set_ylabel("end-to-end latency per step (ms)")
-    axis.set_title(f"edge-run loop, mocked devices, {setting} (whiskers p1–p99)")
-    axis.legend(loc="upper left", fontsize=8)
-    figure.tight_layout()
-    figure.savefig(path, dpi=120)
-    plt.close(figure)
 
 
 def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> tuple[list[dict], np.ndarray]:

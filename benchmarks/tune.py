@@ -17,7 +17,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from benchmarks.bench import Setting, loop_record, run_loop, setting_name
+from benchmarks.bench import loop_record, run_loop
+from benchmarks.settings import Setting, setting_name
 from runtime.versions import cpu
 
 TIE = 0.03  # within 3 % of the fastest p50 counts as as fast

@@ -78,7 +78,8 @@ def test_quick_run_writes_json_table_and_plot(tmp_path, capsys):
 
 
 def test_pinning_puts_each_onnxruntime_worker_on_its_own_cpu_and_the_loop_gets_its_cores_back(tmp_path):
-    from benchmarks.bench import EXPLORE, pin_workers, run_loop
+    from benchmarks.bench import pin_workers, run_loop
+    from benchmarks.settings import EXPLORE
     from runtime.inference import session_options
 
     # onnxruntime numbers processors from 1 and pins only its workers (threads - 1 of them).
@@ -97,7 +98,9 @@ def test_pinning_puts_each_onnxruntime_worker_on_its_own_cpu_and_the_loop_gets_i
 def test_the_lanczos_setting_runs_its_own_model_and_measures_its_own_preprocessing(tmp_path):
     from argparse import Namespace
 
-    from benchmarks.bench import EDGE_RUN, EXPLORE, SPEC, bench_model, filter_cost
+    from benchmarks.bench import bench_model
+    from benchmarks.report import filter_cost
+    from benchmarks.settings import EDGE_RUN, EXPLORE, SPEC
     from edge.metadata import read_metadata
 
     assert EDGE_RUN.filter == SPEC.filter == "area"  # edge-run's headline is the data new models get
@@ -117,7 +120,8 @@ def test_the_lanczos_setting_runs_its_own_model_and_measures_its_own_preprocessi
 def test_the_int8_settings_quantize_the_area_model(tmp_path):
     from argparse import Namespace
 
-    from benchmarks.bench import EDGE_RUN, EXPLORE, SPEC, bench_model
+    from benchmarks.bench import bench_model
+    from benchmarks.settings import EDGE_RUN, EXPLORE, SPEC
     from edge.metadata import read_metadata
 
     two, one = (setting for setting in EXPLORE if setting.filter == "area" and setting.int8)
@@ -135,7 +139,9 @@ def test_the_int8_settings_quantize_the_area_model(tmp_path):
 def test_another_first_setting_is_the_one_measured_against_the_baselines(tmp_path):
     from argparse import Namespace
 
-    from benchmarks.bench import SETTINGS, bench_model, summary
+    from benchmarks.bench import bench_model
+    from benchmarks.report import summary
+    from benchmarks.settings import SETTINGS
 
     setting = SETTINGS["1 thread, no spin, int8"]
     model = export_untrained("early-lstm", tmp_path, 2)
