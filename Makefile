@@ -23,6 +23,7 @@ test: setup
 lint: setup
 	$(VENV)/bin/ruff check .
 
-# The closed-loop study from nothing (data, models, drives, report): hours; see scripts/study.sh.
+# The closed-loop study from nothing (data, models, drives, report) at the paper's scale: 5 laps a
+# drive, its noise and drops on the unseen layouts too; hours, resumable; see scripts/study.sh.
 study: setup
-	VENV=$(VENV) scripts/study.sh
+	VENV=$(VENV) LAPS=5 SCALE=paper scripts/study.sh
