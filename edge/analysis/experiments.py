@@ -492,7 +492,7 @@ def paper_outcome(architecture: str, condition: str) -> str:
 def _cell(run: Run, laps: float) -> str:
     if run.crashed:
         return f"crash at {run.laps:.2f} laps ({100 * (run.crash_fraction or 0):.0f}% into the lap)"
-    return f"**passed** ({run.laps:g} laps)" if run.laps >= laps - 1e-6 else f"{run.laps:.2f} laps (time out)"
+    return f"**passed** ({laps:g} laps)" if run.laps >= laps - 1e-6 else f"{run.laps:.2f} laps (time out)"
 
 
 def outcome_table(runs: list[Run], names: list[str], conditions: list[str], laps: float) -> list[str]:
