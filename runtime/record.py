@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import queue
+import secrets
 import threading
 import time
 from pathlib import Path
@@ -48,7 +49,10 @@ class EpisodeRecorder:
 
     def __enter__(self) -> EpisodeRecorder:
         self.root.mkdir(parents=True, exist_ok=True)
-        stamp, suffix = time.strftime("episode-%Y%m%d-%H%M%S"), 1
+        # The time, and a random tag: recorders started in the same second into different
+        # directories (two generators, two cars) still name their episodes apart when the
+        # directories are merged into one dataset.
+        stamp, suffix = time.strftime("episode-%Y%m%d-%H%M%S") + f"-{secrets.token_hex(3)}", 1
         while True:  # mkdir decides, not a check before it: two recorders may start at once
             self.directory = self.root / (stamp if suffix == 1 else f"{stamp}-{suffix}")
             try:

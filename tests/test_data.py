@@ -105,6 +105,12 @@ def test_recorders_started_in_the_same_second_get_their_own_directories(tmp_path
     ):
         assert first.directory != second.directory
         assert first.directory.is_dir() and second.directory.is_dir()
+    # In different directories too: merged into one dataset, they must not collide.
+    with (
+        EpisodeRecorder(tmp_path / "a", info, "expert") as first,
+        EpisodeRecorder(tmp_path / "b", info, "expert") as second,
+    ):
+        assert first.directory.name != second.directory.name
 
 
 def test_two_runs_unpacking_one_shard_at_once_both_get_it(tmp_path, monkeypatch):
