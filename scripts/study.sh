@@ -10,7 +10,9 @@
 #   LAPS=5 SCALE=paper RAY=auto scripts/study.sh
 #
 # LAPS: laps per condition (default 5, the paper's pass rule). SCALE=paper: the paper's noise and
-# drops also on the three unseen layouts. MODELS=bundled: only the bundled two. RAY: local
+# drops also on the three unseen layouts. MODELS=bundled: only the bundled two; MODELS="late-cfc
+# rgb-cfc": those (models already in WORK_DIR/study keep their rows: to extend the shipped study
+# rather than redo it, copy results/study to WORK_DIR/study first). RAY: local
 # (default: two drives at a time here), auto or host:port, the drives as Ray tasks. Everything
 # resumes: an interrupted run continues where it stopped (trained models and finished drives
 # are kept), and the report says which drives have not run yet.
@@ -20,23 +22,27 @@ work=${1:-out/bundled}
 bin=${VENV:-.venv}/bin
 laps=${LAPS:-5}
 models=(early-lstm rgb-lstm late-cfc rgb-cfc zacn-lrc dcn-lstm)
-[ "${MODELS:-}" = bundled ] && models=(early-lstm rgb-lstm)
+if [ "${MODELS:-}" = bundled ]; then models=(early-lstm rgb-lstm); elif [ -n "${MODELS:-}" ]; then read -ra models <<< "$MODELS"; fi
 scale=()
 [ "${SCALE:-}" = paper ] && scale=(--on-unseen-layouts)
 
 scripts/sim-dataset.sh "$work"
-if [ ! -f "$work/lidar/tinylidarnet.onnx" ]; then
-    "$bin/python" -m edge.baselines lidar-data --out "$work/lidar/scans.npz"
-    "$bin/python" -m edge.baselines lidar-train "$work/lidar/scans.npz" --out "$work/lidar"
+lidar=()  # TinyLidarNet, unless the study already holds its drives
+if ! grep -qs '"model": "tinylidarnet"' "$work/study/study.json"; then
+    if [ ! -f "$work/lidar/tinylidarnet.onnx" ]; then
+        "$bin/python" -m edge.baselines lidar-data --out "$work/lidar/scans.npz"
+        "$bin/python" -m edge.baselines lidar-train "$work/lidar/scans.npz" --out "$work/lidar"
+    fi
+    lidar=(--lidar "$work/lidar/tinylidarnet.onnx")
 fi
 checkpoints=()
 for ((i = 0; i < ${#models[@]}; i += 2)); do
     scripts/train-models.sh "$work" "${models[@]:i:2}"
     for arch in "${models[@]:i:2}"; do checkpoints+=("$work/runs/$arch/best.pt"); done
-    "$bin/python" -m edge.analysis closed-loop "${checkpoints[@]}" --lidar "$work/lidar/tinylidarnet.onnx" \
+    "$bin/python" -m edge.analysis closed-loop "${checkpoints[@]}" "${lidar[@]}" \
         --out "$work/study" --laps "$laps" --drops-curve --ray "${RAY:-local}" "${scale[@]}"
     # The curated part (report, table, rows, figures) goes to results/; telemetry stays in WORK_DIR.
     rm -rf results/study && mkdir -p results/study
     cp "$work/study"/{report.md,table.md,study.json} "$work/study"/*.png results/study/
-    "$bin/python" scripts/refresh_docs.py
+    "$bin/python" -m tools.refresh_docs
 done

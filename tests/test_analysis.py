@@ -287,6 +287,42 @@ def test_the_car_is_tracked_in_an_overhead_video_where_the_true_path_is_known(tm
     assert main(argv) == 2 and "not a calibration file" in capsys.readouterr().err
 
 
+def test_a_study_extended_by_a_model_keeps_the_rows_of_the_models_studied_before(tmp_path, monkeypatch):
+    """The models of an earlier sitting need not be at hand: their rows, figures and columns stay
+    in the report, and only the new model is driven."""
+    import dataclasses
+
+    import edge.analysis.experiments as experiments
+    from edge.analysis.experiments import Run
+
+    out = tmp_path / "study"
+    out.mkdir()
+    earlier = []
+    for model in ("old", "tinylidarnet"):
+        (out / f"{model}-clean.png").write_bytes(b"png")
+        earlier.append(Run(model, "clean", "test-hall", 5.0, False, None, [50.0] * 5, 0.01, 4.0, 6.0,
+                           f"{model}-clean.png", 5.0))  # fmt: skip
+    (out / "attention-old.png").write_bytes(b"png")
+    (out / "study.json").write_text(json.dumps([dataclasses.asdict(run) for run in earlier]))
+    driven = []
+
+    def drive(onnx, name, condition, where, laps, duty, overrides, out):
+        driven.append((name, condition))
+        return Run(name, condition, "test-hall", 1.0, True, 0.3, [], 0.02, 4.0, 6.0, "new-clean.png", laps)
+
+    monkeypatch.setattr(experiments, "study_models", lambda checkpoints, out, _: [("new", out / "new.onnx")])
+    monkeypatch.setattr(experiments, "attention_figure", lambda checkpoint, out: out / "attention-new.png")
+    monkeypatch.setattr(experiments, "drive_row", drive)
+    clean = [condition for condition in experiments.CONDITIONS if condition[0] == "clean"]
+    experiments.run_study([tmp_path / "new.pt"], out, laps=5.0, conditions=clean)
+    assert driven == [("new", "clean")]
+    assert (out / "table.md").read_text().splitlines()[0] == "| condition | old | new | tinylidarnet |"
+    rows = {(row["model"], row["condition"]) for row in json.loads((out / "study.json").read_text())}
+    assert rows == {("old", "clean"), ("new", "clean"), ("tinylidarnet", "clean")}
+    report = (out / "report.md").read_text()
+    assert "3 of 3 drives finished" in report and "(attention-old.png)" in report
+
+
 def test_a_signal_to_the_study_ends_it_instead_of_counting_as_a_result(tmp_path, monkeypatch):
     """SIGTERM reaches the session, which stops the car and returns: a run cut short that way
     must not be kept as the model's result (and the study must not go on to the next run)."""

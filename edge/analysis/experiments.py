@@ -269,8 +269,15 @@ def run_study(
     runs: list[Run] = []
     figures: list[Path] = []
     models = study_models(checkpoints, out, int8_calibration)
-    names = [name for name, _ in models]
     names_of_conditions = [c for c, _, _ in conditions]
+    # Models studied before and not given now keep their rows and figures: a study is extended
+    # model by model (the models of a previous sitting need not be at hand again).
+    given = {name for name, _ in models} | ({"tinylidarnet"} if lidar else set())
+    kept = [name for name in dict.fromkeys(model for model, _ in done) if name not in given]
+    runs += [run for (model, cond), run in done.items() if model in kept and cond in names_of_conditions]
+    figures += [path for name in kept if (path := out / f"attention-{name}.png").exists()]
+    names = [name for name in kept if name != "tinylidarnet"] + [name for name, _ in models]
+    names += ["tinylidarnet"] if "tinylidarnet" in kept else []
 
     def save() -> None:
         """The rows, and the report of what has finished (the rest marked as not yet driven):
