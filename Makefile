@@ -17,11 +17,13 @@ run: setup
 
 test: setup
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/lint-imports
 	$(PYTHON) -m pytest -q
-	$(PYTHON) scripts/mutate_stops.py
+	$(PYTHON) -m tools.mutate_stops
 
 lint: setup
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/lint-imports
 
 # The closed-loop study from nothing (data, models, drives, report) at the paper's scale: 5 laps a
 # drive, its noise and drops on the unseen layouts too; hours, resumable; see scripts/study.sh.

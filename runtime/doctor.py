@@ -5,8 +5,9 @@ when nothing failed (· lines inform and fail nothing).
 
 The camera (found, firmware, a USB 3 link, the model's streams), the VESC (port, exclusive,
 firmware, communication timeout, battery), the model (verified without torch, fits the camera),
-the computer (CPU governor and frequency, free cores, disk speed for recording) and the
-deployment files (systemd unit, udev rule). The VESC gets stops only: nothing moves.
+the computer (CPU governor and frequency, free cores, disk speed for recording), the
+deployment files (systemd unit, udev rule) and the installed packages (no other distribution's
+`runtime`, `edge`, `export` or `benchmarks` beside ours). The VESC gets stops only: nothing moves.
 """
 
 from __future__ import annotations
@@ -186,6 +187,21 @@ def check_computer(record_dir: str, loop_cores: int = 2) -> list[Check]:
     return checks
 
 
+def check_packages(owners: dict[str, list[str]] | None = None) -> list[Check]:
+    """Our four top-level names are generic (docs/architecture.md): another distribution that
+    installs one of them into the same environment shadows ours or is shadowed by it."""
+    import importlib.metadata
+
+    owners = importlib.metadata.packages_distributions() if owners is None else owners
+    ours = ("edge", "runtime", "export", "benchmarks")
+    clashes = {name: others for name in ours if (others := sorted({*owners.get(name, [])} - {"edge-drive"}))}
+    if not clashes:
+        return [Check(OK, "installed packages", "edge, runtime, export, benchmarks: edge-drive's only")]
+    detail = "; ".join(f"{name} also from {', '.join(others)}" for name, others in clashes.items())
+    remedy = "install edge-drive into a virtual environment of its own (scripts/setup.sh car)"
+    return [Check(FAIL, "installed packages", detail, remedy)]
+
+
 def _disk_speed(directory: Path, megabytes: int = 64) -> Check:
     """Writes and syncs `megabytes` MB where recordings go."""
     try:
@@ -224,6 +240,7 @@ def examine(config: RunConfig, port: str, camera_device=None) -> list[Check]:
     checks += check_camera(frame or FrameSpec(), config.camera.fps, config.camera.serial, camera_device)
     checks += check_vesc(config, port)
     checks += check_computer(config.output.record)
+    checks += check_packages()
     return checks
 
 

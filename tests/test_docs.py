@@ -4,20 +4,18 @@ points at a file that exists."""
 from __future__ import annotations
 
 import re
-import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "scripts"))
+from tools import refresh_docs
 
-import refresh_docs  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 LINK = re.compile(r"\]\(([^)#\s]+)(#[^)]*)?\)")
 
 
 def test_generated_blocks_are_up_to_date():
     stale = [item for path in refresh_docs.documents() for item in refresh_docs.refresh(path)[1]]
-    assert stale == [], "run: python scripts/refresh_docs.py"
+    assert stale == [], "run: python -m tools.refresh_docs"
 
 
 def test_relative_links_point_at_files_that_exist():

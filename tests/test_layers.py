@@ -1,122 +1,96 @@
-"""The layers of docs/architecture.md, checked on the source: what each package may import.
+"""The layers of docs/architecture.md, stated as import-linter contracts in pyproject.toml and
+checked on grimp's import graph (imports inside functions and relative ones included).
 
-Every import counts, those inside functions too: a lazy import is still a dependency.
+`make test` runs `lint-imports` itself; here: the contracts hold, every module is covered by one,
+and they catch the import forms a hand-written check missed.
 """
 
 from __future__ import annotations
 
-import ast
+import subprocess
+import sys
+import tomllib
 from pathlib import Path
 
+import grimp
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-
-# Layer → the modules it is made of (a module belongs to the longest matching prefix).
-LAYERS = {
-    "base": ("edge", "edge.camera", "edge.errors", "edge.preprocess", "edge.metadata", "edge.episodes",
-             "edge.synthetic_frames", "edge.verify"),
-    "graphs": ("edge.preprocess_graph", "edge.input_noise"),
-    "runtime": ("runtime",),
-    "models": ("edge.models",),
-    "export": ("export",),
-    "sim": ("edge.sim",),
-    "data": ("edge.data",),
-    "train": ("edge.train",),
-    "baselines": ("edge.baselines",),
-    "analysis": ("edge.analysis",),
-    "benchmarks": ("benchmarks",),
-}  # fmt: skip
-MAY_IMPORT = {
-    "base": {"base"},
-    "graphs": {"base"},  # built with onnx: the training and simulation side's, never the car's
-    "runtime": {"base"},
-    "models": {"base"},
-    "export": {"base", "graphs", "models"},
-    "sim": {"base", "graphs", "runtime"},
-    "data": {"base", "graphs", "runtime"},
-    "train": {"base", "models", "data"},
-    "baselines": {"base", "runtime", "sim"},
-    "analysis": {"base", "graphs", "runtime", "models", "export", "sim", "data", "baselines"},
-    "benchmarks": {"base", "graphs", "runtime", "models", "export"},
-}
-# What the car installs must not need the training stack, nor OpenCV (Pillow it has: the
-# dashboard's JPEG previews).
-FORBIDDEN_LIBRARIES = {
-    "base": {"torch", "onnx", "cv2", "matplotlib", "ncps", "pybullet"},
-    "graphs": {"torch", "cv2", "matplotlib", "ncps", "pybullet"},
-    "runtime": {"torch", "onnx", "cv2", "matplotlib", "ncps", "pybullet", "tqdm"},
-    "sim": {"torch", "ncps"},
-}
+CONFIG = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]
+LINT_IMPORTS = Path(sys.executable).with_name("lint-imports")
 
 
-def layer_of(module: str) -> str | None:
-    best, best_length = None, -1
-    for layer, prefixes in LAYERS.items():
-        for prefix in prefixes:
-            if (module == prefix or module.startswith(prefix + ".")) and len(prefix) > best_length:
-                best, best_length = layer, len(prefix)
-    return best
+def lint_imports(cwd: Path, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [str(LINT_IMPORTS), "--no-cache", *args], cwd=cwd, capture_output=True, text=True,
+        env={"PYTHONPATH": str(cwd), "PATH": "/usr/bin:/bin"},
+    )  # fmt: skip
 
 
-def imports_of(source: str, module: str) -> set[str]:
-    """Every module `source` imports, at any depth, relative imports resolved."""
-    found = set()
-    package = module.rsplit(".", 1)[0]
-    for node in ast.walk(ast.parse(source)):
-        if isinstance(node, ast.Import):
-            found.update(alias.name for alias in node.names)
-        elif isinstance(node, ast.ImportFrom):
-            base = node.module or ""
-            if node.level:
-                parts = package.split(".")[: len(package.split(".")) - node.level + 1]
-                base = ".".join(parts + ([base] if base else []))
-            found.add(base)
-    return found
+def test_the_project_keeps_every_contract():
+    result = lint_imports(ROOT)
+    assert result.returncode == 0, result.stdout[-3000:]
+    assert f"Contracts: {len(CONFIG['contracts'])} kept, 0 broken." in result.stdout
 
 
-def module_name(path: Path) -> str:
-    parts = list(path.relative_to(ROOT).with_suffix("").parts)
-    if parts[-1] == "__init__":
-        parts.pop()
-    return ".".join(parts)
+def test_every_module_is_the_source_of_a_layer_contract():
+    """A module no contract names would be checked by none (a package root holding only its
+    docstring and version is no layer)."""
+    graph = grimp.build_graph(*CONFIG["root_packages"])
+    sources = [source for contract in CONFIG["contracts"] if contract["id"] != "car"
+               for source in contract["source_modules"]]  # fmt: skip
+    covered = {m for m in graph.modules if any(m == s or m.startswith(s + ".") for s in sources)}
+    roots = set(CONFIG["root_packages"])
+    assert sorted(graph.modules - covered - roots) == []
+    assert all(graph.find_modules_directly_imported_by(root) == set() for root in roots - covered)
 
 
-def violations(module: str, imported: set[str]) -> list[str]:
-    own = layer_of(module)
-    problems = []
-    for name in sorted(imported):
-        target = layer_of(name)
-        if target is not None and target != own and target not in MAY_IMPORT[own]:
-            problems.append(f"{module} ({own}) imports {name} ({target})")
-        if name.split(".")[0] in FORBIDDEN_LIBRARIES.get(own, ()):
-            problems.append(f"{module} ({own}) imports {name}")
-    return problems
+def _project(where: Path, sources: dict[str, str]) -> Path:
+    """A throwaway project: our packages' names, our contracts, every module they name, and the
+    given sources."""
+    lines = ["[tool.importlinter]", 'root_packages = ["edge", "runtime", "export", "benchmarks"]',
+             "include_external_packages = true"]  # fmt: skip
+    for contract in CONFIG["contracts"]:
+        lines += ["[[tool.importlinter.contracts]]", *(f"{k} = {_toml(v)}" for k, v in contract.items())]
+    where.mkdir()
+    (where / "pyproject.toml").write_text("\n".join(lines) + "\n")
+    modules = {m for c in CONFIG["contracts"] for m in c["source_modules"]} | set(sources)
+    modules |= {".".join(m.split(".")[:depth]) for m in modules for depth in range(1, m.count(".") + 1)}
+    for module in sorted(modules):
+        is_package = any(other.startswith(module + ".") for other in modules) or "." not in module
+        path = where.joinpath(*module.split("."))
+        path = path / "__init__.py" if is_package else path.with_suffix(".py")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(sources.get(module, ""))
+    return where
 
 
-def project_modules():
-    for package in ("edge", "runtime", "export", "benchmarks"):
-        for path in sorted((ROOT / package).rglob("*.py")):
-            yield module_name(path), path
+def _toml(value) -> str:
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, list):
+        return "[" + ", ".join(f'"{item}"' for item in value) + "]"
+    return f'"{value}"'
 
 
-def test_every_module_belongs_to_a_layer():
-    assert [module for module, _ in project_modules() if layer_of(module) is None] == []
-
-
-@pytest.mark.parametrize("layer", list(LAYERS))
-def test_each_layer_imports_only_the_layers_below_it(layer):
-    problems = []
-    for module, path in project_modules():
-        if layer_of(module) == layer:
-            problems += violations(module, imports_of(path.read_text(), module))
-    assert problems == []
-
-
-def test_the_check_sees_imports_inside_functions_and_relative_ones():
-    found = imports_of("def f():\n    from edge.sim import world\n\nimport torch\n", "runtime.cli")
-    assert found == {"edge.sim", "torch"}
-    assert imports_of("from ..sim import world\n", "edge.analysis.figures") == {"edge.sim"}
-    problems = violations("runtime.cli", found)
-    assert any("edge.sim (sim)" in problem for problem in problems)
-    assert any(problem.endswith("imports torch") for problem in problems)
+@pytest.mark.parametrize(
+    "modules, broken",
+    [
+        ({"runtime.loop": "from edge import preprocess_graph\n", "edge.preprocess_graph": ""}, "runtime"),
+        ({"runtime.loop": "def step():\n    import torch\n"}, "runtime"),
+        ({"edge.analysis": "from ..train import trainer\n", "edge.analysis.figures": "",
+          "edge.train.trainer": ""}, "analysis"),
+        ({"edge.sim.world": "import edge.models\n", "edge.models": ""}, "sim"),
+        # Through a permitted layer: the base reaching the training stack fails the car.
+        ({"runtime.loop": "import edge.camera\n", "edge.camera": "import matplotlib\n"}, "car"),
+    ],
+    ids=["from-package-import-module", "import-inside-a-function", "relative-in-an-init",
+         "sim-imports-models", "indirect-into-the-car"],
+)  # fmt: skip
+def test_the_contracts_catch_each_form_of_a_forbidden_import(tmp_path, modules, broken):
+    clean = lint_imports(_project(tmp_path / "clean", {}))
+    assert clean.returncode == 0, clean.stdout[-2000:]
+    result = lint_imports(_project(tmp_path / "broken", modules))
+    assert result.returncode == 1
+    name = next(contract["name"] for contract in CONFIG["contracts"] if contract["id"] == broken)
+    assert f"{name} BROKEN" in result.stdout

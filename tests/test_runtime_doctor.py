@@ -83,3 +83,11 @@ def test_the_exit_code_is_0_only_when_every_check_passes(monkeypatch, capsys, ex
     assert doctor.main(["--model", str(exported_model)]) == 1
     out = capsys.readouterr().out
     assert "✘ c: bad — fix it" in out and "not ready: 1 of 3 checks failed" in out
+
+
+def test_another_distributions_package_of_one_of_our_names_fails():
+    assert doctor.check_packages()[0].mark == "✔"  # this environment: ours only
+    ours = {name: ["edge-drive"] for name in ("edge", "runtime", "export", "benchmarks")}
+    (check,) = doctor.check_packages({**ours, "runtime": ["edge-drive", "other-runtime"]})
+    assert check.mark == "✘" and check.detail == "runtime also from other-runtime"
+    assert "virtual environment of its own" in check.remedy

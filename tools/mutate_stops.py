@@ -6,8 +6,8 @@ a survivor only when no safety test at all catches it. A run that times out is n
 unless the mutation says why a hang is the expected failure. `make test` runs it after the
 suite.
 
-    python scripts/mutate_stops.py            # all of them (a few minutes)
-    python scripts/mutate_stops.py guard      # those whose name contains "guard"
+    python -m tools.mutate_stops            # all of them (a few minutes)
+    python -m tools.mutate_stops guard      # those whose name contains "guard"
 """
 
 from __future__ import annotations
@@ -359,7 +359,7 @@ def _pytest(tree: Path, tests: tuple[str, ...]) -> str:
 def copy_of_the_sources(into: Path) -> Path:
     """The packages, tests and settings, where the mutations can do no harm (run from there,
     Python imports them before the installed, editable ones)."""
-    for name in ("edge", "runtime", "export", "benchmarks", "tests", "scripts", "pyproject.toml"):
+    for name in ("edge", "runtime", "export", "benchmarks", "tests", "scripts", "tools", "pyproject.toml"):
         source = ROOT / name
         if source.is_dir():
             shutil.copytree(source, into / name, ignore=shutil.ignore_patterns("__pycache__"))

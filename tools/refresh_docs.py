@@ -9,8 +9,8 @@ in README.md and docs/*.md is replaced by the named file's contents (`file PATH`
 the repository root) or by a command's output (`command python -m edge.models`, run with this
 Python from the repository root).
 
-    python scripts/refresh_docs.py           # rewrite the blocks
-    python scripts/refresh_docs.py --check   # exit 1 and name the stale blocks (the tests do)
+    python -m tools.refresh_docs           # rewrite the blocks
+    python -m tools.refresh_docs --check   # exit 1 and name the stale blocks (the tests do)
 """
 
 from __future__ import annotations

@@ -1,0 +1,3 @@
+"""The project's own tooling, run from the repository root (`python -m tools.NAME`) and never
+installed: `refresh_docs` regenerates the documentation's generated blocks, `mutate_stops`
+proves every stop path of the runtime is held by a test (run by `make test`)."""
