@@ -12,8 +12,6 @@ allows motion again, which it does only when a person arms it. `stops` counts th
 from __future__ import annotations
 
 import collections
-import fcntl
-import termios
 import threading
 import time
 from dataclasses import dataclass
@@ -23,6 +21,7 @@ import serial
 from runtime.config import SpeedSettings, SteeringSettings
 from runtime.errors import ActuatorError, SafetyFault
 from runtime.guard import Guard, GuardLost
+from runtime.serial_port import close_quietly, drain, open_exclusively, open_for_good
 from runtime.vesc_protocol import (
     FW_VERSION,
     GET_APPCONF,
@@ -40,8 +39,6 @@ from runtime.vesc_protocol import (
 
 WRITE_TIMEOUT_S = 0.05  # a write blocked this long raises: the watchdog's stop is never held longer
 READ_TIMEOUT_S = 0.1  # the reader thread's wait for the VESC's replies
-DRAIN_S = 0.2  # at close: how long the last bytes may take to leave
-BUSY_RETRY_S = 1.0  # at open: a previous edge-run's guard may hold the port for a moment
 GUARD_ACK_S = 0.005  # how long a first driving command waits for the guard to have read "driving"
 REQUEST_VALUES = encode_request(GET_VALUES)
 ZERO_DUTY = encode_duty(0.0)  # sent with the servo on every step the car may not move
@@ -156,45 +153,15 @@ class Vesc:
             except (serial.SerialException, OSError):
                 pass
             self._reader.join(timeout=1.0)
-            self._drain(port)
-            try:
-                port.close()  # outside the lock: a close may wait for the driver
-            except (serial.SerialException, OSError):
-                pass
+            drain(port)
+            close_quietly(port)  # outside the lock: a close may wait for the driver
         self._stop_guard()
 
     def _open(self) -> serial.Serial:
-        port = serial.Serial(
-            self.port_name, self.baud, timeout=READ_TIMEOUT_S, write_timeout=WRITE_TIMEOUT_S, exclusive=True
-        )
-        # pyserial's `exclusive` is an advisory flock, which a program that does not ask for it
-        # ignores; TIOCEXCL makes the kernel refuse every other open of the tty (but root's).
-        try:
-            fcntl.ioctl(port.fd, termios.TIOCEXCL)
-        except OSError as error:
-            port.close()
-            raise serial.SerialException(f"cannot take the port exclusively: {error}") from None
-        return port
+        return open_exclusively(self.port_name, self.baud, READ_TIMEOUT_S, WRITE_TIMEOUT_S)
 
     def _open_for_good(self) -> serial.Serial:
-        deadline = self.clock() + BUSY_RETRY_S
-        while True:
-            try:
-                return self._open()
-            except (serial.SerialException, OSError) as error:
-                busy = "exclusively lock" in str(error)
-                if busy and self.clock() < deadline:
-                    time.sleep(0.05)
-                    continue
-                if busy:
-                    raise ActuatorError(
-                        f"VESC port {self.port_name} is held by another program (another edge-run, a "
-                        "ROS vesc_driver, a serial console); stop it and start again"
-                    ) from None
-                raise ActuatorError(
-                    f"VESC port {self.port_name}: cannot open ({error}); check the cable, the udev "
-                    "rule (/dev/sensors/vesc) and the dialout group"
-                ) from None
+        return open_for_good(self._open, self.port_name, self.clock)
 
     def _start_guard(self) -> None:
         """The guard for the port just opened. One that cannot start (fork's EAGAIN, a guard
@@ -216,16 +183,6 @@ class Vesc:
         guard, self._guard = self._guard, None
         if guard is not None:
             guard.__exit__()
-
-    def _drain(self, port: serial.Serial) -> None:
-        """Waits until the driver has sent what is queued, at most DRAIN_S (never tcdrain,
-        which can wait forever on a USB link that stopped)."""
-        deadline = time.monotonic() + DRAIN_S
-        try:
-            while port.out_waiting and time.monotonic() < deadline:
-                time.sleep(0.005)
-        except (serial.SerialException, OSError):
-            pass
 
     # commands
 
@@ -386,10 +343,7 @@ class Vesc:
 
     def _drop_port(self) -> None:
         port, self._port = self._port, None
-        try:
-            port.close()
-        except (serial.SerialException, OSError):
-            pass
+        close_quietly(port)
         self._stop_guard()
         self._next_reconnect_s = self.clock() + self.reconnect_interval_s
 

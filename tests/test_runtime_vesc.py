@@ -135,6 +135,7 @@ def test_after_the_guard_stopped_the_car_no_command_moves_it(wire):
     with Vesc(wire.port, SteeringSettings(), SpeedSettings(duty=0.1), guard_stale_ms=100) as vesc:
         vesc.allow_motion(vesc.stops)
         vesc.beat(driving=True)  # the guard hears that the car drives before it does
+        assert vesc._guard.wait_heard_driving(2.0)  # (a loaded machine: more than drive()'s 5 ms)
         assert vesc.drive(0.0, moving=True).duty == 0.1
         guard = vesc._guard
         assert wire.wait_for(lambda w: 0.1 in [duty for _, duty in w.of("duty")], 2.0)
@@ -155,6 +156,7 @@ def test_a_command_that_crossed_the_guards_stop_is_followed_by_a_stop(wire):
     with Vesc(wire.port, SteeringSettings(), SpeedSettings(duty=0.1), guard_stale_ms=100) as vesc:
         vesc.allow_motion(vesc.stops)
         vesc.beat(driving=True)  # the guard hears that the car drives before it does
+        assert vesc._guard.wait_heard_driving(2.0)  # (a loaded machine: more than drive()'s 5 ms)
         guard, write = vesc._guard, vesc._write
 
         def write_then_the_guard_fires(payload, force=False):

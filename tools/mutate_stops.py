@@ -238,7 +238,7 @@ MUTATIONS = (
     ),
     Mutation(
         "the port is taken with TIOCEXCL",
-        "runtime/vesc.py", "            fcntl.ioctl(port.fd, termios.TIOCEXCL)\n", "            pass\n",
+        "runtime/serial_port.py", "        fcntl.ioctl(port.fd, termios.TIOCEXCL)\n", "        pass\n",
         (VESC + "test_the_port_is_taken_with_tiocexcl_not_only_an_advisory_lock",),
     ),
     Mutation(
