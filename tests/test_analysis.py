@@ -166,7 +166,7 @@ def test_the_analysis_commands_write_overlays_tables_and_plots(tmp_path, exporte
 
 
 def test_double_grouping_picks_the_best_cores_per_extractor_and_extractors_per_core():
-    from edge.analysis.experiments import select_models
+    from edge.analysis.study import select_models
 
     scores = {"early-lstm": 1, "early-cfc": 2, "early-ltc": 3, "rgb-lstm": 4, "rgb-cfc": 6, "rgb-ltc": 5}
     table = {name: {"test_mse_e3_mean": value} for name, value in scores.items()}
@@ -176,7 +176,7 @@ def test_double_grouping_picks_the_best_cores_per_extractor_and_extractors_per_c
 
 
 def test_the_drops_curve_needs_three_rates_of_one_model(tmp_path):
-    from edge.analysis.experiments import Run, drops_curve
+    from edge.analysis.study_report import Run, drops_curve
 
     def run(condition, laps, track="test-hall"):
         return Run("m", condition, track, laps, False, None, [], 0.0, None, None, "p.png", 5.0)
@@ -228,15 +228,15 @@ def test_the_closed_loop_report_builds_on_a_tiny_configuration(tmp_path):
     assert (out / "tiny-clean.png").stat().st_mtime_ns == before  # finished runs are not driven again
     assert main(["closed-loop", "--out", str(out), "--sweep", str(tmp_path)]) == 2
     # Interrupted at its first drive: the report is of what has finished, and says what has not.
-    import edge.analysis.experiments as experiments
+    import edge.analysis.study as study_module
 
     (out / "tiny-noise-0-1.png").unlink()
 
     def interrupted(*job):
-        raise experiments.StudyError("stopped by a signal")
+        raise study_module.StudyError("stopped by a signal")
 
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(experiments, "drive_row", interrupted)
+        patch.setattr(study_module, "drive_row", interrupted)
         assert main(["closed-loop", *argv, "--conditions", *conditions]) != 0
     report = (out / "report.md").read_text()
     assert "8 of 9 drives finished (— : not yet driven; the same command continues the study)" in report
@@ -292,8 +292,8 @@ def test_a_study_extended_by_a_model_keeps_the_rows_of_the_models_studied_before
     in the report, and only the new model is driven."""
     import dataclasses
 
-    import edge.analysis.experiments as experiments
-    from edge.analysis.experiments import Run
+    import edge.analysis.study as study_module
+    from edge.analysis.study_report import Run
 
     out = tmp_path / "study"
     out.mkdir()
@@ -310,11 +310,11 @@ def test_a_study_extended_by_a_model_keeps_the_rows_of_the_models_studied_before
         driven.append((name, condition))
         return Run(name, condition, "test-hall", 1.0, True, 0.3, [], 0.02, 4.0, 6.0, "new-clean.png", laps)
 
-    monkeypatch.setattr(experiments, "study_models", lambda checkpoints, out, _: [("new", out / "new.onnx")])
-    monkeypatch.setattr(experiments, "attention_figure", lambda checkpoint, out: out / "attention-new.png")
-    monkeypatch.setattr(experiments, "drive_row", drive)
-    clean = [condition for condition in experiments.CONDITIONS if condition[0] == "clean"]
-    experiments.run_study([tmp_path / "new.pt"], out, laps=5.0, conditions=clean)
+    monkeypatch.setattr(study_module, "study_models", lambda checkpoints, out, _: [("new", out / "new.onnx")])
+    monkeypatch.setattr(study_module, "attention_figure", lambda checkpoint, out: out / "attention-new.png")
+    monkeypatch.setattr(study_module, "drive_row", drive)
+    clean = [condition for condition in study_module.CONDITIONS if condition[0] == "clean"]
+    study_module.run_study([tmp_path / "new.pt"], out, laps=5.0, conditions=clean)
     assert driven == [("new", "clean")]
     assert (out / "table.md").read_text().splitlines()[0] == "| condition | old | new | tinylidarnet |"
     rows = {(row["model"], row["condition"]) for row in json.loads((out / "study.json").read_text())}
@@ -328,7 +328,7 @@ def test_a_signal_to_the_study_ends_it_instead_of_counting_as_a_result(tmp_path,
     must not be kept as the model's result (and the study must not go on to the next run)."""
     pytest.importorskip("pybullet")
     import edge.sim.closed_loop
-    from edge.analysis.experiments import StudyError, drive_model
+    from edge.analysis.study import StudyError, drive_model
     from runtime.loop import LoopResult
 
     def stopped_by_a_signal(config, *args, **kwargs):
@@ -340,7 +340,7 @@ def test_a_signal_to_the_study_ends_it_instead_of_counting_as_a_result(tmp_path,
 
 
 def test_the_papers_outcomes_sit_beside_ours_where_it_reports_them():
-    from edge.analysis.experiments import paper_outcome
+    from edge.analysis.conditions import paper_outcome
 
     assert paper_outcome("rgb-lstm", "clean") == "paper: failed"
     assert paper_outcome("late-cfc", "drops (23 of 30 fps)") == "paper: passed"
@@ -353,7 +353,7 @@ def test_the_papers_outcomes_sit_beside_ours_where_it_reports_them():
 
 
 def test_the_papers_scale_puts_its_noise_and_drops_on_every_unseen_layout():
-    from edge.analysis.experiments import CONDITIONS, DROPS_CURVE, on_unseen_layouts
+    from edge.analysis.conditions import CONDITIONS, DROPS_CURVE, on_unseen_layouts
 
     crossed = on_unseen_layouts(CONDITIONS + DROPS_CURVE)
     by_name = {name: (track, overrides) for name, track, overrides in crossed}
@@ -450,7 +450,7 @@ def test_validation_drives_each_model_on_its_own_layouts_and_picks_the_most_laps
     """Two runs of one recipe, chosen between by closed loop on validation layouts: layouts of
     neither training's nor the test's seeds, in halls outside the training palette."""
     pytest.importorskip("pybullet")
-    import edge.analysis.experiments as experiments
+    import edge.analysis.study as study_module
     from edge.analysis.__main__ import main
     from edge.analysis.validation import VALIDATION_HALLS, VALIDATION_SEEDS
     from edge.sim.hall import PIPE_COLOURS
@@ -470,7 +470,7 @@ def test_validation_drives_each_model_on_its_own_layouts_and_picks_the_most_laps
         report.laps, report.crashed = (laps, False) if Path(onnx).stem == "b" else (0.4 * laps, True)
         return type("Outcome", (), {"report": report})(), None
 
-    monkeypatch.setattr(experiments, "drive_model", drive)
+    monkeypatch.setattr(study_module, "drive_model", drive)
     out = tmp_path / "validation"
     argv = [str(tmp_path / "a" / "best.pt"), str(tmp_path / "b" / "best.pt"), "--out", str(out)]
     assert main(["validate", *argv]) == 0

@@ -89,14 +89,8 @@ def smoothness(args) -> int:
 
 
 def closed_loop(args) -> int:
-    from edge.analysis.experiments import (
-        CONDITIONS,
-        DROPS_CURVE,
-        StudyError,
-        on_unseen_layouts,
-        run_study,
-        sweep_checkpoints,
-    )
+    from edge.analysis.conditions import CONDITIONS, DROPS_CURVE, on_unseen_layouts
+    from edge.analysis.study import StudyError, run_study, sweep_checkpoints
 
     checkpoints = list(args.checkpoints)
     if args.sweep:

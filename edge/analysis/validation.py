@@ -41,7 +41,7 @@ def validation_tracks(out: Path) -> list[Path]:
 
 def validate(checkpoints: list[Path], out: Path, laps: float = 1.0) -> Path:
     """Drives every checkpoint on every validation layout; returns the winner's checkpoint."""
-    from edge.analysis.experiments import drive_model, study_models
+    from edge.analysis.study import drive_model, study_models
 
     out = out.resolve()
     tracks = validation_tracks(out / "tracks")

@@ -9,7 +9,8 @@ the raw pixels, with the paper's frame drops (23 of 30 fps; `--drops-curve` adds
 in the out-of-distribution hall (intersection, roundabout exit, static and moving obstacles,
 reflective foil). TinyLidarNet, when given, drives the clean test layout and the foil hall
 beside them. Output: `report.md` with the tables, one crash map per run, the drops curve and
-attention figures (VisualBackProp, clean and noisy).
+attention figures (VisualBackProp, clean and noisy). The conditions and the paper's outcomes are
+`edge.analysis.conditions`'; the rows and the report, `edge.analysis.study_report`'s.
 """
 
 from __future__ import annotations
@@ -18,93 +19,13 @@ import itertools
 import json
 import signal
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from edge.input_noise import PAPER_VARIANCES
+from edge.analysis.conditions import CONDITIONS, slug, track_file
+from edge.analysis.study_report import Run, drops_curve, write_report
 from edge.sim.expert import TRAINING_DUTY
-from edge.sim.layouts import TEST_SEEDS
-
-PAPER_DELIVERED_FPS = 23.0  # "about 7 of 30 fps dropped"
-DROPS_CURVE_FPS = (25.0, 20.0, 15.0, 10.0)  # with clean (30) and the paper's 23: the drops curve
-
-
-def _drops(fps: float) -> tuple:
-    return (f"drops ({fps:g} of 30 fps)", "test-hall", {"sim.delivered_fps": fps})
-
-
-# (name, track, config overrides). Noise is the paper's (edge.input_noise: at the model's input,
-# on RGB and depth), clipped to the valid range and, to tell the clipping bias from the noise,
-# unclipped; "camera noise" is sensor-like noise on the raw pixels before the downscale. A track
-# is a shipped layout, or (layout, changes to its file) for a variant the study writes under
-# OUT/tracks/.
-CONDITIONS = (
-    ("clean", "test-hall", {}),
-    *((f"noise {v:g}", "test-hall", {"sim.noise_variance": v}) for v in PAPER_VARIANCES),
-    *(
-        (f"noise {v:g} unclipped", "test-hall", {"sim.noise_variance": v, "sim.noise_clip": False})
-        for v in PAPER_VARIANCES
-    ),
-    ("camera noise 0.1", "test-hall", {"sim.camera_noise_variance": 0.1}),
-    _drops(PAPER_DELIVERED_FPS),
-    ("out of distribution", "ood-hall", {}),
-    # The paper's other unseen conditions, on the test layout. The renderer has no
-    # transparency: a clear wall is one side's pipes gone for a stretch, to the camera as to
-    # the depth sensor (a D435 sees through clear glass: Sensors 22(19):7378, 2022).
-    ("dark hall", ("test-hall", {"hall": {"ambient": 0.12, "diffuse": 0.12, "exposure": 0.45}}), {}),
-    (
-        "light beam",
-        ("test-hall", {"hall": {"ambient": 0.15, "diffuse": 1.0, "light_direction": [0.9, 0.3, 0.25]}}),
-        {},
-    ),
-    ("carpet", ("test-hall", {"hall": {"floor": "carpet"}}), {}),
-    ("transparent wall", ("test-hall", {"openings": [[20.0, 25.0, "left"]]}), {}),
-    ("pipes removed", ("test-hall", {"openings": [[8.0, 11.0, "both"], [30.0, 33.0, "both"]]}), {}),
-    # Layouts nobody trained on (edge.sim.layouts' test seeds), each in its own hall.
-    *((f"unseen layout {seed}", f"gen-test-{seed}", {}) for seed in TEST_SEEDS),
-)
-DROPS_CURVE = tuple(_drops(fps) for fps in DROPS_CURVE_FPS)
-
-
-# The paper's own perturbations: its input noise (clipped) and its frame drops.
-PAPER_PERTURBATIONS = (*(f"noise {v:g}" for v in PAPER_VARIANCES), _drops(PAPER_DELIVERED_FPS)[0])
-
-
-def on_unseen_layouts(conditions) -> tuple:
-    """The paper's perturbations (noise 0.1/0.2/0.3, 23 of 30 fps) among `conditions` again on
-    each unseen layout: the study at the paper's scale, its conditions on test-hall and on three
-    layouts nobody trained on. (Clean on each layout is already a condition: `unseen layout N`;
-    the unclipped noise and the drops curve stay on test-hall.)"""
-    return tuple(
-        (f"{name}, unseen layout {seed}", f"gen-test-{seed}", overrides)
-        for name, track, overrides in conditions
-        if track == "test-hall" and name in PAPER_PERTURBATIONS
-        for seed in TEST_SEEDS
-    )
-
-
-def track_file(out: Path, condition: str, track) -> str:
-    """What `sim.track` gets for a condition's track: a shipped layout's name as it is, a
-    variant written as a track file under `out/tracks/`."""
-    if isinstance(track, str):
-        return track
-    from edge.sim.track import TRACKS
-
-    base, changes = track
-    data = json.loads((TRACKS / f"{base}.json").read_text())
-    for key, value in changes.items():
-        if key == "hall":
-            hall = data.get("hall", "paper")
-            data["hall"] = {**({"preset": hall} if isinstance(hall, str) else hall), **value}
-        else:
-            data[key] = value
-    data["name"] = f"{base} ({condition})"
-    path = out / "tracks" / f"{base}-{_slug(condition)}.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(data, indent=2) + "\n")
-    return str(path)
 
 
 class StudyError(RuntimeError):
@@ -125,27 +46,6 @@ def select_models(table: dict[str, dict], per_group: int = 2) -> list[str]:
         for members in groups.values():
             chosen.update(sorted(members, key=score.get)[:per_group])
     return sorted(chosen, key=score.get)
-
-
-@dataclass
-class Run:
-    model: str
-    condition: str
-    track: str
-    laps: float
-    crashed: bool
-    crash_fraction: float | None
-    lap_times_s: list[float]
-    mean_change_rad: float
-    e2e_p50_ms: float | None
-    e2e_p99_ms: float | None
-    plot: str
-    laps_target: float
-    # Loop steps without throttle (arming at the start, after a stall, a watchdog stop or a
-    # reconnect) and stalls: where the car lost time other than by steering.
-    unarmed_steps: int | None = None
-    stalls: int | None = None
-    wall_s: float | None = None  # what the drive took on this machine (rendering included)
 
 
 def _run_row(
@@ -358,7 +258,7 @@ def drive_lidar_row(lidar: Path, condition: str, track: str, laps: float, duty: 
     from edge.baselines.tinylidarnet import OnnxLidarPolicy, drive_lidar
     from edge.sim.track import Track
 
-    plot, started = out / f"tinylidarnet-{_slug(condition)}.png", time.monotonic()
+    plot, started = out / f"tinylidarnet-{slug(condition)}.png", time.monotonic()
     report = drive_lidar(Track.load(track), OnnxLidarPolicy(lidar), laps, duty)
     report.plot(Track.load(track), plot)
     run = _run_row("tinylidarnet", condition, track, report, plot, laps)
@@ -366,56 +266,9 @@ def drive_lidar_row(lidar: Path, condition: str, track: str, laps: float, duty: 
     return run
 
 
-def write_report(out: Path, runs, names, conditions, laps: float, figures, expected: int, curve=None) -> Path:
-    """report.md and table.md from the runs so far; `expected`: how many the study has."""
-    report = out / "report.md"
-    report.write_text(_markdown(runs, names, conditions, laps, figures, curve, expected))
-    (out / "table.md").write_text("\n".join(outcome_table(runs, names, conditions, laps)) + "\n")
-    return report
-
-
-def drops_curve(runs: list[Run], out: Path) -> Path | None:
-    """Laps completed against the frames delivered per second, a line per model, from the
-    clean runs (30 fps) and every drops condition on the test layout, for the models driven at
-    three rates or more; None when there is none."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    curves: dict[str, list[tuple[float, float]]] = {}
-    for run in runs:
-        fps = 30.0 if run.condition == "clean" else _drops_fps(run.condition)
-        if fps is not None and run.track == "test-hall":
-            curves.setdefault(run.model, []).append((fps, run.laps))
-    curves = {model: points for model, points in curves.items() if len(points) >= 3}
-    if not curves:
-        return None
-    figure, axis = plt.subplots(figsize=(6, 4))
-    for model, points in curves.items():
-        points.sort()
-        axis.plot(*zip(*points, strict=True), marker="o", label=model)
-    axis.axvline(PAPER_DELIVERED_FPS, color="0.6", linestyle=":", label="the paper's 23 of 30")
-    axis.set_xlabel("frames delivered per second (of 30)")
-    axis.set_ylabel("laps completed")
-    axis.set_title("Frame drops: laps before a crash")
-    axis.legend(fontsize=8)
-    figure.tight_layout()
-    path = out / "drops-curve.png"
-    figure.savefig(path, dpi=110)
-    plt.close(figure)
-    return path
-
-
-def _drops_fps(condition: str) -> float | None:
-    if not condition.startswith("drops ("):
-        return None
-    return float(condition[len("drops (") :].split(" ")[0])
-
-
 def drive_row(onnx: Path, name: str, condition: str, where: str, laps, duty, overrides, out: Path) -> Run:
     """One study run: the drive and its row (a Ray task, or called in this process)."""
-    plot = out / f"{name}-{_slug(condition)}.png"
+    plot = out / f"{name}-{slug(condition)}.png"
     started = time.monotonic()
     outcome, telemetry = drive_model(onnx, where, laps, duty, overrides, plot)
     run = _run_row(name, condition, Path(where).stem, outcome.report, plot, laps, outcome, telemetry)
@@ -458,10 +311,6 @@ def _drive_all(jobs: list[tuple], ray_address: str | None):
         ray.shutdown()
 
 
-def _slug(text: str) -> str:
-    return "-".join("".join(c if c.isalnum() else " " for c in text.lower()).split())
-
-
 def sweep_checkpoints(sweep: Path) -> list[Path]:
     """The models the double grouping picks from a sweep's open-loop table: for each, the run
     of the seed with the lowest test loss at the chosen learning rate."""
@@ -472,106 +321,3 @@ def sweep_checkpoints(sweep: Path) -> list[Path]:
         runs = [r for r in data["runs"] if r["architecture"] == architecture and r["learning_rate"] == rate]
         picked.append(Path(min(runs, key=lambda r: r["test_loss"])["run"]) / "best.pt")
     return picked
-
-
-PAPER_PASSED_CLEAN = ("early-lstm", "late-cfc", "zacn-lrc", "dcn-lstm")
-
-
-def paper_outcome(architecture: str, condition: str) -> str:
-    """What the paper reports on the real car for this architecture and condition ("" where it
-    reports nothing). Its drives ran at about 23 of 30 fps (so "clean" and the paper's drops are
-    one condition there): no RGB model passed; EARLY-LSTM, LATE-CfC, ZACN-LRC and DCN-LSTM did;
-    with noise of variance 0.1 only EARLY-LSTM did, and it kept driving at 0.2 and 0.3. The
-    paper does not say whether its noise was clipped. It drove one track: nothing for ours."""
-    if "unseen layout" in condition:
-        return ""
-    passed_clean = architecture in PAPER_PASSED_CLEAN
-    if condition in ("clean", f"drops ({PAPER_DELIVERED_FPS:g} of 30 fps)"):
-        return "paper: passed" if passed_clean else "paper: failed" if architecture.startswith("rgb-") else ""
-    if condition.startswith("noise "):
-        if architecture == "early-lstm":
-            return "paper: passed"
-        if condition.startswith("noise 0.1") and (passed_clean or architecture.startswith("rgb-")):
-            return "paper: failed"
-    return ""
-
-
-def _cell(run: Run, laps: float) -> str:
-    if run.crashed:
-        return f"crash at {run.laps:.2f} laps ({100 * (run.crash_fraction or 0):.0f}% into the lap)"
-    return f"**passed** ({laps:g} laps)" if run.laps >= laps - 1e-6 else f"{run.laps:.2f} laps (time out)"
-
-
-def outcome_table(runs: list[Run], names: list[str], conditions: list[str], laps: float) -> list[str]:
-    """The study's table: a row per condition, a column per model, the paper's outcome beside
-    ours where it reports one (also written alone as `table.md`, for the README)."""
-    by = {(run.model, run.condition): run for run in runs}
-    lines = ["| condition | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
-    for condition in conditions:
-        cells = []
-        for name in names:
-            cell = _cell(by[(name, condition)], laps) if (name, condition) in by else "—"
-            paper = paper_outcome(name.removesuffix("-int8"), condition)  # the same architecture
-            cells.append(f"{cell} ({paper})" if paper else cell)
-        lines.append(f"| {condition} | " + " | ".join(cells) + " |")
-    return lines
-
-
-def _markdown(
-    runs: list[Run],
-    names: list[str],
-    conditions: list[str],
-    laps: float,
-    figures: list[Path],
-    curve: Path | None = None,
-    expected: int | None = None,
-) -> str:
-    walls = [run.wall_s for run in runs if run.wall_s is not None]
-    finished = f"{len(runs)} of {expected} drives finished" if expected else f"{len(runs)} drives"
-    if expected and len(runs) < expected:
-        finished += " (— : not yet driven; the same command continues the study)"
-    if walls:
-        finished += f"; {sum(walls) / 3600:.2f} h of drive time (rendering included) on this machine"
-    lines = [
-        "# Closed-loop study in the simulator",
-        "",
-        f"Each model drives {laps:g} laps per condition through `edge-run --sim`: the exported model, "
-        "the real loop and serial bytes. A cell is **passed** (all laps without a crash), or where "
-        "the car crashed; in brackets what the paper reports for that model on the real car (5 laps "
-        "to pass), where it reports anything.",
-        "",
-        finished + ".",
-        "",
-        *outcome_table(runs, names, conditions, laps),
-    ]
-    lines += [
-        "",
-        "## Smoothness, latency and lost time (every run)",
-        "",
-        "| model | condition | mean \\|Δ steering\\| (rad) | e2e p50 (ms) | e2e p99 (ms) | lap times (s) "
-        "| steps without throttle | stalls |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    for run in runs:
-        p50 = f"{run.e2e_p50_ms:.1f}" if run.e2e_p50_ms is not None else "—"
-        p99 = f"{run.e2e_p99_ms:.1f}" if run.e2e_p99_ms is not None else "—"
-        times = ", ".join(f"{t:.1f}" for t in run.lap_times_s) or "—"
-        unarmed = "—" if run.unarmed_steps is None else str(run.unarmed_steps)
-        stalls = "—" if run.stalls is None else str(run.stalls)
-        lines.append(
-            f"| {run.model} | {run.condition} | {run.mean_change_rad:.4f} | {p50} | {p99} | {times} "
-            f"| {unarmed} | {stalls} |"
-        )
-    if curve is not None:
-        lines += ["", "## Frame drops: laps against frames delivered", "", f"![drops curve]({curve.name})"]
-    lines += ["", "## Crash maps", ""]
-    for run in runs:
-        lines.append(f"- {run.model}, {run.condition}: ![{run.model} {run.condition}]({run.plot})")
-    if figures:
-        lines += [
-            "",
-            "## Attention (VisualBackProp): frame | clean | noise 0.2, at four places on the lap",
-            "",
-        ]
-        lines += [f"![{figure.stem}]({figure.name})" for figure in figures]
-    return "\n".join(lines) + "\n"
