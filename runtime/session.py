@@ -171,19 +171,7 @@ def run_session(
                 stack.enter_context(gamepad)
             stack.enter_context(source)
             driver.check_source(source.info)  # refuse before the VESC is even opened
-            practice = port is None or is_pseudo_terminal(port)
-            if not safety.require_arm and not practice:
-                raise ConfigError(
-                    f"safety.require_arm = false is for the simulator and benchmarks only; a VESC on "
-                    f"{port} moves only when a person arms it"
-                )
-            if not safety.guard and not practice:
-                raise ConfigError(
-                    f"safety.guard = false is for the simulator and benchmarks only; a VESC on {port} "
-                    "is driven only with the guard process watching edge-run"
-                )
-            if safety.beyond_caps.strip():
-                warn(f"edge-run: WARNING: past the caps of docs/car.md: {safety.beyond_caps.strip()}")
+            practice = _refuse_unsafe_settings(safety, port, warn)
             # A source played frame by frame (a recording, the simulator in lockstep) is not bound
             # to the wall clock: a frame slow to render or decode is not a hung loop, and a stop
             # there would reach the simulated car. Never so for a real VESC.
@@ -207,16 +195,8 @@ def run_session(
             recorder = _recorder(config, driver, source, stack, say)
             preview = None
             if config.dashboard.address:
-                from runtime.dashboard import Dashboard, Preview
-
-                preview = Preview()
-                about = _about(config, driver, gamepad, source)
-                settings = config.dashboard
-                control_path = socket_path(safety.control_socket)
-                token_file = control_path.with_name(f"{control_path.stem}.dashboard-token")
-                dashboard = Dashboard(settings.address, control, telemetry, preview, about, settings.token,
-                                      tuple(settings.arm_from), say, token_file)  # fmt: skip
-                stack.enter_context(dashboard)
+                preview = _open_dashboard(config, control, telemetry, _about(config, driver, gamepad, source),
+                                          say, stack)  # fmt: skip
             info = source.info
             say(f"edge-run: {_who(config, driver, gamepad)} on {info.name} {info.width}x{info.height}"
                 f"@{info.fps:g}, {vesc.description}")  # fmt: skip
@@ -241,6 +221,40 @@ def run_session(
                 "only by the VESC's own timeout"
             )
     return SessionOutcome(result, telemetry.recent(len(telemetry.rows)).copy(), vesc.final_stop_delivered)
+
+
+def _refuse_unsafe_settings(safety, port: str | None, warn) -> bool:
+    """Whether this is practice (no VESC, or the virtual one); on a real port, the settings that
+    are for practice only are refused with what to do. Settings past the caps are announced."""
+    practice = port is None or is_pseudo_terminal(port)
+    if not safety.require_arm and not practice:
+        raise ConfigError(
+            f"safety.require_arm = false is for the simulator and benchmarks only; a VESC on "
+            f"{port} moves only when a person arms it"
+        )
+    if not safety.guard and not practice:
+        raise ConfigError(
+            f"safety.guard = false is for the simulator and benchmarks only; a VESC on {port} "
+            "is driven only with the guard process watching edge-run"
+        )
+    if safety.beyond_caps.strip():
+        warn(f"edge-run: WARNING: past the caps of docs/car.md: {safety.beyond_caps.strip()}")
+    return practice
+
+
+def _open_dashboard(config: RunConfig, control, telemetry, about: dict, say, stack: ExitStack):
+    """The dashboard, its lifetime the run's (`stack`); returns the preview the loop feeds."""
+    from runtime.dashboard import Dashboard, Preview
+
+    preview = Preview()
+    settings = config.dashboard
+    control_path = socket_path(config.safety.control_socket)
+    token_file = control_path.with_name(f"{control_path.stem}.dashboard-token")
+    stack.enter_context(
+        Dashboard(settings.address, control, telemetry, preview, about, settings.token,
+                  tuple(settings.arm_from), say, token_file)
+    )  # fmt: skip
+    return preview
 
 
 def _about(config: RunConfig, driver, gamepad, source: FrameSource) -> dict:

@@ -259,12 +259,12 @@ MUTATIONS = (
     ),
     Mutation(
         "a car that arms itself is refused on a real port",
-        "runtime/session.py", "            if not safety.require_arm and not practice:\n", "            if False:\n",
+        "runtime/session.py", "    if not safety.require_arm and not practice:\n", "    if False:\n",
         (CLI + "test_a_car_that_arms_itself_is_refused_on_a_real_port",),
     ),
     Mutation(
         "a car without a guard is refused on a real port",
-        "runtime/session.py", "            if not safety.guard and not practice:\n", "            if False:\n",
+        "runtime/session.py", "    if not safety.guard and not practice:\n", "    if False:\n",
         (SESSION + "test_no_guard_is_refused_on_a_real_port",),
     ),
     Mutation(

@@ -121,13 +121,24 @@ class World:
             self.client = None
 
     def _build(self) -> None:
-        p, c = self.p, self.client
         from edge.sim.gl_camera import SceneGeometry
 
         self.geometry = SceneGeometry()  # the same scene as triangles, for the GL renderer
         self._floor_pixels = None
         # The hall floor: the track's extent plus a margin (a texture covers it once).
         low, high = self.track.centreline.min(axis=0) - 4.0, self.track.centreline.max(axis=0) + 4.0
+        self._floor(low, high)
+        self._lighting()
+        self._walls()
+        self._obstacles()
+        self.clutter: list[tuple[np.ndarray, float]] = []  # (centre x, y; radius) of what stands around
+        if self.hall.room:
+            self._room(low, high)
+        self._clutter(low, high)
+        self.update(0.0)
+
+    def _floor(self, low: np.ndarray, high: np.ndarray) -> None:
+        p, c = self.p, self.client
         centre, half = (low + high) / 2, (high - low) / 2
         floor = p.createVisualShape(
             p.GEOM_BOX, halfExtents=[half[0], half[1], 0.01], rgbaColor=[1, 1, 1, 1], physicsClientId=c
@@ -145,6 +156,9 @@ class World:
             [half[0], half[1], 0.01], (centre[0], centre[1], -0.01), 0.0, (1, 1, 1), floor_body,
             uv_box=(tuple(low), tuple(high)) if textured else None,
         )  # fmt: skip
+
+    def _lighting(self) -> None:
+        hall = self.hall
         lights = self.track.extras.get("lights", [])
         position = np.asarray(lights[0]["position"], float) if lights else np.array([3.0, 2.0, 3.0])
         if hall.light_direction is not None:
@@ -156,6 +170,11 @@ class World:
             if value is not None
         }
         self._gain = hall.colour_gain
+
+    def _walls(self) -> None:
+        """The pipes along both sides (foil where the track says, none at openings) and the
+        branches' corridors."""
+        hall = self.hall
         wall = self.track.wall or {}
         radius, height = float(wall.get("radius_m", 0.05)), float(wall.get("height_m", 0.25))
         height = hall.wall_height_m or height
@@ -195,6 +214,8 @@ class World:
                 self._body(
                     half, (middle[0], middle[1], height / 2), yaw, [*(hall.branch_rgb or hall.pipe_rgb), 1]
                 )
+
+    def _obstacles(self) -> None:
         self.obstacles: list[tuple[np.ndarray, np.ndarray]] = []
         for box in self.track.extras.get("obstacles", []):
             self.add_box(box["position"], box["size"], box.get("color", [0.9, 0.6, 0.1, 1]))
@@ -205,11 +226,6 @@ class World:
             colour = mover.get("color", [0.1, 0.7, 0.7, 1])
             body = self._body(half, (0, 0, half[2]), 0.0, colour, static=False)
             self.movers.append((body, mover, np.asarray(half[:2]), half, colour))
-        self.clutter: list[tuple[np.ndarray, float]] = []  # (centre x, y; radius) of what stands around
-        if hall.room:
-            self._room(low, high)
-        self._clutter(low, high)
-        self.update(0.0)
 
     def _room(self, low: np.ndarray, high: np.ndarray) -> None:
         """The hall's walls around the floor, with windows (bright panels) on them."""
