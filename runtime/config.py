@@ -150,7 +150,14 @@ class RunConfig:
     output: OutputSettings = field(default_factory=OutputSettings)
 
     def validate(self) -> RunConfig:
-        camera, speed, safety, steering = self.camera, self.speed, self.safety, self.steering
+        self._validate_devices()
+        self._validate_motion()
+        self._validate_the_rest()
+        return self
+
+    def _validate_devices(self) -> None:
+        """The camera, the model's threads, the VESC's link."""
+        camera = self.camera
         _choice("camera.source", camera.source, ("realsense", "bag", "synthetic", "sim"))
         _choice("camera.fps", camera.fps, (6, 15, 30, 60, 90))
         frame_ms = 1000.0 / camera.fps
@@ -161,6 +168,11 @@ class RunConfig:
         _range("vesc.baud", self.vesc.baud, 9600, 4_000_000)
         _range("vesc.values_hz", self.vesc.values_hz, 0.0, 50.0)
         _range("vesc.min_voltage", self.vesc.min_voltage, 0.0, 100.0)
+
+    def _validate_motion(self) -> None:
+        """Steering, speed and their caps: past a cap only with a reason (safety.beyond_caps)."""
+        speed, safety, steering = self.speed, self.safety, self.steering
+        frame_ms = 1000.0 / self.camera.fps
         _range("steering.servo_min", steering.servo_min, 0.0, 1.0)
         _range("steering.servo_max", steering.servo_max, steering.servo_min, 1.0)
         _range("steering.servo_gain", steering.servo_gain, -10.0, 10.0)
@@ -188,6 +200,12 @@ class RunConfig:
         # Above the F1TENTH mux's 0.2 s the watchdog would act later than the mux does; below a
         # frame period it would stop the car between two frames.
         _range("safety.stale_ms", safety.stale_ms, max(20, frame_ms), 200)
+
+    def _validate_the_rest(self) -> None:
+        """Arming, summaries, the human driver, the dashboard, the simulator."""
+        camera, safety, frame_ms = self.camera, self.safety, 1000.0 / self.camera.fps
+        beyond = bool(safety.beyond_caps.strip())
+        caps = "the caps of docs/car.md; safety.beyond_caps says why a car goes past them"
         _range("safety.arm_frames", safety.arm_frames, 1, 1000)
         _range("output.summary_s", self.output.summary_s, 0.0, 3600.0)
         _range("teleop.max_steering_rad", self.teleop.max_steering_rad, 0.0, 1.0)
@@ -216,7 +234,6 @@ class RunConfig:
                 f"sim.noise_channels: unknown {self.sim.noise_channels!r}; choose one of rgbd, rgb, depth"
             )
         _range("sim.delivered_fps", self.sim.delivered_fps, 0.0, float(camera.fps))
-        return self
 
 
 def parse_address(text: str) -> tuple[str, int]:

@@ -236,28 +236,9 @@ class DriveLoop:
         return command
 
     def _log(self, frameset: Frameset, command: Command | None, steering: float, drops: int, times) -> None:
-        started_s, ready_s, inferred_s, written_s = times
-        row = self.telemetry.row()
-        row["frame_number"] = frameset.frame_number
-        row["timestamp_ms"] = frameset.timestamp_ms
-        row["host_s"] = written_s
-        row["wait_ms"] = (ready_s - started_s) * 1e3
-        row["infer_ms"] = (inferred_s - ready_s) * 1e3
-        row["write_ms"] = (written_s - inferred_s) * 1e3
-        row["total_ms"] = (written_s - ready_s) * 1e3
-        row["steering_rad"] = steering
-        row["servo"] = command.servo if command else math.nan
-        row["duty"] = command.duty if command else 0.0
-        row["drops"] = drops
-        row["armed"] = self._armed
-        row["stops"] = self.vesc.stops
         values = self.vesc.values
-        if values is not None:
-            row["vesc_voltage_v"], row["vesc_erpm"] = values.voltage_in_v, values.erpm
-            row["vesc_current_a"], row["vesc_fault"] = values.current_motor_a, values.fault_code
-        else:
-            row["vesc_voltage_v"] = row["vesc_erpm"] = row["vesc_current_a"] = math.nan
-            row["vesc_fault"] = 0
+        row = self.telemetry.row()
+        fill_row(row, frameset, command, steering, drops, times, self._armed, self.vesc.stops, values)
         self.telemetry.commit()
         if self.recorder is not None:
             self.recorder.write(frameset, steering, command, values)
@@ -269,3 +250,31 @@ class DriveLoop:
         self.print(summary_line(rows, self.config.output.summary_s, self.result.stalls, state))
         self._summary_from = telemetry.count
         self._next_summary_s = now_s + self.config.output.summary_s
+
+
+def fill_row(
+    row, frameset: Frameset, command: Command | None, steering: float, drops: int, times, armed: bool,
+    stops: int, values,
+) -> None:  # fmt: skip
+    """One step's telemetry row: the frame, the step's times (`times`: started, frame ready,
+    inferred, written), what was sent, and what the VESC last said (`values`, or None)."""
+    started_s, ready_s, inferred_s, written_s = times
+    row["frame_number"] = frameset.frame_number
+    row["timestamp_ms"] = frameset.timestamp_ms
+    row["host_s"] = written_s
+    row["wait_ms"] = (ready_s - started_s) * 1e3
+    row["infer_ms"] = (inferred_s - ready_s) * 1e3
+    row["write_ms"] = (written_s - inferred_s) * 1e3
+    row["total_ms"] = (written_s - ready_s) * 1e3
+    row["steering_rad"] = steering
+    row["servo"] = command.servo if command else math.nan
+    row["duty"] = command.duty if command else 0.0
+    row["drops"] = drops
+    row["armed"] = armed
+    row["stops"] = stops
+    if values is not None:
+        row["vesc_voltage_v"], row["vesc_erpm"] = values.voltage_in_v, values.erpm
+        row["vesc_current_a"], row["vesc_fault"] = values.current_motor_a, values.fault_code
+    else:
+        row["vesc_voltage_v"] = row["vesc_erpm"] = row["vesc_current_a"] = math.nan
+        row["vesc_fault"] = 0

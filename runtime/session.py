@@ -166,37 +166,21 @@ def run_session(
     opened: Vesc | None = None
     try:
         with ExitStack() as stack:
-            stack.enter_context(driver)
-            if gamepad is not None:
-                stack.enter_context(gamepad)
-            stack.enter_context(source)
+            for part in (driver, gamepad, source):
+                if part is not None:
+                    stack.enter_context(part)
             driver.check_source(source.info)  # refuse before the VESC is even opened
-            practice = _refuse_unsafe_settings(safety, port, warn)
-            # A source played frame by frame (a recording, the simulator in lockstep) is not bound
-            # to the wall clock: a frame slow to render or decode is not a hung loop, and a stop
-            # there would reach the simulated car. Never so for a real VESC.
-            stale_ms = NON_REALTIME_STALE_MS if practice and not source.info.realtime else safety.stale_ms
-            vesc = Vesc(
-                port, config.steering, config.speed, config.vesc.baud,
-                guard_stale_ms=stale_ms if safety.guard and port is not None else None,
-                values_hz=config.vesc.values_hz, min_voltage=config.vesc.min_voltage,
-            )  # fmt: skip
-            opened = stack.enter_context(vesc)
+            stale_ms = _stale_ms(_refuse_unsafe_settings(safety, port, warn), source.info, safety)
+            vesc = opened = stack.enter_context(_vesc(config, port, stale_ms))
             if notice:
                 warn(notice)
             if port is not None:
                 check_vesc_timeout(vesc, say, warn, safety.beyond_caps.strip())
             stack.enter_context(stop_on_signals(stop, vesc))
-            arming = Arming(safety.require_arm, safety.arm_frames, deadman=gamepad is not None)
-            control = Control(arming, vesc)
-            if safety.require_arm:
-                stack.enter_context(ControlServer(socket_path(safety.control_socket), control))
+            arming, control = _arming(safety, vesc, gamepad is not None, stack)
             stack.enter_context(telemetry)
             recorder = _recorder(config, driver, source, stack, say)
-            preview = None
-            if config.dashboard.address:
-                preview = _open_dashboard(config, control, telemetry, _about(config, driver, gamepad, source),
-                                          say, stack)  # fmt: skip
+            preview = _open_dashboard(config, control, telemetry, (driver, gamepad, source), say, stack)
             info = source.info
             say(f"edge-run: {_who(config, driver, gamepad)} on {info.name} {info.width}x{info.height}"
                 f"@{info.fps:g}, {vesc.description}")  # fmt: skip
@@ -209,18 +193,40 @@ def run_session(
                 notifier=notifier if notifier.active else None, preview=preview,
             )  # fmt: skip
             notifier.ready(arming.status)
-            # Everything loaded so far lives for the whole run: out of the collector's sight, so
-            # that a collection during the loop walks only what the loop itself allocates.
+            # What was loaded lives for the whole run: out of the collector's sight (gc.freeze).
             gc.collect()
             gc.freeze()
             result = loop.run(max_steps)
     finally:
         if opened is not None and not opened.final_stop_delivered:
-            warn(
-                f"edge-run: error: the final stop did not reach {opened.description}; the motor is held "
-                "only by the VESC's own timeout"
-            )
+            warn(f"edge-run: error: the final stop did not reach {opened.description}; the motor is held "
+                 "only by the VESC's own timeout")  # fmt: skip
     return SessionOutcome(result, telemetry.recent(len(telemetry.rows)).copy(), vesc.final_stop_delivered)
+
+
+def _arming(safety, vesc: Vesc, deadman: bool, stack: ExitStack) -> tuple[Arming, Control]:
+    """Who lets the car move, and the control channel a person arms and stops it through."""
+    arming = Arming(safety.require_arm, safety.arm_frames, deadman=deadman)
+    control = Control(arming, vesc)
+    if safety.require_arm:
+        stack.enter_context(ControlServer(socket_path(safety.control_socket), control))
+    return arming, control
+
+
+def _stale_ms(practice: bool, info, safety) -> float:
+    """The watchdog's limit. A source played frame by frame (a recording, the simulator in
+    lockstep) is not bound to the wall clock: a frame slow to render or decode is not a hung
+    loop, and a stop there would reach the simulated car. Never so for a real VESC."""
+    return NON_REALTIME_STALE_MS if practice and not info.realtime else safety.stale_ms
+
+
+def _vesc(config: RunConfig, port: str | None, stale_ms: float) -> Vesc:
+    """The VESC on `port` (None: the sink), watched by the guard when safety.guard says so."""
+    return Vesc(
+        port, config.steering, config.speed, config.vesc.baud,
+        guard_stale_ms=stale_ms if config.safety.guard and port is not None else None,
+        values_hz=config.vesc.values_hz, min_voltage=config.vesc.min_voltage,
+    )  # fmt: skip
 
 
 def _refuse_unsafe_settings(safety, port: str | None, warn) -> bool:
@@ -242,11 +248,14 @@ def _refuse_unsafe_settings(safety, port: str | None, warn) -> bool:
     return practice
 
 
-def _open_dashboard(config: RunConfig, control, telemetry, about: dict, say, stack: ExitStack):
-    """The dashboard, its lifetime the run's (`stack`); returns the preview the loop feeds."""
+def _open_dashboard(config: RunConfig, control, telemetry, parts: tuple, say, stack: ExitStack):
+    """The dashboard (when dashboard.address is set), its lifetime the run's (`stack`); returns
+    the preview the loop feeds, or None. `parts`: the driver, the gamepad and the source."""
+    if not config.dashboard.address:
+        return None
     from runtime.dashboard import Dashboard, Preview
 
-    preview = Preview()
+    preview, about = Preview(), _about(config, *parts)
     settings = config.dashboard
     control_path = socket_path(config.safety.control_socket)
     token_file = control_path.with_name(f"{control_path.stem}.dashboard-token")

@@ -269,6 +269,28 @@ def _fit(model, optimizer, data, settings: TrainSettings, state: dict, facts: di
         writer.close()
 
 
+def _open_run_dir(run_dir: Path, resume: bool) -> None:
+    if run_dir.exists() and any(run_dir.iterdir()) and not resume:
+        raise TrainingError(
+            f"{run_dir}: already holds a run; pass --resume to continue it or choose another --out"
+        )
+    if resume and not (run_dir / "last.pt").exists():
+        raise TrainingError(f"{run_dir}: nothing to resume (no last.pt); start without --resume")
+    run_dir.mkdir(parents=True, exist_ok=True)
+
+
+def _model_to_train(config, settings: TrainSettings, device) -> torch.nn.Module:
+    try:
+        model = build_model(config).to(device)
+    except ValueError as error:
+        raise TrainingError(
+            f"{settings.architecture} on {config.input_width}×{config.input_height} frames: {error}; "
+            "train with --padded or build the dataset with a smaller --downscale"
+        ) from None
+    # NHWC convolutions: ~1.6× faster training on CPU here (oneDNN), no change in results.
+    return model.to(memory_format=torch.channels_last)
+
+
 def train(
     dataset: str | Path,
     run_dir: str | Path,
@@ -288,24 +310,9 @@ def train(
     split = split_recordings(len(manifest["recordings"]), settings.split_seed)
     device = _device(settings.device)
     last_path, best_path = run_dir / "last.pt", run_dir / "best.pt"
-    if run_dir.exists() and any(run_dir.iterdir()) and not resume:
-        raise TrainingError(
-            f"{run_dir}: already holds a run; pass --resume to continue it or choose another --out"
-        )
-    if resume and not last_path.exists():
-        raise TrainingError(f"{run_dir}: nothing to resume (no last.pt); start without --resume")
-    run_dir.mkdir(parents=True, exist_ok=True)
-
+    _open_run_dir(run_dir, resume)
     _seed_everything(settings.seed)
-    try:
-        model = build_model(config).to(device)
-    except ValueError as error:
-        raise TrainingError(
-            f"{settings.architecture} on {config.input_width}×{config.input_height} frames: {error}; "
-            "train with --padded or build the dataset with a smaller --downscale"
-        ) from None
-    # NHWC convolutions: ~1.6× faster training on CPU here (oneDNN), no change in results.
-    model = model.to(memory_format=torch.channels_last)
+    model = _model_to_train(config, settings, device)
     optimizer = torch.optim.Adam(model.parameters(), lr=settings.learning_rate, eps=1e-7)
     state = {"epoch": 0, "best_val_loss": math.inf, "best_epoch": 0, "bad_epochs": 0, "history": []}
     if resume:
