@@ -166,8 +166,8 @@ class Calibration:
                 until_s = max(until_s, now + (HOLD_S if until_s > now else FIRST_HOLD_S))
             moving = now < until_s
             self.tick(moving)
-            values = vesc.values
-            if moving and values is not None and now - vesc.values_s < 0.5:
+            values = vesc.reports.values
+            if moving and values is not None and now - vesc.reports.values_s < 0.5:
                 erpm_s += abs(values.erpm) * (now - last_s)
                 driven_s += now - last_s
             last_s = now

@@ -72,6 +72,12 @@ class SpeedSettings:
     stop: str = "coast"  # coast (zero duty) | brake (zero duty, then a brake current)
     brake_current_a: float = 2.0
 
+    def command(self, throttle: float = 1.0) -> tuple[float, float]:
+        """(duty, ERPM) at `throttle` in [0, 1] of this speed: one of them zero, by `mode`."""
+        duty = self.duty * throttle if self.mode == "duty" else 0.0
+        erpm = self.speed_m_s * self.erpm_per_m_s * throttle if self.mode == "erpm" else 0.0
+        return duty, erpm
+
 
 @dataclass
 class SafetySettings:

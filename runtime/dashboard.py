@@ -179,15 +179,15 @@ class Dashboard:
             "drops": rows["drops"].tolist(),
         }
         vesc = self.control.vesc
-        values = vesc.values
+        values = vesc.reports.values
         report = {"description": vesc.description, "last_stop": vesc.last_stop_reason}
         if values is not None:
             report.update(voltage_v=values.voltage_in_v, erpm=values.erpm, current_a=values.current_motor_a,
                           fault=values.fault, temp_fet_c=values.temp_fet_c)  # fmt: skip
-        if vesc.firmware is not None:
-            report["firmware"] = vesc.firmware.version
-        if vesc.app_timeout is not None:
-            report["timeout_ms"] = vesc.app_timeout.timeout_ms
+        if vesc.reports.firmware is not None:
+            report["firmware"] = vesc.reports.firmware.version
+        if vesc.reports.app_timeout is not None:
+            report["timeout_ms"] = vesc.reports.app_timeout.timeout_ms
         return {
             "count": count,
             "series": series,

@@ -101,16 +101,19 @@ def check_vesc(config: RunConfig, port: str) -> list[Check]:
         ]
     checks = [Check(OK, "VESC port", port)]
     vesc = Vesc(port, config.steering, config.speed, config.vesc.baud, min_voltage=config.vesc.min_voltage)
+    reports = vesc.reports
     try:
         with vesc:
             checks.append(Check(OK, "VESC port exclusive", "no other program holds it"))
             vesc.request_values()
             deadline = time.monotonic() + 1.0
-            while time.monotonic() < deadline and None in (vesc.firmware, vesc.app_timeout, vesc.values):
+            while None in (reports.firmware, reports.app_timeout, reports.values):
+                if time.monotonic() > deadline:
+                    break
                 time.sleep(0.02)
     except ActuatorError as error:
         return checks + [Check(FAIL, "VESC port exclusive", str(error))]
-    firmware, timeout, values = vesc.firmware, vesc.app_timeout, vesc.values
+    firmware, timeout, values = reports.firmware, reports.app_timeout, reports.values
     if firmware is None:
         return checks + [
             Check(
@@ -129,9 +132,9 @@ def check_vesc(config: RunConfig, port: str) -> list[Check]:
         )
     if values is None:
         checks.append(Check(FAIL, "VESC values", "no answer to COMM_GET_VALUES", "the VESC's firmware"))
-    elif vesc.fault():
+    elif reports.fault():
         checks.append(
-            Check(FAIL, "VESC values", vesc.fault(), "charge or replace the battery; see VESC Tool's faults")
+            Check(FAIL, "VESC values", reports.fault(), "charge or replace the battery; VESC Tool's faults")
         )
     else:
         checks.append(Check(OK, "VESC battery", f"{values.voltage_in_v:.1f} V, no fault"))

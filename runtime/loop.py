@@ -216,7 +216,7 @@ class DriveLoop:
             stop_reason, self._stops_seen = vesc.last_stop_reason, vesc.stops
         deadman = None if pad is None or pad.problem else pad.deadman  # a stale pad tells nothing
         released = pad is not None and pad.released
-        armed = self.arming.update(valid_step, stop_reason, deadman, vesc.fault(), released)
+        armed = self.arming.update(valid_step, stop_reason, deadman, vesc.reports.fault(), released)
         if armed and not vesc.may_move and not vesc.allow_motion(self._stops_seen):
             armed = False  # a stop came in between: the next step learns why
         elif not armed and vesc.may_move:
@@ -236,7 +236,7 @@ class DriveLoop:
         return command
 
     def _log(self, frameset: Frameset, command: Command | None, steering: float, drops: int, times) -> None:
-        values = self.vesc.values
+        values = self.vesc.reports.values
         row = self.telemetry.row()
         fill_row(row, frameset, command, steering, drops, times, self._armed, self.vesc.stops, values)
         self.telemetry.commit()

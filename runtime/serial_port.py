@@ -63,6 +63,18 @@ def drain(port: serial.Serial) -> None:
         pass
 
 
+def release(port: serial.Serial, when_reads_end: Callable[[], None]) -> None:
+    """Ends a read in progress (`when_reads_end` then waits for the reader), lets the last
+    bytes leave within DRAIN_S and closes the port."""
+    try:
+        port.cancel_read()
+    except (serial.SerialException, OSError):
+        pass
+    when_reads_end()
+    drain(port)
+    close_quietly(port)
+
+
 def close_quietly(port: serial.Serial) -> None:
     try:
         port.close()

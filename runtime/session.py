@@ -121,9 +121,9 @@ def check_vesc_timeout(vesc: Vesc, say, warn, beyond_caps: str = "") -> None:
         warn(f"edge-run: WARNING: {problem} (safety.beyond_caps: {beyond_caps}): {advice}")
 
     deadline = time.monotonic() + FIRMWARE_WAIT_S
-    while (vesc.firmware is None or vesc.app_timeout is None) and time.monotonic() < deadline:
+    while (vesc.reports.firmware is None or vesc.reports.app_timeout is None) and time.monotonic() < deadline:
         time.sleep(0.01)
-    firmware, timeout = vesc.firmware, vesc.app_timeout
+    firmware, timeout = vesc.reports.firmware, vesc.reports.app_timeout
     advice = (
         f"set App Settings → General → Timeout to {SAFE_VESC_TIMEOUT_MS} ms or less, with a brake current, "
         "in VESC Tool (docs/car.md)"

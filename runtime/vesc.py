@@ -3,6 +3,17 @@
 The bytes are `runtime.vesc_protocol`'s (pyvesc's encoding). Every write goes through one lock,
 shared by the loop, the watchdog, the reader, the control channel and the signal handlers.
 
+`Vesc` holds one serial port to the VESC; `port=None` is a sink that keeps the bytes that would
+have been sent (`sent`), for runs whose frames are not the scene in front of the car.
+`drive(steering_rad, moving)` maps and sends one servo + speed command and returns the Command
+sent (None while the port is down: it reconnects by itself, and the first thing sent after
+reconnecting is a stop). `stop(reason)` sends the stop and latches it. Entering opens the port
+exclusively (`runtime.serial_port`), starts the reader (`runtime.vesc_reader`: a fault code or a
+low voltage stops the car) and, with `guard_stale_ms`, the guard process (`runtime.vesc_guard`);
+then it asks the firmware version and communication timeout and stops the car. Leaving stops
+the car, lets the last bytes leave within a bound and closes the port; `final_stop_delivered`
+says whether that stop reached the port.
+
 Stops latch: after any stop (the loop's, the watchdog's, a signal's, a reconnect, a write
 timeout, a VESC fault, the guard, a person's STOP) no command moves the car until the loop
 allows motion again, which it does only when a person arms it. `stops` counts them and
@@ -19,27 +30,23 @@ from dataclasses import dataclass
 import serial
 
 from runtime.config import SpeedSettings, SteeringSettings
-from runtime.errors import ActuatorError, SafetyFault
-from runtime.guard import Guard, GuardLost
-from runtime.serial_port import close_quietly, drain, open_exclusively, open_for_good
+from runtime.errors import ActuatorError
+from runtime.serial_port import close_quietly, open_exclusively, open_for_good, release
+from runtime.vesc_guard import PortGuard
 from runtime.vesc_protocol import (
     FW_VERSION,
     GET_APPCONF,
     GET_VALUES,
-    AppTimeout,
-    Firmware,
-    Values,
-    decode,
     encode_brake,
     encode_duty,
     encode_erpm,
     encode_request,
     encode_servo,
 )
+from runtime.vesc_reader import VescReports
 
 WRITE_TIMEOUT_S = 0.05  # a write blocked this long raises: the watchdog's stop is never held longer
 READ_TIMEOUT_S = 0.1  # the reader thread's wait for the VESC's replies
-GUARD_ACK_S = 0.005  # how long a first driving command waits for the guard to have read "driving"
 REQUEST_VALUES = encode_request(GET_VALUES)
 ZERO_DUTY = encode_duty(0.0)  # sent with the servo on every step the car may not move
 SINK = "no VESC: commands recorded, not sent"
@@ -62,18 +69,7 @@ def stop_bytes(steering: SteeringSettings, speed: SpeedSettings) -> bytes:
 
 
 class Vesc:
-    """One serial port to the VESC; `port=None` is a sink that keeps the bytes that would have
-    been sent (`sent`), for runs whose frames are not the scene in front of the car.
-
-    `drive(steering_rad, moving)` maps and sends one servo + speed command and returns the
-    Command sent (None while the port is down: it reconnects by itself, and the first thing
-    sent after reconnecting is a stop). `stop(reason)` sends the stop and latches it.
-    Entering opens the port exclusively, starts the reader (COMM_GET_VALUES replies into
-    `values`; a fault code or a low voltage stops the car) and, with `guard_stale_ms`, the
-    guard process; then it asks the firmware version and communication timeout and stops the
-    car. Leaving stops the car, lets the last bytes leave within a bound and closes the port;
-    `final_stop_delivered` says whether that stop reached the port.
-    """
+    """The VESC on one serial port, or the sink (see the module's description)."""
 
     def __init__(
         self,
@@ -91,29 +87,23 @@ class Vesc:
         self.steering, self.speed = steering, speed
         self.clock = clock
         self.reconnect_interval_s = reconnect_interval_s
-        self.guard_stale_ms = guard_stale_ms
         self.values_period_s = 1.0 / values_hz if values_hz else 0.0
-        self.min_voltage = min_voltage
         self._lock = threading.RLock()
         self._port: serial.Serial | None = None
-        self._guard: Guard | None = None
+        self.guard = PortGuard(guard_stale_ms, self._latch)
+        self.reports = VescReports(lambda: self._port, lambda: self._closed, self.stop, self._reader_failed,
+                                   min_voltage, clock)  # fmt: skip
         self._next_reconnect_s = 0.0
         self._next_values_s = 0.0
         self._closed = False
         self._may_move = False
         self._refused = False  # for good: the run is ending (a signal)
-        self._guard_fired_seen = 0
-        self.guard_failure = ""  # why the guard could not start, while it could not
         self._stop_bytes = stop_bytes(steering, speed)
         self.last_command_s = 0.0  # clock time of the last fresh command (not stops)
         self.stopped = False  # the last bytes that reached the port were a stop
         self.stops = 0
         self.last_stop_reason = ""
         self.final_stop_delivered = False
-        self.values: Values | None = None
-        self.values_s = 0.0  # clock time of the last COMM_GET_VALUES reply
-        self.firmware: Firmware | None = None
-        self.app_timeout: AppTimeout | None = None
         self.sent: collections.deque[bytes] = collections.deque(maxlen=4096)  # the sink's bytes
 
     @property
@@ -129,15 +119,14 @@ class Vesc:
     def __enter__(self) -> Vesc:
         if not self.is_sink:
             with self._lock:
-                self._port = self._open_for_good()
-                self._start_guard()
-                if self.guard_failure:
+                self._port = open_for_good(self._open, self.port_name, self.clock)
+                self.guard.start(self._port.fd, self._stop_bytes)
+                if self.guard.failure:
                     self._port.write(self._stop_bytes)
                     self._port.close()
                     self._port = None
-                    raise ActuatorError(f"{self.guard_failure}; edge-run does not drive without it")
-            self._reader = threading.Thread(target=self._read, name="vesc-reader", daemon=True)
-            self._reader.start()
+                    raise ActuatorError(f"{self.guard.failure}; edge-run does not drive without it")
+            self.reports.start()
             self._write(encode_request(FW_VERSION) + encode_request(GET_APPCONF))
         self.stop("start")
         return self
@@ -147,42 +136,12 @@ class Vesc:
             self.final_stop_delivered = self.stop("exit")
             self._closed = True  # no reconnecting after this (e.g. a late signal handler)
             port, self._port = self._port, None
-        if port is not None:
-            try:
-                port.cancel_read()
-            except (serial.SerialException, OSError):
-                pass
-            self._reader.join(timeout=1.0)
-            drain(port)
-            close_quietly(port)  # outside the lock: a close may wait for the driver
-        self._stop_guard()
+        if port is not None:  # outside the lock: a close may wait for the driver
+            release(port, lambda: self.reports.join(1.0))
+        self.guard.stop()
 
     def _open(self) -> serial.Serial:
         return open_exclusively(self.port_name, self.baud, READ_TIMEOUT_S, WRITE_TIMEOUT_S)
-
-    def _open_for_good(self) -> serial.Serial:
-        return open_for_good(self._open, self.port_name, self.clock)
-
-    def _start_guard(self) -> None:
-        """The guard for the port just opened. One that cannot start (fork's EAGAIN, a guard
-        that dies at once) leaves `guard_failure` set: no driving command is written then, and
-        the loop's next heartbeat ends the run (SafetyFault), whichever thread reconnected."""
-        if self.guard_stale_ms is None:
-            return
-        try:
-            self._guard = Guard(self._port.fd, self._stop_bytes, self.guard_stale_ms).__enter__()
-        except (GuardLost, OSError) as error:
-            self._guard = None
-            self.guard_failure = f"the guard process could not start ({error})"
-            self._latch(self.guard_failure)
-            return
-        self.guard_failure = ""
-        self._guard_fired_seen = self._guard.fired
-
-    def _stop_guard(self) -> None:
-        guard, self._guard = self._guard, None
-        if guard is not None:
-            guard.__exit__()
 
     # commands
 
@@ -190,10 +149,7 @@ class Vesc:
         """Servo from the steering angle; when `moving` and motion is allowed, duty/ERPM from
         the speed settings scaled by `throttle` in [0, 1] (a human driver's trigger; 1 for the
         model). Also asks the VESC for its values now and then."""
-        speed = self.speed
-        duty = speed.duty * throttle if speed.mode == "duty" else 0.0
-        erpm = speed.speed_m_s * speed.erpm_per_m_s * throttle if speed.mode == "erpm" else 0.0
-        return self.send(self.steering.servo_for(steering_rad), duty, erpm, moving)
+        return self.send(self.steering.servo_for(steering_rad), *self.speed.command(throttle), moving)
 
     def send(
         self, servo: float, duty: float = 0.0, erpm: float = 0.0, moving: bool = False
@@ -211,33 +167,17 @@ class Vesc:
             # lies between them and the write: a process frozen there (SIGSTOP, a stalled VM)
             # wakes up to send what it had decided before the guard stopped the car.
             drive = ((encode_erpm(erpm) if erpm else encode_duty(duty)) + tail) if moving else b""
-            self._heed_guard()
-            moving = moving and self._may_move and not self._refused and self._guard_watches()
+            self.guard.heed()
+            moving = moving and self._may_move and not self._refused and self.guard.watches()
             duty, erpm = (duty, erpm) if moving else (0.0, 0.0)
             if not self._write(drive if moving else ZERO_DUTY + tail):
                 return None
             stopped = not moving
-            if moving and self._heed_guard():  # it fired while the command was on its way out
+            if moving and self.guard.heed():  # it fired while the command was on its way out
                 stopped, duty, erpm = self._write(self._stop_bytes, force=True), 0.0, 0.0
             self.last_command_s = now
             self.stopped = stopped  # the last bytes that reached the port were a stop
         return Command(servo=servo, duty=duty, erpm=erpm, time_s=now)
-
-    def _guard_watches(self) -> bool:
-        """A driving command may go out: no guard is wanted here, or a live one has read that
-        the car drives (`beat(True)` before the command; it answers within GUARD_ACK_S)."""
-        if self.guard_stale_ms is None:
-            return True
-        guard = self._guard
-        return guard is not None and guard.wait_heard_driving(GUARD_ACK_S)
-
-    def _heed_guard(self) -> bool:
-        """Latches the stop when the guard process stopped the car since we last looked."""
-        if self._guard is None or self._guard.fired == self._guard_fired_seen:
-            return False
-        self._guard_fired_seen = self._guard.fired
-        self._latch("the guard stopped the car: edge-run was frozen")
-        return True
 
     def stop(self, reason: str = "stop") -> bool:
         """The stop bytes, now; latched: nothing moves the car until `allow_motion`. True when
@@ -285,28 +225,8 @@ class Vesc:
         return self._may_move and not self._refused
 
     def beat(self, driving: bool) -> None:
-        """The guard's heartbeat: before a driving command (`driving`) and after each step.
-        Raises SafetyFault when the guard is gone or could not start again."""
-        if self.guard_failure:
-            raise SafetyFault(f"{self.guard_failure}; the car was stopped")
-        guard = self._guard
-        if guard is None:
-            return
-        try:
-            guard.beat(driving)
-        except GuardLost as error:  # the loop's way out stops the car
-            raise SafetyFault(f"{error}; the car was stopped") from None
-
-    def fault(self) -> str:
-        """Why the VESC's own report forbids driving (a fault code, a low battery), or ""."""
-        values = self.values
-        if values is None:
-            return ""
-        if values.fault_code:
-            return f"VESC fault: {values.fault}"
-        if self.min_voltage and values.voltage_in_v < self.min_voltage:
-            return f"battery at {values.voltage_in_v:.1f} V, below vesc.min_voltage = {self.min_voltage} V"
-        return ""
+        """The guard's heartbeat (PortGuard.beat): raises SafetyFault when it is gone."""
+        self.guard.beat(driving)
 
     # the wire
 
@@ -344,7 +264,7 @@ class Vesc:
     def _drop_port(self) -> None:
         port, self._port = self._port, None
         close_quietly(port)
-        self._stop_guard()
+        self.guard.stop()
         self._next_reconnect_s = self.clock() + self.reconnect_interval_s
 
     def _reconnect(self, force: bool) -> bool:
@@ -359,49 +279,15 @@ class Vesc:
         self._port = port
         self._latch("VESC port reconnected")
         self.stopped = True
-        self._start_guard()
+        self.guard.start(port.fd, self._stop_bytes)
         return True
 
     @property
     def connected(self) -> bool:
         return self.is_sink or self._port is not None
 
-    # what the VESC says
-
-    def _read(self) -> None:
-        """The reader thread; should it fail, the car stops for the rest of the run: without it
-        nobody sees a VESC fault or a low battery."""
-        try:
-            self._read_replies()
-        except BaseException as error:  # noqa: BLE001 - whatever it was, the car must not drive on
-            self.refuse_motion()
-            self.stop(f"the VESC reader failed ({error!r:.80}); faults and the battery were unwatched")
-            raise
-
-    def _read_replies(self) -> None:
-        buffer = b""
-        while not self._closed:
-            port = self._port
-            if port is None:
-                time.sleep(0.05)
-                continue
-            try:  # pyserial's own read (up to READ_TIMEOUT_S); cancel_read() ends it at once
-                buffer += port.read(max(port.in_waiting, 1))
-            except (serial.SerialException, OSError, ValueError, TypeError, AttributeError):
-                time.sleep(0.05)  # the port is being replaced or closed: the writer handles it
-                continue
-            messages, used = decode(buffer)
-            buffer = buffer[used:]
-            for message in messages:
-                self._on_reply(message)
-
-    def _on_reply(self, message) -> None:
-        if isinstance(message, Values):
-            self.values, self.values_s = message, self.clock()
-            reason = self.fault()
-            if reason:
-                self.stop(reason)
-        elif isinstance(message, Firmware):
-            self.firmware = message
-        elif isinstance(message, AppTimeout):
-            self.app_timeout = message
+    def _reader_failed(self, error: BaseException) -> None:
+        """Should the reader fail, the car stops for the rest of the run: without it nobody
+        sees a VESC fault or a low battery."""
+        self.refuse_motion()
+        self.stop(f"the VESC reader failed ({error!r:.80}); faults and the battery were unwatched")

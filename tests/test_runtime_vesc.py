@@ -135,9 +135,9 @@ def test_after_the_guard_stopped_the_car_no_command_moves_it(wire):
     with Vesc(wire.port, SteeringSettings(), SpeedSettings(duty=0.1), guard_stale_ms=100) as vesc:
         vesc.allow_motion(vesc.stops)
         vesc.beat(driving=True)  # the guard hears that the car drives before it does
-        assert vesc._guard.wait_heard_driving(2.0)  # (a loaded machine: more than drive()'s 5 ms)
+        assert vesc.guard.current.wait_heard_driving(2.0)  # (a loaded machine: more than drive()'s 5 ms)
         assert vesc.drive(0.0, moving=True).duty == 0.1
-        guard = vesc._guard
+        guard = vesc.guard.current
         assert wire.wait_for(lambda w: 0.1 in [duty for _, duty in w.of("duty")], 2.0)
         struct.pack_into("<I", guard._shared, 0, guard.fired + 1)  # as the guard counts a stop
         fired_at = time.monotonic()
@@ -156,8 +156,8 @@ def test_a_command_that_crossed_the_guards_stop_is_followed_by_a_stop(wire):
     with Vesc(wire.port, SteeringSettings(), SpeedSettings(duty=0.1), guard_stale_ms=100) as vesc:
         vesc.allow_motion(vesc.stops)
         vesc.beat(driving=True)  # the guard hears that the car drives before it does
-        assert vesc._guard.wait_heard_driving(2.0)  # (a loaded machine: more than drive()'s 5 ms)
-        guard, write = vesc._guard, vesc._write
+        assert vesc.guard.current.wait_heard_driving(2.0)  # (a loaded machine: more than drive()'s 5 ms)
+        guard, write = vesc.guard.current, vesc._write
 
         def write_then_the_guard_fires(payload, force=False):
             delivered = write(payload, force)
@@ -205,9 +205,9 @@ def test_after_closing_nothing_reopens_the_port(wire):
 
 def test_the_vesc_tells_its_firmware_and_timeout(wire):
     with open_vesc(wire) as vesc:
-        assert wire.wait_for(lambda w: vesc.app_timeout is not None, 1.0)
-    assert vesc.firmware.version == "6.02" and vesc.firmware.hardware == "raw"
-    assert vesc.app_timeout.timeout_ms == 250
+        assert wire.wait_for(lambda w: vesc.reports.app_timeout is not None, 1.0)
+    assert vesc.reports.firmware.version == "6.02" and vesc.reports.firmware.hardware == "raw"
+    assert vesc.reports.app_timeout.timeout_ms == 250
 
 
 @pytest.mark.parametrize(
@@ -223,7 +223,7 @@ def test_a_fault_or_a_low_battery_in_the_vesc_report_stops_the_car(wire, voltage
         while vesc.last_stop_reason != reason and time.monotonic() < started + 2:
             vesc.drive(0.0, moving=True)
             time.sleep(0.01)
-        assert vesc.last_stop_reason == reason and vesc.fault() == reason
+        assert vesc.last_stop_reason == reason and vesc.reports.fault() == reason
         assert vesc.drive(0.0, moving=True).duty == 0.0
     assert wire.ends_stopped()
 
@@ -250,11 +250,11 @@ def test_noise_on_the_line_does_not_end_the_reader(wire):
         time.sleep(0.1)
         vesc.request_values()
         deadline = time.monotonic() + 5
-        while (vesc.values is None or vesc.values.voltage_in_v != 11.5) and time.monotonic() < deadline:
+        while getattr(vesc.reports.values, "voltage_in_v", None) != 11.5 and time.monotonic() < deadline:
             vesc.request_values()
             time.sleep(0.05)
-        assert vesc.values is not None and vesc.values.voltage_in_v == 11.5  # still reading
-        assert vesc._reader.is_alive()
+        assert vesc.reports.values is not None and vesc.reports.values.voltage_in_v == 11.5  # still reading
+        assert vesc.reports.alive
 
 
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # the reader re-raises
@@ -264,10 +264,10 @@ def test_a_reader_that_dies_stops_the_car_for_the_rest_of_the_run(wire, monkeypa
 
     with open_vesc(wire) as vesc:
         assert vesc.allow_motion(vesc.stops) and vesc.drive(0.0, moving=True).duty == 0.1
-        monkeypatch.setattr("runtime.vesc.decode", broken)
+        monkeypatch.setattr("runtime.vesc_reader.decode", broken)
         since = time.monotonic()
         vesc.request_values()  # the reply reaches the broken reader
-        vesc._reader.join(timeout=5)
+        vesc.reports.join(5.0)
         assert "the VESC reader failed" in vesc.last_stop_reason
         assert wire.stop_delay(since) < 2.0
         assert not vesc.allow_motion(vesc.stops) and vesc.drive(0.0, moving=True).duty == 0.0
@@ -290,13 +290,13 @@ def test_no_driving_command_reaches_the_wire_before_a_live_guard_heard_that_the_
     with Vesc(wire.port, SteeringSettings(), SpeedSettings(duty=0.1), guard_stale_ms=100) as vesc:
         assert vesc.allow_motion(vesc.stops)
         assert vesc.drive(0.0, moving=True).duty == 0.0  # no "driving" heartbeat yet
-        os.kill(vesc._guard.process.pid, signal.SIGSTOP)  # the guard cannot read it
+        os.kill(vesc.guard.current.process.pid, signal.SIGSTOP)  # the guard cannot read it
         try:
             vesc.beat(driving=True)
             assert vesc.drive(0.0, moving=True).duty == 0.0
         finally:
-            os.kill(vesc._guard.process.pid, signal.SIGCONT)
-        assert vesc._guard.wait_heard_driving(2.0) and vesc.drive(0.0, moving=True).duty == 0.1
+            os.kill(vesc.guard.current.process.pid, signal.SIGCONT)
+        assert vesc.guard.current.wait_heard_driving(2.0) and vesc.drive(0.0, moving=True).duty == 0.1
     assert wire.wait_for(lambda w: len(w.of("duty")) >= 4)
     assert [duty for _, duty in wire.of("duty")][:3] == [0.0, 0.0, 0.0]
 
@@ -316,7 +316,7 @@ def test_a_guard_that_cannot_start_again_after_a_reconnect_refuses_motion_and_en
         wire.replug()
         for _ in range(3):  # the first write finds the old port gone, a later one reconnects
             vesc.stop("from the control thread")  # and the guard cannot start
-        assert vesc.connected and "the guard process could not start" in vesc.guard_failure
+        assert vesc.connected and "the guard process could not start" in vesc.guard.failure
         assert vesc.allow_motion(vesc.stops) and vesc.drive(0.0, moving=True).duty == 0.0
         with pytest.raises(SafetyFault, match="the guard process could not start"):
             vesc.beat(driving=True)
@@ -358,8 +358,8 @@ def test_a_guard_that_is_gone_ends_the_run_at_the_next_heartbeat(wire):
     from runtime.errors import SafetyFault
 
     with Vesc(wire.port, SteeringSettings(), SpeedSettings(), guard_stale_ms=100) as vesc:
-        vesc._guard.process.kill()
-        vesc._guard.process.wait()
+        vesc.guard.current.process.kill()
+        vesc.guard.current.process.wait()
         with pytest.raises(SafetyFault, match="the guard process is gone; the car was stopped"):
             for _ in range(3):  # the first beats may still fit in the pipe
                 vesc.beat(driving=False)

@@ -123,18 +123,18 @@ MUTATIONS = (
     ),
     Mutation(
         "a VESC fault or a low battery stops the car",
-        "runtime/vesc.py", "if reason:\n                self.stop(reason)", "pass",
+        "runtime/vesc_reader.py", "if reason:\n                self.on_fault(reason)", "pass",
         (VESC + "test_a_fault_or_a_low_battery_in_the_vesc_report_stops_the_car",),
     ),
     Mutation(
         "after the guard stopped the car, no command moves it",
-        "runtime/vesc.py", '        self._latch("the guard stopped the car: edge-run was frozen")\n',
+        "runtime/vesc_guard.py", '        self._latch("the guard stopped the car: edge-run was frozen")\n',
         "        pass\n",
         (VESC + "test_after_the_guard_stopped_the_car_no_command_moves_it",),
     ),
     Mutation(
         "a command that crossed the guard's stop is followed by a stop",
-        "runtime/vesc.py", "            if moving and self._heed_guard():", "            if False:",
+        "runtime/vesc.py", "            if moving and self.guard.heed():", "            if False:",
         (VESC + "test_a_command_that_crossed_the_guards_stop_is_followed_by_a_stop",),
     ),
     Mutation(
@@ -203,27 +203,27 @@ MUTATIONS = (
     ),
     Mutation(
         "edge-run looks at the guard before each driving command",
-        "runtime/vesc.py", "            self._heed_guard()\n            moving = moving and", "            moving = moving and",
+        "runtime/vesc.py", "            self.guard.heed()\n            moving = moving and", "            moving = moving and",
         (VESC + "test_after_the_guard_stopped_the_car_no_command_moves_it",),
     ),
     Mutation(
         "no driving command before a live guard heard that the car drives",
-        "runtime/vesc.py", "not self._refused and self._guard_watches()", "not self._refused",
+        "runtime/vesc.py", "not self._refused and self.guard.watches()", "not self._refused",
         (VESC + "test_no_driving_command_reaches_the_wire_before_a_live_guard_heard_that_the_car_drives",),
     ),
     Mutation(
         "a guard that is gone ends the run",
-        "runtime/vesc.py", 'raise SafetyFault(f"{error}; the car was stopped") from None', "pass",
+        "runtime/vesc_guard.py", 'raise SafetyFault(f"{error}; the car was stopped") from None', "pass",
         (VESC + "test_a_guard_that_is_gone_ends_the_run_at_the_next_heartbeat",),
     ),
     Mutation(
         "a guard that cannot start again ends the run",
-        "runtime/vesc.py", "        if self.guard_failure:\n            raise SafetyFault", "        if False:\n            raise SafetyFault",
+        "runtime/vesc_guard.py", "        if self.failure:\n            raise SafetyFault", "        if False:\n            raise SafetyFault",
         (VESC + "test_a_guard_that_cannot_start_again_after_a_reconnect_refuses_motion_and_ends_the_run",),
     ),
     Mutation(
         "a guard that cannot start at open is refused",
-        "runtime/vesc.py", "                if self.guard_failure:\n", "                if False:\n",
+        "runtime/vesc.py", "                if self.guard.failure:\n", "                if False:\n",
         (VESC + "test_a_guard_that_cannot_start_at_open_is_refused_with_one_line",),
     ),
     Mutation(
