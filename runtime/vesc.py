@@ -4,15 +4,15 @@ The bytes are `runtime.vesc_protocol`'s (pyvesc's encoding). Every write goes th
 shared by the loop, the watchdog, the reader, the control channel and the signal handlers.
 
 `Vesc` holds one serial port to the VESC; `port=None` is a sink that keeps the bytes that would
-have been sent (`sent`), for runs whose frames are not the scene in front of the car.
+have been sent (`link.sent`), for runs whose frames are not the scene in front of the car.
 `drive(steering_rad, moving)` maps and sends one servo + speed command and returns the Command
-sent (None while the port is down: it reconnects by itself, and the first thing sent after
-reconnecting is a stop). `stop(reason)` sends the stop and latches it. Entering opens the port
-exclusively (`runtime.serial_port`), starts the reader (`runtime.vesc_reader`: a fault code or a
-low voltage stops the car) and, with `guard_stale_ms`, the guard process (`runtime.vesc_guard`);
-then it asks the firmware version and communication timeout and stops the car. Leaving stops
-the car, lets the last bytes leave within a bound and closes the port; `final_stop_delivered`
-says whether that stop reached the port.
+sent (None while the port is down: `runtime.vesc_link` reconnects by itself, and the first thing
+sent after reconnecting is a stop). `stop(reason)` sends the stop and latches it. Entering opens
+the port exclusively (`runtime.serial_port`), starts the reader (`runtime.vesc_reader`: a fault
+code or a low voltage stops the car) and, with `guard_stale_ms`, the guard process
+(`runtime.vesc_guard`); then it asks the firmware version and communication timeout and stops
+the car. Leaving stops the car, lets the last bytes leave within a bound and closes the port;
+`final_stop_delivered` says whether that stop reached the port.
 
 Stops latch: after any stop (the loop's, the watchdog's, a signal's, a reconnect, a write
 timeout, a VESC fault, the guard, a person's STOP) no command moves the car until the loop
@@ -22,17 +22,15 @@ allows motion again, which it does only when a person arms it. `stops` counts th
 
 from __future__ import annotations
 
-import collections
 import threading
 import time
 from dataclasses import dataclass
 
-import serial
-
 from runtime.config import SpeedSettings, SteeringSettings
 from runtime.errors import ActuatorError
-from runtime.serial_port import close_quietly, open_exclusively, open_for_good, release
+from runtime.serial_port import open_for_good, release
 from runtime.vesc_guard import PortGuard
+from runtime.vesc_link import VescLink
 from runtime.vesc_protocol import (
     FW_VERSION,
     GET_APPCONF,
@@ -45,8 +43,6 @@ from runtime.vesc_protocol import (
 )
 from runtime.vesc_reader import VescReports
 
-WRITE_TIMEOUT_S = 0.05  # a write blocked this long raises: the watchdog's stop is never held longer
-READ_TIMEOUT_S = 0.1  # the reader thread's wait for the VESC's replies
 REQUEST_VALUES = encode_request(GET_VALUES)
 ZERO_DUTY = encode_duty(0.0)  # sent with the servo on every step the car may not move
 SINK = "no VESC: commands recorded, not sent"
@@ -83,65 +79,53 @@ class Vesc:
         values_hz: float = 0.0,
         min_voltage: float = 0.0,
     ):
-        self.port_name, self.baud = port, baud
-        self.steering, self.speed = steering, speed
-        self.clock = clock
-        self.reconnect_interval_s = reconnect_interval_s
+        self.port_name, self.steering, self.speed, self.clock = port, steering, speed, clock
         self.values_period_s = 1.0 / values_hz if values_hz else 0.0
         self._lock = threading.RLock()
-        self._port: serial.Serial | None = None
+        self._stop_bytes = stop_bytes(steering, speed)
         self.guard = PortGuard(guard_stale_ms, self._latch)
-        self.reports = VescReports(lambda: self._port, lambda: self._closed, self.stop, self._reader_failed,
-                                   min_voltage, clock)  # fmt: skip
-        self._next_reconnect_s = 0.0
+        self.link = VescLink(port, baud, self._stop_bytes, self._latch, self.guard, clock,
+                             reconnect_interval_s)  # fmt: skip
+        self.reports = VescReports(lambda: self.link.port, lambda: self.link.closed, self.stop,
+                                   self._reader_failed, min_voltage, clock)  # fmt: skip
         self._next_values_s = 0.0
-        self._closed = False
         self._may_move = False
         self._refused = False  # for good: the run is ending (a signal)
-        self._stop_bytes = stop_bytes(steering, speed)
         self.last_command_s = 0.0  # clock time of the last fresh command (not stops)
-        self.stopped = False  # the last bytes that reached the port were a stop
         self.stops = 0
         self.last_stop_reason = ""
         self.final_stop_delivered = False
-        self.sent: collections.deque[bytes] = collections.deque(maxlen=4096)  # the sink's bytes
-
-    @property
-    def is_sink(self) -> bool:
-        return self.port_name is None
 
     @property
     def description(self) -> str:
-        return SINK if self.is_sink else f"VESC {self.port_name}"
+        return SINK if self.link.is_sink else f"VESC {self.port_name}"
 
     # lifecycle
 
     def __enter__(self) -> Vesc:
-        if not self.is_sink:
+        link = self.link
+        if not link.is_sink:
             with self._lock:
-                self._port = open_for_good(self._open, self.port_name, self.clock)
-                self.guard.start(self._port.fd, self._stop_bytes)
+                link.port = open_for_good(link.open, self.port_name, self.clock)
+                self.guard.start(link.port.fd, self._stop_bytes)
                 if self.guard.failure:
-                    self._port.write(self._stop_bytes)
-                    self._port.close()
-                    self._port = None
+                    link.port.write(self._stop_bytes)
+                    link.port.close()
+                    link.port = None
                     raise ActuatorError(f"{self.guard.failure}; edge-run does not drive without it")
             self.reports.start()
-            self._write(encode_request(FW_VERSION) + encode_request(GET_APPCONF))
+            link.write(encode_request(FW_VERSION) + encode_request(GET_APPCONF))
         self.stop("start")
         return self
 
     def __exit__(self, *exc) -> None:
         with self._lock:
             self.final_stop_delivered = self.stop("exit")
-            self._closed = True  # no reconnecting after this (e.g. a late signal handler)
-            port, self._port = self._port, None
+            self.link.closed = True  # no reconnecting after this (e.g. a late signal handler)
+            port, self.link.port = self.link.port, None
         if port is not None:  # outside the lock: a close may wait for the driver
             release(port, lambda: self.reports.join(1.0))
         self.guard.stop()
-
-    def _open(self) -> serial.Serial:
-        return open_exclusively(self.port_name, self.baud, READ_TIMEOUT_S, WRITE_TIMEOUT_S)
 
     # commands
 
@@ -170,13 +154,13 @@ class Vesc:
             self.guard.heed()
             moving = moving and self._may_move and not self._refused and self.guard.watches()
             duty, erpm = (duty, erpm) if moving else (0.0, 0.0)
-            if not self._write(drive if moving else ZERO_DUTY + tail):
+            if not self.link.write(drive if moving else ZERO_DUTY + tail):
                 return None
             stopped = not moving
             if moving and self.guard.heed():  # it fired while the command was on its way out
-                stopped, duty, erpm = self._write(self._stop_bytes, force=True), 0.0, 0.0
+                stopped, duty, erpm = self.link.write(self._stop_bytes, force=True), 0.0, 0.0
             self.last_command_s = now
-            self.stopped = stopped  # the last bytes that reached the port were a stop
+            self.link.stopped = stopped  # the last bytes that reached the port were a stop
         return Command(servo=servo, duty=duty, erpm=erpm, time_s=now)
 
     def stop(self, reason: str = "stop") -> bool:
@@ -184,21 +168,21 @@ class Vesc:
         the bytes reached the port (or the sink). Never refused, not even while reconnecting."""
         with self._lock:
             self._latch(reason)
-            delivered = self._write(self._stop_bytes, force=True)
+            delivered = self.link.write(self._stop_bytes, force=True)
             if delivered:
-                self.stopped = True
+                self.link.stopped = True
             return delivered
 
     def request_values(self) -> bool:
         """Asks the VESC for COMM_GET_VALUES now (the reply lands in `values`); moves nothing."""
         with self._lock:
-            return self._write(REQUEST_VALUES)
+            return self.link.write(REQUEST_VALUES)
 
     def repeat_stop(self) -> bool:
         """The stop bytes again, for a car already stopped (not a new stop: nothing latches)."""
         with self._lock:
-            delivered = self._write(self._stop_bytes, force=True)
-            self.stopped = self.stopped or delivered
+            delivered = self.link.write(self._stop_bytes, force=True)
+            self.link.stopped = self.link.stopped or delivered
             return delivered
 
     def _latch(self, reason: str) -> None:
@@ -210,7 +194,7 @@ class Vesc:
         """Lets drive() move the car again, unless a stop came after `stops_seen` (then the
         caller has not seen it yet, and must not move)."""
         with self._lock:
-            if self.stops != stops_seen or self._closed or self._refused:
+            if self.stops != stops_seen or self.link.closed or self._refused:
                 return False
             self._may_move = True
             return True
@@ -227,64 +211,6 @@ class Vesc:
     def beat(self, driving: bool) -> None:
         """The guard's heartbeat (PortGuard.beat): raises SafetyFault when it is gone."""
         self.guard.beat(driving)
-
-    # the wire
-
-    def _write(self, payload: bytes, force: bool = False) -> bool:
-        if self._closed:
-            return False
-        if self.is_sink:
-            self.sent.append(payload)
-            return True
-        if self._port is None and not self._reconnect(force):
-            return False
-        try:
-            self._port.write(payload)
-            return True
-        except serial.SerialTimeoutException:
-            # The link does not drain (a USB stall, a VESC that stopped reading): throw away
-            # what is queued, which can only be older commands, and put the stop in front.
-            self._latch("VESC port: a write timed out; queued commands were discarded")
-            try:
-                self._port.reset_output_buffer()
-                self._port.write(self._stop_bytes)
-            except (serial.SerialException, OSError):
-                return False
-            self.stopped = True
-            return payload == self._stop_bytes  # a stop got through; a drive command did not
-        except (serial.SerialException, OSError) as error:
-            self._latch(f"VESC port lost ({error})")
-            try:
-                self._port.write(self._stop_bytes)  # try a stop before letting the port go
-            except (serial.SerialException, OSError):
-                pass
-            self._drop_port()
-            return False
-
-    def _drop_port(self) -> None:
-        port, self._port = self._port, None
-        close_quietly(port)
-        self.guard.stop()
-        self._next_reconnect_s = self.clock() + self.reconnect_interval_s
-
-    def _reconnect(self, force: bool) -> bool:
-        if not force and self.clock() < self._next_reconnect_s:
-            return False
-        try:
-            port = self._open()
-            port.write(self._stop_bytes)  # the first thing after reconnecting: stop
-        except (serial.SerialException, OSError):
-            self._next_reconnect_s = self.clock() + self.reconnect_interval_s
-            return False
-        self._port = port
-        self._latch("VESC port reconnected")
-        self.stopped = True
-        self.guard.start(port.fd, self._stop_bytes)
-        return True
-
-    @property
-    def connected(self) -> bool:
-        return self.is_sink or self._port is not None
 
     def _reader_failed(self, error: BaseException) -> None:
         """Should the reader fail, the car stops for the rest of the run: without it nobody

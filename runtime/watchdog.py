@@ -62,7 +62,7 @@ class Watchdog:
             now = self.clock()
             if now - self.vesc.last_command_s <= self.stale_s:
                 continue
-            if self.vesc.may_move or not self.vesc.stopped:
+            if self.vesc.may_move or not self.vesc.link.stopped:
                 self.fired += 1
                 self.vesc.stop(f"watchdog: no command for {self.stale_s * 1000:.0f} ms")
                 last_stop_s = now

@@ -87,7 +87,7 @@ def test_lost_port_reconnects_sends_a_stop_first_and_latches(wire):
         vesc.allow_motion(vesc.stops)
         assert vesc.drive(0.0, moving=True).duty == 0.1
         wire.vanish()  # the cable is pulled: the next write fails
-        assert vesc.drive(0.0, moving=True) is None and not vesc.connected
+        assert vesc.drive(0.0, moving=True) is None and not vesc.link.connected
         assert vesc.last_stop_reason.startswith("VESC port lost")
         wire.replug()
         before = len(wire.messages)
@@ -106,7 +106,7 @@ def test_a_stop_is_never_refused_by_the_reconnect_lockout(wire):
         wire.replug()
         assert vesc.drive(0.0, moving=False) is None
         since = time.monotonic()
-        assert vesc.stop("test") and vesc.connected  # but a stop reconnects at once
+        assert vesc.stop("test") and vesc.link.connected  # but a stop reconnects at once
     assert wire.stop_delay(since) < 0.05
 
 
@@ -157,7 +157,7 @@ def test_a_command_that_crossed_the_guards_stop_is_followed_by_a_stop(wire):
         vesc.allow_motion(vesc.stops)
         vesc.beat(driving=True)  # the guard hears that the car drives before it does
         assert vesc.guard.current.wait_heard_driving(2.0)  # (a loaded machine: more than drive()'s 5 ms)
-        guard, write = vesc.guard.current, vesc._write
+        guard, write = vesc.guard.current, vesc.link.write
 
         def write_then_the_guard_fires(payload, force=False):
             delivered = write(payload, force)
@@ -165,10 +165,10 @@ def test_a_command_that_crossed_the_guards_stop_is_followed_by_a_stop(wire):
                 struct.pack_into("<I", guard._shared, 0, guard.fired + 1)  # as the guard counts a stop
             return delivered
 
-        vesc._write = write_then_the_guard_fires
+        vesc.link.write = write_then_the_guard_fires
         assert vesc.drive(0.0, moving=True).duty == 0.0  # what reached the car in the end
         assert vesc.last_stop_reason == "the guard stopped the car: edge-run was frozen"
-        assert not vesc.may_move and vesc.stopped
+        assert not vesc.may_move and vesc.link.stopped
 
         def after_the_command(w) -> list[float]:
             duties = [duty for _, duty in w.of("duty")]
@@ -200,7 +200,7 @@ def test_after_closing_nothing_reopens_the_port(wire):
     count = len(wire.messages)
     assert vesc.stop() is False and vesc.drive(0.0, moving=True) is None  # e.g. a late signal
     time.sleep(0.05)
-    assert not vesc.connected and len(wire.messages) == count
+    assert not vesc.link.connected and len(wire.messages) == count
 
 
 def test_the_vesc_tells_its_firmware_and_timeout(wire):
@@ -236,8 +236,8 @@ def test_the_sink_opens_no_port_and_keeps_what_would_have_been_sent(monkeypatch)
     with Vesc(None, SteeringSettings(), SpeedSettings(duty=0.1)) as vesc:
         vesc.allow_motion(vesc.stops)
         command = vesc.drive(0.0, moving=True)
-    assert command.duty == 0.1 and vesc.is_sink and vesc.final_stop_delivered
-    opening, drive, closing = vesc.sent
+    assert command.duty == 0.1 and vesc.link.is_sink and vesc.final_stop_delivered
+    opening, drive, closing = vesc.link.sent
     assert drive.startswith(bytes.fromhex("02050500002710ae1703"))  # duty 0.1, then the servo
     assert opening == closing and opening.startswith(bytes.fromhex("020505000000000000"[:14]))
 
@@ -316,7 +316,7 @@ def test_a_guard_that_cannot_start_again_after_a_reconnect_refuses_motion_and_en
         wire.replug()
         for _ in range(3):  # the first write finds the old port gone, a later one reconnects
             vesc.stop("from the control thread")  # and the guard cannot start
-        assert vesc.connected and "the guard process could not start" in vesc.guard.failure
+        assert vesc.link.connected and "the guard process could not start" in vesc.guard.failure
         assert vesc.allow_motion(vesc.stops) and vesc.drive(0.0, moving=True).duty == 0.0
         with pytest.raises(SafetyFault, match="the guard process could not start"):
             vesc.beat(driving=True)
@@ -336,7 +336,7 @@ def test_a_guard_that_cannot_start_at_open_is_refused_with_one_line(wire, monkey
 
 def test_a_failing_write_tries_a_stop_before_the_port_is_let_go(wire):
     with open_vesc(wire) as vesc:
-        real, stops = vesc._port, []
+        real, stops = vesc.link.port, []
 
         class Unplugging:  # a drive command fails as on a cable being pulled; a stop still gets out
             def write(self, data):
@@ -349,7 +349,7 @@ def test_a_failing_write_tries_a_stop_before_the_port_is_let_go(wire):
                 real.close()
 
         vesc.allow_motion(vesc.stops)
-        vesc._port = Unplugging()
+        vesc.link.port = Unplugging()
         assert vesc.drive(0.0, moving=True) is None
         assert stops == [vesc._stop_bytes] and "VESC port lost" in vesc.last_stop_reason
 

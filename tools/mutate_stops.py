@@ -111,14 +111,14 @@ MUTATIONS = (
     ),
     Mutation(
         "the first bytes after a reconnect are a stop",
-        "runtime/vesc.py", "port.write(self._stop_bytes)  # the first thing after reconnecting: stop", "pass",
+        "runtime/vesc_link.py", "port.write(self.stop_bytes)  # the first thing after reconnecting: stop", "pass",
         (VESC + "test_lost_port_reconnects_sends_a_stop_first_and_latches",),
     ),
     Mutation(
         "a write timeout puts a stop in front",
-        "runtime/vesc.py",
-        "self._port.reset_output_buffer()\n                self._port.write(self._stop_bytes)\n",
-        "self._port.reset_output_buffer()\n",
+        "runtime/vesc_link.py",
+        "self.port.reset_output_buffer()\n                self.port.write(self.stop_bytes)\n",
+        "self.port.reset_output_buffer()\n",
         (VESC + "test_a_write_timeout_discards_queued_commands_puts_the_stop_first_and_latches",),
     ),
     Mutation(
@@ -178,7 +178,7 @@ MUTATIONS = (
     ),
     Mutation(
         "a stop is tried before a lost port is let go",
-        "runtime/vesc.py", "self._port.write(self._stop_bytes)  # try a stop before letting the port go", "pass",
+        "runtime/vesc_link.py", "self.port.write(self.stop_bytes)  # try a stop before letting the port go", "pass",
         (VESC + "test_a_failing_write_tries_a_stop_before_the_port_is_let_go",),
     ),
     Mutation(
@@ -228,7 +228,7 @@ MUTATIONS = (
     ),
     Mutation(
         "allow_motion refuses after a stop the caller has not seen",
-        "runtime/vesc.py", "if self.stops != stops_seen or self._closed", "if self._closed",
+        "runtime/vesc.py", "if self.stops != stops_seen or self.link.closed", "if self.link.closed",
         (VESC + "test_nothing_moves_before_motion_is_allowed_and_every_stop_latches",),
     ),
     Mutation(
