@@ -121,6 +121,29 @@ def test_sweep_writes_the_open_loop_table_and_skips_finished_cells(tiny_dataset,
     assert history.stat().st_mtime_ns == before
 
 
+def test_an_interrupted_sweep_has_the_table_of_what_finished(tiny_dataset, tmp_path, monkeypatch):
+    import edge.train.sweep as sweep
+
+    real, calls = sweep.run_cell, []
+
+    def interrupted_at_the_second(dataset, out, settings):
+        calls.append(settings.architecture)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(dataset, out, settings)
+
+    monkeypatch.setattr(sweep, "run_cell", interrupted_at_the_second)
+    argv = [str(tiny_dataset), "--out", str(tmp_path / "sweep"), "--archs", "early-lstm", "rgb-lstm"]
+    argv += ["--seeds", "0", "--padded", "--epochs", "1", "--lrs", "3e-3"]
+    with pytest.raises(KeyboardInterrupt):
+        sweep.main(argv)
+    table = (tmp_path / "sweep" / "open-loop.md").read_text()
+    assert table.startswith("1 of 2 runs finished (— : not yet; the same command continues the sweep).")
+    assert "| EARLY-LSTM | 0.003 | none | yes | 1 |" in table
+    assert "| RGB-LSTM | — | — | — | 0 | — | — | 9.57 ± 2.37 | 2 | — |" in table  # paper rank of 2
+    assert json.loads((tmp_path / "sweep" / "open-loop.json").read_text())["expected_runs"] == 2
+
+
 def test_sweep_cells_run_as_ray_tasks(tiny_dataset, tmp_path):
     pytest.importorskip("ray")
     from edge.train.sweep import main

@@ -111,17 +111,31 @@ def summarize(rows: list[dict]) -> dict[str, dict]:
     return table
 
 
-def markdown(table: dict[str, dict], note: str = "") -> str:
-    lines = [
+def markdown(table: dict[str, dict], note: str = "", archs=None, finished=None, expected=None) -> str:
+    """The table; with `archs`, a row for each of them (— where none of its runs has finished),
+    and with `expected`, how many of the runs have finished. Ranks are among the architectures
+    shown: ours among those with results, the paper's among all of them."""
+    archs = list(archs or table)
+    lines = []
+    if expected is not None and finished is not None and finished < expected:
+        lines += [
+            f"{finished} of {expected} runs finished (— : not yet; the same command continues the sweep).",
+            "",
+        ]
+    lines += [
         "| model | lr | normalization | padded | seeds | test MSE ×10⁻³ (ours) | rank | paper | paper rank "
         "| epochs |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     ours = sorted(table, key=lambda a: table[a]["test_mse_e3_mean"])
-    paper = sorted(table, key=lambda a: PAPER_OPEN_LOOP[a][0])
-    for architecture in table:
-        row = table[architecture]
+    paper = sorted(archs, key=lambda a: PAPER_OPEN_LOOP[a][0])
+    for architecture in archs:
         mean, std = PAPER_OPEN_LOOP[architecture]
+        if architecture not in table:
+            lines.append(f"| {architecture.upper()} | — | — | — | 0 | — | — | {mean:.2f} ± {std:.2f} | "
+                         f"{paper.index(architecture) + 1} | — |")  # fmt: skip
+            continue
+        row = table[architecture]
         lines.append(
             f"| {architecture.upper()} | {row['learning_rate']:g} | {row.get('normalization', 'none')} | "
             f"{'yes' if row.get('padded') else 'no'} | {len(row['seeds'])} | "
@@ -155,12 +169,20 @@ def grid(
     ]
 
 
-def run_grid(dataset: str, out: Path, cells: list[TrainSettings], ray_address: str | None) -> list[dict]:
+def run_grid(
+    dataset: str, out: Path, cells: list[TrainSettings], ray_address: str | None, on_row=lambda rows: None
+) -> list[dict]:
+    """Every cell's row; `on_row(rows so far)` after each finished cell (the table of what has
+    finished is written then, so an interrupted sweep has its table)."""
     out.mkdir(parents=True, exist_ok=True)
+    rows: list[dict] = []
     if ray_address is None:
         from tqdm import tqdm
 
-        return [run_cell(dataset, str(out), cell) for cell in tqdm(cells, desc="sweep", unit="run")]
+        for cell in tqdm(cells, desc="sweep", unit="run"):
+            rows.append(run_cell(dataset, str(out), cell))
+            on_row(rows)
+        return rows
     try:
         import ray
     except ImportError:
@@ -173,7 +195,12 @@ def run_grid(dataset: str, out: Path, cells: list[TrainSettings], ray_address: s
         # One CPU per run (each trains with torch's own threads), a GPU where the cluster has one.
         gpus = 1 if ray.cluster_resources().get("GPU", 0) >= 1 else 0
         remote = ray.remote(num_cpus=1, num_gpus=gpus)(run_cell)
-        return ray.get([remote.remote(dataset, str(out.resolve()), cell) for cell in cells])
+        pending = [remote.remote(dataset, str(out.resolve()), cell) for cell in cells]
+        while pending:
+            finished, pending = ray.wait(pending, num_returns=1)
+            rows.append(ray.get(finished[0]))
+            on_row(rows)
+        return rows
     finally:
         ray.shutdown()
 
@@ -217,16 +244,22 @@ def main(argv: list[str] | None = None) -> int:
         paddings,
         args.split_per_seed or args.paper_protocol,
     )
+
+    def save(rows: list[dict]) -> str:
+        table = summarize(rows)
+        (args.out / "open-loop.json").write_text(
+            json.dumps({"table": table, "runs": rows, "expected_runs": len(cells)}, indent=2)
+        )
+        text = markdown(table, args.note, args.archs, len(rows), len(cells))
+        (args.out / "open-loop.md").write_text(text)
+        return text
+
     try:
-        rows = run_grid(str(args.dataset), args.out, cells, args.ray)
+        rows = run_grid(str(args.dataset), args.out, cells, args.ray, save)
     except TrainingError as error:
         print(f"edge-sweep: error: {error}", file=sys.stderr)
         return 2
-    table = summarize(rows)
-    (args.out / "open-loop.json").write_text(json.dumps({"table": table, "runs": rows}, indent=2))
-    text = markdown(table, args.note)
-    (args.out / "open-loop.md").write_text(text)
-    print(text)
+    print(save(rows))
     return 0
 
 
