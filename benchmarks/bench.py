@@ -32,6 +32,7 @@ from edge.models import ARCHITECTURES
 from edge.preprocess import frame_feeds
 from edge.synthetic_frames import synthetic_frames
 from runtime.config import ModelSettings, load_config
+from runtime.frames import Frameset
 from runtime.inference import OnnxPolicy, session_options
 from runtime.loop import DriveLoop, StopRequest
 from runtime.synthetic_camera import SyntheticCamera
@@ -222,18 +223,17 @@ def _steady(times: list[float]) -> list[float]:
 
 
 def default_session_baseline(model: Path, steps: int) -> list[float]:
-    """Our ONNX file with onnxruntime's default session options (ms per step)."""
-    session = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"])
-    policy = OnnxPolicy(model)
-    feeds = {spec.input: np.zeros(spec.shape, np.float32) for spec in policy.metadata.state}
-    names = {spec.name for spec in policy.metadata.inputs}
-    frames = list(synthetic_frames(SPEC, 8, seed=4))
+    """The policy's step (feeds, one session call, the state carried) on our ONNX file with
+    onnxruntime's default session options (ms per step): the loop's `infer`, like for like."""
+    policy = OnnxPolicy(model, options=ort.SessionOptions())
+    framesets = [
+        Frameset.of(rgb, depth if policy.uses_depth else None, index, 0.0)
+        for index, (rgb, depth) in enumerate(synthetic_frames(SPEC, 8, seed=4))
+    ]
     times = []
     for index in range(steps):
-        rgb, depth = frames[index % len(frames)]
-        feeds.update(frame_feeds(rgb, depth if policy.uses_depth else None, names))
         start = time.perf_counter()
-        session.run(None, feeds)
+        policy.step(framesets[index % len(framesets)])
         times.append((time.perf_counter() - start) * 1e3)
     return _steady(times)
 

@@ -13,14 +13,15 @@ from runtime.config import ModelSettings
 
 
 def markdown(records: list[dict], cpu: str) -> str:
+    cores = len(records[0].get("cores") or os.sched_getaffinity(0))  # where it was measured
     lines = [
-        f"Loop latency on {cpu}, {len(os.sched_getaffinity(0))} cores, mocked camera and VESC "
+        f"Loop latency on {cpu}, {cores} cores, mocked camera and VESC "
         "(ms; `preprocess` = the preprocessing graph alone, once per filter and session options; "
         "`infer` = preprocessing + inference in one onnxruntime call; `e2e` = frameset ready "
         "→ command bytes written; `frame→cmd` = frameset handed to librealsense → bytes written).",
         "",
         "| model | setting | MMAC (int8) | preprocess p50 | infer p50 | e2e p50 | e2e p99 | e2e max "
-        "| fps (unthrottled) | GOP/s | paper-style p50 | × paper | ORT default p50 | × default "
+        "| fps (unthrottled) | GOP/s | paper-style p50 | × paper (e2e) | ORT default p50 | × default (infer) "
         "| drops @30 | drops @60 | frame→cmd p50 / p99 @30 |",
         "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
@@ -38,10 +39,12 @@ def markdown(records: list[dict], cpu: str) -> str:
             f"{loop['fps']:.0f}",
             f"{2 * r['macs'] / (loop['infer_ms']['p50'] * 1e6):.1f}",
         ]
-        for key in ("paper", "ort_default"):
+        # The paper's way is a whole step (resize + torch), set against e2e; onnxruntime's
+        # defaults run the same file in one session call, set against our `infer` (like for like).
+        for key, ours in (("paper", loop["total_ms"]["p50"]), ("ort_default", loop["infer_ms"]["p50"])):
             if key in r:
                 baseline = r[key]["step_ms"]["p50"]
-                cells += [f"{baseline:.2f}", f"{baseline / loop['total_ms']['p50']:.2f}"]
+                cells += [f"{baseline:.2f}", f"{baseline / ours:.2f}"]
             else:
                 cells += ["", ""]
         for key in ("paced_30", "paced_60"):
