@@ -144,6 +144,27 @@ def test_an_interrupted_sweep_has_the_table_of_what_finished(tiny_dataset, tmp_p
     assert json.loads((tmp_path / "sweep" / "open-loop.json").read_text())["expected_runs"] == 2
 
 
+def test_a_sweep_continues_from_its_published_table_where_its_runs_are_gone(tiny_dataset, tmp_path):
+    import shutil
+
+    from edge.train.sweep import main
+
+    published = tmp_path / "results"
+    argv = [str(tiny_dataset), "--out", str(tmp_path / "sweep"), "--seeds", "0", "--padded", "--epochs", "1"]
+    argv += ["--lrs", "3e-3", "--max-val-windows", "2", "--publish", str(published)]
+    assert main([*argv, "--archs", "early-lstm"]) == 0
+    shutil.rmtree(tmp_path / "sweep")  # another machine: only the published table is there
+    assert main([*argv, "--archs", "early-lstm", "rgb-lstm"]) == 0
+    assert not (tmp_path / "sweep" / "early-lstm-lr0.003-s0-padded").exists()  # not trained again
+    runs = json.loads((published / "open-loop.json").read_text())["runs"]
+    assert [run["architecture"] for run in runs] == ["early-lstm", "rgb-lstm"]
+    assert all(run["max_val_windows"] == 2 for run in runs)
+    # Other settings are other cells: a published run of a different budget is not kept.
+    shutil.rmtree(tmp_path / "sweep")
+    assert main([*argv[:-4], "--archs", "early-lstm", "--publish", str(published)]) == 0
+    assert (tmp_path / "sweep" / "early-lstm-lr0.003-s0-padded").exists()
+
+
 def test_sweep_cells_run_as_ray_tasks(tiny_dataset, tmp_path):
     pytest.importorskip("ray")
     from edge.train.sweep import main
@@ -249,3 +270,14 @@ def test_the_authors_fidelity_trains_with_their_defaults_in_order_and_tests_the_
     assert final.facts["epoch"] == result.epochs_run and final.facts["test_loss"] == pytest.approx(
         result.test_loss
     )
+
+
+def test_validation_on_a_subset_takes_the_same_evenly_spread_windows_every_time():
+    import torch
+
+    from edge.train.trainer import _validation_loader
+
+    windows = list(range(100))
+    loader = _validation_loader(windows, TrainSettings(max_val_windows=5), torch.device("cpu"))
+    assert list(loader.dataset) == [0, 25, 50, 74, 99]
+    assert len(_validation_loader(windows, TrainSettings(), torch.device("cpu")).dataset) == 100

@@ -49,6 +49,9 @@ def add_training_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--max-train-windows", type=int, default=None, help="train on a random subset per epoch (quick runs)"
     )
+    parser.add_argument(
+        "--max-val-windows", type=int, default=None, help="validate on a fixed, evenly spread subset"
+    )
 
 
 def settings_from(

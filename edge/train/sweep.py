@@ -169,13 +169,37 @@ def grid(
     ]
 
 
+def finished_rows(table_file: Path, cells: list[TrainSettings]) -> list[dict]:
+    """The rows of `table_file` (an open-loop.json) that are cells of this sweep, trained with
+    the same settings: kept, not trained again, even where their run directories are gone (a
+    sweep continued on another machine from its published table)."""
+    if not table_file.is_file():
+        return []
+    wanted = {cell_name(cell): asdict(cell) for cell in cells}
+    rows = json.loads(table_file.read_text())["runs"]
+    return [
+        row
+        for row in rows
+        if (settings := wanted.get(Path(row["run"]).name)) is not None
+        and all(row.get(key) == value for key, value in settings.items() if key != "device")
+    ]
+
+
 def run_grid(
-    dataset: str, out: Path, cells: list[TrainSettings], ray_address: str | None, on_row=lambda rows: None
+    dataset: str,
+    out: Path,
+    cells: list[TrainSettings],
+    ray_address: str | None,
+    on_row=lambda rows: None,
+    kept: list[dict] = (),
 ) -> list[dict]:
-    """Every cell's row; `on_row(rows so far)` after each finished cell (the table of what has
-    finished is written then, so an interrupted sweep has its table)."""
+    """Every cell's row (`kept` rows stand for their cells); `on_row(rows so far)` after each
+    finished cell (the table of what has finished is written then, so an interrupted sweep has
+    its table)."""
     out.mkdir(parents=True, exist_ok=True)
-    rows: list[dict] = []
+    rows: list[dict] = list(kept)
+    done = {Path(row["run"]).name for row in rows}
+    cells = [cell for cell in cells if cell_name(cell) not in done]
     if ray_address is None:
         from tqdm import tqdm
 
@@ -205,8 +229,8 @@ def run_grid(
         ray.shutdown()
 
 
-def main(argv: list[str] | None = None) -> int:
-    from edge.train.__main__ import add_training_options, settings_from
+def _parser() -> argparse.ArgumentParser:
+    from edge.train.__main__ import add_training_options
 
     parser = argparse.ArgumentParser(prog="edge-sweep", description=__doc__.splitlines()[0])
     parser.add_argument("dataset", type=Path)
@@ -228,8 +252,19 @@ def main(argv: list[str] | None = None) -> int:
         "--ray", metavar="ADDRESS", help="run the cells as Ray tasks (auto | local | host:port)"
     )
     parser.add_argument("--note", default="", help="a line under the table (e.g. the data it was trained on)")
+    parser.add_argument(
+        "--publish",
+        type=Path,
+        help="also write the table here after every run, and keep the runs already in its open-loop.json",
+    )
     add_training_options(parser)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from edge.train.__main__ import settings_from
+
+    args = _parser().parse_args(argv)
     base = settings_from(args, args.archs[0], args.seeds[0], args.lrs[0])
     rates, normalizations = args.lrs, args.normalizations or [base.normalization]
     paddings = [padding == "same" for padding in args.paddings] if args.paddings else [base.padded]
@@ -245,17 +280,25 @@ def main(argv: list[str] | None = None) -> int:
         args.split_per_seed or args.paper_protocol,
     )
 
+    places = [args.out] + ([args.publish] if args.publish else [])
+    kept = {
+        Path(row["run"]).name: row
+        for place in places
+        for row in finished_rows(place / "open-loop.json", cells)
+    }
+
     def save(rows: list[dict]) -> str:
         table = summarize(rows)
-        (args.out / "open-loop.json").write_text(
-            json.dumps({"table": table, "runs": rows, "expected_runs": len(cells)}, indent=2)
-        )
         text = markdown(table, args.note, args.archs, len(rows), len(cells))
-        (args.out / "open-loop.md").write_text(text)
+        for place in places:
+            place.mkdir(parents=True, exist_ok=True)
+            data = {"table": table, "runs": rows, "expected_runs": len(cells)}
+            (place / "open-loop.json").write_text(json.dumps(data, indent=2))
+            (place / "open-loop.md").write_text(text)
         return text
 
     try:
-        rows = run_grid(str(args.dataset), args.out, cells, args.ray, save)
+        rows = run_grid(str(args.dataset), args.out, cells, args.ray, save, list(kept.values()))
     except TrainingError as error:
         print(f"edge-sweep: error: {error}", file=sys.stderr)
         return 2

@@ -60,6 +60,9 @@ class TrainSettings:
     sequence: int = 16
     device: str = "auto"  # auto: cuda when available, else cpu
     max_train_windows: int | None = None  # a random subset per epoch (quick runs); None: all
+    # Validation on a fixed, evenly spread subset of the validation windows (the same every
+    # epoch, so epochs compare); None: all. The test always takes every test window.
+    max_val_windows: int | None = None
 
 
 @dataclass
@@ -291,6 +294,15 @@ def _model_to_train(config, settings: TrainSettings, device) -> torch.nn.Module:
     return model.to(memory_format=torch.channels_last)
 
 
+def _validation_loader(val_set, settings: TrainSettings, device) -> torch.utils.data.DataLoader:
+    """Every validation window, or `max_val_windows` of them evenly spread (the same each epoch)."""
+    if settings.max_val_windows and len(val_set) > settings.max_val_windows:
+        spread = np.linspace(0, len(val_set) - 1, settings.max_val_windows).round().astype(int)
+        val_set = torch.utils.data.Subset(val_set, sorted(set(spread.tolist())))
+    pin = device.type == "cuda"
+    return torch.utils.data.DataLoader(val_set, batch_size=settings.batch_size, pin_memory=pin)
+
+
 def train(
     dataset: str | Path,
     run_dir: str | Path,
@@ -325,9 +337,7 @@ def train(
     for name, part in (("training", train_set), ("validation", val_set)):
         if len(part) == 0:
             raise TrainingError(f"{dataset}: no {settings.sequence}-frame window in the {name} recordings")
-    val_loader = torch.utils.data.DataLoader(
-        val_set, batch_size=settings.batch_size, pin_memory=device.type == "cuda"
-    )
+    val_loader = _validation_loader(val_set, settings, device)
 
     facts = {
         "frame_spec": frame_spec,
