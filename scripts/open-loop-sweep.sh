@@ -6,7 +6,7 @@
 # split (the paper's), batch 20, early stop after 3 epochs without a better validation loss (the
 # paper's), at most 6 epochs of 200 random 16-frame windows, validation on 200 windows spread
 # evenly over the validation recordings, the test on every test window. Two runs at a time, one
-# core each: about 6 minutes a run, ~3 hours for the 60.
+# core each: about 6 minutes a run, ~3 hours for the 60 (estimated from the cost of a training step).
 #
 # Resumable across machines: the table is published to results/analysis/sweep/ after every run,
 # and the runs in it are not trained again, even where their run directories are gone (a new
