@@ -27,12 +27,11 @@ from tqdm import tqdm
 
 import edge
 from benchmarks.report import markdown, plot, summary
-from benchmarks.settings import EDGE_RUN, SETTINGS, SPEC, Setting, with_dashboard
+from benchmarks.settings import EDGE_RUN, ORT_DEFAULTS, SETTINGS, SPEC, Setting, with_dashboard
 from edge.models import ARCHITECTURES
 from edge.preprocess import frame_feeds
 from edge.synthetic_frames import synthetic_frames
 from runtime.config import ModelSettings, load_config
-from runtime.frames import Frameset
 from runtime.inference import OnnxPolicy, session_options
 from runtime.loop import DriveLoop, StopRequest
 from runtime.synthetic_camera import SyntheticCamera
@@ -122,6 +121,8 @@ def run_loop(model: Path, steps: int, fps: float | None, setting: Setting = EDGE
     config = load_config(None, {**settings, "safety.require_arm": False})
     cores = sorted(os.sched_getaffinity(0))
     options = session_options(setting.threads, setting.spinning)
+    if setting.ort_defaults:
+        options = ort.SessionOptions()
     policy = OnnxPolicy(model, options=pin_workers(options, cores) if setting.pinned else options)
     steps += WARMUP_STEPS
     telemetry = Telemetry(capacity=max(steps, 256))
@@ -220,22 +221,6 @@ def paper_baseline(architecture: str, steps: int) -> list[float]:
 def _steady(times: list[float]) -> list[float]:
     """The times without the first few calls: a session's first calls are slower."""
     return times[min(WARMUP_STEPS, len(times) // 10) :]
-
-
-def default_session_baseline(model: Path, steps: int) -> list[float]:
-    """The policy's step (feeds, one session call, the state carried) on our ONNX file with
-    onnxruntime's default session options (ms per step): the loop's `infer`, like for like."""
-    policy = OnnxPolicy(model, options=ort.SessionOptions())
-    framesets = [
-        Frameset.of(rgb, depth if policy.uses_depth else None, index, 0.0)
-        for index, (rgb, depth) in enumerate(synthetic_frames(SPEC, 8, seed=4))
-    ]
-    times = []
-    for index in range(steps):
-        start = time.perf_counter()
-        policy.step(framesets[index % len(framesets)])
-        times.append((time.perf_counter() - start) * 1e3)
-    return _steady(times)
 
 
 def preprocess_alone(uses_depth: bool, steps: int, setting: Setting = EDGE_RUN) -> list[float]:
@@ -382,7 +367,7 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> t
         for setting in settings:
             chunks[setting.name].append(run_loop(models[setting.name], steps, None, setting))
         paper += paper_baseline(architecture, baseline_steps)
-        default += default_session_baseline(path, baseline_steps)
+        default.append(run_loop(path, steps, None, ORT_DEFAULTS))
         for key in preprocess:
             preprocess[key] += preprocess_alone(uses_depth, steps, first[key])
         constant += constant_job(steps, settings[0])
@@ -407,7 +392,7 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> t
             record["preprocess"] = {"step_ms": percentiles(preprocess[alone(setting)])}
         records.append(record)
     records[0]["paper"] = {"step_ms": percentiles(paper)}
-    records[0]["ort_default"] = {"step_ms": percentiles(default)}
+    records[0]["ort_default"] = {"step_ms": loop_record(default)["total_ms"]}  # e2e, in the same loop
     records[0]["constant_job"] = {"step_ms": percentiles(constant)}
     return records, np.concatenate([chunk["rows"]["total_ms"] for chunk in chunks[settings[0].name]])
 

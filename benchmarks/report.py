@@ -21,7 +21,7 @@ def markdown(records: list[dict], cpu: str) -> str:
         "→ command bytes written; `frame→cmd` = frameset handed to librealsense → bytes written).",
         "",
         "| model | setting | MMAC (int8) | preprocess p50 | infer p50 | e2e p50 | e2e p99 | e2e max "
-        "| fps (unthrottled) | GOP/s | paper-style p50 | × paper (e2e) | ORT default p50 | × default (infer) "
+        "| fps (unthrottled) | GOP/s | paper-style p50 | × paper | ORT defaults e2e p50 | × ORT defaults "
         "| drops @30 | drops @60 | frame→cmd p50 / p99 @30 |",
         "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
@@ -39,12 +39,12 @@ def markdown(records: list[dict], cpu: str) -> str:
             f"{loop['fps']:.0f}",
             f"{2 * r['macs'] / (loop['infer_ms']['p50'] * 1e6):.1f}",
         ]
-        # The paper's way is a whole step (resize + torch), set against e2e; onnxruntime's
-        # defaults run the same file in one session call, set against our `infer` (like for like).
-        for key, ours in (("paper", loop["total_ms"]["p50"]), ("ort_default", loop["infer_ms"]["p50"])):
+        # Both against our e2e: the paper's way is a whole step (resize + torch eager), and
+        # onnxruntime's defaults are the same loop on its own session options.
+        for key in ("paper", "ort_default"):
             if key in r:
                 baseline = r[key]["step_ms"]["p50"]
-                cells += [f"{baseline:.2f}", f"{baseline / ours:.2f}"]
+                cells += [f"{baseline:.2f}", f"{baseline / loop['total_ms']['p50']:.2f}"]
             else:
                 cells += ["", ""]
         for key in ("paced_30", "paced_60"):

@@ -29,6 +29,12 @@ class Setting:
     pinned: bool = False  # onnxruntime's worker on the second core, the loop thread on the first
     aligned: bool = False  # librealsense aligns depth to color in the paced runs, as on the car
     filter: str = SPEC.filter  # the model's antialiasing filter (edge.preprocess.FILTERS)
+    ort_defaults: bool = False  # onnxruntime's own session options (threads, spinning) instead
+
+
+# The baseline every model's first setting is set against: the same loop on onnxruntime's
+# default session options (its thread count and spinning), like for like.
+ORT_DEFAULTS = Setting("onnxruntime's default session options", ort_defaults=True)
 
 
 EDGE_RUN = Setting(setting_name(ModelSettings.threads, False) + " (edge-run)")  # first unless --setting
