@@ -289,7 +289,7 @@ def test_the_car_is_tracked_in_an_overhead_video_where_the_true_path_is_known(tm
 
 def test_a_study_extended_by_a_model_keeps_the_rows_of_the_models_studied_before(tmp_path, monkeypatch):
     """The models of an earlier sitting need not be at hand: their rows, figures and columns stay
-    in the report, and only the new model is driven."""
+    in the report, and only the new model is driven (again only if its weights changed)."""
     import dataclasses
 
     import edge.analysis.study as study_module
@@ -308,9 +308,11 @@ def test_a_study_extended_by_a_model_keeps_the_rows_of_the_models_studied_before
 
     def drive(onnx, name, condition, where, laps, duty, overrides, out):
         driven.append((name, condition))
+        (out / "new-clean.png").write_bytes(b"png")
         return Run(name, condition, "test-hall", 1.0, True, 0.3, [], 0.02, 4.0, 6.0, "new-clean.png", laps)
 
     monkeypatch.setattr(study_module, "study_models", lambda checkpoints, out, _: [("new", out / "new.onnx")])
+    monkeypatch.setattr(study_module, "weights_sha", lambda path: f"sha of {path.name}")
     monkeypatch.setattr(study_module, "attention_figure", lambda checkpoint, out: out / "attention-new.png")
     monkeypatch.setattr(study_module, "drive_row", drive)
     clean = [condition for condition in study_module.CONDITIONS if condition[0] == "clean"]
@@ -321,6 +323,17 @@ def test_a_study_extended_by_a_model_keeps_the_rows_of_the_models_studied_before
     assert rows == {("old", "clean"), ("new", "clean"), ("tinylidarnet", "clean")}
     report = (out / "report.md").read_text()
     assert "3 of 3 drives finished" in report and "(attention-old.png)" in report
+    # Continued with the same weights: nothing is driven again; with other weights, the new
+    # model's rows are driven again and the others' kept.
+    study_module.run_study([tmp_path / "new.pt"], out, laps=5.0, conditions=clean)
+    assert driven == [("new", "clean")]
+    monkeypatch.setattr(study_module, "weights_sha", lambda path: "retrained, other weights")
+    study_module.run_study([tmp_path / "new.pt"], out, laps=5.0, conditions=clean)
+    assert driven == [("new", "clean")] * 2
+    rows = json.loads((out / "study.json").read_text())
+    assert {row["model"]: row["weights"] for row in rows} == {
+        "old": None, "new": "retrained, other weights", "tinylidarnet": None
+    }  # fmt: skip
 
 
 def test_a_signal_to_the_study_ends_it_instead_of_counting_as_a_result(tmp_path, monkeypatch):

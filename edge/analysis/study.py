@@ -165,10 +165,13 @@ def run_study(
     `<name>-int8`."""
     out = out.resolve()  # Ray workers start elsewhere
     out.mkdir(parents=True, exist_ok=True)
-    done = finished_runs(out, laps)
+    models = study_models(checkpoints, out, int8_calibration)
+    weights = {name: weights_sha(path) for name, path in models}
+    if lidar is not None:
+        weights["tinylidarnet"] = weights_sha(lidar)
+    done = finished_runs(out, laps, weights)
     runs: list[Run] = []
     figures: list[Path] = []
-    models = study_models(checkpoints, out, int8_calibration)
     names_of_conditions = [c for c, _, _ in conditions]
     # Models studied before and not given now keep their rows and figures: a study is extended
     # model by model (the models of a previous sitting need not be at hand again).
@@ -205,6 +208,7 @@ def run_study(
     expected = len(runs) + len(jobs) + sum(("tinylidarnet", c) not in done for c, _ in lidar_drives)
     save()  # the report of the runs kept, before the first drive
     for run in _drive_all(jobs, ray_address):
+        run.weights = weights[run.model]
         runs.append(run)
         save()
     for checkpoint in checkpoints:
@@ -212,22 +216,42 @@ def run_study(
     for condition, track in lidar_drives:
         if ("tinylidarnet", condition) not in done:
             runs.append(drive_lidar_row(lidar, condition, track, laps, duty or TRAINING_DUTY, out))
+            runs[-1].weights = weights["tinylidarnet"]
             save()
     save()
     curve = drops_curve(runs, out)
     return write_report(out, runs, names, names_of_conditions, laps, figures, expected, curve)
 
 
-def finished_runs(out: Path, laps: float) -> dict[tuple[str, str], Run]:
+def finished_runs(out: Path, laps: float, weights: dict | None = None) -> dict[tuple[str, str], Run]:
     """Runs already in the study (same model, condition and laps, its crash map there), by
     (model, condition): kept, not driven again, so a study can be interrupted, or extended by
-    more models, and rerun."""
+    more models, and rerun. A model in `weights` (name: `weights_sha`) keeps only the rows
+    driven with those very weights: one trained again is driven again unless it came out the
+    same."""
     done = {}
+    weights = weights or {}
     if (out / "study.json").is_file():
         for row in json.loads((out / "study.json").read_text()):
-            if row.get("laps_target") == laps and (out / row["plot"]).exists():
+            same = row["model"] not in weights or row.get("weights") == weights[row["model"]]
+            if row.get("laps_target") == laps and (out / row["plot"]).exists() and same:
                 done[(row["model"], row["condition"])] = Run(**row)
     return done
+
+
+def weights_sha(onnx_path: Path) -> str:
+    """sha256 of a model's weights (its ONNX initializers, by name): the same for two exports
+    of the same weights, whatever else the files say."""
+    import hashlib
+
+    import onnx
+    from onnx import numpy_helper
+
+    digest = hashlib.sha256()
+    for tensor in sorted(onnx.load(str(onnx_path)).graph.initializer, key=lambda t: t.name):
+        digest.update(tensor.name.encode())
+        digest.update(numpy_helper.to_array(tensor).tobytes())
+    return digest.hexdigest()
 
 
 def study_models(checkpoints: list[Path], out: Path, int8_calibration=None) -> list[tuple[str, Path]]:

@@ -28,6 +28,9 @@ class Run:
     unarmed_steps: int | None = None
     stalls: int | None = None
     wall_s: float | None = None  # what the drive took on this machine (rendering included)
+    # The driven model's weights (sha256 of its ONNX initializers): a study continued with a
+    # model trained again keeps this row only if the weights came out the same.
+    weights: str | None = None
 
 
 def write_report(out: Path, runs, names, conditions, laps: float, figures, expected: int, curve=None) -> Path:
