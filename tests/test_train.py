@@ -142,6 +142,11 @@ def test_an_interrupted_sweep_has_the_table_of_what_finished(tiny_dataset, tmp_p
     assert "| EARLY-LSTM | 0.003 | none | yes | 1 |" in table
     assert "| RGB-LSTM | — | — | — | 0 | — | — | 9.57 ± 2.37 | 2 | — |" in table  # paper rank of 2
     assert json.loads((tmp_path / "sweep" / "open-loop.json").read_text())["expected_runs"] == 2
+    # A run stopped before its first epoch ended (a directory without last.pt) starts afresh.
+    (tmp_path / "sweep" / "rgb-lstm-lr0.003-s0-padded" / "tensorboard").mkdir(parents=True)
+    monkeypatch.setattr(sweep, "run_cell", real)
+    assert sweep.main(argv) == 0
+    assert len(json.loads((tmp_path / "sweep" / "open-loop.json").read_text())["runs"]) == 2
 
 
 def test_a_sweep_continues_from_its_published_table_where_its_runs_are_gone(tiny_dataset, tmp_path):

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import statistics
 import sys
 from dataclasses import asdict, replace
@@ -72,6 +73,8 @@ def run_cell(dataset: str, out: str, settings: TrainSettings) -> dict:
         facts = {}
     if "test_loss" not in facts:
         resume = (run_dir / "last.pt").exists()
+        if not resume and run_dir.exists():
+            shutil.rmtree(run_dir)  # stopped before its first epoch ended: nothing to resume
         train(dataset, run_dir, settings, resume=resume, progress=False)
         facts = load_checkpoint(best).facts
     history = json.loads((run_dir / "history.json").read_text())
