@@ -129,10 +129,16 @@ def test_a_write_timeout_discards_queued_commands_puts_the_stop_first_and_latche
         assert all(duty == 0 for duty in wire.duty_after_stop(timed_out_at))
 
 
+# The guard's own timer stays out of the next two (5 s): they are about what the Vesc does once
+# the guard's counter says it stopped the car, and a guard firing for real on a loaded machine
+# would throw away the very commands they count.
+IDLE_GUARD_MS = 5000
+
+
 def test_after_the_guard_stopped_the_car_no_command_moves_it(wire):
     import struct
 
-    with Vesc(wire.port, SteeringSettings(), SpeedSettings(duty=0.1), guard_stale_ms=100) as vesc:
+    with Vesc(wire.port, SteeringSettings(), SpeedSettings(duty=0.1), guard_stale_ms=IDLE_GUARD_MS) as vesc:
         vesc.allow_motion(vesc.stops)
         vesc.beat(driving=True)  # the guard hears that the car drives before it does
         assert vesc.guard.current.wait_heard_driving(2.0)  # (a loaded machine: more than drive()'s 5 ms)
@@ -144,7 +150,8 @@ def test_after_the_guard_stopped_the_car_no_command_moves_it(wire):
         assert vesc.drive(0.0, moving=True).duty == 0.0
         assert vesc.last_stop_reason == "the guard stopped the car: edge-run was frozen"
         assert not vesc.allow_motion(vesc.stops - 1) and vesc.drive(0.0, moving=True).duty == 0.0
-    assert wire.wait_for(lambda w: len(w.duty_after(fired_at)) >= 3, 2.0)
+        # Read off the wire before leaving: at exit the guard discards what is still queued.
+        assert wire.wait_for(lambda w: len(w.duty_after(fired_at)) >= 2, 5.0)
     assert all(duty == 0 for duty in wire.duty_after(fired_at))  # not even one on its way out
 
 
@@ -153,7 +160,7 @@ def test_a_command_that_crossed_the_guards_stop_is_followed_by_a_stop(wire):
     after the guard's stop: it looks again once the bytes are out, and stops the car behind it."""
     import struct
 
-    with Vesc(wire.port, SteeringSettings(), SpeedSettings(duty=0.1), guard_stale_ms=100) as vesc:
+    with Vesc(wire.port, SteeringSettings(), SpeedSettings(duty=0.1), guard_stale_ms=IDLE_GUARD_MS) as vesc:
         vesc.allow_motion(vesc.stops)
         vesc.beat(driving=True)  # the guard hears that the car drives before it does
         assert vesc.guard.current.wait_heard_driving(2.0)  # (a loaded machine: more than drive()'s 5 ms)
@@ -297,7 +304,8 @@ def test_no_driving_command_reaches_the_wire_before_a_live_guard_heard_that_the_
         finally:
             os.kill(vesc.guard.current.process.pid, signal.SIGCONT)
         assert vesc.guard.current.wait_heard_driving(2.0) and vesc.drive(0.0, moving=True).duty == 0.1
-    assert wire.wait_for(lambda w: len(w.of("duty")) >= 4)
+        # Read off the wire before leaving: at exit the guard discards what is still queued.
+        assert wire.wait_for(lambda w: len(w.of("duty")) >= 4, 5.0)
     assert [duty for _, duty in wire.of("duty")][:3] == [0.0, 0.0, 0.0]
 
 
