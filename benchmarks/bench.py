@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
 import json
 import os
 import platform
@@ -27,9 +26,10 @@ from tqdm import tqdm
 
 import edge
 from benchmarks.report import markdown, plot, summary
-from benchmarks.settings import EDGE_RUN, ORT_DEFAULTS, SETTINGS, SPEC, Setting, with_dashboard
+from benchmarks.settings import EDGE_RUN, ORT_DEFAULTS, SETTINGS, SPEC, Setting, spec_of, with_dashboard
+from edge.camera import nominal_depth_to_color
 from edge.models import ARCHITECTURES
-from edge.preprocess import frame_feeds
+from edge.preprocess import FrameSpec, frame_feeds
 from edge.synthetic_frames import synthetic_frames
 from runtime.config import ModelSettings, load_config
 from runtime.inference import OnnxPolicy, session_options
@@ -64,15 +64,14 @@ def percentiles(values: np.ndarray) -> dict[str, float]:
 
 
 def export_models(
-    architectures, directory: Path, parity_steps: int, filter: str = SPEC.filter
+    architectures, directory: Path, parity_steps: int, spec: FrameSpec = SPEC
 ) -> dict[str, Path]:
     """Untrained, seeded models (latency does not depend on the weights), cached on disk."""
     from export.onnx_export import export_untrained
 
-    spec = dataclasses.replace(SPEC, filter=filter)
     return {
         architecture: export_untrained(architecture, directory, parity_steps, spec)
-        for architecture in tqdm(architectures, desc=f"export ({filter})", unit="model")
+        for architecture in tqdm(architectures, desc=f"export ({spec.filter})", unit="model")
     }
 
 
@@ -131,7 +130,7 @@ def run_loop(model: Path, steps: int, fps: float | None, setting: Setting = EDGE
     sent_at: dict[int, float] = {}
     halt = None
     if fps is None:
-        source = SyntheticCamera(SPEC, paced=False)
+        source = SyntheticCamera(spec_of(setting), paced=False)
     else:
         camera = SoftwareCamera(SPEC, fps=int(fps))
         source = RealSenseSource(
@@ -141,6 +140,8 @@ def run_loop(model: Path, steps: int, fps: float | None, setting: Setting = EDGE
         with contextlib.ExitStack() as stack:
             port = stack.enter_context(DrainedPort())
             stack.enter_context(source)
+            if policy.metadata.frame.aligns_in_graph:  # the camera's map, as edge-run takes it
+                policy.check_source(source.info)
             vesc = stack.enter_context(Vesc(port.port, config.steering, config.speed))
             if setting.dashboard:
                 about = {"model": model.name}
@@ -228,11 +229,14 @@ def preprocess_alone(uses_depth: bool, steps: int, setting: Setting = EDGE_RUN) 
     session options: its share of a step, measured rather than inferred (ms per call)."""
     from edge.preprocess_graph import build_preprocess_graph
 
-    spec = dataclasses.replace(SPEC, filter=setting.filter)
+    spec = spec_of(setting)
     graph = build_preprocess_graph(spec, uses_depth, planar=True).SerializeToString()
     session = ort.InferenceSession(graph, session_options(setting.threads, setting.spinning))
+    calibration = nominal_depth_to_color(spec.model_width, spec.model_height, spec.depth_units_m)
+    calibration = calibration if uses_depth and spec.aligns_in_graph else None
     frames = [
-        frame_feeds(rgb, depth if uses_depth else None) for rgb, depth in synthetic_frames(SPEC, 8, seed=4)
+        frame_feeds(rgb, depth if uses_depth else None, None, calibration)
+        for rgb, depth in synthetic_frames(SPEC, 8, seed=4)
     ]
     times = []
     for index in range(steps):
@@ -345,8 +349,8 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> t
     models, int8_errors = {}, {}
     for setting in settings:
         models[setting.name] = path
-        if setting.filter != metadata.frame.filter:
-            (models[setting.name],) = export_models([architecture], path.parent, 2, setting.filter).values()
+        if spec_of(setting) != metadata.frame:
+            (models[setting.name],) = export_models([architecture], path.parent, 2, spec_of(setting)).values()
         if setting.int8:
             models[setting.name], report = int8_variant(models[setting.name], 16)
             int8_errors[setting.name] = report.steering_max_abs_error_rad
@@ -356,7 +360,7 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> t
     # The preprocessing alone, once per filter and session options the settings use (with the
     # first setting that uses them), in the same turns.
     def alone(setting: Setting) -> tuple:
-        return setting.filter, setting.threads, setting.spinning
+        return spec_of(setting), setting.threads, setting.spinning
 
     first: dict[tuple, Setting] = {}
     for setting in settings:

@@ -21,9 +21,10 @@ COLOR_BASELINE_M = 0.015
 
 class SoftwareCamera:
     """A librealsense software_device shaped like a D435i: depth (Z16) and color (RGB8), the
-    color camera COLOR_BASELINE_M to the side, so that aligning depth to color has work to do."""
+    color camera COLOR_BASELINE_M to the side, so that aligning depth to color has work to do
+    (`rotation`, row-major [3, 3]: the color camera also turned by it; default none)."""
 
-    def __init__(self, spec: FrameSpec, fps: int = 30):
+    def __init__(self, spec: FrameSpec, fps: int = 30, rotation=None):
         self.spec, self.fps = spec, fps
         self.device = rs.software_device()
         self.device.register_info(rs.camera_info.name, "software D435i")
@@ -53,10 +54,9 @@ class SoftwareCamera:
             self.profiles[stream] = sensor.add_video_stream(video)
             self.sensors[stream] = sensor
         beside = rs.extrinsics()
-        beside.rotation, beside.translation = (
-            [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-            [COLOR_BASELINE_M, 0.0, 0.0],
-        )
+        rotation = np.eye(3) if rotation is None else np.asarray(rotation, np.float64)
+        beside.rotation = rotation.T.ravel().tolist()  # librealsense's is column-major
+        beside.translation = [COLOR_BASELINE_M, 0.0, 0.0]
         self.profiles[rs.stream.depth].register_extrinsics_to(self.profiles[rs.stream.color], beside)
         self.sensors[rs.stream.depth].add_read_only_option(rs.option.depth_units, spec.depth_units_m)
         self.device.create_matcher(rs.matchers.default)

@@ -29,6 +29,7 @@ class Setting:
     pinned: bool = False  # onnxruntime's worker on the second core, the loop thread on the first
     aligned: bool = False  # librealsense aligns depth to color in the paced runs, as on the car
     filter: str = SPEC.filter  # the model's antialiasing filter (edge.preprocess.FILTERS)
+    align_at: str = SPEC.depth_align_at  # "model": the model's graph aligns depth (ALIGN_AT)
     ort_defaults: bool = False  # onnxruntime's own session options (threads, spinning) instead
 
 
@@ -49,12 +50,20 @@ EXPLORE = [
     Setting(f"int8, {setting_name(ModelSettings.threads, False)}", int8=True),
     Setting(f"{setting_name(ModelSettings.threads, False)}, pinned", pinned=True),
     Setting(f"{setting_name(ModelSettings.threads, False)}, depth aligned to color", aligned=True),
+    Setting(
+        f"{setting_name(ModelSettings.threads, False)}, depth aligned at model resolution", align_at="model"
+    ),
     Setting(f"{setting_name(ModelSettings.threads, False)}, lanczos filter", filter="lanczos"),
     Setting(f"{setting_name(1, False)}, int8", 1, int8=True),
 ]
 
 
 SETTINGS = {setting.name: setting for setting in [EDGE_RUN, *EXPLORE]}
+
+
+def spec_of(setting: Setting) -> FrameSpec:
+    """The frames of the model a setting runs."""
+    return dataclasses.replace(SPEC, filter=setting.filter, depth_align_at=setting.align_at)
 
 
 DASHBOARD = " + dashboard, a browser polling"

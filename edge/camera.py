@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 
+import numpy as np
+
 
 @dataclass(frozen=True)
 class Intrinsics:
@@ -42,6 +44,10 @@ class Intrinsics:
         fy = (height / 2) / math.tan(math.radians(vfov_deg) / 2)
         return cls(width, height, fx, fy, (width - 1) / 2, (height - 1) / 2)
 
+    def matrix(self) -> np.ndarray:
+        """K, float64 [3, 3]."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
     def to_dict(self) -> dict:
         return asdict(self)
 
@@ -53,6 +59,43 @@ class Intrinsics:
             raise ValueError(f"intrinsics: missing key {missing}") from None
 
 
+def depth_to_color(
+    depth: Intrinsics, color: Intrinsics, rotation, translation_m, depth_units_m: float
+) -> np.ndarray:
+    """The map from a depth pixel to the color camera, float32 [3, 4] = [K_c R K_d⁻¹ | K_c t / units]:
+    a depth pixel (u, v) with depth z (the camera's units) lands at (a / c, b / c) in the color
+    image with depth c, where (a, b, c) = z · M (u, v, 1) + k. `depth` and `color` are the
+    intrinsics of the two images at the resolution the map works on (both at model resolution
+    for `edge.preprocess.align_depth`); `rotation` [3, 3] and `translation_m` [3] take a point
+    from the depth camera's frame to the color camera's (librealsense's extrinsics, row-major)."""
+    rotation = np.asarray(rotation, np.float64).reshape(3, 3)
+    translation = np.asarray(translation_m, np.float64).reshape(3)
+    if not (np.isfinite(rotation).all() and np.isfinite(translation).all()):
+        raise ValueError("extrinsics: rotation and translation must be finite")
+    if not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-4):
+        raise ValueError("extrinsics: the rotation is not orthonormal")
+    k_color = color.matrix()
+    m = k_color @ rotation @ np.linalg.inv(depth.matrix())
+    k = k_color @ translation / depth_units_m
+    return np.concatenate([m, k[:, None]], axis=1).astype(np.float32)
+
+
 # The D435i color camera at 848×480 from its nominal field of view (69°×42°): for examples,
 # tests and untrained models. Trained models take the intrinsics of their own camera.
 D435I_NOMINAL = Intrinsics.from_fov(848, 480, 69.0, 42.0)
+# The D435i's depth camera (the left imager, its nominal 87°×58°) and the color camera about
+# 15 mm beside it: a stand-in calibration for synthetic frames, parity checks and benchmarks of
+# models that align depth at model resolution. On the car the camera's own calibration is used.
+D435I_DEPTH_NOMINAL = Intrinsics.from_fov(848, 480, 87.0, 58.0)
+D435I_COLOR_BESIDE_DEPTH_M = (0.015, 0.0, 0.0)
+
+
+def nominal_depth_to_color(width: int, height: int, depth_units_m: float) -> np.ndarray:
+    """`depth_to_color` of the nominal D435i at a width × height resolution."""
+    return depth_to_color(
+        D435I_DEPTH_NOMINAL.scaled(width, height),
+        D435I_NOMINAL.scaled(width, height),
+        np.eye(3),
+        D435I_COLOR_BESIDE_DEPTH_M,
+        depth_units_m,
+    )

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from edge.camera import Intrinsics
 from edge.errors import EdgeError
-from edge.preprocess import FILTERS, FrameSpec
+from edge.preprocess import ALIGN_AT, FILTERS, FrameSpec
 
 METADATA_KEY = "edge"
 FORMAT = "edge-onnx"
@@ -121,6 +121,8 @@ class ModelMetadata:
         if "depth" in inputs:
             expected["depth"] = ((1, frame.raw_height, frame.raw_width), "uint16")
             expected["depth_bytes"] = ((1, frame.raw_height, 2 * frame.raw_width), "uint8")
+            if frame.aligns_in_graph:
+                expected["depth_to_color"] = ((3, 4), "float32")
         states = {state.input: state for state in self.state}
         for spec in self.inputs:
             shape, dtype = expected.get(spec.name) or (
@@ -128,7 +130,8 @@ class ModelMetadata:
             )
             if shape is None:
                 raise MetadataError(
-                    f"metadata inputs: {spec.name!r} is neither a camera frame (rgb, depth, depth_bytes) "
+                    f"metadata inputs: {spec.name!r} is neither a camera frame (rgb, depth, depth_bytes), "
+                    "the camera's depth_to_color (where the frame spec aligns depth at model resolution) "
                     "nor a state input; the car cannot feed it"
                 )
             if (spec.shape, spec.dtype) != (shape, dtype):
@@ -138,6 +141,11 @@ class ModelMetadata:
                 )
         if "rgb" not in inputs:
             raise MetadataError("metadata inputs: no rgb input")
+        if "depth" in inputs and frame.aligns_in_graph and "depth_to_color" not in inputs:
+            raise MetadataError(
+                "metadata inputs: the frame spec aligns depth at model resolution, "
+                "but there is no depth_to_color input"
+            )
         steering = outputs.get("steering")
         if steering is None or steering.dtype != "float32" or steering.shape != (1,):
             raise MetadataError("metadata outputs: no float32 [1] steering output")
@@ -268,6 +276,7 @@ def _frame(item) -> FrameSpec:
             depth_units_m=fields.number("depth_units_m", 1e-6, 1.0, default.depth_units_m),
             depth_aligned_to_color=fields.get("depth_aligned_to_color", bool, default.depth_aligned_to_color),
             filter=fields.choice("filter", FILTERS, default.filter),  # files from before the area filter
+            depth_align_at=fields.choice("depth_align_at", ALIGN_AT, default.depth_align_at),
         )
     except ValueError as error:
         raise MetadataError(f"metadata frame: {error}; re-export the model") from None

@@ -36,6 +36,13 @@ import numpy as np
 
 LANCZOS_LOBES = 3
 FILTERS = ("lanczos", "area")
+# Where depth is aligned to color: by the camera's driver at camera resolution (librealsense's
+# rs.align, before the graph) or by the graph at model resolution (`align_depth`).
+ALIGN_AT = ("camera", "model")
+# Aligned at model resolution, a depth pixel may span at most this many color cells (its
+# centre's neighbourhood fills the rest): the D435i's depth pixels at equal resolution are
+# 1.4 color pixels wide; `depth_pixel_span` measures a calibration.
+ALIGN_REACH = 2
 # The filter `edge-data build` gives a new dataset unless told (and so its models, the bundled
 # ones and edge-bench's headline): the one that is fast on every CPU class.
 DATASET_FILTER = "area"
@@ -75,10 +82,17 @@ class FrameSpec:
     depth_units_m: float = 0.001
     depth_aligned_to_color: bool = True
     filter: str = "lanczos"  # the antialiasing filter: one of FILTERS
+    depth_align_at: str = "camera"  # one of ALIGN_AT, where depth_aligned_to_color
 
     def __post_init__(self) -> None:
         if self.filter not in FILTERS:
             raise ValueError(f"filter: must be one of {', '.join(FILTERS)}, got {self.filter!r}")
+        if self.depth_align_at not in ALIGN_AT:
+            raise ValueError(
+                f"depth_align_at: must be one of {', '.join(ALIGN_AT)}, got {self.depth_align_at!r}"
+            )
+        if self.depth_align_at == "model" and not self.depth_aligned_to_color:
+            raise ValueError("depth_align_at: 'model' aligns depth to color; it needs depth_aligned_to_color")
         if self.filter == "area" and self.downscale > AREA_MAX_DOWNSCALE:
             raise ValueError(
                 f"filter: area is exact up to downscale {AREA_MAX_DOWNSCALE}, got {self.downscale}; "
@@ -93,6 +107,11 @@ class FrameSpec:
             )
         if not self.depth_units_m > 0:
             raise ValueError(f"depth_units_m: must be positive, got {self.depth_units_m}")
+
+    @property
+    def aligns_in_graph(self) -> bool:
+        """Whether the graph aligns depth (and takes the camera's `depth_to_color` map)."""
+        return self.depth_aligned_to_color and self.depth_align_at == "model"
 
     @property
     def model_width(self) -> int:
@@ -243,19 +262,90 @@ def downscale_depth(depth: np.ndarray, spec: FrameSpec) -> np.ndarray:
     return np.clip(out, 0, 65535).astype(np.uint16)
 
 
+def align_points(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """The pixel centres of an h × w image: u, v float32 [1, h·w]."""
+    v, u = np.meshgrid(np.arange(h, dtype=np.float32), np.arange(w, dtype=np.float32), indexing="ij")
+    return u.reshape(1, -1), v.reshape(1, -1)
+
+
+_LAST_UNIT = np.float32(65535.0)
+# What a depth pixel without data leaves where it lands: beyond any depth, below "nothing" (inf).
+_NO_DATA = np.float32(1e9)
+
+
+def align_depth(depth: np.ndarray, depth_to_color: np.ndarray) -> np.ndarray:
+    """uint16 depth [h, w] as the depth camera saw it → uint16 [h, w] in the color camera's
+    pixels, both at this resolution; `depth_to_color` is `edge.camera.depth_to_color` of the
+    two cameras' intrinsics at this resolution. The values stay the depth camera's, as
+    librealsense's rs.align leaves them (its z, the same units).
+
+    Each depth pixel lands on the color cell nearest to where its centre projects; where
+    several land on one cell the nearest surface wins (an occluded one stays hidden). A pixel
+    without data lands as if it were far (65535 units) and marks its cell "no data" unless a
+    surface lands there too. A cell that nothing lands on takes the nearest of its 8
+    neighbours: a depth pixel is up to ALIGN_REACH color cells wide (`depth_pixel_span`), so
+    its square reaches there; 0 (no data) where they hold none either (the shadow a near
+    object casts beside itself). This is rs.align at model resolution, with the nearest
+    surface kept and each pixel's square approximated by the neighbourhood. Every step is a
+    float32 elementwise operation, a min or a rounding in the graph's order, so the graph
+    gives these numbers exactly (`tests/test_preprocess_align.py`)."""
+    _check(depth, np.uint16, 2, "depth")
+    h, w = depth.shape
+    m = np.asarray(depth_to_color, np.float32)
+    if m.shape != (3, 4):
+        raise ValueError(f"depth_to_color: expected a [3, 4] map, got shape {m.shape}")
+    seen = depth.astype(np.float32).reshape(1, -1)
+    has_data = seen >= 1
+    z = np.where(has_data, seen, _LAST_UNIT)
+    u, v = align_points(h, w)
+    a, b, c = (((m[:, 0:1] * u + m[:, 1:2] * v) + m[:, 2:3]) * z) + m[:, 3:4]  # [pixel] each
+    col, row = np.rint(a / np.maximum(c, np.float32(1.0))), np.rint(b / np.maximum(c, np.float32(1.0)))
+    hit = (c >= 1) & (col >= 0) & (col <= np.float32(w - 1)) & (row >= 0) & (row <= np.float32(h - 1))
+    index = np.where(hit, row * np.float32(w) + col, np.float32(h * w)).astype(np.int64)
+    landed = np.full(h * w + 1, np.inf, np.float32)  # the last cell takes every miss
+    np.minimum.at(landed, index, np.where(has_data, seen, _NO_DATA)[0])
+    landed = landed[:-1].reshape(h, w)
+    around = np.pad(landed, 1, constant_values=np.inf)
+    neighbours = np.min([around[i : i + h, j : j + w] for i in range(3) for j in range(3)], axis=0)
+    out = np.where(np.isinf(landed), neighbours, landed)
+    # No data: the mark, or nothing (inf here; in the graph MaxPool's padding, the lowest
+    # float, negated).
+    return np.where(out > _LAST_UNIT, np.float32(0.0), out).astype(np.uint16)
+
+
+def depth_pixel_span(depth_to_color: np.ndarray, h: int, w: int) -> float:
+    """The most color cells one depth pixel spans, along either axis, anywhere in an h × w
+    image (at a far depth, where the translation no longer matters): `align_depth` leaves no
+    holes while it is below ALIGN_REACH."""
+    m = np.asarray(depth_to_color, np.float64)
+    u, v = (p.astype(np.float64) for p in align_points(h, w))
+    spans = []
+    for du, dv in ((0.5, 0.0), (0.0, 0.5)):
+        ends = [(m[:, 0:1] * (u + s * du) + m[:, 1:2] * (v + s * dv)) + m[:, 2:3] for s in (-1, 1)]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xy = [e[:2] / e[2:] for e in ends]
+        spans.append(np.nanmax(np.abs(xy[1] - xy[0])))
+    return float(max(spans))
+
+
 def depth_bytes(depth: np.ndarray) -> np.ndarray:
     """A Z16 depth frame [H, W] as its little-endian bytes [H, 2W] (a view when it can be)."""
     return np.ascontiguousarray(depth, dtype="<u2").view(np.uint8)
 
 
-def frame_feeds(rgb: np.ndarray, depth: np.ndarray | None, inputs=None) -> dict[str, np.ndarray]:
+def frame_feeds(
+    rgb: np.ndarray, depth: np.ndarray | None, inputs=None, depth_to_color: np.ndarray | None = None
+) -> dict[str, np.ndarray]:
     """The graph inputs for one frame pair, batch of one, without copies: `rgb`, and with
-    depth `depth` and `depth_bytes` (the same frame twice: ONNX has no bitcast). `inputs`
-    (names) keeps only those a graph declares, for files exported before `depth_bytes`."""
+    depth `depth` and `depth_bytes` (the same frame twice: ONNX has no bitcast), and the
+    camera's `depth_to_color` map where given. `inputs` (names) keeps only those a graph
+    declares, for files exported before `depth_bytes`."""
     feeds = {"rgb": rgb[None]}
     if depth is not None:
         feeds["depth"] = depth[None]
         feeds["depth_bytes"] = depth_bytes(depth)[None]
+    if depth_to_color is not None:
+        feeds["depth_to_color"] = np.asarray(depth_to_color, np.float32)
     return feeds if inputs is None else {name: value for name, value in feeds.items() if name in inputs}
 
 
@@ -267,9 +357,18 @@ def model_input(rgb_small: np.ndarray, depth_small: np.ndarray | None, depth_uni
     return np.concatenate(channels, axis=0)
 
 
-def preprocess(rgb: np.ndarray, depth: np.ndarray | None, spec: FrameSpec) -> np.ndarray:
-    """Raw frames → the float32 [C, h, w] model input, as the exported graph computes it."""
+def preprocess(
+    rgb: np.ndarray, depth: np.ndarray | None, spec: FrameSpec, depth_to_color: np.ndarray | None = None
+) -> np.ndarray:
+    """Raw frames → the float32 [C, h, w] model input, as the exported graph computes it
+    (`depth_to_color` where the spec aligns depth at model resolution)."""
     depth_small = None if depth is None else downscale_depth(depth, spec)
+    if depth_small is not None and spec.aligns_in_graph:
+        if depth_to_color is None:
+            raise ValueError(
+                "depth_to_color: this frame spec aligns depth at model resolution; pass the camera's map"
+            )
+        depth_small = align_depth(depth_small, depth_to_color)
     return model_input(downscale_rgb(rgb, spec), depth_small, spec.depth_units_m)
 
 

@@ -43,12 +43,22 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from edge.preprocess import DEPTH_VALID_WEIGHT, FrameSpec, IntegerFilter, frame_feeds, integer_filters
+from edge.preprocess import (
+    _NO_DATA,
+    DEPTH_VALID_WEIGHT,
+    FrameSpec,
+    IntegerFilter,
+    align_points,
+    frame_feeds,
+    integer_filters,
+)
 
 OPSET = 19
 PREFIX = "preprocess/"
 # The outputs, at model resolution; the exported step takes them as its frames.
 RGB_SMALL, DEPTH_SMALL = "rgb_small", "depth_small"
+# The camera's map from depth pixels to color pixels, an input where the graph aligns depth.
+DEPTH_TO_COLOR = "depth_to_color"
 
 
 class _Builder:
@@ -254,7 +264,7 @@ def _rgb_shape(spec: FrameSpec, planar: bool) -> list[int]:
     return [1, 3, h, w] if planar else [1, h, w, 3]
 
 
-def _depth(b: _Builder, spec: FrameSpec, filters: IntegerFilter) -> str:
+def _depth(b: _Builder, spec: FrameSpec, filters: IntegerFilter, output: str) -> str:
     height, width, (h, w) = spec.raw_height, spec.raw_width, (spec.model_height, spec.model_width)
     # Channel 0 of depth_bytes is the low byte, 1 the high byte (Z16 is little-endian); the
     # two are filtered apart, exactly, and added at model resolution.
@@ -271,7 +281,7 @@ def _depth(b: _Builder, spec: FrameSpec, filters: IntegerFilter) -> str:
     total = b.op("Add", [low, b.op("Mul", [high, b.const(np.float32(256.0))])])
     depth = _valid_mean(b, total, weight, filters.depth_valid_weight)
     depth = b.op("Clip", [depth, b.const(np.float32(0.0)), b.const(np.float32(65535.0))])
-    return b.op("Cast", [b.transpose(depth, [0, 2, 1])], DEPTH_SMALL, to=TensorProto.UINT16)
+    return b.op("Cast", [b.transpose(depth, [0, 2, 1])], output, to=TensorProto.UINT16)
 
 
 def _valid_mean(b: _Builder, total: str, weight: str, least_weight: float) -> str:
@@ -333,7 +343,7 @@ def _rgb_area(b: _Builder, spec: FrameSpec, planar: bool) -> str:
     return b.op("Transpose", [small], RGB_SMALL, perm=[0, 3, 1, 2]) if planar else small
 
 
-def _depth_area(b: _Builder, spec: FrameSpec) -> str:
+def _depth_area(b: _Builder, spec: FrameSpec, output: str) -> str:
     height, (h, w) = spec.raw_height, (spec.model_height, spec.model_width)
     # Pixels in pieces of q (the last axis of everything below): low + 256 · high, exact below
     # 2²⁴, is then a small matmul per piece (a matrix-vector product per pixel, or Split +
@@ -346,7 +356,39 @@ def _depth_area(b: _Builder, spec: FrameSpec) -> str:
     valid = b.op("Cast", [b.op("Cast", ["depth"], to=TensorProto.BOOL)], to=TensorProto.UINT8)
     weight = _box_sums(b, b.reshape(valid, [height, spec.raw_width]), spec, 1, [w // q, q])
     depth = _valid_mean(b, total, weight, DEPTH_VALID_WEIGHT * spec.downscale**2)
-    return b.op("Cast", [b.reshape(depth, [1, h, w])], DEPTH_SMALL, to=TensorProto.UINT16)
+    return b.op("Cast", [b.reshape(depth, [1, h, w])], output, to=TensorProto.UINT16)
+
+
+def _align(b: _Builder, depth: str, spec: FrameSpec) -> str:
+    """`edge.preprocess.align_depth` of uint16 `depth` [1, h, w], node for node in its order of
+    float32 operations: the nearest per cell kept by one ScatterElements (reduction min), the
+    cells none landed on from their neighbourhood by a MaxPool of the negated depth."""
+    h, w = spec.model_height, spec.model_width
+    n, f = h * w, lambda value: b.const(np.float32(value))  # noqa: E731
+    u, v = align_points(h, w)
+    seen = b.reshape(b.op("Cast", [depth], to=TensorProto.FLOAT), [1, n])
+    has_data = b.op("GreaterOrEqual", [seen, f(1.0)])
+    z = b.op("Where", [has_data, seen, f(65535.0)])
+    m0, m1, m2, m3 = b.op("Split", [DEPTH_TO_COLOR, b.const(np.ones(4, np.int64))], outputs=4, axis=1)
+    terms = b.op("Add", [b.op("Mul", [m0, b.const(u, "u")]), b.op("Mul", [m1, b.const(v, "v")])])
+    abc = b.op("Add", [b.op("Mul", [b.op("Add", [terms, m2]), z]), m3])  # [a b c, pixel]
+    a, bb, c = b.op("Split", [abc, b.const(np.ones(3, np.int64))], outputs=3, axis=0)
+    at = lambda x: b.op("Round", [b.op("Div", [x, b.op("Max", [c, f(1.0)])])])  # noqa: E731
+    col, row = at(a), at(bb)
+    hit = b.op("GreaterOrEqual", [c, f(1.0)])
+    for x, size in ((col, w), (row, h)):
+        inside = b.op("And", [b.op("GreaterOrEqual", [x, f(0.0)]), b.op("LessOrEqual", [x, f(size - 1)])])
+        hit = b.op("And", [hit, inside])
+    index = b.op("Where", [hit, b.op("Add", [b.op("Mul", [row, f(w)]), col]), f(n)])
+    index = b.reshape(b.op("Cast", [index], to=TensorProto.INT64), [-1])
+    values = b.reshape(b.op("Where", [has_data, seen, f(_NO_DATA)]), [-1])
+    far = b.const(np.full(n + 1, np.inf, np.float32), "far")  # the last cell takes every miss
+    landed = b.op("ScatterElements", [far, index, values], axis=0, reduction="min")
+    landed = b.reshape(b.slice(landed, 0, n, 0), [1, 1, h, w])
+    negated = b.op("MaxPool", [b.op("Neg", [landed])], kernel_shape=[3, 3], pads=[1, 1, 1, 1])
+    out = b.op("Where", [b.op("IsInf", [landed]), b.op("Neg", [negated]), landed])
+    out = b.op("Where", [b.op("Greater", [out, f(65535.0)]), f(0.0), out])
+    return b.op("Cast", [b.reshape(out, [1, h, w])], DEPTH_SMALL, to=TensorProto.UINT16)
 
 
 def build_preprocess_graph(
@@ -365,19 +407,25 @@ def build_preprocess_graph(
         inputs.append(helper.make_tensor_value_info("depth", TensorProto.UINT16, [1, height, width]))
         inputs.append(helper.make_tensor_value_info("depth_bytes", TensorProto.UINT8, [1, height, 2 * width]))
         outputs.append(helper.make_tensor_value_info(DEPTH_SMALL, TensorProto.UINT16, [1, h, w]))
+    aligns = with_depth and spec.aligns_in_graph
+    if aligns:
+        inputs.append(helper.make_tensor_value_info(DEPTH_TO_COLOR, TensorProto.FLOAT, [3, 4]))
+    depth = b.name("depth_unaligned") if aligns else DEPTH_SMALL
     if spec.downscale == 1:
         b.op("Transpose", ["rgb"], RGB_SMALL, perm=[0, 3, 1, 2] if planar else [0, 1, 2, 3])
         if with_depth:
-            b.op("Identity", ["depth"], DEPTH_SMALL)
+            b.op("Identity", ["depth"], depth)
     elif spec.filter == "area":
         _rgb_area(b, spec, planar)
         if with_depth:
-            _depth_area(b, spec)
+            _depth_area(b, spec, depth)
     else:
         filters = integer_filters(spec)
         _rgb(b, spec, filters, planar)
         if with_depth:
-            _depth(b, spec, filters)
+            _depth(b, spec, filters, depth)
+    if aligns:
+        _align(b, depth, spec)
     graph = helper.make_graph(b.nodes, "preprocess", inputs, outputs, b.initializers)
     return helper.make_model(graph, opset_imports=[helper.make_opsetid("", opset)])
 
@@ -396,9 +444,21 @@ class Downscaler:
             model.SerializeToString(), options, providers=["CPUExecutionProvider"]
         )
         self.with_depth = with_depth
+        self.aligns = with_depth and spec.aligns_in_graph
 
-    def __call__(self, rgb: np.ndarray, depth: np.ndarray | None = None):
+    def __call__(
+        self, rgb: np.ndarray, depth: np.ndarray | None = None, depth_to_color: np.ndarray | None = None
+    ):
+        """`depth_to_color`: the camera's map (`edge.camera.depth_to_color`) where the spec
+        aligns depth at model resolution."""
         if self.with_depth and depth is None:
             raise ValueError("depth: this downscaler was built for RGB-D frames; pass the depth frame")
-        outputs = self.session.run(None, frame_feeds(rgb, depth if self.with_depth else None))
+        if self.aligns and depth_to_color is None:
+            raise ValueError(
+                "depth_to_color: this frame spec aligns depth at model resolution; pass the camera's map"
+            )
+        feeds = frame_feeds(
+            rgb, depth if self.with_depth else None, None, depth_to_color if self.aligns else None
+        )
+        outputs = self.session.run(None, feeds)
         return outputs[0][0], (outputs[1][0] if self.with_depth else None)

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
+from edge.camera import nominal_depth_to_color
 from edge.errors import EdgeError
 from edge.metadata import MetadataError, ModelMetadata, check_graph, read_metadata
 from edge.preprocess import frame_feeds
@@ -55,9 +56,10 @@ def verify_model(path: str | Path, steps: int = 3) -> VerifyReport:
     state = {spec.input: np.zeros(spec.shape, np.float32) for spec in metadata.state}
     outputs = [spec.name for spec in metadata.outputs]
     steering_values = []
+    calibration = nominal_depth_to_color(frame.model_width, frame.model_height, frame.depth_units_m)
     for rgb, depth in synthetic_frames(frame, steps, seed=2):
         names = {spec.name for spec in metadata.inputs}
-        feeds = {**frame_feeds(rgb, depth if metadata.uses_depth else None, names), **state}
+        feeds = {**frame_feeds(rgb, depth if metadata.uses_depth else None, names, calibration), **state}
         results = dict(zip(outputs, session.run(outputs, feeds), strict=True))
         steering = results["steering"]
         if steering.shape != (1,) or not np.isfinite(steering).all():

@@ -14,7 +14,7 @@ import onnxruntime as ort
 import torch
 
 import edge
-from edge.camera import D435I_NOMINAL
+from edge.camera import D435I_NOMINAL, nominal_depth_to_color
 from edge.errors import EdgeError
 from edge.metadata import METADATA_KEY, MetadataError, ModelMetadata, StateSpec, TensorSpec, read_metadata
 from edge.models import CheckpointError, build_model, load_checkpoint, save_checkpoint
@@ -138,9 +138,11 @@ def export_untrained(
     """`directory/<architecture>.onnx` of a seeded, untrained model (cached, until another
     version of this package exports): for demos and latency figures, which do not depend on
     the weights. `spec`: the camera frames and filter (default: the D435i's 848×480, 4×
-    Lanczos); a filter other than Lanczos is named in the file name."""
+    Lanczos); a filter other than Lanczos is named in the file name, and so is depth aligned
+    at model resolution."""
     spec = spec or FrameSpec()
     name = architecture if spec.filter == "lanczos" else f"{architecture}-{spec.filter}"
+    name += "-align-in-model" if spec.aligns_in_graph else ""
     path = directory / f"{name}.onnx"
     if not path.exists() or (
         (metadata := read_metadata(path)).package_version != edge.__version__ or metadata.frame != spec
@@ -220,6 +222,9 @@ def _metadata(checkpoint, spec: FrameSpec, names: dict, opset: int, model) -> Mo
         inputs.append(TensorSpec("depth", (1, spec.raw_height, spec.raw_width), "uint16", units))
         shape = (1, spec.raw_height, 2 * spec.raw_width)
         inputs.append(TensorSpec("depth_bytes", shape, "uint8", "the depth frame's bytes, little-endian"))
+        if spec.aligns_in_graph:
+            units = "depth pixel → color pixel at model resolution, [K_c R K_d⁻¹ | K_c t / depth units]"
+            inputs.append(TensorSpec("depth_to_color", (3, 4), "float32", units))
     state = [
         StateSpec(name, state_in, state_out, (1, size))
         for name, state_in, state_out, size in zip(
@@ -256,18 +261,20 @@ def check_parity(graph: StepGraph, serialized: bytes, metadata: ModelMetadata, s
     the largest differences."""
     session = ort.InferenceSession(serialized, providers=["CPUExecutionProvider"])
     downscale = Downscaler(spec, metadata.uses_depth)
+    calibration = nominal_depth_to_color(spec.model_width, spec.model_height, spec.depth_units_m)
+    calibration = calibration if metadata.uses_depth and spec.aligns_in_graph else None
     torch_state = graph.model.initial_state(1)
     onnx_state = [state.numpy() for state in torch_state]
     steering_diff = state_diff = 0.0
     with torch.no_grad():
         for rgb, depth in synthetic_frames(spec, steps, seed=1):
             depth = depth if metadata.uses_depth else None
-            rgb_small, depth_small = downscale(rgb, depth)
+            rgb_small, depth_small = downscale(rgb, depth, calibration)
             args = [torch.from_numpy(np.ascontiguousarray(rgb_small.transpose(2, 0, 1)))[None]]
             if depth is not None:
                 args.append(torch.from_numpy(depth_small.astype(np.int32))[None])
             steering, *torch_state = graph(*args, *torch_state)
-            feeds = frame_feeds(rgb, depth)
+            feeds = frame_feeds(rgb, depth, None, calibration)
             feeds.update({item.input: value for item, value in zip(metadata.state, onnx_state, strict=True)})
             onnx_steering, *onnx_state = session.run(None, feeds)
             steering_diff = max(steering_diff, float(np.abs(onnx_steering - steering.numpy()).max()))

@@ -88,10 +88,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def aligns_depth(config: RunConfig, driver, frame: FrameSpec) -> bool:
     """Whether librealsense aligns depth to color: when the model was trained on aligned depth
-    or a recording is kept (training data), not for an RGB model that records nothing; the
+    (unless its graph aligns it, at model resolution) or a recording is kept (training data),
+    not for an RGB model that records nothing; the
     alignment of an 848×480 frameset costs several ms on the loop thread (docs/benchmarks.md)."""
-    return frame.depth_aligned_to_color and (
-        getattr(driver, "uses_depth", True) or bool(config.output.record)
+    return (
+        frame.depth_aligned_to_color
+        and not frame.aligns_in_graph
+        and (getattr(driver, "uses_depth", True) or bool(config.output.record))
     )
 
 

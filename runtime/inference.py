@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
+from edge.camera import depth_to_color
 from edge.metadata import MetadataError, ModelMetadata, check_graph, load_session, read_metadata
-from edge.preprocess import depth_bytes
+from edge.preprocess import ALIGN_REACH, depth_bytes, depth_pixel_span
 from runtime.config import ModelSettings
 from runtime.errors import ModelError, ModelMismatch
 from runtime.frames import Frameset, SourceInfo
@@ -91,7 +92,9 @@ class OnnxPolicy:
             )
         if self.uses_depth and not info.has_depth:
             raise ModelMismatch(f"{model} needs depth, but {info.name} has no depth stream")
-        if self.uses_depth and info.depth_aligned_to_color != frame.depth_aligned_to_color:
+        if self.uses_depth and frame.aligns_in_graph:
+            self._feeds["depth_to_color"] = self._calibration(info, model)
+        elif self.uses_depth and info.depth_aligned_to_color != frame.depth_aligned_to_color:
             wanted = "aligned to color" if frame.depth_aligned_to_color else "unaligned"
             given = "aligned to color" if info.depth_aligned_to_color else "unaligned"
             raise ModelMismatch(
@@ -102,6 +105,35 @@ class OnnxPolicy:
                 f"{model} expects depth units of {frame.depth_units_m} m, but {info.name} "
                 f"reports {info.depth_units_m} m"
             )
+
+    def _calibration(self, info: SourceInfo, model: str) -> np.ndarray:
+        """The map the graph aligns depth with, from the source's own calibration."""
+        frame = self.metadata.frame
+        if info.depth_aligned_to_color:
+            raise ModelMismatch(
+                f"{model} aligns depth to color itself, but {info.name} delivers depth already aligned; "
+                "turn the camera's alignment off"
+            )
+        if info.intrinsics is None or info.depth_intrinsics is None or info.depth_to_color_m is None:
+            raise ModelMismatch(
+                f"{model} aligns depth to color itself and needs the camera's calibration "
+                f"(color and depth intrinsics, depth-to-color extrinsics), which {info.name} does not give"
+            )
+        size = (frame.model_width, frame.model_height)
+        try:
+            calibration = depth_to_color(
+                info.depth_intrinsics.scaled(*size), info.intrinsics.scaled(*size), *info.depth_to_color_m,
+                frame.depth_units_m,
+            )  # fmt: skip
+        except ValueError as error:
+            raise ModelMismatch(f"{info.name}: {error}") from None
+        span = depth_pixel_span(calibration, frame.model_height, frame.model_width)
+        if not span < ALIGN_REACH:
+            raise ModelMismatch(
+                f"{info.name}: a depth pixel spans {span:.2f} color pixels, more than the {ALIGN_REACH} "
+                f"{model} aligns; give depth a resolution closer to color's"
+            )
+        return calibration
 
     def reset(self) -> None:
         for buffer in self._state:

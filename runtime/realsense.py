@@ -24,6 +24,18 @@ def _info(device, field) -> str:
     return device.get_info(field) if device.supports(field) else ""
 
 
+def _depth_calibration(depth_profile, color_profile, aligned: bool) -> dict:
+    """SourceInfo's depth_intrinsics and depth_to_color_m where depth is delivered unaligned."""
+    if aligned:
+        return {}
+    extrinsics = depth_profile.get_extrinsics_to(color_profile)
+    rotation = np.array(extrinsics.rotation).reshape(3, 3).T  # librealsense's is column-major
+    return {
+        "depth_intrinsics": _intrinsics(depth_profile),
+        "depth_to_color_m": (tuple(rotation.ravel()), tuple(extrinsics.translation)),
+    }
+
+
 def _intrinsics(profile) -> Intrinsics:
     intr = profile.as_video_stream_profile().get_intrinsics()
     return Intrinsics(intr.width, intr.height, intr.fx, intr.fy, intr.ppx, intr.ppy)
@@ -141,6 +153,7 @@ class RealSenseSource:
             depth_units_m=depth_units_m,
             intrinsics=_intrinsics(color_profile),
             serial=serial,
+            **_depth_calibration(depth_profile, color_profile, self.align_depth),
         )
         self._last_frame_number = -1
 
@@ -222,6 +235,7 @@ class RecordingSource:
             depth_units_m=depth_units_m,
             intrinsics=_intrinsics(color),
             realtime=False,
+            **(_depth_calibration(streams[rs.stream.depth], color, self.align_depth) if has_depth else {}),
         )
         return self
 

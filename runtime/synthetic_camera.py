@@ -5,11 +5,23 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
+
+from edge.camera import D435I_COLOR_BESIDE_DEPTH_M, D435I_DEPTH_NOMINAL, D435I_NOMINAL
 from edge.preprocess import FrameSpec
 from edge.synthetic_frames import synthetic_frames
 from runtime.frames import Frameset, SourceInfo
 
 _DISTINCT_FRAMES = 16  # made once at start, then cycled: no generation cost per frame
+
+
+def _nominal_calibration(spec: FrameSpec) -> dict:
+    """A nominal D435i's calibration, for models whose graph aligns depth (edge.camera)."""
+    return {
+        "intrinsics": D435I_NOMINAL.scaled(spec.raw_width, spec.raw_height),
+        "depth_intrinsics": D435I_DEPTH_NOMINAL.scaled(spec.raw_width, spec.raw_height),
+        "depth_to_color_m": (tuple(np.eye(3).ravel()), D435I_COLOR_BESIDE_DEPTH_M),
+    }
 
 
 class SyntheticCamera:
@@ -21,9 +33,10 @@ class SyntheticCamera:
             height=spec.raw_height,
             fps=fps,
             has_depth=True,
-            depth_aligned_to_color=spec.depth_aligned_to_color,
+            depth_aligned_to_color=spec.depth_aligned_to_color and not spec.aligns_in_graph,
             depth_units_m=spec.depth_units_m,
             realtime=paced,
+            **(_nominal_calibration(spec) if spec.aligns_in_graph else {}),
         )
 
     def __enter__(self) -> SyntheticCamera:

@@ -287,11 +287,14 @@ class ScriptedPolicy:
         self.resets += 1
 
 
-def record_episode(root, frames: int, seed: int, steering_offset: float = 0.0, spec: FrameSpec | None = None):
-    """An episode of `frames` synthetic framesets with steering 0.01 rad more each frame;
-    returns (its directory, the (rgb, depth) pairs recorded)."""
+def record_episode(
+    root, frames: int, seed: int, steering_offset: float = 0.0, spec: FrameSpec | None = None, info=None
+):
+    """An episode of `frames` synthetic framesets with steering 0.01 rad more each frame (from
+    a source described by `info`, by default a synthetic camera with aligned depth); returns
+    (its directory, the (rgb, depth) pairs recorded)."""
     spec = spec or FrameSpec(raw_width=424, raw_height=240, downscale=2)
-    info = SourceInfo("synthetic camera", spec.raw_width, spec.raw_height, 30.0, True, True, 0.001)
+    info = info or SourceInfo("synthetic camera", spec.raw_width, spec.raw_height, 30.0, True, True, 0.001)
     pairs = list(synthetic_frames(spec, frames, seed=seed))
     with EpisodeRecorder(root, info, driver="expert", extra={"track": f"t{seed}"}) as recorder:
         for index, (rgb, depth) in enumerate(pairs):

@@ -16,7 +16,7 @@ from pathlib import Path
 from edge.data.build import DatasetError, build_dataset
 from edge.data.formats.episode import episode_recording
 from edge.data.recording import SourceDataError, with_laps
-from edge.preprocess import DATASET_FILTER, FILTERS
+from edge.preprocess import ALIGN_AT, DATASET_FILTER, FILTERS
 
 
 def _recordings(args: argparse.Namespace) -> list:
@@ -78,6 +78,12 @@ def main(argv: list[str] | None = None) -> int:
         help="antialiasing filter: area (block means, the default: fast on every CPU) or lanczos "
         "(the paper's; several ms a frame on the car without integer matrix units; docs/benchmarks.md)",
     )  # fmt: skip
+    build.add_argument(
+        "--depth-align-at", choices=ALIGN_AT, default="camera",
+        help="camera: depth as recorded (aligned to color by librealsense, the default); model: "
+        "recordings of the depth camera's own frames, aligned at model resolution with their "
+        "calibration, as the exported model's graph then does on the car (docs/data-and-training.md)",
+    )  # fmt: skip
     build.add_argument("--steering-log", type=Path, help="for a RealSense recording: CSV of commands")
     build.add_argument("--color-topic", help="ROS bag: sensor_msgs/Image color topic")
     build.add_argument("--depth-topic", help="ROS bag: aligned depth topic (16UC1 mm or 32FC1 m)")
@@ -93,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"edge-data: error: {error}", file=sys.stderr)
         return 2
     try:
-        report = build_dataset(recordings, args.out, args.downscale, args.filter)
+        report = build_dataset(recordings, args.out, args.downscale, args.filter, args.depth_align_at)
     except (DatasetError, SourceDataError, ValueError) as error:
         print(f"edge-data: error: {error}", file=sys.stderr)
         return 1

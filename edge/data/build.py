@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from edge.camera import Intrinsics, depth_to_color
 from edge.data.recording import Recording, SourceDataError
 from edge.errors import EdgeError
 from edge.preprocess import DATASET_FILTER, FrameSpec
@@ -87,22 +88,59 @@ def _laps_ms(meta: dict, first_frame_ms: float) -> list[list[float]] | None:
     return None
 
 
+def _frame_spec(
+    meta: dict, downscale: int, filter: str, align_at: str
+) -> tuple[FrameSpec, np.ndarray | None]:
+    """A recording's frame spec and, where depth is aligned at model resolution, the map of
+    the camera that recorded it (from its episode.json)."""
+    aligned = meta["depth_aligned_to_color"]
+    if align_at == "camera" or not meta.get("has_depth", True):
+        return FrameSpec(
+            meta["width"], meta["height"], downscale, meta["depth_units_m"], aligned, filter
+        ), None
+    if aligned:
+        raise DatasetError(
+            "--depth-align-at model aligns the depth camera's own frames, but this recording's depth "
+            "is aligned to color already; build it with --depth-align-at camera"
+        )
+    missing = [key for key in ("intrinsics", "depth_intrinsics", "depth_to_color") if not meta.get(key)]
+    if missing:
+        raise DatasetError(
+            f"--depth-align-at model needs the camera's calibration, and this recording has no "
+            f"{', '.join(missing)}; record it with edge-run (episode.json keeps it where depth is unaligned)"
+        )
+    spec = FrameSpec(meta["width"], meta["height"], downscale, meta["depth_units_m"], True, filter, "model")
+    size = (spec.model_width, spec.model_height)
+    color = Intrinsics.from_dict(meta["intrinsics"]).scaled(*size)
+    depth = Intrinsics.from_dict(meta["depth_intrinsics"]).scaled(*size)
+    extrinsics = meta["depth_to_color"]
+    calibration = depth_to_color(
+        depth, color, extrinsics["rotation"], extrinsics["translation_m"], spec.depth_units_m
+    )
+    return spec, calibration
+
+
 def build_dataset(
-    recordings: list[Recording], out: Path, downscale: int = 4, filter: str = DATASET_FILTER
+    recordings: list[Recording],
+    out: Path,
+    downscale: int = 4,
+    filter: str = DATASET_FILTER,
+    align_at: str = "camera",
 ) -> BuildReport:
     """Writes every recording's frames inside its lap intervals as shards (each shard: one
     lap's consecutive frames) and the manifest; returns what was written. `filter` names the
-    antialiasing filter (`edge.preprocess.FILTERS`)."""
+    antialiasing filter (`edge.preprocess.FILTERS`); `align_at` "model" aligns unaligned depth
+    at model resolution (`edge.preprocess.align_depth`, with each recording's calibration)."""
     out.mkdir(parents=True, exist_ok=True)
     manifest_path = out / "manifest.json"
     manifest = {"format": FORMAT, "format_version": FORMAT_VERSION, "recordings": [], "shards": []}
     frames_total = 0
     for recording_index, recording in enumerate(tqdm(recordings, desc="recordings", unit="rec")):
         meta = recording.meta
-        spec = FrameSpec(
-            meta["width"], meta["height"], downscale, meta["depth_units_m"], meta["depth_aligned_to_color"],
-            filter,
-        )  # fmt: skip
+        try:
+            spec, calibration = _frame_spec(meta, downscale, filter, align_at)
+        except (DatasetError, ValueError, KeyError, TypeError) as error:
+            raise DatasetError(f"recording {recording.source}: {error}") from None
         downscaler = None
         pending: dict[str, list] = {key: [] for key in SHARD_KEYS}
         shards_before = len(manifest["shards"])
@@ -122,7 +160,9 @@ def build_dataset(
                     downscaler = downscaler or Downscaler(spec, with_depth="depth" in chunk)
                     rgbs = chunk["rgb"][keep]
                     depths = chunk["depth"][keep] if downscaler.with_depth else [None] * len(rgbs)
-                    small = [downscaler(rgb, depth) for rgb, depth in zip(rgbs, depths, strict=True)]
+                    small = [
+                        downscaler(rgb, depth, calibration) for rgb, depth in zip(rgbs, depths, strict=True)
+                    ]
                     pending["rgb"].append(np.stack([rgb for rgb, _ in small]))
                     if downscaler.with_depth:
                         pending["depth"].append(np.stack([depth for _, depth in small]))
