@@ -270,7 +270,9 @@ def align_points(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
 
 _LAST_UNIT = np.float32(65535.0)
 # What a depth pixel without data leaves where it lands: beyond any depth, below "nothing" (inf).
-_NO_DATA = np.float32(1e9)
+ALIGN_NO_DATA = np.float32(1e9)
+# Neighbouring depths within this ratio are one surface (a cell between them takes their mean).
+ALIGN_SURFACE = np.float32(1.05)
 
 
 def align_depth(depth: np.ndarray, depth_to_color: np.ndarray) -> np.ndarray:
@@ -282,13 +284,16 @@ def align_depth(depth: np.ndarray, depth_to_color: np.ndarray) -> np.ndarray:
     Each depth pixel lands on the color cell nearest to where its centre projects; where
     several land on one cell the nearest surface wins (an occluded one stays hidden). A pixel
     without data lands as if it were far (65535 units) and marks its cell "no data" unless a
-    surface lands there too. A cell that nothing lands on takes the nearest of its 8
-    neighbours: a depth pixel is up to ALIGN_REACH color cells wide (`depth_pixel_span`), so
-    its square reaches there; 0 (no data) where they hold none either (the shadow a near
+    surface lands there too. A cell that nothing lands on (a depth pixel is up to ALIGN_REACH
+    color cells wide, `depth_pixel_span`, so its square covers cells its centre misses) takes
+    the mean of the depths landed in its 3 × 3 neighbourhood where they are one surface
+    (within ALIGN_SURFACE of each other), else the nearest of them (an edge: the nearer
+    surface's square reaches over); 0 (no data) where none landed near (the shadow a near
     object casts beside itself). This is rs.align at model resolution, with the nearest
     surface kept and each pixel's square approximated by the neighbourhood. Every step is a
-    float32 elementwise operation, a min or a rounding in the graph's order, so the graph
-    gives these numbers exactly (`tests/test_preprocess_align.py`)."""
+    float32 elementwise operation, a min, a max, a sum of whole numbers (exact) or a rounding
+    in the graph's order, so the graph gives these numbers exactly
+    (`tests/test_preprocess_align.py`)."""
     _check(depth, np.uint16, 2, "depth")
     h, w = depth.shape
     m = np.asarray(depth_to_color, np.float32)
@@ -303,13 +308,25 @@ def align_depth(depth: np.ndarray, depth_to_color: np.ndarray) -> np.ndarray:
     hit = (c >= 1) & (col >= 0) & (col <= np.float32(w - 1)) & (row >= 0) & (row <= np.float32(h - 1))
     index = np.where(hit, row * np.float32(w) + col, np.float32(h * w)).astype(np.int64)
     landed = np.full(h * w + 1, np.inf, np.float32)  # the last cell takes every miss
-    np.minimum.at(landed, index, np.where(has_data, seen, _NO_DATA)[0])
+    np.minimum.at(landed, index, np.where(has_data, seen, ALIGN_NO_DATA)[0])
     landed = landed[:-1].reshape(h, w)
-    around = np.pad(landed, 1, constant_values=np.inf)
-    neighbours = np.min([around[i : i + h, j : j + w] for i in range(3) for j in range(3)], axis=0)
-    out = np.where(np.isinf(landed), neighbours, landed)
-    # No data: the mark, or nothing (inf here; in the graph MaxPool's padding, the lowest
-    # float, negated).
+    # The cells nothing landed on, from their 3 × 3 neighbourhood's landed depths: their mean
+    # where those agree within ALIGN_SURFACE (one surface), else the nearest (an edge).
+    real = landed <= _LAST_UNIT
+
+    def around(x: np.ndarray, outside) -> np.ndarray:  # [9, h, w]: each cell's neighbourhood
+        padded = np.pad(x, 1, constant_values=outside)
+        return np.stack([padded[i : i + h, j : j + w] for i in range(3) for j in range(3)])
+
+    total = around(np.where(real, landed, np.float32(0.0)), 0).sum(axis=0)  # integers: exact
+    count = around(real.astype(np.float32), 0).sum(axis=0)
+    nearest = around(np.where(real, landed, np.float32(np.inf)), np.inf).min(axis=0)
+    farthest = around(np.where(real, landed, np.float32(-np.inf)), -np.inf).max(axis=0)
+    mean = np.rint(total / np.maximum(count, np.float32(1.0)))
+    fill = np.where(farthest <= nearest * ALIGN_SURFACE, mean, nearest)
+    out = np.where(np.isinf(landed), fill, landed)
+    # No data: the mark, or nothing near (inf here; in the graph MaxPool's padding, the
+    # largest float).
     return np.where(out > _LAST_UNIT, np.float32(0.0), out).astype(np.uint16)
 
 

@@ -44,7 +44,8 @@ import onnx
 from onnx import TensorProto, helper, numpy_helper
 
 from edge.preprocess import (
-    _NO_DATA,
+    ALIGN_NO_DATA,
+    ALIGN_SURFACE,
     DEPTH_VALID_WEIGHT,
     FrameSpec,
     IntegerFilter,
@@ -362,7 +363,7 @@ def _depth_area(b: _Builder, spec: FrameSpec, output: str) -> str:
 def _align(b: _Builder, depth: str, spec: FrameSpec) -> str:
     """`edge.preprocess.align_depth` of uint16 `depth` [1, h, w], node for node in its order of
     float32 operations: the nearest per cell kept by one ScatterElements (reduction min), the
-    cells none landed on from their neighbourhood by a MaxPool of the negated depth."""
+    cells none landed on from their neighbourhood by a grouped Conv (sums) and MaxPools."""
     h, w = spec.model_height, spec.model_width
     n, f = h * w, lambda value: b.const(np.float32(value))  # noqa: E731
     u, v = align_points(h, w)
@@ -381,12 +382,27 @@ def _align(b: _Builder, depth: str, spec: FrameSpec) -> str:
         hit = b.op("And", [hit, inside])
     index = b.op("Where", [hit, b.op("Add", [b.op("Mul", [row, f(w)]), col]), f(n)])
     index = b.reshape(b.op("Cast", [index], to=TensorProto.INT64), [-1])
-    values = b.reshape(b.op("Where", [has_data, seen, f(_NO_DATA)]), [-1])
+    values = b.reshape(b.op("Where", [has_data, seen, f(ALIGN_NO_DATA)]), [-1])
     far = b.const(np.full(n + 1, np.inf, np.float32), "far")  # the last cell takes every miss
     landed = b.op("ScatterElements", [far, index, values], axis=0, reduction="min")
     landed = b.reshape(b.slice(landed, 0, n, 0), [1, 1, h, w])
-    negated = b.op("MaxPool", [b.op("Neg", [landed])], kernel_shape=[3, 3], pads=[1, 1, 1, 1])
-    out = b.op("Where", [b.op("IsInf", [landed]), b.op("Neg", [negated]), landed])
+    real = b.op("LessOrEqual", [landed, f(65535.0)])
+    # Sums of each 3 × 3 neighbourhood's landed depths and their count in one grouped Conv
+    # (whole numbers below 2²⁴: exact in any order); the nearest and farthest by MaxPool.
+    both = b.concat(
+        [b.op("Where", [real, landed, f(0.0)]), b.op("Cast", [real], to=TensorProto.FLOAT)], axis=1
+    )
+    sums = b.op(
+        "Conv", [both, b.const(np.ones((2, 1, 3, 3), np.float32), "ones")], group=2, pads=[1, 1, 1, 1]
+    )
+    total, count = b.op("Split", [sums, b.const(np.ones(2, np.int64))], outputs=2, axis=1)
+    pool = lambda x: b.op("MaxPool", [x], kernel_shape=[3, 3], pads=[1, 1, 1, 1])  # noqa: E731
+    nearest = b.op("Neg", [pool(b.op("Neg", [b.op("Where", [real, landed, f(np.inf)])]))])
+    farthest = pool(b.op("Where", [real, landed, f(-np.inf)]))
+    mean = b.op("Round", [b.op("Div", [total, b.op("Max", [count, f(1.0)])])])
+    one_surface = b.op("LessOrEqual", [farthest, b.op("Mul", [nearest, f(ALIGN_SURFACE)])])
+    fill = b.op("Where", [one_surface, mean, nearest])
+    out = b.op("Where", [b.op("IsInf", [landed]), fill, landed])
     out = b.op("Where", [b.op("Greater", [out, f(65535.0)]), f(0.0), out])
     return b.op("Cast", [b.reshape(out, [1, h, w])], DEPTH_SMALL, to=TensorProto.UINT16)
 
@@ -408,6 +424,10 @@ def build_preprocess_graph(
         inputs.append(helper.make_tensor_value_info("depth_bytes", TensorProto.UINT8, [1, height, 2 * width]))
         outputs.append(helper.make_tensor_value_info(DEPTH_SMALL, TensorProto.UINT16, [1, h, w]))
     aligns = with_depth and spec.aligns_in_graph
+    if aligns and opset < 18:
+        raise ValueError(
+            f"opset {opset}: aligning depth in the graph needs opset 18 or later (ScatterElements min)"
+        )
     if aligns:
         inputs.append(helper.make_tensor_value_info(DEPTH_TO_COLOR, TensorProto.FLOAT, [3, 4]))
     depth = b.name("depth_unaligned") if aligns else DEPTH_SMALL

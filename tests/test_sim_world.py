@@ -305,7 +305,7 @@ def raw_views(track, camera, state):
             if renderer == "gl":
                 views[renderer] = world._gl.render(view, world._projection, eye, world.light_direction)
             else:
-                views[renderer] = world._tiny(view)
+                views[renderer] = world._tiny(view, world._projection)
             pipes = world.pipe_bodies["left"] + world.pipe_bodies["right"]
     return views, pipes
 
@@ -373,3 +373,38 @@ def test_the_renderer_benchmark_prints_both_renderers_and_the_ratio(capsys):
     assert renderers(["--track", "oval", "--size", "106x60", "--frames", "2", "--rounds", "1"]) == 0
     out = capsys.readouterr().out
     assert "| renderer alone |" in out and "| World.render |" in out and "x |" in out
+
+
+@pytest.mark.parametrize("renderer", ["gl", "tiny"])
+def test_the_unaligned_depth_camera_aligned_at_model_resolution_is_the_aligned_depth(renderer):
+    """The depth camera's own frame (wider, 15 mm to the right), aligned with the calibration
+    the simulator reports, against depth drawn from the color camera then downscaled: the same
+    surfaces at the same depth, and the color picture the same."""
+    if renderer == "gl" and not gl_available():
+        pytest.skip("no EGL context")
+    from edge.camera import depth_to_color
+    from edge.preprocess import FrameSpec, align_depth, downscale_depth
+
+    track = Track.load("test-hall")
+    state = CarState(*track.centreline[5], float(math.atan2(track.tangent[5][1], track.tangent[5][0])))
+    spec = FrameSpec(raw_width=424, raw_height=240, downscale=2, filter="area", depth_align_at="model")
+    frames = {}
+    for aligned in (True, False):
+        camera = CameraModel(width=424, height=240, depth_aligned=aligned, hole_fraction=0.0)
+        with World(track, camera, renderer=renderer) as world:
+            frames[aligned] = world.render(state)
+    assert np.array_equal(frames[True][0], frames[False][0])
+    assert not np.array_equal(frames[True][1], frames[False][1])
+    h, w = spec.model_height, spec.model_width
+    calibration = depth_to_color(
+        camera.depth_intrinsics.scaled(w, h), camera.intrinsics.scaled(w, h), *camera.depth_to_color_m, 0.001
+    )
+    ours = align_depth(downscale_depth(frames[False][1], spec), calibration).astype(float)
+    truth = downscale_depth(frames[True][1], spec).astype(float)
+    both = (ours > 0) & (truth > 0)
+    assert both.sum() > 0.95 * (truth > 0).sum() and both.sum() > 0.95 * (ours > 0).sum()
+    # Resampled at model resolution (a depth pixel is 1.44 cells tall here): the floor's depth,
+    # which changes fast from row to row, differs by up to a cell's worth; unbiased.
+    relative = (ours - truth)[both] / truth[both]
+    assert abs(np.median(relative)) < 0.005 and np.median(np.abs(relative)) < 0.01
+    assert (np.abs(relative) <= 0.05).mean() > 0.95

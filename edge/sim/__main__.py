@@ -2,7 +2,7 @@
 
     python -m edge.sim tracks
     python -m edge.sim generate --out data/sim --laps 1 [--tracks oval kidney …] [--width 424 --height 240]
-        [--randomize] [--layouts N]
+        [--randomize] [--layouts N] [--depth-unaligned]
     python -m edge.sim layout SEED --out my-layout.json
 
 Closed-loop driving of a model is `edge-run --model M.onnx --sim TRACK --laps 2 --plot run.png`.
@@ -36,6 +36,11 @@ def main(argv: list[str] | None = None) -> int:
         "--randomize", action="store_true", help="a random hall and camera jitter for every drive"
     )
     generate.add_argument("--layouts", type=int, default=0, help="also drive N procedural layouts")
+    generate.add_argument(
+        "--depth-unaligned", action="store_true",
+        help="record the depth camera's own frames (and its calibration) instead of depth aligned to "
+        "color, for `edge-data build --depth-align-at model`",
+    )  # fmt: skip
     layout = commands.add_parser("layout", help="a procedural layout as a track file")
     layout.add_argument("seed", type=int)
     layout.add_argument("--out", type=Path, required=True)
@@ -58,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     from edge.sim.generate import generate as run_generate
 
-    camera = CameraModel(width=args.width, height=args.height)
+    camera = CameraModel(width=args.width, height=args.height, depth_aligned=not args.depth_unaligned)
     episodes = run_generate(
         args.tracks, args.out, camera, args.laps, args.seed, randomize=args.randomize, layouts=args.layouts
     )

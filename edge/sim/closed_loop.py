@@ -65,7 +65,8 @@ def _drive(config: RunConfig, max_steps: int | None, say) -> SimOutcome:
         raise ConfigError(f"sim.track: {error}") from None
     simulation = Simulation(
         track,
-        CameraModel(width=frame.raw_width, height=frame.raw_height),
+        # A model whose graph aligns depth gets the depth camera's own frames, as on the car.
+        CameraModel(width=frame.raw_width, height=frame.raw_height, depth_aligned=not frame.aligns_in_graph),
         fps=config.camera.fps,
         laps=config.sim.laps,
         steering=config.steering,

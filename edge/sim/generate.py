@@ -52,11 +52,12 @@ def expert_episode(
         camera.width,
         camera.height,
         fps,
-        True,
-        True,
-        0.001,
-        camera.intrinsics,
-        False,
+        has_depth=True,
+        depth_aligned_to_color=camera.depth_aligned,
+        depth_units_m=0.001,
+        intrinsics=camera.intrinsics,
+        realtime=False,
+        **camera.calibration(),
     )
     direction = "reversed" if track.name.endswith("-reversed") else "forward"
     extra = {"track": track.name, "direction": direction, "seed": seed, "perturbation_rad": perturbation_rad}

@@ -32,10 +32,7 @@ def raw(world: World):
     """The renderer's own image of a pose, as World.render asks for it (no depth model)."""
 
     def render(state: CarState):
-        view, eye = world.view(state)
-        if world.renderer == "gl":
-            return world._gl.render(view, world._projection, eye, world.light_direction)
-        return world._tiny(view)
+        return world._draw(*world.view(state), world._projection)
 
     return render
 

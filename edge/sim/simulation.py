@@ -186,10 +186,11 @@ class SimCamera:
             height=cam.height,
             fps=sim.fps,
             has_depth=True,
-            depth_aligned_to_color=True,
+            depth_aligned_to_color=cam.depth_aligned,
             depth_units_m=0.001,
             intrinsics=cam.intrinsics,
             realtime=False,
+            **cam.calibration(),
         )
 
     def __enter__(self) -> SimCamera:

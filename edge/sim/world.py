@@ -20,7 +20,11 @@ from edge.sim.track import Track
 
 @dataclass(frozen=True)
 class CameraModel:
-    """The D435i color camera (depth aligned to it), mounted looking forward on the car."""
+    """The D435i color camera, mounted looking forward on the car, and its depth camera: by
+    default depth aligned to color (drawn from the color camera), or with `depth_aligned`
+    False the depth camera's own frames, drawn from where it sits (`depth_beside_color_m` to
+    the right, its wider field of view), as a D435i delivers them without librealsense's
+    alignment; `depth_intrinsics` and `depth_to_color_m` are then its calibration."""
 
     width: int = 848
     height: int = 480
@@ -34,10 +38,31 @@ class CameraModel:
     hole_fraction: float = 0.005
     foil_depth_missing: float = 0.5  # reflective foil: share of its pixels with no depth
     foil_depth_wrong: float = 0.3  # and with a depth too far (the mirrored scene)
+    depth_aligned: bool = True
+    depth_vertical_fov_deg: float = 58.0  # the D435i's depth camera (the left imager): 87°×58°
+    depth_beside_color_m: float = 0.015
 
     @property
     def intrinsics(self) -> Intrinsics:
-        fy = (self.height / 2) / math.tan(math.radians(self.vertical_fov_deg) / 2)
+        return self._square(self.vertical_fov_deg)
+
+    @property
+    def depth_intrinsics(self) -> Intrinsics:
+        return self.intrinsics if self.depth_aligned else self._square(self.depth_vertical_fov_deg)
+
+    @property
+    def depth_to_color_m(self) -> tuple:
+        """librealsense's depth-to-color extrinsics: rotation (row-major), translation (m)."""
+        return tuple(np.eye(3).ravel()), (self.depth_beside_color_m, 0.0, 0.0)
+
+    def calibration(self) -> dict:
+        """SourceInfo's depth calibration fields, where depth is not aligned to color."""
+        if self.depth_aligned:
+            return {}
+        return {"depth_intrinsics": self.depth_intrinsics, "depth_to_color_m": self.depth_to_color_m}
+
+    def _square(self, vertical_fov_deg: float) -> Intrinsics:
+        fy = (self.height / 2) / math.tan(math.radians(vertical_fov_deg) / 2)
         return Intrinsics(self.width, self.height, fy, fy, (self.width - 1) / 2, (self.height - 1) / 2)
 
 
@@ -91,9 +116,11 @@ class World:
         self.rng = np.random.default_rng(self.seed)
         self._build()
         cam = self.camera
-        aspect = cam.width / cam.height
-        self._projection = pybullet.computeProjectionMatrixFOV(
-            cam.vertical_fov_deg, aspect, cam.near_m, cam.max_range_m * 1.5, physicsClientId=self.client
+        self._projection, self._depth_projection = (
+            pybullet.computeProjectionMatrixFOV(
+                fov, cam.width / cam.height, cam.near_m, cam.max_range_m * 1.5, physicsClientId=self.client
+            )
+            for fov in (cam.vertical_fov_deg, cam.depth_vertical_fov_deg)
         )
         if self.renderer == "gl":
             self._open_gl()
@@ -462,11 +489,14 @@ class World:
 
         return rgb, to_pixel
 
-    def view(self, state: CarState) -> tuple[list, np.ndarray]:
-        """The car camera's view matrix (pybullet's, column-major) and its position."""
+    def view(self, state: CarState, right_m: float = 0.0) -> tuple[list, np.ndarray]:
+        """The car camera's view matrix (pybullet's, column-major) and its position; `right_m`:
+        of a camera that far to its right (the depth camera)."""
         cam = self.camera
         forward = np.array([math.cos(state.yaw), math.sin(state.yaw)])
-        eye = np.array([*(np.array([state.x, state.y]) + cam.mount_forward_m * forward), cam.mount_height_m])
+        right = np.array([forward[1], -forward[0]])
+        at = np.array([state.x, state.y]) + cam.mount_forward_m * forward + right_m * right
+        eye = np.array([*at, cam.mount_height_m])
         pitch = math.radians(cam.pitch_down_deg)
         direction = np.array([forward[0] * math.cos(pitch), forward[1] * math.cos(pitch), -math.sin(pitch)])
         view = self.p.computeViewMatrix(
@@ -476,18 +506,11 @@ class World:
 
     def render(self, state: CarState) -> tuple[np.ndarray, np.ndarray]:
         cam = self.camera
-        view, eye = self.view(state)
-        if self._gl is not None:
-            if self._gl_uploaded != len(self.geometry.vertices):  # built, or a box added since
-                self._gl.set_scene(self.geometry.array())
-                self._gl_uploaded = len(self.geometry.vertices)
-            rgb, distance, segmentation = self._gl.render(
-                view, self._projection, eye, self.light_direction,
-                self._light.get("lightAmbientCoeff"), self._light.get("lightDiffuseCoeff"),
-                bodies=bool(self.foil_bodies),
-            )  # fmt: skip
-        else:
-            rgb, distance, segmentation = self._tiny(view)
+        rgb, distance, segmentation = self._draw(*self.view(state), self._projection)
+        if not cam.depth_aligned:  # the depth camera's own frame, from where it sits
+            _, distance, segmentation = self._draw(
+                *self.view(state, cam.depth_beside_color_m), self._depth_projection
+            )
         if self._gain is not None:  # the camera's exposure and white balance
             rgb = np.clip(rgb * self._gain, 0, 255).astype(np.uint8)
         # The depth camera, in float32 (this is a third of a GL frame): noise growing with the
@@ -503,14 +526,27 @@ class World:
             self._foil_depth(depth_mm, segmentation)
         return rgb, np.clip(depth_mm, 0, 65535).astype(np.uint16)
 
-    def _tiny(self, view) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _draw(self, view, eye, projection) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """(rgb, distance along the optical axis in metres, body ids or None) of one camera."""
+        if self._gl is None:
+            return self._tiny(view, projection)
+        if self._gl_uploaded != len(self.geometry.vertices):  # built, or a box added since
+            self._gl.set_scene(self.geometry.array())
+            self._gl_uploaded = len(self.geometry.vertices)
+        return self._gl.render(
+            view, projection, eye, self.light_direction,
+            self._light.get("lightAmbientCoeff"), self._light.get("lightDiffuseCoeff"),
+            bodies=bool(self.foil_bodies),
+        )  # fmt: skip
+
+    def _tiny(self, view, projection) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """pybullet's TinyRenderer: (rgb, distance along the optical axis in metres, body ids)."""
         p, cam = self.p, self.camera
         _, _, rgba, depth_buffer, segmentation = p.getCameraImage(
             cam.width,
             cam.height,
             view,
-            self._projection,
+            projection,
             renderer=p.ER_TINY_RENDERER,
             lightDirection=self.light_direction,
             physicsClientId=self.client,
