@@ -43,12 +43,12 @@ class SourceInfo:
     depth_aligned_to_color: bool
     depth_units_m: float
     intrinsics: Intrinsics | None = None  # the color camera's
+    realtime: bool = True  # False for recordings played frame by frame
+    serial: str = ""  # the camera's serial number, where it has one
     # Where depth is not aligned to color: the depth camera's intrinsics, and its extrinsics to
     # the color camera (rotation [3, 3], translation in metres [3]), for models that align it.
     depth_intrinsics: Intrinsics | None = None
     depth_to_color_m: tuple | None = None
-    realtime: bool = True  # False for recordings played frame by frame
-    serial: str = ""  # the camera's serial number, where it has one
 
 
 class FrameSource(Protocol):
