@@ -26,8 +26,18 @@ from tqdm import tqdm
 
 import edge
 from benchmarks.report import markdown, plot, summary
-from benchmarks.settings import EDGE_RUN, ORT_DEFAULTS, SETTINGS, SPEC, Setting, spec_of, with_dashboard
+from benchmarks.settings import (
+    ALIGNED_IN_MODEL,
+    EDGE_RUN,
+    ORT_DEFAULTS,
+    SETTINGS,
+    SPEC,
+    Setting,
+    spec_of,
+    with_dashboard,
+)
 from edge.camera import nominal_depth_to_color
+from edge.metadata import read_metadata
 from edge.models import ARCHITECTURES
 from edge.preprocess import FrameSpec, frame_feeds
 from edge.synthetic_frames import synthetic_frames
@@ -324,7 +334,6 @@ def roofline(record: dict, peaks: dict) -> dict:
 def int8_variant(model: Path, frames: int, output: Path | None = None):
     """A QDQ int8 copy of `model` (`output`, or beside it) calibrated on synthetic frames of its
     camera; returns its path and the quantizer's report (steering error against fp32)."""
-    from edge.metadata import read_metadata
     from export.quantize import quantize_model
 
     int8 = output or model.with_suffix(".int8.onnx")
@@ -342,7 +351,6 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> t
     this shared machine falls on all of them alike and the ratios between them hold; the paced
     runs, which count drops, follow once."""
     from benchmarks.macs import count_bytes, count_macs
-    from edge.metadata import read_metadata
 
     metadata = read_metadata(path)
     uses_depth = metadata.uses_depth
@@ -381,6 +389,7 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> t
         record = {
             "setting": setting.name,
             "filter": setting.filter,
+            "aligned_by_librealsense": setting.aligned,
             "macs": macs["total"],
             "macs_int8": macs["int8"],
         }
@@ -483,8 +492,10 @@ def main(argv: list[str] | None = None) -> int:
     for architecture in tqdm(list(dict.fromkeys(args.models + args.explore)), desc="bench", unit="model"):
         first = SETTINGS[args.setting]
         settings = [first] + ([with_dashboard(first)] if args.dashboard else [])
+        if read_metadata(paths[architecture]).uses_depth and first.align_at != "model":
+            settings.append(ALIGNED_IN_MODEL)  # the car's RGB-D path, aligned in the graph
         if architecture in args.explore:
-            settings += [setting for setting in SETTINGS.values() if setting is not first]
+            settings += [setting for setting in SETTINGS.values() if setting not in settings]
         measured, latencies[architecture] = bench_model(architecture, paths[architecture], settings, args)
         measured[0].update(peaks=peaks, roofline=roofline(measured[0], peaks))
         records += [{"model": architecture, **record, **environment} for record in measured]

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.settings import DASHBOARD, EDGE_RUN, setting_name
+from benchmarks.settings import ALIGNED_IN_MODEL, DASHBOARD, EDGE_RUN, setting_name
 from runtime.config import ModelSettings
 
 
@@ -54,6 +54,7 @@ def markdown(records: list[dict], cpu: str) -> str:
         lines.append("| " + " | ".join(cells) + " |")
     lines += dashboard_cost(records)
     lines += filter_cost(records)
+    lines += alignment_cost(records)
     lines += roofline_table(records)
     return "\n".join(lines) + "\n"
 
@@ -139,6 +140,31 @@ def filter_cost(records: list[dict]) -> list[str]:
     return lines
 
 
+def alignment_cost(records: list[dict]) -> list[str]:
+    """What aligning depth costs, model by model (in turns): in the graph against unaligned
+    (e2e), and on the frame's path against librealsense's rs.align (frame→cmd at 30 fps)."""
+    by = {(r["model"], r["setting"]): r for r in records}
+    lines = []
+    for (model, name), inside in by.items():
+        plain = by.get((model, EDGE_RUN.name))
+        if name != ALIGNED_IN_MODEL.name or plain is None:
+            continue
+        e2e = inside["memory"]["total_ms"], plain["memory"]["total_ms"]
+        line = (
+            f"\n{model}, depth aligned at model resolution: e2e p50 {e2e[0]['p50']:.2f} ms against "
+            f"{e2e[1]['p50']:.2f} unaligned ({e2e[0]['p50'] - e2e[1]['p50']:+.2f}), p99 {e2e[0]['p99']:.2f} "
+            f"against {e2e[1]['p99']:.2f}"
+        )
+        librealsense = next(
+            (r for (m, _), r in by.items() if m == model and r.get("aligned_by_librealsense")), None
+        )
+        if librealsense is not None:
+            ours, theirs = (r["paced_30"]["frame_to_command_ms"]["p50"] for r in (inside, librealsense))
+            line += f"; frame→cmd p50 at 30 fps {ours:.2f} against {theirs:.2f} with rs.align"
+        lines.append(line + ".")
+    return lines
+
+
 def summary(records: list[dict]) -> str:
     """Each model's first setting (edge-run's unless --setting), in a few columns: the table the
     documentation shows."""
@@ -152,18 +178,26 @@ def summary(records: list[dict]) -> str:
             f"onnxruntime {where['onnxruntime']}.",
             "",
         ]
+    aligned = {r["model"]: r for r in records if r["setting"] == ALIGNED_IN_MODEL.name}
     lines += [
         "| model | preprocess p50 | e2e p50 | e2e p99 | unthrottled fps | paper-style p50 | × paper "
-        "| drops @30 / @60 |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|",
+        "| drops @30 / @60 | depth aligned in the graph: e2e p50 / p99 |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in firsts:
         loop, paper = r["memory"]["total_ms"], r["paper"]["step_ms"]["p50"]
         drops = f"{r['paced_30']['drops']} / {r['paced_60']['drops']}"
         preprocess = r["preprocess"]["step_ms"]["p50"]
+        other = aligned.get(r["model"])
+        with_alignment = (
+            f"{other['memory']['total_ms']['p50']:.2f} / {other['memory']['total_ms']['p99']:.2f}"
+            if other is not None and other is not r
+            else "–"
+        )
         lines.append(
             f"| {r['model'].upper()} | {preprocess:.2f} | {loop['p50']:.2f} | {loop['p99']:.2f} "
-            f"| {r['memory']['fps']:.0f} | {paper:.1f} | {paper / loop['p50']:.1f} | {drops} |"
+            f"| {r['memory']['fps']:.0f} | {paper:.1f} | {paper / loop['p50']:.1f} | {drops} "
+            f"| {with_alignment} |"
         )
     jobs = [r["constant_job"]["step_ms"] for r in firsts]
     lines += [

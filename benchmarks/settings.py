@@ -41,6 +41,12 @@ ORT_DEFAULTS = Setting("onnxruntime's default session options", ort_defaults=Tru
 EDGE_RUN = Setting(setting_name(ModelSettings.threads, False) + " (edge-run)")  # first unless --setting
 
 
+# Measured for every RGB-D model beside its first setting: the car's real path without rs.align.
+ALIGNED_IN_MODEL = Setting(
+    f"{setting_name(ModelSettings.threads, False)}, depth aligned at model resolution", align_at="model"
+)
+
+
 EXPLORE = [
     Setting(setting_name(threads, spinning), threads, spinning)
     for threads in (1, 2)
@@ -50,9 +56,7 @@ EXPLORE = [
     Setting(f"int8, {setting_name(ModelSettings.threads, False)}", int8=True),
     Setting(f"{setting_name(ModelSettings.threads, False)}, pinned", pinned=True),
     Setting(f"{setting_name(ModelSettings.threads, False)}, depth aligned to color", aligned=True),
-    Setting(
-        f"{setting_name(ModelSettings.threads, False)}, depth aligned at model resolution", align_at="model"
-    ),
+    ALIGNED_IN_MODEL,
     Setting(f"{setting_name(ModelSettings.threads, False)}, lanczos filter", filter="lanczos"),
     Setting(f"{setting_name(1, False)}, int8", 1, int8=True),
 ]

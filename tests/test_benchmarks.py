@@ -50,9 +50,13 @@ def test_macs_are_counted_per_conv_matmul_and_gemm(tmp_path):
 
 
 def test_quick_run_writes_json_table_and_plot(tmp_path, capsys):
+    from benchmarks.settings import ALIGNED_IN_MODEL, EDGE_RUN
+
     assert bench_main(["--quick", "--out", str(tmp_path)]) == 0
-    (record,) = json.loads((tmp_path / "results.json").read_text())
-    assert record["model"] == "early-lstm" and record["cpu"]
+    record, aligned = json.loads((tmp_path / "results.json").read_text())
+    assert record["model"] == "early-lstm" and record["cpu"] and record["setting"] == EDGE_RUN.name
+    # An RGB-D model is also measured with depth aligned in its graph (the car's path).
+    assert aligned["setting"] == ALIGNED_IN_MODEL.name and aligned["memory"]["total_ms"]["p50"] > 0
     here = cpu()  # every figure says where it was measured: the CPU class and its ISA features
     assert record["cpu_class"] == here["cpu_class"] and record["isa"] == here["isa"]
     loop = record["memory"]
@@ -70,8 +74,11 @@ def test_quick_run_writes_json_table_and_plot(tmp_path, capsys):
     table = (tmp_path / "results.md").read_text()
     assert "| early-lstm |" in table
     assert "| e2e p99 − p50 | constant job p50 | constant job p99 − p50 |" in table
+    assert "early-lstm, depth aligned at model resolution: e2e p50" in table
     summary = (tmp_path / "summary.md").read_text()
     assert "| EARLY-LSTM |" in summary
+    with_alignment = aligned["memory"]["total_ms"]
+    assert f"| {with_alignment['p50']:.2f} / {with_alignment['p99']:.2f} |" in summary
     assert f"({here['cpu_class']}: {' '.join(here['isa'])}), onnxruntime {record['onnxruntime']}" in summary
     excess = constant["p99"] - constant["p50"]
     assert f"p50 {constant['p50']:.2f} ms) had p99 − p50 = {excess:.2f} ms;" in summary
