@@ -496,3 +496,40 @@ def test_validation_drives_each_model_on_its_own_layouts_and_picks_the_most_laps
     assert "| b **(chosen)** |" in table and "| a | crash at 0.40 |" in table
     assert json.loads((out / "tracks" / "validation-700.json").read_text())["hall"] == VALIDATION_HALLS[0]
     assert main(["validate", str(tmp_path / "missing.pt"), "--out", str(out)]) == 2
+
+
+def test_the_alignment_comparison_puts_both_ways_side_by_side_and_says_what_has_not_run(tmp_path, capsys):
+    from edge.analysis.__main__ import main as analysis_main
+
+    for way, losses in (("camera", [0.007, 0.006, 0.008]), ("model", [0.005, 0.009])):
+        runs = [
+            {"architecture": "early-lstm", "seed": seed, "test_loss": loss}
+            for seed, loss in enumerate(losses)
+        ]
+        runs.append({"architecture": "rgb-lstm", "seed": 0, "test_loss": 1.0})  # another model: left out
+        (tmp_path / way).mkdir()
+        (tmp_path / way / "open-loop.json").write_text(json.dumps({"runs": runs}))
+    drives = [
+        {"model": "camera-s0", "condition": "clean", "laps": 2.0, "laps_target": 2.0, "crashed": False},
+        {"model": "model-s0", "condition": "clean", "laps": 0.61, "laps_target": 2.0, "crashed": True},
+    ]
+    (tmp_path / "study.json").write_text(json.dumps({"runs": drives}))
+    out = tmp_path / "alignment" / "early-lstm.md"
+    arguments = ["--camera-sweep", str(tmp_path / "camera"), "--model-sweep", str(tmp_path / "model")]
+    assert (
+        analysis_main(["alignment", *arguments, "--study", str(tmp_path / "study.json"), "--out", str(out)])
+        == 0
+    )
+    text = out.read_text()
+    assert "| aligned by the camera, then downscaled | 7.00 | 6.00 | 8.00 | 7.00 ± 1.00 |" in text
+    assert "| aligned at model resolution | 5.00 | 9.00 | — | 7.00 ± 2.83 |" in text
+    assert "| aligned by the camera, then downscaled | 0 | 2.00 of 2 |" in text
+    assert "| aligned at model resolution | 0 | 0.61 of 2 ✗ |" in text
+    assert "4 drives have not run yet" in text  # seeds 1 and 2 of both ways
+    assert (
+        analysis_main(
+            ["alignment", *arguments[:2], "--model-sweep", str(tmp_path), "--study", "x", "--out", str(out)]
+        )
+        == 2
+    )
+    assert "no open-loop.json" in capsys.readouterr().err

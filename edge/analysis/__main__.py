@@ -125,6 +125,18 @@ def closed_loop(args) -> int:
     return 0
 
 
+def alignment(args) -> int:
+    from edge.analysis.alignment import compare
+
+    for sweep in (args.camera_sweep, args.model_sweep):
+        if not (sweep / "open-loop.json").is_file():
+            raise AnalysisError(f"{sweep}: no open-loop.json; run edge-sweep first")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(compare(args.camera_sweep, args.model_sweep, args.study, args.arch))
+    print(f"wrote {args.out}")
+    return 0
+
+
 def validate(args) -> int:
     from edge.analysis.validation import validate as drive_validation
 
@@ -217,6 +229,19 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="the noise and drops conditions also on the 3 unseen layouts (the paper's scale)",
     )
+    command = commands.add_parser(
+        "alignment",
+        help="depth aligned by the camera against aligned at model resolution (two sweeps, a study)",
+    )
+    command.add_argument("--camera-sweep", type=Path, required=True, help="the sweep on camera-aligned depth")
+    command.add_argument(
+        "--model-sweep", type=Path, required=True, help="the sweep on depth aligned in the model"
+    )
+    command.add_argument(
+        "--study", type=Path, required=True, help="study.json of the camera-sN and model-sN drives"
+    )
+    command.add_argument("--arch", default="early-lstm")
+    command.add_argument("--out", type=Path, required=True, help="the markdown file to write")
     command = commands.add_parser("validate", help="choose between trained models on validation layouts")
     command.add_argument("checkpoints", type=Path, nargs="+")
     command.add_argument("--out", type=Path, required=True)
@@ -233,6 +258,7 @@ def main(argv: list[str] | None = None) -> int:
         "smoothness": smoothness,
         "closed-loop": closed_loop,
         "validate": validate,
+        "alignment": alignment,
         "overhead": overhead,
     }
     try:
