@@ -1,5 +1,9 @@
 """edge-bench's headline by CPU class, from results files: `python -m benchmarks.by_cpu FILE.json…`.
 
+With `--ort-defaults`: each model of one run against the same loop on onnxruntime's default
+session options (e2e p50 and p99 of both, measured in turns), for results files made since
+that baseline is the same loop (2026-12-17).
+
 One row per results file (one edge-bench run): the CPU and its class, the setting and filter
 every model was measured in first, EARLY-LSTM's e2e p50 / p99 and its ratio to the paper-style
 pipeline of the same run, and the range of e2e p50 and p99 over every model of the run. README
@@ -49,12 +53,43 @@ def table(paths: list[Path]) -> str:
     return "\n".join(lines + [row(path) for path in paths]) + "\n"
 
 
+def against_ort_defaults(path: Path) -> str:
+    """Per model: ours and onnxruntime's defaults, e2e p50 and p99, and who is faster at each."""
+    lines = [
+        "| model | e2e p50: ours / ORT defaults | e2e p99: ours / ORT defaults |",
+        "|---|---:|---:|",
+    ]
+    faster = {"p50": 0, "p99": 0}
+    firsts = _firsts(json.loads(path.read_text()))
+    for r in firsts:
+        ours, theirs = r["memory"]["total_ms"], r["ort_default"]["step_ms"]
+        for key in faster:
+            faster[key] += ours[key] <= theirs[key]
+        lines.append(
+            f"| {r['model'].upper()} | {ours['p50']:.2f} / {theirs['p50']:.2f} "
+            f"| {ours['p99']:.2f} / {theirs['p99']:.2f} |"
+        )
+    lines += [
+        "",
+        f"edge-run's setting is as fast or faster at p50 for {faster['p50']} of {len(firsts)} models, "
+        f"at p99 for {faster['p99']} of {len(firsts)} "
+        f"({firsts[0]['cpu']}, {firsts[0].get('cpu_class', '?')}).",
+    ]
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("results", type=Path, nargs="+", help="edge-bench results.json files")
+    parser.add_argument(
+        "--ort-defaults", action="store_true", help="each model against onnxruntime's default session options"
+    )
     args = parser.parse_args(argv)
     try:
-        sys.stdout.write(table(args.results))
+        if args.ort_defaults:
+            sys.stdout.write("\n".join(against_ort_defaults(path) for path in args.results))
+        else:
+            sys.stdout.write(table(args.results))
     except (OSError, ValueError, KeyError) as error:
         print(f"by_cpu: {error}", file=sys.stderr)
         return 2

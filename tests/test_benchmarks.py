@@ -274,3 +274,19 @@ def test_the_headline_by_cpu_class_is_one_row_per_run_with_the_range_over_its_mo
     assert "| 1.50–3.00 | 2.50–6.00 | 2 |" in row  # the record without baselines is not a model's first
     (tmp_path / "empty.json").write_text("[]")
     assert main([str(tmp_path / "empty.json")]) == 2 and "no edge-bench record" in capsys.readouterr().err
+
+
+def test_every_model_is_set_against_onnxruntimes_defaults_at_p50_and_p99(tmp_path, capsys):
+    from benchmarks.by_cpu import main
+
+    def record(model, ours, theirs):
+        where = {"cpu": "AMD EPYC", "cpu_class": "x86-64 AVX2", "paper": {"step_ms": {"p50": 9.0}}}
+        return {"model": model, **where, "memory": {"total_ms": {"p50": ours[0], "p99": ours[1]}},
+                "ort_default": {"step_ms": {"p50": theirs[0], "p99": theirs[1]}}}  # fmt: skip
+
+    run = [record("early-lstm", (2.0, 3.0), (1.9, 3.5)), record("rgb-lstm", (1.5, 2.0), (1.5, 1.8))]
+    (tmp_path / "avx2.json").write_text(json.dumps(run))
+    assert main(["--ort-defaults", str(tmp_path / "avx2.json")]) == 0
+    out = capsys.readouterr().out
+    assert "| EARLY-LSTM | 2.00 / 1.90 | 3.00 / 3.50 |" in out
+    assert "as fast or faster at p50 for 1 of 2 models, at p99 for 1 of 2 (AMD EPYC, x86-64 AVX2)" in out
