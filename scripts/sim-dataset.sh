@@ -17,7 +17,8 @@ bin=${VENV:-.venv}/bin
 depth=() align=()
 [ "${DEPTH:-}" = unaligned ] && depth=(--depth-unaligned) && align=(--depth-align-at model)
 mkdir -p "$work"
-if [ ! -d "$work/episodes" ]; then
+# The episodes are only the dataset's source (tens of GB): a built dataset needs none.
+if [ ! -f "$work/dataset/manifest.json" ] && [ ! -d "$work/episodes" ]; then
     pids=()
     "$bin/python" -m edge.sim generate --out "$work/episodes.partial" --laps 1 --randomize --seed 0 "${depth[@]}" &
     pids+=("$!")

@@ -138,3 +138,36 @@ def test_two_runs_unpacking_one_shard_at_once_both_get_it(tmp_path, monkeypatch)
     first._unpack(0)
     assert interleaved and first[0][0].shape == second[0][0].shape == (16, 4, 120, 212)
     assert not list((tmp_path / "dataset" / ".cache").glob("*partial*"))
+
+
+def test_a_subset_keeps_the_recordings_that_drove_what_another_dataset_did(tmp_path, capsys):
+    from edge.data.__main__ import main
+
+    for seed in (1, 2, 3):
+        record_episode(tmp_path / "all", 20, seed=seed)
+    for seed in (3, 2):
+        record_episode(tmp_path / "some", 20, seed=seed, steering_offset=0.5)
+    for name in ("all", "some"):
+        build = ["build", str(tmp_path / name), "--out", str(tmp_path / f"{name}-data"), "--downscale", "2"]
+        assert main(build) == 0
+    command = ["subset", str(tmp_path / "all-data"), "--like", str(tmp_path / "some-data")]
+    assert main([*command, "--out", str(tmp_path / "same")]) == 0
+    assert "2 recordings, 40 frames" in capsys.readouterr().out
+    manifest = json.loads((tmp_path / "same" / "manifest.json").read_text())
+    assert sorted(r["track"] for r in manifest["recordings"]) == ["t2", "t3"]  # the drives, from "all"
+    assert [r["index"] for r in manifest["recordings"]] == [0, 1]
+    whole = json.loads((tmp_path / "all-data" / "manifest.json").read_text())
+    for shard in manifest["shards"]:  # the very shards of "all", renumbered
+        source = next(s for s in whole["shards"] if s["sha256"] == shard["sha256"])
+        assert (tmp_path / "same" / shard["file"]).resolve() == (
+            tmp_path / "all-data" / source["file"]
+        ).resolve()
+    windows = SequenceDataset(tmp_path / "same", [0, 1], 16)
+    assert len(windows) > 0
+    record_episode(tmp_path / "other", 20, seed=9)
+    assert (
+        main(["build", str(tmp_path / "other"), "--out", str(tmp_path / "other-data"), "--downscale", "2"])
+        == 0
+    )
+    assert main([*command[:2], "--like", str(tmp_path / "other-data"), "--out", str(tmp_path / "x")]) == 1
+    assert "none of its recordings drove" in capsys.readouterr().err

@@ -13,7 +13,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from edge.data.build import DatasetError, build_dataset
+from edge.data.build import DatasetError, build_dataset, same_drives
 from edge.data.formats.episode import episode_recording
 from edge.data.recording import SourceDataError, with_laps
 from edge.preprocess import ALIGN_AT, DATASET_FILTER, FILTERS
@@ -90,7 +90,19 @@ def main(argv: list[str] | None = None) -> int:
     build.add_argument("--steering-topic", help="ROS bag: AckermannDriveStamped or Float64 servo topic")
     build.add_argument("--camera-info-topic", help="ROS bag: sensor_msgs/CameraInfo (intrinsics)")
     build.add_argument("--car-config", type=Path, help="car.toml whose [steering] maps servo → angle")
+    subset = commands.add_parser("subset", help="the recordings of a dataset that drove what another's did")
+    subset.add_argument("dataset", type=Path)
+    subset.add_argument("--like", type=Path, required=True, help="the dataset whose drives to keep")
+    subset.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
+    if args.command == "subset":
+        try:
+            report = same_drives(args.dataset, args.like, args.out)
+        except (DatasetError, OSError, KeyError, ValueError) as error:
+            print(f"edge-data: error: {error}", file=sys.stderr)
+            return 1
+        print(f"{report.recordings} recordings, {report.frames} frames, {report.shards} shards in {args.out}")
+        return 0
     if args.color_topic and not args.steering_topic:
         parser.error("a ROS bag needs --steering-topic as well as --color-topic")
     try:

@@ -103,7 +103,7 @@ def _frame_spec(
             "--depth-align-at model aligns the depth camera's own frames, but this recording's depth "
             "is aligned to color already; build it with --depth-align-at camera"
         )
-    missing = [key for key in ("intrinsics", "depth_intrinsics", "depth_to_color") if not meta.get(key)]
+    missing = [key for key in ("intrinsics", "depth_intrinsics", "depth_extrinsics") if not meta.get(key)]
     if missing:
         raise DatasetError(
             f"--depth-align-at model needs the camera's calibration, and this recording has no "
@@ -113,7 +113,7 @@ def _frame_spec(
     size = (spec.model_width, spec.model_height)
     color = Intrinsics.from_dict(meta["intrinsics"]).scaled(*size)
     depth = Intrinsics.from_dict(meta["depth_intrinsics"]).scaled(*size)
-    extrinsics = meta["depth_to_color"]
+    extrinsics = meta["depth_extrinsics"]
     calibration = depth_to_color(
         depth, color, extrinsics["rotation"], extrinsics["translation_m"], spec.depth_units_m
     )
@@ -199,3 +199,34 @@ def build_dataset(
         frames_total += frames
         manifest_path.write_text(json.dumps(manifest, indent=2))
     return BuildReport(len(manifest["recordings"]), frames_total, len(manifest["shards"]))
+
+
+def same_drives(dataset: Path, like: Path, out: Path) -> BuildReport:
+    """A dataset of `dataset`'s recordings that drove what `like`'s did (the same track and
+    direction), its shards linked rather than copied: two ways of building one set of drives,
+    compared on the same drives (scripts/align-compare.sh)."""
+    manifest = json.loads((dataset / "manifest.json").read_text())
+    wanted = {
+        (r.get("track"), r.get("direction"))
+        for r in json.loads((like / "manifest.json").read_text())["recordings"]
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    recordings: list[dict] = []
+    shards: list[dict] = []
+    for recording in manifest["recordings"]:
+        if (recording.get("track"), recording.get("direction")) not in wanted:
+            continue
+        numbers = []
+        for old in recording["shards"]:
+            name = f"shard-{len(shards):05d}.npz"
+            (out / name).unlink(missing_ok=True)
+            (out / name).symlink_to((dataset / manifest["shards"][old]["file"]).resolve())
+            numbers.append(len(shards))
+            shards.append({**manifest["shards"][old], "file": name, "recording": len(recordings)})
+        recordings.append({**recording, "index": len(recordings), "shards": numbers})
+    if not recordings:
+        raise DatasetError(f"{dataset}: none of its recordings drove what {like}'s did")
+    (out / "manifest.json").write_text(
+        json.dumps({**manifest, "recordings": recordings, "shards": shards}, indent=2)
+    )
+    return BuildReport(len(recordings), sum(r["frames"] for r in recordings), len(shards))
