@@ -9,8 +9,8 @@
 #
 #   scripts/align-compare.sh [WORK_DIR [BASE_DIR]]   (defaults out/align and out/bundled)
 #
-# The camera-aligned side is BASE_DIR's open-loop sweep where it holds the three runs, else it
-# is trained here on BASE_DIR/dataset. Resumable: every step keeps what it finished.
+# BASE_DIR holds the camera-aligned dataset (scripts/sim-dataset.sh). Resumable: every step keeps
+# what it finished.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 work=${1:-out/align}
@@ -24,24 +24,23 @@ protocol=(--archs "$arch" --seeds 0 1 2 --split-per-seed --lrs 1e-3 --epochs 6 -
 
 DEPTH=unaligned scripts/sim-dataset.sh "$work"
 scripts/sim-dataset.sh "$base"
-OMP_NUM_THREADS=1 "$bin/edge-sweep" "$work/dataset" --out "$work/sweep" "${protocol[@]}"
-camera=$base/sweep
-for seed in 0 1 2; do
-    [ -f "$camera/$arch-lr0.001-s$seed/best.pt" ] || camera=$work/sweep-camera
+# The camera-aligned side: BASE_DIR's recordings of the same drives (all of them, unless the
+# unaligned generation was cut short).
+[ -f "$work/dataset-camera/manifest.json" ] ||
+    "$bin/edge-data" subset "$base/dataset" --like "$work/dataset" --out "$work/dataset-camera"
+for way in camera model; do
+    data=$work/dataset
+    [ "$way" = camera ] && data=$work/dataset-camera
+    OMP_NUM_THREADS=1 "$bin/edge-sweep" "$data" --out "$work/sweep-$way" "${protocol[@]}"
 done
-if [ "$camera" = "$work/sweep-camera" ]; then
-    OMP_NUM_THREADS=1 "$bin/edge-sweep" "$base/dataset" --out "$camera" "${protocol[@]}"
-fi
 # The study names each model by its run directory: camera-sN and model-sN.
 for seed in 0 1 2; do
     for way in camera model; do
-        from=$camera/$arch-lr0.001-s$seed/best.pt
-        [ "$way" = model ] && from=$work/sweep/$arch-lr0.001-s$seed/best.pt
         mkdir -p "$work/models/$way-s$seed"
-        ln -sf "$(realpath "$from")" "$work/models/$way-s$seed/best.pt"
+        ln -sf "$(realpath "$work/sweep-$way/$arch-lr0.001-s$seed/best.pt")" "$work/models/$way-s$seed/best.pt"
     done
 done
 "$bin/python" -m edge.analysis closed-loop "$work"/models/*/best.pt --out "$work/closed-loop" \
     --laps "${LAPS:-2}" --conditions clean "unseen layout 1" "unseen layout 2" "unseen layout 3" "${ray[@]}"
-"$bin/python" -m edge.analysis alignment --camera-sweep "$camera" --model-sweep "$work/sweep" \
+"$bin/python" -m edge.analysis alignment --camera-sweep "$work/sweep-camera" --model-sweep "$work/sweep-model" \
     --study "$work/closed-loop/study.json" --arch "$arch" --out "results/analysis/alignment/$arch.md"

@@ -154,7 +154,11 @@ def test_a_subset_keeps_the_recordings_that_drove_what_another_dataset_did(tmp_p
     assert main([*command, "--out", str(tmp_path / "same")]) == 0
     assert "2 recordings, 40 frames" in capsys.readouterr().out
     manifest = json.loads((tmp_path / "same" / "manifest.json").read_text())
-    assert sorted(r["track"] for r in manifest["recordings"]) == ["t2", "t3"]  # the drives, from "all"
+    like = [
+        r["track"] for r in json.loads((tmp_path / "some-data" / "manifest.json").read_text())["recordings"]
+    ]
+    assert [r["track"] for r in manifest["recordings"]] == like  # the drives of "all", in the order of "some"
+    assert sorted(like) == ["t2", "t3"]
     assert [r["index"] for r in manifest["recordings"]] == [0, 1]
     whole = json.loads((tmp_path / "all-data" / "manifest.json").read_text())
     for shard in manifest["shards"]:  # the very shards of "all", renumbered

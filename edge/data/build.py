@@ -203,20 +203,21 @@ def build_dataset(
 
 def same_drives(dataset: Path, like: Path, out: Path) -> BuildReport:
     """A dataset of `dataset`'s recordings that drove what `like`'s did (the same track and
-    direction), its shards linked rather than copied: two ways of building one set of drives,
-    compared on the same drives (scripts/align-compare.sh)."""
+    direction), in `like`'s order (so a split by recording splits both alike), its shards linked
+    rather than copied: two ways of building one set of drives compared on the same drives
+    (scripts/align-compare.sh)."""
     manifest = json.loads((dataset / "manifest.json").read_text())
-    wanted = {
-        (r.get("track"), r.get("direction"))
-        for r in json.loads((like / "manifest.json").read_text())["recordings"]
-    }
+    drives: dict[tuple, list[dict]] = {}
+    for recording in manifest["recordings"]:
+        drives.setdefault((recording.get("track"), recording.get("direction")), []).append(recording)
     out.mkdir(parents=True, exist_ok=True)
     recordings: list[dict] = []
     shards: list[dict] = []
-    for recording in manifest["recordings"]:
-        if (recording.get("track"), recording.get("direction")) not in wanted:
+    for wanted in json.loads((like / "manifest.json").read_text())["recordings"]:
+        same = drives.get((wanted.get("track"), wanted.get("direction")))
+        if not same:
             continue
-        numbers = []
+        recording, numbers = same.pop(0), []
         for old in recording["shards"]:
             name = f"shard-{len(shards):05d}.npz"
             (out / name).unlink(missing_ok=True)
