@@ -22,7 +22,7 @@ CHUNK_FRAMES = 32
 NO_VALUES = (np.nan, np.nan, np.nan)
 
 
-def _depth_calibration(info: SourceInfo) -> dict:
+def _depth_camera(info: SourceInfo) -> dict:
     """Where depth is unaligned, what aligns it later: the depth camera's intrinsics and its
     extrinsics to color (rotation row-major, translation in metres)."""
     if info.depth_intrinsics is None or info.depth_to_color_m is None:
@@ -30,7 +30,7 @@ def _depth_calibration(info: SourceInfo) -> dict:
     rotation, translation = info.depth_to_color_m
     return {
         "depth_intrinsics": info.depth_intrinsics.to_dict(),
-        "depth_to_color": {"rotation": list(rotation), "translation_m": list(translation)},
+        "depth_extrinsics": {"rotation": list(rotation), "translation_m": list(translation)},
     }
 
 
@@ -53,7 +53,7 @@ class EpisodeRecorder:
             "depth_units_m": info.depth_units_m,
             "depth_aligned_to_color": info.depth_aligned_to_color,
             "intrinsics": info.intrinsics.to_dict() if info.intrinsics else None,
-            **_depth_calibration(info),
+            **_depth_camera(info),
             "driver": driver,
             **(extra or {}),
         }
