@@ -509,11 +509,13 @@ def test_the_alignment_comparison_puts_both_ways_side_by_side_and_says_what_has_
         runs.append({"architecture": "rgb-lstm", "seed": 0, "test_loss": 1.0})  # another model: left out
         (tmp_path / way).mkdir()
         (tmp_path / way / "open-loop.json").write_text(json.dumps({"runs": runs}))
-    drives = [
-        {"model": "camera-s0", "condition": "clean", "laps": 2.0, "laps_target": 2.0, "crashed": False},
-        {"model": "model-s0", "condition": "clean", "laps": 0.61, "laps_target": 2.0, "crashed": True},
-    ]
-    (tmp_path / "study.json").write_text(json.dumps({"runs": drives}))
+    from edge.analysis.study_report import Run
+
+    def drive(model, laps, crashed):  # a row as the study writes it
+        return Run(model, "clean", "test-hall", laps, crashed, None, [], 0.0, None, None, "", 2.0).__dict__
+
+    drives = [drive("camera-s0", 2.0, False), drive("model-s0", 0.61, True)]
+    (tmp_path / "study.json").write_text(json.dumps(drives))
     out = tmp_path / "alignment" / "early-lstm.md"
     arguments = ["--camera-sweep", str(tmp_path / "camera"), "--model-sweep", str(tmp_path / "model")]
     assert (

@@ -42,7 +42,7 @@ def compare(camera_sweep: Path, model_sweep: Path, study: Path, architecture: st
     for way, label in WAYS.items():
         cells = [f"{mse[way][seed]:.2f}" if seed in mse[way] else "—" for seed in seeds]
         lines.append(f"| {label} | " + " | ".join(cells) + f" | {_spread(list(mse[way].values()))} |")
-    runs = json.loads(study.read_text())["runs"] if study.is_file() else []
+    runs = json.loads(study.read_text()) if study.is_file() else []  # the study's rows, one per drive
     conditions = list(dict.fromkeys(run["condition"] for run in runs))
     lines += [
         "",
