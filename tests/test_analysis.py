@@ -535,3 +535,23 @@ def test_the_alignment_comparison_puts_both_ways_side_by_side_and_says_what_has_
         == 2
     )
     assert "no open-loop.json" in capsys.readouterr().err
+
+
+def test_a_model_that_aligns_depth_itself_is_driven_and_drawn_on_the_depth_cameras_own_frames(tmp_path):
+    pytest.importorskip("pybullet")
+    from edge.analysis.__main__ import main
+    from edge.models.checkpoint import save_checkpoint
+    from edge.preprocess import FrameSpec
+
+    torch.manual_seed(0)
+    spec = FrameSpec(raw_width=128, raw_height=96, downscale=2, filter="area", depth_align_at="model")
+    model = build_model("early-lstm", padded=True, input_height=48, input_width=64)
+    checkpoint = save_checkpoint(tmp_path / "aligning.pt", model, facts={"frame_spec": spec.to_dict()})
+    out = tmp_path / "study"
+    assert (
+        main(["closed-loop", str(checkpoint), "--out", str(out), "--laps", "0.01", "--conditions", "clean"])
+        == 0
+    )
+    (row,) = json.loads((out / "study.json").read_text())
+    assert row["model"] == "aligning" and row["condition"] == "clean"
+    assert (out / "attention-early-lstm.png").stat().st_size > 1000

@@ -382,7 +382,6 @@ def test_the_unaligned_depth_camera_aligned_at_model_resolution_is_the_aligned_d
     surfaces at the same depth, and the color picture the same."""
     if renderer == "gl" and not gl_available():
         pytest.skip("no EGL context")
-    from edge.camera import depth_to_color
     from edge.preprocess import FrameSpec, align_depth, downscale_depth
 
     track = Track.load("test-hall")
@@ -395,10 +394,7 @@ def test_the_unaligned_depth_camera_aligned_at_model_resolution_is_the_aligned_d
             frames[aligned] = world.render(state)
     assert np.array_equal(frames[True][0], frames[False][0])
     assert not np.array_equal(frames[True][1], frames[False][1])
-    h, w = spec.model_height, spec.model_width
-    calibration = depth_to_color(
-        camera.depth_intrinsics.scaled(w, h), camera.intrinsics.scaled(w, h), *camera.depth_to_color_m, 0.001
-    )
+    calibration = camera.depth_to_color_at(spec.model_width, spec.model_height)
     ours = align_depth(downscale_depth(frames[False][1], spec), calibration).astype(float)
     truth = downscale_depth(frames[True][1], spec).astype(float)
     both = (ours > 0) & (truth > 0)

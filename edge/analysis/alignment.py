@@ -10,6 +10,8 @@ import json
 import statistics
 from pathlib import Path
 
+from edge.analysis.conditions import CONDITIONS
+
 WAYS = {"camera": "aligned by the camera, then downscaled", "model": "aligned at model resolution"}
 
 
@@ -43,7 +45,10 @@ def compare(camera_sweep: Path, model_sweep: Path, study: Path, architecture: st
         cells = [f"{mse[way][seed]:.2f}" if seed in mse[way] else "—" for seed in seeds]
         lines.append(f"| {label} | " + " | ".join(cells) + f" | {_spread(list(mse[way].values()))} |")
     runs = json.loads(study.read_text()) if study.is_file() else []  # the study's rows, one per drive
-    conditions = list(dict.fromkeys(run["condition"] for run in runs))
+    order = [name for name, _, _ in CONDITIONS]  # the study's order: clean, then the unseen layouts
+    conditions = sorted(
+        {run["condition"] for run in runs}, key=lambda c: order.index(c) if c in order else len(order)
+    )
     lines += [
         "",
         "Closed loop, laps completed (of the laps asked; ✗ where it crashed):",

@@ -128,10 +128,13 @@ def attention_figure(checkpoint: Path, out: Path, positions=(0.1, 0.35, 0.6, 0.8
     model, spec = load_model(checkpoint)
     track = Track.load("test-hall")
     rows, downscaler = [], Downscaler(spec)
-    with World(track, CameraModel(width=spec.raw_width, height=spec.raw_height)) as world:
+    # A model whose graph aligns depth sees the depth camera's own frames, aligned as on the car.
+    camera = CameraModel(width=spec.raw_width, height=spec.raw_height, depth_aligned=not spec.aligns_in_graph)
+    calibration = camera.depth_to_color_at(spec.model_width, spec.model_height, spec.depth_units_m)
+    with World(track, camera) as world:
         for fraction in positions:
             rgb, depth = world.render(start_state(track, fraction * track.length_m))
-            small_rgb, small_depth = downscaler(rgb, depth)
+            small_rgb, small_depth = downscaler(rgb, depth, calibration)
             frame = torch.from_numpy(
                 model_input(small_rgb, small_depth if model.config.uses_depth else None, spec.depth_units_m)
             )[None]

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from edge.camera import Intrinsics
+from edge.camera import Intrinsics, depth_to_color
 from edge.sim.car import CarState
 from edge.sim.hall import Hall
 from edge.sim.track import Track
@@ -54,6 +54,13 @@ class CameraModel:
     def depth_to_color_m(self) -> tuple:
         """librealsense's depth-to-color extrinsics: rotation (row-major), translation (m)."""
         return tuple(np.eye(3).ravel()), (self.depth_beside_color_m, 0.0, 0.0)
+
+    def depth_to_color_at(self, width: int, height: int, depth_units_m: float = 0.001):
+        """`edge.camera.depth_to_color` of this camera at a width × height resolution."""
+        return depth_to_color(
+            self.depth_intrinsics.scaled(width, height), self.intrinsics.scaled(width, height),
+            *self.depth_to_color_m, depth_units_m,
+        )  # fmt: skip
 
     def calibration(self) -> dict:
         """SourceInfo's depth calibration fields, where depth is not aligned to color."""
