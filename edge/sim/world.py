@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from edge.camera import Intrinsics, depth_to_color
+from edge.camera import D435I_COLOR_BESIDE_DEPTH_M, Intrinsics, depth_to_color
 from edge.sim.car import CarState
 from edge.sim.hall import Hall
 from edge.sim.track import Track
@@ -40,7 +40,7 @@ class CameraModel:
     foil_depth_wrong: float = 0.3  # and with a depth too far (the mirrored scene)
     depth_aligned: bool = True
     depth_vertical_fov_deg: float = 58.0  # the D435i's depth camera (the left imager): 87°×58°
-    depth_beside_color_m: float = 0.015
+    depth_beside_color_m: float = D435I_COLOR_BESIDE_DEPTH_M[0]
 
     @property
     def intrinsics(self) -> Intrinsics:
