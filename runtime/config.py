@@ -131,8 +131,14 @@ class DashboardSettings:
     """The web page of runtime.dashboard (edge-run --dashboard [HOST:]PORT)."""
 
     address: str = ""  # [HOST:]PORT to serve it on (HOST defaults to 127.0.0.1); empty = no dashboard
-    token: str = ""  # ARM from the page needs it; empty = a new one each start, printed once
+    token: str = ""  # ARM from the page needs it; empty = a one-time token, replaced at each ARM
     arm_from: list = field(default_factory=lambda: ["127.0.0.0/8", "::1/128"])  # networks ARM may come from
+    tls_cert: str = ""  # PEM certificate: serve the page over HTTPS (with tls_key); empty = plain HTTP
+    tls_key: str = ""  # the certificate's private key (PEM, unencrypted)
+
+    @property
+    def tls(self) -> tuple[str, str] | None:
+        return (self.tls_cert, self.tls_key) if self.tls_cert else None
 
 
 @dataclass
@@ -221,15 +227,7 @@ class RunConfig:
         else:
             _range("teleop.stale_ms", self.teleop.stale_ms, max(30, frame_ms), CAP_TELEOP_STALE_MS, caps)
         _range("teleop.override_deadzone", self.teleop.override_deadzone, 0.0, 1.0)
-        if self.dashboard.address:
-            parse_address(self.dashboard.address)
-        for network in self.dashboard.arm_from:
-            try:
-                ipaddress.ip_network(network, strict=False)
-            except (TypeError, ValueError):
-                raise ConfigError(
-                    f"dashboard.arm_from: {network!r} is not a network; write e.g. '192.168.1.0/24'"
-                ) from None
+        self._validate_dashboard()
         _choice("sim.renderer", self.sim.renderer, ("gl", "tiny"))
         _range("sim.laps", self.sim.laps, 0.01, 1000.0)
         _range("sim.actuation_delay_ms", self.sim.actuation_delay_ms, 0.0, 1000.0)
@@ -240,6 +238,41 @@ class RunConfig:
                 f"sim.noise_channels: unknown {self.sim.noise_channels!r}; choose one of rgbd, rgb, depth"
             )
         _range("sim.delivered_fps", self.sim.delivered_fps, 0.0, float(camera.fps))
+
+    def _validate_dashboard(self) -> None:
+        dashboard = self.dashboard
+        for network in dashboard.arm_from:
+            try:
+                ipaddress.ip_network(network, strict=False)
+            except (TypeError, ValueError):
+                raise ConfigError(
+                    f"dashboard.arm_from: {network!r} is not a network; write e.g. '192.168.1.0/24'"
+                ) from None
+        if bool(dashboard.tls_cert) != bool(dashboard.tls_key):
+            raise ConfigError("dashboard.tls_cert and dashboard.tls_key go together: give both or neither")
+        if not dashboard.address:
+            return
+        host, _ = parse_address(dashboard.address)
+        if not dashboard.token:
+            return
+        if len(dashboard.token) < MIN_TOKEN_CHARS:
+            raise ConfigError(
+                f"dashboard.token: at least {MIN_TOKEN_CHARS} characters (a fixed token is a password), "
+                "or leave it empty for a one-time token"
+            )
+        if not dashboard.tls and not _loopback(host):
+            raise ConfigError(
+                f"dashboard.token is fixed and the page on {host} is plain HTTP: anyone on that network "
+                "could read it and arm the car later; serve HTTPS (dashboard.tls_cert, tls_key: "
+                "docs/car.md) or leave the token empty for a one-time token"
+            )
+
+
+def _loopback(host: str) -> bool:
+    try:
+        return host == "localhost" or ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 def parse_address(text: str) -> tuple[str, int]:
@@ -302,6 +335,7 @@ CAP_SPEED_M_S = 3.0
 # F1TENTH: 4614; other gearings and motors within ~2×. A factor outside (a typo: 100,000) would
 # turn max_speed_m_s into any speed; inside, edge-calibrate's measurement is what it is.
 CAP_ERPM_PER_M_S = (1000.0, 10_000.0)
+MIN_TOKEN_CHARS = 12  # a fixed dashboard.token: 5 guesses a minute leave it unguessable
 CAP_TELEOP_STALE_MS = 300  # a gamepad that says nothing for longer has lost its person
 
 

@@ -5,14 +5,16 @@ The page (`dashboard.html`, no build step) shows the camera's RGB and a colour-m
 view, steering / duty / end-to-end latency / drops as scrolling plots, whether the car is armed
 and why (not), the VESC's voltage, faults and ERPM, the model, the last stop. STOP always works
 and needs nothing; ARM needs the token printed at start (or `dashboard.token`) and a client in
-`dashboard.arm_from`; both go through `runtime.control.Control`, the one arming rule.
+`dashboard.arm_from`; both go through `runtime.control.Control`, the one arming rule. With
+`dashboard.tls_cert` and `tls_key` the page is served over HTTPS (the same server: TLS runs in
+memory buffers, so the socket stays the selector's and STOP is still acted on first).
 
 It stays out of the loop's way: the loop hands over the newest frameset by reference (frames are
 immutable; no copy on the loop's thread) and the telemetry ring is read here, committed rows
-only, without a lock; previews are made here, a few a second, only while someone watches. The
-standard library's threading HTTP server answers short requests (the page polls); each
-connection gets a few seconds and there are at most `MAX_CLIENTS` at once, so a slow or
-garbage client cannot take it, nor the car, down.
+only, without a lock; previews are made here, a few a second, only while someone watches. A
+server of its own (`_Server`: one selector thread, a few workers) answers short requests (the
+page polls); each connection gets a few seconds and there are at most `MAX_CONNECTIONS` at once,
+so a slow or garbage client cannot take it, nor the car, down.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import os
 import secrets
 import selectors
 import socket
+import ssl
 import sys
 import threading
 import time
@@ -91,8 +94,10 @@ class Dashboard:
         arm_from: tuple[str, ...] = ("127.0.0.0/8", "::1/128"),
         say=print,
         token_file: Path | None = None,
+        tls: tuple[str, str] | None = None,
     ):
         self.host, self.port = parse_address(address)
+        self.tls = tls_context(*tls) if tls else None
         self.control, self.telemetry, self.preview, self.about = control, telemetry, preview, about
         self.token = token or secrets.token_urlsafe(9)
         self.token_given = bool(token)
@@ -112,7 +117,7 @@ class Dashboard:
 
     def __enter__(self) -> Dashboard:
         try:
-            self.server = _Server(self.host, self.port, self)
+            self.server = _Server(self.host, self.port, self, self.tls)
         except OSError as error:
             raise ConfigError(
                 f"dashboard: cannot listen on {self.host}:{self.port} ({error.strerror})"
@@ -120,7 +125,7 @@ class Dashboard:
         self.port = self.server.server_address[1]
         self._thread = threading.Thread(target=self.server.serve, name="dashboard", daemon=True)
         self._thread.start()
-        self.say(f"edge-run: dashboard on http://{self.host}:{self.port}/ (STOP for anyone)")
+        self.say(f"edge-run: dashboard on {self.url} (STOP for anyone)")
         if not self.token_given:
             self._show_token()
         return self
@@ -137,18 +142,17 @@ class Dashboard:
         if sys.stdout.isatty():
             print(f"edge-run: dashboard ARM token {self.token} (one-time)", flush=True)
         if self.token_file is not None:
-            self.token_file.parent.mkdir(parents=True, exist_ok=True)
-            temporary = self.token_file.with_suffix(".new")
-            descriptor = os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-            with os.fdopen(descriptor, "w") as file:
-                file.write(self.token + "\n")
-            os.replace(temporary, self.token_file)
+            _write_private(self.token_file, self.token + "\n")
             if not sys.stdout.isatty():
                 self.say(f"edge-run: the dashboard's ARM token is in {self.token_file} (one-time)")
 
     @property
     def url(self) -> str:
-        return f"http://{self.host}:{self.port}/"
+        return f"{self.scheme}://{self.host}:{self.port}/"
+
+    @property
+    def scheme(self) -> str:
+        return "https" if self.tls else "http"
 
     # what the page asks
 
@@ -215,7 +219,7 @@ class Dashboard:
         """ARM from the page, if `may_arm` allows it; a made token is then replaced."""
         if request.headers.get("content-type", "").split(";")[0].strip() != "application/json":
             return HTTPStatus.UNSUPPORTED_MEDIA_TYPE, {"ok": False, "message": "not armed: send JSON"}
-        refused = _cross_origin(request.headers, self.port)
+        refused = _cross_origin(request.headers, self.port, self.scheme)
         if refused:
             return HTTPStatus.FORBIDDEN, {"ok": False, "message": f"not armed: {refused}"}
         try:
@@ -268,7 +272,34 @@ class Dashboard:
         return HTTPStatus.NOT_FOUND, _json_bytes({"ok": False, "message": "not found"}), "application/json"
 
 
-def _cross_origin(headers: dict, port: int) -> str:
+def _write_private(path: Path, text: str) -> None:
+    """`text` into `path`, mode 0600 from its first byte, replaced whole (never half written)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_suffix(".new")
+    descriptor = os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(descriptor, "w") as file:
+        file.write(text)
+    os.replace(temporary, path)
+
+
+def tls_context(cert: str, key: str) -> ssl.SSLContext:
+    """The server's TLS context from PEM files, or a ConfigError saying which file is wrong."""
+    context = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH)
+    context.minimum_version = ssl.TLSVersion.TLSv1_2
+    for name, path in (("tls_cert", cert), ("tls_key", key)):
+        if not Path(path).is_file():
+            raise ConfigError(f"dashboard.{name}: no file {path}; make a certificate as docs/car.md shows")
+    try:
+        context.load_cert_chain(cert, key)
+    except (ssl.SSLError, ValueError) as error:
+        raise ConfigError(
+            f"dashboard.tls_cert / tls_key: cannot use {cert} with {key} ({error.reason or error}): "
+            "give a PEM certificate and its own private key, unencrypted (docs/car.md)"
+        ) from None
+    return context
+
+
+def _cross_origin(headers: dict, port: int, scheme: str = "http") -> str:
     """Why a request did not come from this dashboard's own page ("" if it did): its Host must
     be an address (or localhost) and this port, and its Origin, when a browser sends one, that
     same host."""
@@ -282,7 +313,7 @@ def _cross_origin(headers: dict, port: int) -> str:
     if not literal or given_port != str(port):
         return f"Host {host!r:.80} is not this dashboard's address"
     origin = headers.get("origin")
-    if origin is not None and origin != f"http://{host}":
+    if origin is not None and origin != f"{scheme}://{host}":
         return f"a page from {origin!r:.80} may not arm the car"
     return ""
 
@@ -306,10 +337,61 @@ def _jpeg(pixels: np.ndarray) -> bytes:
 
 
 class _Connection:
-    __slots__ = ("sock", "address", "opened_s", "buffer")
+    """One client's socket and what it has sent. Under HTTPS its TLS session runs through memory
+    buffers (`ssl.MemoryBIO`) rather than an `SSLSocket`: OpenSSL's own socket writes could raise
+    SIGPIPE when a browser hangs up (edge-run stops the car on it), ours go out with MSG_NOSIGNAL,
+    and the selector keeps watching the plain socket."""
 
-    def __init__(self, sock: socket.socket, address, opened_s: float):
+    __slots__ = ("sock", "address", "opened_s", "buffer", "tls", "_incoming", "_outgoing", "_handshaken")
+
+    def __init__(self, sock: socket.socket, address, opened_s: float, tls: ssl.SSLContext | None = None):
         self.sock, self.address, self.opened_s, self.buffer = sock, address, opened_s, b""
+        self.tls = None
+        if tls is not None:
+            self._incoming, self._outgoing = ssl.MemoryBIO(), ssl.MemoryBIO()
+            self.tls = tls.wrap_bio(self._incoming, self._outgoing, server_side=True)
+            self._handshaken = False
+
+    def receive(self, data: bytes) -> bytes:
+        """What the client said in `data`: itself, or under TLS its plaintext (b"" while the
+        handshake goes on). Raises ssl.SSLError for a client that does not speak TLS."""
+        if self.tls is None:
+            return data
+        self._incoming.write(data)
+        plain = b""
+        try:
+            if not self._handshaken:
+                self.tls.do_handshake()
+                self._handshaken = True
+            while chunk := self.tls.read(MAX_REQUEST_BYTES):
+                plain += chunk
+        except (ssl.SSLWantReadError, ssl.SSLZeroReturnError):
+            pass
+        finally:
+            self._send_raw(self._outgoing.read())
+        return plain
+
+    def send(self, data: bytes) -> None:
+        if self.tls is not None:
+            self.tls.write(data)
+            data = self._outgoing.read()
+        self._send_raw(data)
+
+    def _send_raw(self, data: bytes) -> None:
+        if data:  # MSG_NOSIGNAL: a client that hangs up is never a SIGPIPE (edge-run stops the car on it)
+            self.sock.sendall(data, socket.MSG_NOSIGNAL)
+
+    def close(self) -> None:
+        if self.tls is not None and self._handshaken:
+            try:  # close_notify, as TLS asks; a client gone already does not need it
+                self.tls.unwrap()
+            except ssl.SSLError:
+                pass
+            try:
+                self._send_raw(self._outgoing.read())
+            except OSError:
+                pass
+        _close(self.sock)
 
 
 class _Request:
@@ -331,7 +413,8 @@ class _Server:
     is closed to make room (so a flood of idle connections never keeps a STOP out).
     """
 
-    def __init__(self, host: str, port: int, owner: Dashboard):
+    def __init__(self, host: str, port: int, owner: Dashboard, tls: ssl.SSLContext | None = None):
+        self.tls = tls
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         self.listener = socket.socket(family, socket.SOCK_STREAM)
         self.listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -387,7 +470,7 @@ class _Server:
             if len(self.connections) >= MAX_CONNECTIONS:
                 self._drop(min(self.connections.values(), key=lambda c: c.opened_s))
             sock.setblocking(False)
-            connection = _Connection(sock, address, time.monotonic())
+            connection = _Connection(sock, address, time.monotonic(), self.tls)
             self.connections[sock] = connection
             self.selector.register(sock, selectors.EVENT_READ)
 
@@ -398,40 +481,46 @@ class _Server:
             return
         except OSError:
             data = b""
-        if not data:
+        try:
+            plain = connection.receive(data) if data else None
+        except (ssl.SSLError, OSError):  # not TLS, or gone mid-handshake
+            plain = None
+        if plain is None:
             self._drop(connection)
             return
+        if not plain:
+            return  # TLS handshake still going on
         received_s = time.monotonic()
-        connection.buffer += data
+        connection.buffer += plain
         buffer = connection.buffer
         if buffer.startswith(b"POST /stop") and buffer[10:11] in (b" ", b"?"):  # before anything else
             self._release(connection)
             reply = self.owner.control.stop("the dashboard")
             self.owner.stop_ms = (time.monotonic() - received_s) * 1e3
-            _reply(connection.sock, HTTPStatus.OK, _json_bytes(reply))
-            _close(connection.sock)
+            _reply(connection, HTTPStatus.OK, _json_bytes(reply))
+            connection.close()
             return
         request = _parse(buffer, str(connection.address[0]))
         if request is None and len(buffer) < MAX_REQUEST_BYTES:
             return  # not all here yet
         self._release(connection)
         if not isinstance(request, _Request):
-            _refuse(connection.sock, HTTPStatus.BAD_REQUEST, request or "request too large")
+            _refuse(connection, HTTPStatus.BAD_REQUEST, request or "request too large")
         elif not self._queued.acquire(blocking=False):
-            _refuse(connection.sock, HTTPStatus.SERVICE_UNAVAILABLE, "busy; try again")
+            _refuse(connection, HTTPStatus.SERVICE_UNAVAILABLE, "busy; try again")
         else:
-            self.pool.submit(self._answer, connection.sock, request)
+            self.pool.submit(self._answer, connection, request)
 
-    def _answer(self, sock: socket.socket, request: _Request) -> None:
+    def _answer(self, connection: _Connection, request: _Request) -> None:
         try:
-            sock.setblocking(True)
-            sock.settimeout(CONNECTION_S)
+            connection.sock.setblocking(True)
+            connection.sock.settimeout(CONNECTION_S)
             status, body, content_type = self.owner.answer(request)
-            _reply(sock, status, body, content_type)
+            _reply(connection, status, body, content_type)
         except Exception as error:  # noqa: BLE001 - one request's bug must not end the dashboard
             self.owner.say(f"edge-run: dashboard: {request.method} {request.path} failed: {error!r}")
         finally:
-            _close(sock)
+            connection.close()
             self._queued.release()
 
     def _expire(self, now: float) -> None:
@@ -445,7 +534,7 @@ class _Server:
 
     def _drop(self, connection: _Connection) -> None:
         self._release(connection)
-        _close(connection.sock)
+        connection.close()
 
 
 def _parse(buffer: bytes, client: str):
@@ -476,20 +565,20 @@ def _json_bytes(data: dict) -> bytes:
     return json.dumps(data).encode()
 
 
-def _refuse(sock: socket.socket, status: HTTPStatus, message: str) -> None:
-    _reply(sock, status, _json_bytes({"ok": False, "message": message}))
-    _close(sock)
+def _refuse(connection: _Connection, status: HTTPStatus, message: str) -> None:
+    _reply(connection, status, _json_bytes({"ok": False, "message": message}))
+    connection.close()
 
 
-def _reply(sock: socket.socket, status: HTTPStatus, body: bytes, content_type="application/json") -> None:
+def _reply(connection: _Connection, status: HTTPStatus, body: bytes, content_type="application/json") -> None:
     head = (
         f"HTTP/1.1 {status.value} {status.phrase}\r\nContent-Type: {content_type}\r\n"
         f"Content-Length: {len(body)}\r\nCache-Control: no-store\r\nConnection: close\r\n"
         "X-Content-Type-Options: nosniff\r\n\r\n"
     )
-    try:  # MSG_NOSIGNAL: a client that hangs up is never a SIGPIPE (edge-run stops the car on it)
-        sock.sendall(head.encode() + body, socket.MSG_NOSIGNAL)
-    except OSError:
+    try:
+        connection.send(head.encode() + body)
+    except (OSError, ssl.SSLError):
         pass  # the client went away: nothing to answer
 
 

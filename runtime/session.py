@@ -261,7 +261,7 @@ def _open_dashboard(config: RunConfig, control, telemetry, parts: tuple, say, st
     token_file = control_path.with_name(f"{control_path.stem}.dashboard-token")
     stack.enter_context(
         Dashboard(settings.address, control, telemetry, preview, about, settings.token,
-                  tuple(settings.arm_from), say, token_file)
+                  tuple(settings.arm_from), say, token_file, settings.tls)
     )  # fmt: skip
     return preview
 

@@ -6,11 +6,13 @@ from __future__ import annotations
 import json
 import shutil
 import socket
+import ssl
 import subprocess
 import sys
 import threading
 import time
 import urllib.request
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -25,7 +27,10 @@ from runtime.telemetry import Telemetry
 from runtime.vesc import Vesc
 from tests.support import STOP_WITHIN_S
 
-TOKEN = "let-me-arm"
+TOKEN = "let-me-arm-now"
+# A throwaway self-signed certificate for 127.0.0.1, for these tests only (openssl req -x509, EC P-256).
+CERT, KEY = (str(Path(__file__).parent / "data" / f"dashboard-test-{part}.pem") for part in ("cert", "key"))
+TRUST_CERT = ssl.create_default_context(cafile=CERT)
 
 
 def free_port() -> int:
@@ -35,21 +40,21 @@ def free_port() -> int:
 
 
 def get(url: str, timeout: float = 5.0):
-    with urllib.request.urlopen(url, timeout=timeout) as response:
+    with urllib.request.urlopen(url, timeout=timeout, context=TRUST_CERT) as response:
         return response.status, response.read()
 
 
-def post(url: str, body: dict) -> tuple[int, dict]:
-    request = urllib.request.Request(url, json.dumps(body).encode(), {"Content-Type": "application/json"})
+def post(url: str, body: dict, headers: dict | None = None) -> tuple[int, dict]:
+    headers = {"Content-Type": "application/json", **(headers or {})}
+    request = urllib.request.Request(url, json.dumps(body).encode(), headers)
     try:
-        with urllib.request.urlopen(request, timeout=5) as response:
+        with urllib.request.urlopen(request, timeout=5, context=TRUST_CERT) as response:
             return response.status, json.loads(response.read())
     except urllib.error.HTTPError as error:
         return error.code, json.loads(error.read())
 
 
-@pytest.fixture
-def dashboard():
+def serve_dashboard(tls: tuple[str, str] | None = None):
     """A dashboard over a sink, a telemetry ring with rows, and one frameset to preview."""
     arming = Arming(require_person=True, warmup_steps=0)
     telemetry = Telemetry()
@@ -65,9 +70,19 @@ def dashboard():
     with Vesc(None, SteeringSettings(), SpeedSettings()) as vesc:
         control = Control(arming, vesc)
         board = Dashboard(f"127.0.0.1:{free_port()}", control, telemetry, preview, {"model": "m.onnx"},
-                          token=TOKEN, say=lambda *a: None)  # fmt: skip
+                          token=TOKEN, say=lambda *a: None, tls=tls)  # fmt: skip
         with board:
             yield board
+
+
+@pytest.fixture
+def dashboard():
+    yield from serve_dashboard()
+
+
+@pytest.fixture
+def https_dashboard():
+    yield from serve_dashboard((CERT, KEY))
 
 
 def test_the_page_state_and_previews_are_served(dashboard):
@@ -185,6 +200,84 @@ def test_a_made_token_is_one_time_and_never_in_the_journal(tmp_path):
             assert b"wrong ARM token" in arm_request(board, first)  # replayed
             assert not any(second in line for line in said)
         assert not token_file.exists()
+
+
+def raw_tls(dashboard, request: bytes) -> bytes:
+    with (
+        socket.create_connection(("127.0.0.1", dashboard.port), timeout=5) as plain,
+        TRUST_CERT.wrap_socket(plain, server_hostname="127.0.0.1") as client,
+    ):
+        client.sendall(request)
+        reply = b""
+        while chunk := client.recv(65536):
+            reply += chunk
+        return reply
+
+
+def test_over_https_the_page_arm_and_stop_work_and_plain_http_is_turned_away(https_dashboard):
+    board = https_dashboard
+    assert board.url.startswith("https://127.0.0.1:")
+    status, body = get(board.url + "state?since=40")
+    assert status == 200 and json.loads(body)["count"] == 50
+    assert get(board.url)[1].count(b'<button id="stop"') == 1  # the page, whole
+    here = f"https://127.0.0.1:{board.port}"
+    status, reply = post(board.url + "arm", {"token": TOKEN}, {"Origin": "http" + here[5:]})
+    assert status == 403 and "may not arm the car" in reply["message"]  # the plain-HTTP origin
+    assert post(board.url + "arm", {"token": "guess"}, {"Origin": here})[1]["message"] == (
+        "not armed: wrong ARM token"
+    )
+    assert post(board.url + "arm", {"token": TOKEN}, {"Origin": here})[0] == 200  # on to the arming rule
+    with socket.create_connection(("127.0.0.1", board.port), timeout=5) as client:
+        client.sendall(b"POST /stop HTTP/1.1\r\n\r\n")  # in the clear: not TLS, dropped unread
+        assert client.recv(4096) == b""
+    assert board.control.vesc.last_stop_reason != "STOP from the dashboard"
+    reply = raw_tls(board, b"POST /stop HTTP/1.1\r\n")
+    assert reply.startswith(b"HTTP/1.1 200 OK") and b'"message": "stopped"' in reply
+    assert board.control.vesc.last_stop_reason == "STOP from the dashboard"
+
+
+def test_stop_over_https_is_answered_with_64_stalled_handshakes_connected(https_dashboard):
+    hogs = []
+    try:
+        for index in range(64):  # connected and silent, or a TLS record that never ends
+            hog = socket.create_connection(("127.0.0.1", https_dashboard.port))
+            if index % 2:
+                hog.sendall(b"\x16\x03\x01\x02\x00\x01")
+            hogs.append(hog)
+        reply = raw_tls(https_dashboard, b"POST /stop HTTP/1.1\r\nContent-Length: not-a-number\r\n\r\n")
+    finally:
+        for hog in hogs:
+            hog.close()
+    assert reply.startswith(b"HTTP/1.1 200 OK")
+    assert https_dashboard.control.vesc.last_stop_reason == "STOP from the dashboard"
+    assert https_dashboard.stop_ms is not None and https_dashboard.stop_ms <= STOP_WITHIN_S * 1e3
+
+
+def test_a_fixed_token_needs_https_off_this_computer_and_is_a_password():
+    from runtime.config import load_config
+
+    fixed = {"dashboard.address": "0.0.0.0:8080", "dashboard.token": TOKEN}
+    with pytest.raises(ConfigError, match="dashboard.token is fixed and the page on 0.0.0.0 is plain HTTP"):
+        load_config(None, fixed)
+    assert load_config(None, {**fixed, "dashboard.tls_cert": CERT, "dashboard.tls_key": KEY}).dashboard.tls
+    assert load_config(None, {**fixed, "dashboard.address": "127.0.0.1:8080"}).dashboard.token == TOKEN
+    assert load_config(None, {"dashboard.address": "0.0.0.0:8080"}).dashboard.token == ""  # one-time ones
+    with pytest.raises(ConfigError, match="dashboard.token: at least 12 characters"):
+        load_config(None, {**fixed, "dashboard.address": "8080", "dashboard.token": "1234"})
+    with pytest.raises(ConfigError, match="tls_cert and dashboard.tls_key go together"):
+        load_config(None, {"dashboard.tls_cert": CERT})
+
+
+def test_a_missing_or_wrong_certificate_is_refused_in_one_line(tmp_path):
+    from runtime.dashboard import tls_context
+
+    with pytest.raises(ConfigError, match=f"dashboard.tls_cert: no file {tmp_path}/cert.pem"):
+        tls_context(str(tmp_path / "cert.pem"), KEY)
+    with pytest.raises(ConfigError, match="cannot use .* give a PEM certificate and its own private key"):
+        tls_context(CERT, CERT)  # a certificate where its key should be
+    (tmp_path / "garbage.pem").write_text("not a certificate")
+    with pytest.raises(ConfigError, match="cannot use"):
+        tls_context(str(tmp_path / "garbage.pem"), KEY)
 
 
 def test_bad_addresses_and_networks_are_refused_by_name():

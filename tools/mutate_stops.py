@@ -289,8 +289,13 @@ MUTATIONS = (
     ),
     Mutation(
         "the dashboard's ARM wants its own page",
-        "runtime/dashboard.py", "        refused = _cross_origin(request.headers, self.port)\n", '        refused = ""\n',
+        "runtime/dashboard.py", "        refused = _cross_origin(request.headers, self.port, self.scheme)\n", '        refused = ""\n',
         (DASHBOARD + "test_arm_from_another_origin_a_rebound_name_or_a_simple_form_post_is_refused",),
+    ),
+    Mutation(
+        "a fixed ARM token is not sent over plain HTTP off this computer",
+        "runtime/config.py", "        if not dashboard.tls and not _loopback(host):\n", "        if False:\n",
+        (DASHBOARD + "test_a_fixed_token_needs_https_off_this_computer_and_is_a_password",),
     ),
     Mutation(
         "the dashboard limits ARM guesses",
