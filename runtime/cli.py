@@ -156,9 +156,9 @@ def run(config: RunConfig, max_steps: int | None = None, port_given: bool = Fals
 
 def stop_vesc(args) -> int:
     """`edge-run stop --vesc`: zero duty and the neutral servo written to the VESC port itself,
-    for when edge-run and its guard are gone (systemd runs it after the unit's last process,
-    whatever killed them). A port still held (TIOCEXCL, EBUSY) is held by a guard that is alive,
-    and stops the car itself."""
+    for when edge-run and its guard are gone (systemd runs it, as root, after the unit's last
+    process, whatever killed them). A port held exclusively (TIOCEXCL, EBUSY) refuses anyone but
+    root: a live guard, or any other program that still has the tty open, keeps edge-run's claim."""
     import serial
 
     from runtime.vesc import stop_bytes
@@ -171,8 +171,10 @@ def stop_vesc(args) -> int:
     except (serial.SerialException, OSError) as error:
         busy = "busy" in str(error).lower() or getattr(error, "errno", None) == errno.EBUSY
         if busy:
-            print(f"edge-run stop --vesc: {config.vesc.port} is held (by the guard, which stops the car)")
-            return 0
+            why = "edge-run's guard, if alive, stops the car; else run this as root, who may write to it"
+            print(f"edge-run: error: stop --vesc: {config.vesc.port} is held exclusively ({why})",
+                  file=sys.stderr)  # fmt: skip
+            return 1
         print(f"edge-run: error: stop --vesc: cannot write to {config.vesc.port} ({error})", file=sys.stderr)
         return 1
     print(f"edge-run stop --vesc: zero duty and the neutral servo written to {config.vesc.port}")

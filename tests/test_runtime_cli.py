@@ -359,7 +359,8 @@ def test_stop_vesc_writes_the_stop_to_the_port_itself(wire, capsys):
 def test_the_unit_stops_the_vesc_after_its_last_process_and_keeps_the_oom_killer_away():
     unit = (Path(__file__).resolve().parent.parent / "runtime/deploy/edge-run.service").read_text()
     lines = [line.strip() for line in unit.splitlines() if not line.lstrip().startswith("#")]
-    assert any(line.startswith("ExecStopPost=") and line.endswith("stop --vesc --config /etc/edge/car.toml")
+    # "+": as root, who passes the TIOCEXCL that any process still holding the tty keeps alive
+    assert any(line.startswith("ExecStopPost=+") and line.endswith("stop --vesc --config /etc/edge/car.toml")
                for line in lines)  # fmt: skip
     assert "ManagedOOMPreference=avoid" in lines and "OOMScoreAdjust=-900" in lines
 

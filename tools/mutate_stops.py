@@ -298,6 +298,11 @@ MUTATIONS = (
         (DASHBOARD + "test_a_fixed_token_needs_https_off_this_computer_and_is_a_password",),
     ),
     Mutation(
+        "the unit's ExecStopPost writes the stop as root",
+        "runtime/deploy/edge-run.service", "ExecStopPost=+/opt", "ExecStopPost=/opt",
+        (CLI + "test_the_unit_stops_the_vesc_after_its_last_process_and_keeps_the_oom_killer_away",),
+    ),
+    Mutation(
         "the dashboard limits ARM guesses",
         "runtime/dashboard.py", "        if len(self._wrong_guesses) >= ARM_GUESSES:\n", "        if False:\n",
         (DASHBOARD + "test_arm_guesses_are_limited",),
