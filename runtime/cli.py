@@ -18,13 +18,15 @@ import faulthandler
 import json
 import sys
 from importlib.metadata import entry_points
+from typing import TYPE_CHECKING
 
 from edge.errors import EdgeError
-from edge.preprocess import FrameSpec
 from runtime.config import RunConfig, load_config
 from runtime.errors import ConfigError, RuntimeFault
-from runtime.frames import FrameSource
-from runtime.session import REQUESTED_STOPS, open_driver, run_session
+
+if TYPE_CHECKING:
+    from edge.preprocess import FrameSpec
+    from runtime.frames import FrameSource
 
 # Sources that bring their own actuator (the simulator, in edge.sim) are found by name in this
 # entry-point group: each is `run(config, max_steps) -> SessionOutcome`. The car's runtime
@@ -129,6 +131,10 @@ def rig(name: str):
 
 
 def run(config: RunConfig, max_steps: int | None = None, port_given: bool = False) -> int:
+    # Imported here, not at the top: `edge-run stop --vesc` (systemd's ExecStopPost, while the
+    # car has no one commanding it) starts in a third of the time without numpy and the session.
+    from runtime.session import REQUESTED_STOPS, open_driver, run_session
+
     if config.camera.source == "sim":
         outcome = rig("sim")(config, max_steps)
     else:
