@@ -60,14 +60,22 @@ class Intrinsics:
 
 
 def depth_to_color(
-    depth: Intrinsics, color: Intrinsics, rotation, translation_m, depth_units_m: float
+    depth: Intrinsics,
+    color: Intrinsics,
+    rotation,
+    translation_m,
+    depth_units_m: float,
+    at: tuple[int, int] | None = None,
 ) -> np.ndarray:
     """The map from a depth pixel to the color camera, float32 [3, 4] = [K_c R K_d⁻¹ | K_c t / units]:
     a depth pixel (u, v) with depth z (the camera's units) lands at (a / c, b / c) in the color
     image with depth c, where (a, b, c) = z · M (u, v, 1) + k. `depth` and `color` are the
-    intrinsics of the two images at the resolution the map works on (both at model resolution
-    for `edge.preprocess.align_depth`); `rotation` [3, 3] and `translation_m` [3] take a point
-    from the depth camera's frame to the color camera's (librealsense's extrinsics, row-major)."""
+    intrinsics of the two images, scaled to the (width, height) the map works on when `at` is
+    given (model resolution for `edge.preprocess.align_depth`); `rotation` [3, 3] and
+    `translation_m` [3] take a point from the depth camera's frame to the color camera's
+    (librealsense's extrinsics, row-major)."""
+    if at is not None:
+        depth, color = depth.scaled(*at), color.scaled(*at)
     rotation = np.asarray(rotation, np.float64).reshape(3, 3)
     translation = np.asarray(translation_m, np.float64).reshape(3)
     if not (np.isfinite(rotation).all() and np.isfinite(translation).all()):
@@ -92,10 +100,5 @@ D435I_COLOR_BESIDE_DEPTH_M = (0.015, 0.0, 0.0)
 
 def nominal_depth_to_color(width: int, height: int, depth_units_m: float) -> np.ndarray:
     """`depth_to_color` of the nominal D435i at a width × height resolution."""
-    return depth_to_color(
-        D435I_DEPTH_NOMINAL.scaled(width, height),
-        D435I_NOMINAL.scaled(width, height),
-        np.eye(3),
-        D435I_COLOR_BESIDE_DEPTH_M,
-        depth_units_m,
-    )
+    nominal = (D435I_DEPTH_NOMINAL, D435I_NOMINAL, np.eye(3), D435I_COLOR_BESIDE_DEPTH_M)
+    return depth_to_color(*nominal, depth_units_m, (width, height))

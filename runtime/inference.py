@@ -119,11 +119,10 @@ class OnnxPolicy:
                 f"{model} aligns depth to color itself and needs the camera's calibration "
                 f"(color and depth intrinsics, depth-to-color extrinsics), which {info.name} does not give"
             )
-        size = (frame.model_width, frame.model_height)
         try:
             calibration = depth_to_color(
-                info.depth_intrinsics.scaled(*size), info.intrinsics.scaled(*size), *info.depth_to_color_m,
-                frame.depth_units_m,
+                info.depth_intrinsics, info.intrinsics, *info.depth_to_color_m, frame.depth_units_m,
+                (frame.model_width, frame.model_height),
             )  # fmt: skip
         except ValueError as error:
             raise ModelMismatch(f"{info.name}: {error}") from None

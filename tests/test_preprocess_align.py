@@ -35,7 +35,7 @@ def d435i_map(spec: FrameSpec, rotation=None, translation=(0.015, 0.0003, -0.000
     h, w = spec.model_height, spec.model_width
     depth, color = Intrinsics.from_fov(848, 480, 87, 58), Intrinsics.from_fov(848, 480, 69, 42)
     rotation = turned(1.0, -0.5) if rotation is None else rotation
-    return depth_to_color(depth.scaled(w, h), color.scaled(w, h), rotation, translation, spec.depth_units_m)
+    return depth_to_color(depth, color, rotation, translation, spec.depth_units_m, (w, h))
 
 
 def scene(spec: FrameSpec, seed: int = 0) -> np.ndarray:

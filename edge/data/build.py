@@ -110,13 +110,12 @@ def _frame_spec(
             f"{', '.join(missing)}; record it with edge-run (episode.json keeps it where depth is unaligned)"
         )
     spec = FrameSpec(meta["width"], meta["height"], downscale, meta["depth_units_m"], True, filter, "model")
-    size = (spec.model_width, spec.model_height)
-    color = Intrinsics.from_dict(meta["intrinsics"]).scaled(*size)
-    depth = Intrinsics.from_dict(meta["depth_intrinsics"]).scaled(*size)
+    color, depth = Intrinsics.from_dict(meta["intrinsics"]), Intrinsics.from_dict(meta["depth_intrinsics"])
     extrinsics = meta["depth_extrinsics"]
     calibration = depth_to_color(
-        depth, color, extrinsics["rotation"], extrinsics["translation_m"], spec.depth_units_m
-    )
+        depth, color, extrinsics["rotation"], extrinsics["translation_m"], spec.depth_units_m,
+        (spec.model_width, spec.model_height),
+    )  # fmt: skip
     return spec, calibration
 
 

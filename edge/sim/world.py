@@ -58,9 +58,8 @@ class CameraModel:
     def depth_to_color_at(self, width: int, height: int, depth_units_m: float = 0.001):
         """`edge.camera.depth_to_color` of this camera at a width × height resolution."""
         return depth_to_color(
-            self.depth_intrinsics.scaled(width, height), self.intrinsics.scaled(width, height),
-            *self.depth_to_color_m, depth_units_m,
-        )  # fmt: skip
+            self.depth_intrinsics, self.intrinsics, *self.depth_to_color_m, depth_units_m, (width, height)
+        )
 
     def calibration(self) -> dict:
         """SourceInfo's depth calibration fields, where depth is not aligned to color."""
