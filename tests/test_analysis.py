@@ -214,7 +214,7 @@ def test_the_closed_loop_report_builds_on_a_tiny_configuration(tmp_path):
     assert (out / "table.md").read_text().splitlines()[0] == "| condition | tiny | tinylidarnet |"
     assert json.loads((out / "tracks" / "test-hall-carpet.json").read_text())["hall"]["floor"] == "carpet"
     assert (out / "tiny-clean.png").exists() and (out / "tinylidarnet-out-of-distribution.png").exists()
-    assert (out / "attention-early-lstm.png").exists()
+    assert (out / "attention-tiny.png").exists()  # by the model's name, not its architecture
     assert (out / "drops-curve.png").exists() and "![drops curve](drops-curve.png)" in report
     runs = json.loads((out / "study.json").read_text())
     assert {(r["model"], r["condition"]) for r in runs} == {
@@ -313,7 +313,7 @@ def test_a_study_extended_by_a_model_keeps_the_rows_of_the_models_studied_before
 
     monkeypatch.setattr(study_module, "study_models", lambda checkpoints, out, _: [("new", out / "new.onnx")])
     monkeypatch.setattr(study_module, "weights_sha", lambda path: f"sha of {path.name}")
-    monkeypatch.setattr(study_module, "attention_figure", lambda checkpoint, out: out / "attention-new.png")
+    monkeypatch.setattr(study_module, "attention_figure", lambda _, out, name: out / f"attention-{name}.png")
     monkeypatch.setattr(study_module, "drive_row", drive)
     clean = [condition for condition in study_module.CONDITIONS if condition[0] == "clean"]
     study_module.run_study([tmp_path / "new.pt"], out, laps=5.0, conditions=clean)
@@ -554,4 +554,4 @@ def test_a_model_that_aligns_depth_itself_is_driven_and_drawn_on_the_depth_camer
     )
     (row,) = json.loads((out / "study.json").read_text())
     assert row["model"] == "aligning" and row["condition"] == "clean"
-    assert (out / "attention-early-lstm.png").stat().st_size > 1000
+    assert (out / "attention-aligning.png").stat().st_size > 1000

@@ -108,9 +108,10 @@ def drive_model(onnx: Path, track: str, laps: float, duty: float | None, overrid
     return outcome, read_telemetry(telemetry)
 
 
-def attention_figure(checkpoint: Path, out: Path, positions=(0.1, 0.35, 0.6, 0.85)) -> Path:
+def attention_figure(checkpoint: Path, out: Path, name: str, positions=(0.1, 0.35, 0.6, 0.85)) -> Path:
     """VisualBackProp on test-layout frames rendered at a few places along the lap, clean and
-    with noise of variance 0.2: one PNG, a row per place."""
+    with noise of variance 0.2: one PNG, a row per place, `attention-NAME.png` (the model's name
+    in the study: two models of one architecture keep a figure each)."""
     import cv2
     import torch
 
@@ -146,7 +147,7 @@ def attention_figure(checkpoint: Path, out: Path, positions=(0.1, 0.35, 0.6, 0.8
                     base = depth_view(inputs[0, 3].numpy()) if key == "depth" else shown
                     panels.append(overlay(base, mask[0].numpy()))
             rows.append(np.concatenate(panels, axis=1))
-    path = out / f"attention-{model.config.architecture}.png"
+    path = out / f"attention-{name}.png"
     cv2.imwrite(str(path), np.concatenate(rows, axis=0)[..., ::-1])
     return path
 
@@ -215,7 +216,7 @@ def run_study(
         runs.append(run)
         save()
     for checkpoint in checkpoints:
-        figures.append(attention_figure(checkpoint, out))
+        figures.append(attention_figure(checkpoint, out, model_name(checkpoint)))
     for condition, track in lidar_drives:
         if ("tinylidarnet", condition) not in done:
             runs.append(drive_lidar_row(lidar, condition, track, laps, duty or TRAINING_DUTY, out))
@@ -257,6 +258,11 @@ def weights_sha(onnx_path: Path) -> str:
     return digest.hexdigest()
 
 
+def model_name(checkpoint: Path) -> str:
+    """A model's name in the study: its run directory's (for best.pt), else its file's."""
+    return checkpoint.parent.name if checkpoint.name == "best.pt" else checkpoint.stem
+
+
 def study_models(checkpoints: list[Path], out: Path, int8_calibration=None) -> list[tuple[str, Path]]:
     """(name, ONNX file) of each checkpoint, exported into `out` once (named by its run
     directory), and its int8 export after it with `int8_calibration`."""
@@ -265,7 +271,7 @@ def study_models(checkpoints: list[Path], out: Path, int8_calibration=None) -> l
 
     models: list[tuple[str, Path]] = []
     for checkpoint in checkpoints:
-        name = checkpoint.parent.name if checkpoint.name == "best.pt" else checkpoint.stem
+        name = model_name(checkpoint)
         if any(name == known for known, _ in models):
             raise ValueError(f"{checkpoint}: two models named {name}; rename one run directory")
         onnx = out / f"{name}.onnx"
