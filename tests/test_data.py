@@ -45,8 +45,12 @@ def test_a_corrupt_chunk_is_named_and_earlier_recordings_are_kept(tmp_path):
     with pytest.raises(DatasetError, match="chunk-00001.npz: corrupt chunk"):
         build_dataset([episode_recording(good), episode_recording(bad)], tmp_path / "dataset", downscale=2)
     manifest = json.loads((tmp_path / "dataset" / "manifest.json").read_text())
-    assert [r["frames"] for r in manifest["recordings"]] == [20]
+    assert [r["frames"] for r in manifest["recordings"]] == [20] and manifest["complete"] is False
     assert (tmp_path / "dataset" / manifest["shards"][0]["file"]).exists()
+    with pytest.warns(UserWarning, match="its build did not finish"):
+        SequenceDataset(tmp_path / "dataset", recordings=[0])
+    build_dataset([episode_recording(good)], tmp_path / "dataset", downscale=2)
+    assert json.loads((tmp_path / "dataset" / "manifest.json").read_text())["complete"] is True
 
 
 def test_split_by_recording_is_seeded_disjoint_and_60_20_20():

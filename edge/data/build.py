@@ -11,7 +11,8 @@ recording's lap intervals are kept, and a shard never spans two laps. `manifest.
 recordings (source, driver, track, direction, frames per lap, intrinsics, notes such as
 unlabelled frames) and shards (file, recording, frames, SHA-256).
 Shards are written atomically and the manifest after each recording, so an interrupted build
-keeps what it finished.
+keeps what it finished; its `complete` is false until the last recording is in (a manifest
+without it comes from before the flag and was complete).
 """
 
 from __future__ import annotations
@@ -54,6 +55,13 @@ def _sha256(path: Path) -> str:
 def _write_shard(path: Path, arrays: dict[str, np.ndarray]) -> None:
     partial = path.with_name(path.name + ".partial.npz")
     np.savez_compressed(partial, **arrays)
+    partial.replace(path)
+
+
+def _write_manifest(path: Path, manifest: dict) -> None:
+    """Whole or not at all: an interrupted write leaves the previous manifest."""
+    partial = path.with_suffix(".partial")
+    partial.write_text(json.dumps(manifest, indent=2))
     partial.replace(path)
 
 
@@ -132,7 +140,8 @@ def build_dataset(
     at model resolution (`edge.preprocess.align_depth`, with each recording's calibration)."""
     out.mkdir(parents=True, exist_ok=True)
     manifest_path = out / "manifest.json"
-    manifest = {"format": FORMAT, "format_version": FORMAT_VERSION, "recordings": [], "shards": []}
+    manifest = {"format": FORMAT, "format_version": FORMAT_VERSION, "complete": False, "recordings": [],
+                "shards": []}  # fmt: skip
     frames_total = 0
     for recording_index, recording in enumerate(tqdm(recordings, desc="recordings", unit="rec")):
         meta = recording.meta
@@ -196,7 +205,9 @@ def build_dataset(
             }
         )
         frames_total += frames
-        manifest_path.write_text(json.dumps(manifest, indent=2))
+        _write_manifest(manifest_path, manifest)
+    manifest["complete"] = True
+    _write_manifest(manifest_path, manifest)
     return BuildReport(len(manifest["recordings"]), frames_total, len(manifest["shards"]))
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import threading
+import warnings
 import zipfile
 from collections import OrderedDict
 from pathlib import Path
@@ -22,6 +23,12 @@ def read_manifest(root: str | Path) -> dict:
     manifest = json.loads(path.read_text())
     if manifest.get("format") != FORMAT:
         raise DatasetError(f"{path}: not an {FORMAT} manifest")
+    if not manifest.get("complete", True):
+        warnings.warn(
+            f"{root}: its build did not finish ({len(manifest['recordings'])} recordings in it); "
+            "build it again for all of them",
+            stacklevel=2,
+        )
     return manifest
 
 
