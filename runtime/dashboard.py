@@ -299,7 +299,7 @@ def tls_context(cert: str, key: str) -> ssl.SSLContext:
     return context
 
 
-def _cross_origin(headers: dict, port: int, scheme: str = "http") -> str:
+def _cross_origin(headers: dict, port: int, scheme: str) -> str:
     """Why a request did not come from this dashboard's own page ("" if it did): its Host must
     be an address (or localhost) and this port, and its Origin, when a browser sends one, that
     same host."""

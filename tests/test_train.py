@@ -286,3 +286,18 @@ def test_validation_on_a_subset_takes_the_same_evenly_spread_windows_every_time(
     loader = _validation_loader(windows, TrainSettings(max_val_windows=5), torch.device("cpu"))
     assert list(loader.dataset) == [0, 25, 50, 74, 99]
     assert len(_validation_loader(windows, TrainSettings(), torch.device("cpu")).dataset) == 100
+
+
+def test_the_table_says_how_its_order_agrees_with_the_papers():
+    from edge.train.sweep import PAPER_OPEN_LOOP, rank_agreement
+
+    archs = ["rgb-lstm", "early-lstm", "late-lstm", "late-lrc"]  # the paper's MSE: 9.57, 7.53, 5.93, 7.80
+    same = {a: {"test_mse_e3_mean": PAPER_OPEN_LOOP[a][0]} for a in archs}
+    reversed_ = {a: {"test_mse_e3_mean": -PAPER_OPEN_LOOP[a][0]} for a in archs}
+    assert rank_agreement(same) == (
+        "Rank agreement with the paper over the 4 architectures run: Spearman ρ = 1.00; the 1 RGB-only "
+        "models' mean rank among them: 4.0 here, 4.0 there."
+    )
+    assert "Spearman ρ = -1.00; the 1 RGB-only models' mean rank among them: 1.0 here, 4.0 there" in (
+        rank_agreement(reversed_)
+    )

@@ -146,7 +146,25 @@ def markdown(table: dict[str, dict], note: str = "", archs=None, finished=None, 
             f"{ours.index(architecture) + 1} | {mean:.2f} ± {std:.2f} | {paper.index(architecture) + 1} | "
             f"{row['mean_epochs']:.1f} |"
         )
+    if len(table) >= 3:
+        lines += ["", rank_agreement(table)]
     return "\n".join(lines) + ("\n\n" + note if note else "") + "\n"
+
+
+def rank_agreement(table: dict[str, dict]) -> str:
+    """How our order of the architectures run agrees with the paper's order of the same ones:
+    Spearman's ρ, and where the RGB-only models rank here and in the paper (its reading: depth
+    helps)."""
+    archs = list(table)
+    ours = {a: rank for rank, a in enumerate(sorted(archs, key=lambda a: table[a]["test_mse_e3_mean"]), 1)}
+    paper = {a: rank for rank, a in enumerate(sorted(archs, key=lambda a: PAPER_OPEN_LOOP[a][0]), 1)}
+    rho = statistics.correlation([ours[a] for a in archs], [paper[a] for a in archs])
+    said = f"Rank agreement with the paper over the {len(archs)} architectures run: Spearman ρ = {rho:.2f}"
+    rgb = [a for a in archs if a.startswith("rgb-")]
+    if rgb and len(rgb) < len(archs):
+        here, there = (statistics.fmean(ranks[a] for a in rgb) for ranks in (ours, paper))
+        said += f"; the {len(rgb)} RGB-only models' mean rank among them: {here:.1f} here, {there:.1f} there"
+    return said + "."
 
 
 def grid(
