@@ -45,6 +45,8 @@ from tests.support import RawVesc
 ROOT = Path(__file__).resolve().parent.parent
 UNIT = ROOT / "runtime/deploy/edge-run.service"
 VENV = Path(sys.prefix)
+# What the unit runs from this machine: the checkout, its venv, the Python the venv was made from.
+HOST_PATHS = sorted({ROOT, VENV, Path(sys.base_prefix).resolve()})
 MODEL = ROOT / "edge/sim/models/early-lstm.onnx"
 DUTY = 0.08
 STOP_TIMEOUT_S = 5  # the unit's TimeoutStopSec
@@ -73,7 +75,11 @@ StandardOutput=append:/run/edge-run.log
 StandardError=append:/run/edge-run.log
 # This machine's Python lives under /root (pyenv); the car's venv uses /usr/bin/python3.
 ProtectHome=read-only
-"""
+""" + (
+    "# This checkout lives under /tmp, which PrivateTmp would hide from the unit.\nPrivateTmp=no\n"
+    if any(Path("/tmp") in (path, *path.parents) for path in HOST_PATHS)
+    else ""
+)
 
 CAR_TOML = """[model]
 path = "{model}"
@@ -87,7 +93,7 @@ duty = {duty}
 
 # Run inside `unshare --pid --fork --mount`: the overlay, its mounts, the staged files, then systemd.
 BOOT = r"""set -e
-base=$2
+stage=$1 base=$2
 mount -t tmpfs tmpfs "$base"
 mkdir -p "$base/upper" "$base/work" "$base/root"
 mount -t overlay overlay -o "lowerdir=/,upperdir=$base/upper,workdir=$base/work" "$base/root"
@@ -97,7 +103,11 @@ mount --rbind /sys "$root/sys"
 mount -t proc proc "$root/proc"
 mount -t tmpfs tmpfs "$root/run"
 mount -t tmpfs tmpfs "$root/tmp"
-cp -a "$1/." "$root/"
+shift 2
+for path in "$@"; do  # this checkout, its venv and its Python, read-only, wherever they are mounted
+    mkdir -p "$root$path" && mount --rbind "$path" "$root$path" && mount -o remount,bind,ro "$root$path"
+done
+cp -a "$stage/." "$root/"
 chmod 755 "$root/root"  # the sandbox's copy: the edge user runs this machine's Python from there
 chroot "$root" sh -c 'getent group input >/dev/null || groupadd --system input
   id edge >/dev/null 2>&1 || useradd --system --no-create-home --gid dialout edge'
@@ -129,7 +139,7 @@ class Sandbox:
         self.log = tempfile.NamedTemporaryFile("w+", prefix="edge-systemd-log-")  # systemd's own log
         self.process = subprocess.Popen(
             ["unshare", "--pid", "--fork", "--mount", "--propagation", "private", "sh", "-c", BOOT, "boot",
-             str(self.stage), self.base],
+             str(self.stage), self.base, *map(str, HOST_PATHS)],
             stdout=self.log, stderr=subprocess.STDOUT, text=True,
         )  # fmt: skip
         deadline = time.monotonic() + 30
