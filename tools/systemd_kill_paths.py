@@ -224,6 +224,9 @@ def drive(sandbox: Sandbox, wire: RawVesc) -> float:
     fcntl.ioctl(wire._slave, termios.TIOCNXCL)
     sandbox.run("systemctl", "reset-failed", "edge-run", check=False)
     if sandbox.run("systemctl", "start", "edge-run", check=False).returncode:
+        shown = sandbox.run("systemctl", "show", "-p", "ExecMainStatus", "--value", "edge-run", check=False)
+        if 200 <= int(shown.stdout.strip() or 0) <= 243:  # systemd could not set up the unit's sandbox here
+            raise CannotRunHere("this machine cannot set up the unit as it asks:\n" + status(sandbox))
         raise SystemExit("edge-run did not start:\n" + status(sandbox))
     started = time.monotonic()
     if not wire.wait_for(lambda w: any(when > started for when, _, _ in w.messages), 30):
