@@ -453,10 +453,15 @@ class _Server:
                 self._drop(connection)
             self.selector.close()
             self.listener.close()
+            self._wake_read.close()
+            self._wake_write.close()
 
     def shutdown(self) -> None:
         self._running = False
-        self._wake_write.send(b"x")
+        try:
+            self._wake_write.send(b"x")
+        except OSError:
+            pass  # the server saw _running first and is gone already
         self.pool.shutdown(wait=False, cancel_futures=True)
 
     def _accept(self) -> None:

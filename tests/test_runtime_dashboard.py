@@ -115,8 +115,10 @@ def test_arm_needs_the_token_and_an_allowed_network_and_stop_needs_nothing(dashb
     assert status == 200 and reply["ok"] and reply["state"].startswith("disarmed: STOP from the dashboard")
 
 
-def raw(dashboard, request: bytes, timeout: float = 5.0) -> bytes:
-    with socket.create_connection(("127.0.0.1", dashboard.port), timeout=timeout) as client:
+def raw(dashboard, request: bytes, timeout: float = 5.0, tls: bool = False) -> bytes:
+    """What the dashboard answers `request` on a connection of its own (over TLS with `tls`)."""
+    plain = socket.create_connection(("127.0.0.1", dashboard.port), timeout=timeout)
+    with TRUST_CERT.wrap_socket(plain, server_hostname="127.0.0.1") if tls else plain as client:
         client.sendall(request)
         reply = b""
         while chunk := client.recv(65536):
@@ -202,18 +204,6 @@ def test_a_made_token_is_one_time_and_never_in_the_journal(tmp_path):
         assert not token_file.exists()
 
 
-def raw_tls(dashboard, request: bytes) -> bytes:
-    with (
-        socket.create_connection(("127.0.0.1", dashboard.port), timeout=5) as plain,
-        TRUST_CERT.wrap_socket(plain, server_hostname="127.0.0.1") as client,
-    ):
-        client.sendall(request)
-        reply = b""
-        while chunk := client.recv(65536):
-            reply += chunk
-        return reply
-
-
 def test_over_https_the_page_arm_and_stop_work_and_plain_http_is_turned_away(https_dashboard):
     board = https_dashboard
     assert board.url.startswith("https://127.0.0.1:")
@@ -231,7 +221,7 @@ def test_over_https_the_page_arm_and_stop_work_and_plain_http_is_turned_away(htt
         client.sendall(b"POST /stop HTTP/1.1\r\n\r\n")  # in the clear: not TLS, dropped unread
         assert client.recv(4096) == b""
     assert board.control.vesc.last_stop_reason != "STOP from the dashboard"
-    reply = raw_tls(board, b"POST /stop HTTP/1.1\r\n")
+    reply = raw(board, b"POST /stop HTTP/1.1\r\n", tls=True)
     assert reply.startswith(b"HTTP/1.1 200 OK") and b'"message": "stopped"' in reply
     assert board.control.vesc.last_stop_reason == "STOP from the dashboard"
 
@@ -244,7 +234,7 @@ def test_stop_over_https_is_answered_with_64_stalled_handshakes_connected(https_
             if index % 2:
                 hog.sendall(b"\x16\x03\x01\x02\x00\x01")
             hogs.append(hog)
-        reply = raw_tls(https_dashboard, b"POST /stop HTTP/1.1\r\nContent-Length: not-a-number\r\n\r\n")
+        reply = raw(https_dashboard, b"POST /stop HTTP/1.1\r\nContent-Length: not-a-number\r\n\r\n", tls=True)
     finally:
         for hog in hogs:
             hog.close()
