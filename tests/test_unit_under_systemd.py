@@ -24,4 +24,4 @@ def test_every_way_systemd_ends_the_unit_stops_the_car_and_a_thawed_unit_stays_s
     assert run.returncode == 0, run.stdout[-4000:] + run.stderr[-2000:]
     for path in ("final SIGKILL after TimeoutStopSec", "systemctl kill -s KILL", "systemd-oomd"):
         assert f"| {path} | 2 |" in run.stdout  # edge-run and its guard, both killed
-    assert "0 in the 2 s after it" in run.stdout and "thawed: 0 driving commands" in run.stdout
+    assert "0 while frozen" in run.stdout and "thawed: 0 driving commands" in run.stdout

@@ -242,7 +242,7 @@ def drive(sandbox: Sandbox, wire: RawVesc) -> float:
             break
         time.sleep(0.3)
     armed = time.monotonic()
-    if not wire.wait_for(lambda w: any(d > 0 for d in w.duty_after(armed)), 10):
+    if not wire.wait_for(lambda w: any(d > 0 for d in w.duty_after(armed)), 30):
         raise SystemExit("edge-run did not drive after ARM:\n" + status(sandbox))
     return time.monotonic()
 
@@ -327,19 +327,25 @@ def freeze_path(sandbox: Sandbox, wire: RawVesc) -> dict:
     what `systemctl freeze` writes (the sandbox has no D-Bus for systemctl to ask it by)."""
     drive(sandbox, wire)
     pids = sandbox.unit_pids()
-    freeze = unit_cgroup(pids[0]) / "cgroup.freeze"
+    group = unit_cgroup(pids[0])
     began = time.monotonic()
-    freeze.write_text("1")
+    (group / "cgroup.freeze").write_text("1")
+    while "frozen 1" not in (group / "cgroup.events").read_text():  # the kernel freezes asynchronously
+        if time.monotonic() - began > 5:
+            raise SystemExit("the unit's cgroup did not freeze within 5 s")
+        time.sleep(0.001)
+    frozen = time.monotonic()
     time.sleep(2.0)
     last = max(when for when, _, _ in wire.messages)
     thawed = time.monotonic()
-    freeze.write_text("0")
+    (group / "cgroup.freeze").write_text("0")
     time.sleep(3.0)
     result = {
         "path": "freeze",
         "processes": len(pids),
         "silent_after_ms": max(last - began, 0.0) * 1e3,  # what was already on its way
-        "messages_while_frozen": sum(1 for when, _, _ in wire.messages if began + 0.05 < when < thawed),
+        "frozen_after_ms": (frozen - began) * 1e3,
+        "messages_while_frozen": sum(1 for when, _, _ in wire.messages if frozen + 0.005 < when < thawed),
         "driving_after_thaw": sum(1 for duty in wire.duty_after(thawed) if duty != 0),
         "stopped_after_thaw": wire.first_stop_after(thawed) is not None,
     }
@@ -380,9 +386,9 @@ def report(results: list[dict], systemd: str) -> str:
             "",
             "**Frozen** (every process of the unit, the guard too, stopped for 2 s through the unit's "
             "`cgroup.freeze`, as `systemctl freeze` does): the last message on the wire "
-            f"{result['silent_after_ms']:.0f} ms after the freeze, {result['messages_while_frozen']} "
-            "in the 2 s after it, so the VESC's own timeout (250 ms, "
-            "which edge-run requires) stops the car; thawed: "
+            f"{result['silent_after_ms']:.0f} ms after the freeze began (frozen after "
+            f"{result['frozen_after_ms']:.0f} ms), {result['messages_while_frozen']} while frozen, so "
+            "the VESC's own timeout (250 ms, which edge-run requires) stops the car; thawed: "
             f"{result['driving_after_thaw']} driving commands in 3 s, a stop "
             f"{'written' if result['stopped_after_thaw'] else 'not written'}, and edge-run says: "
             f'"{result["state"]}"',
