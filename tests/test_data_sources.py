@@ -203,7 +203,7 @@ def test_a_laps_file_keeps_only_frames_inside_the_laps(tmp_path):
         assert shard["lap"].tolist() == [1] * 21 and shard["rgb"].shape == (21, HEIGHT // 2, WIDTH // 2, 3)
 
 
-def test_realsense_recording_with_a_steering_log(tmp_path):
+def test_realsense_recording_with_a_steering_log(tmp_path, monkeypatch):
     from benchmarks.mock_devices import record
     from edge.data.formats.realsense import realsense_recording
     from edge.preprocess import FrameSpec
@@ -223,10 +223,20 @@ def test_realsense_recording_with_a_steering_log(tmp_path):
     times = np.linspace(stamps[0] - 50, stamps[-1] + 50, 40)
     log.write_text("timestamp_ms,steering_rad\n" + "".join(f"{t},{0.001 * (t - stamps[0])}\n" for t in times))
     recording = realsense_recording(recording_path, log)
+    # librealsense playback now and then loses a frameset or two of a short recording, differently
+    # on each play: count what the build's own play delivers. The log covers a frame beyond each
+    # end, so every frame played is labelled.
+    played = []
+    read = RecordingSource.read
+
+    def counted(source, timeout_s):
+        frameset = read(source, timeout_s)
+        played.append(frameset.timestamp_ms)
+        return frameset
+
+    monkeypatch.setattr(RecordingSource, "read", counted)
     report = build_dataset([recording], tmp_path / "dataset", downscale=2)
-    # librealsense playback now and then loses one frameset of a short recording, differently
-    # on each play: the log covers a frame beyond each end, so every frame played is labelled.
-    assert abs(report.frames - len(stamps)) <= 1 and report.frames >= 10
+    assert report.frames == len(played) >= len(stamps) - 4 and set(played) <= set(stamps)
     manifest = json.loads((tmp_path / "dataset" / "manifest.json").read_text())
     with np.load(tmp_path / "dataset" / manifest["shards"][0]["file"]) as shard:
         assert shard["steering_rad"] == pytest.approx(0.001 * (shard["timestamp_ms"] - stamps[0]), abs=1e-5)
