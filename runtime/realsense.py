@@ -196,7 +196,9 @@ class RealSenseSource:
 
 class RecordingSource:
     """A RealSense recording (.bag, or .db3 from librealsense ≥ 2.57) played frame by frame:
-    non-real-time, so every frame is delivered (post-hoc inference on a recorded drive)."""
+    non-real-time, so every frame is delivered (post-hoc inference on a recorded drive) but often
+    the first one or two: librealsense's player starts in real time before set_real_time(False)
+    takes hold (a seek back to the start instead delivers frames twice and out of order)."""
 
     def __init__(self, path: str | Path, align_depth_to_color: bool = True):
         self.path = Path(path)

@@ -232,11 +232,9 @@ def test_replays_a_recording_records_episodes_and_writes_telemetry(tmp_path, wir
     assert "WARNING: driving the VESC on" in captured.err  # a recording, not the scene
     rows = read_telemetry(telemetry)
     frames = [int(number) for number in rows["frame_number"]]
-    # librealsense's player now and then loses one frameset at an end of a short recording
-    # (1 run in ~20 here): every other frame must come through, once, in order.
-    assert (
-        len(frames) >= 19 and frames == list(range(frames[0], frames[0] + len(frames))) and frames[-1] <= 20
-    )
+    # librealsense's player often loses the first framesets of a recording (it starts in real
+    # time; tests/test_runtime_realsense.py): every frame after it must come through, in order.
+    assert frames[0] <= 4 and frames == list(range(frames[0], 21))
     assert (
         code == 0
         and f"stopped (end of recording) after {len(frames)} steps, 0 dropped frames" in captured.out

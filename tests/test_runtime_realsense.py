@@ -81,9 +81,10 @@ def test_recording_replays_every_frame(tmp_path):
             while True:
                 framesets.append(source.read(timeout_s=0.1))
     numbers = [f.frame_number for f in framesets]
-    # librealsense's player now and then loses one frameset at an end of a short recording
-    # (1 run in ~20 here): every other frame must come through, once, in order, unchanged.
-    assert len(numbers) >= 19 and numbers == list(range(numbers[0], numbers[0] + len(numbers)))
+    # librealsense's player starts in real time before set_real_time(False) takes hold and so
+    # often loses the first framesets (frame 1 in ~1 of 2 plays here, 1-2 in ~1 of 5, 1-3 seen
+    # once in 30): every frame after it must come through, once, in order, unchanged, to the end.
+    assert numbers[0] <= 4 and numbers == list(range(numbers[0], 21))
     for frameset in framesets:
         rgb, depth = sent[frameset.frame_number - 1]
         assert np.array_equal(frameset.rgb, rgb) and np.array_equal(frameset.depth, depth)
