@@ -15,7 +15,8 @@
 # rather than redo it, copy results/study to WORK_DIR/study first). RAY: local
 # (default: two drives at a time here), auto or host:port, the drives as Ray tasks. Everything
 # resumes: an interrupted run continues where it stopped (trained models and finished drives
-# are kept), and the report says which drives have not run yet.
+# are kept), and the report says which drives have not run yet. The models trained are kept in
+# results/study/models/ARCH.onnx and driven from there by later runs (delete one to train it again).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 work=${1:-out/bundled}
@@ -37,12 +38,21 @@ if ! grep -qs '"model": "tinylidarnet"' "$work/study/study.json"; then
 fi
 checkpoints=()
 for ((i = 0; i < ${#models[@]}; i += 2)); do
-    scripts/train-models.sh "$work" "${models[@]:i:2}"
-    for arch in "${models[@]:i:2}"; do checkpoints+=("$work/runs/$arch/best.pt"); done
+    trained=()  # a model kept in results/study/models is driven as it is, not trained again
+    for arch in "${models[@]:i:2}"; do
+        if [ -f "results/study/models/$arch.onnx" ]; then
+            checkpoints+=("results/study/models/$arch.onnx")
+        else
+            trained+=("$arch") && checkpoints+=("$work/runs/$arch/best.pt")
+        fi
+    done
+    [ ${#trained[@]} -eq 0 ] || scripts/train-models.sh "$work" "${trained[@]}"
     "$bin/python" -m edge.analysis closed-loop "${checkpoints[@]}" "${lidar[@]}" \
         --out "$work/study" --laps "$laps" --drops-curve --ray "${RAY:-local}" "${scale[@]}"
-    # The curated part (report, table, rows, figures) goes to results/; telemetry stays in WORK_DIR.
-    rm -rf results/study && mkdir -p results/study
+    # The curated part (report, table, rows, figures, the models) goes to results/; telemetry
+    # stays in WORK_DIR. The models let a later sitting (out/ lost) drive on without training.
+    find results/study -maxdepth 1 -type f -delete && mkdir -p results/study/models
     cp "$work/study"/{report.md,table.md,study.json} "$work/study"/*.png results/study/
+    for arch in "${trained[@]}"; do cp "$work/study/$arch.onnx" results/study/models/; done
     "$bin/python" -m tools.refresh_docs
 done

@@ -336,6 +336,38 @@ def test_a_study_extended_by_a_model_keeps_the_rows_of_the_models_studied_before
     }  # fmt: skip
 
 
+def test_a_study_model_kept_as_onnx_is_driven_as_it_is(tmp_path, monkeypatch):
+    """A later sitting has the study's exported models (results/study/models), not the training
+    runs: an .onnx given is driven without exporting, and its attention figure is kept."""
+    import export.onnx_export
+    import edge.analysis.study as study_module
+    from edge.analysis.study_report import Run
+
+    out, kept = tmp_path / "study", tmp_path / "models" / "kept.onnx"
+    out.mkdir()
+    kept.parent.mkdir()
+    kept.write_bytes(b"onnx")
+    (out / "attention-kept.png").write_bytes(b"png")
+    driven = []
+
+    def drive(onnx, name, condition, where, laps, duty, overrides, out):
+        driven.append((onnx, name))
+        (out / "kept-clean.png").write_bytes(b"png")
+        return Run(name, condition, "test-hall", 5.0, False, None, [50.0] * 5, 0.01, 4.0, 6.0, "kept-clean.png", laps)
+
+    def never(*_):
+        raise AssertionError("needs the training run")
+
+    monkeypatch.setattr(export.onnx_export, "export_checkpoint", never)
+    monkeypatch.setattr(study_module, "attention_figure", never)
+    monkeypatch.setattr(study_module, "weights_sha", lambda path: "sha")
+    monkeypatch.setattr(study_module, "drive_row", drive)
+    clean = [condition for condition in study_module.CONDITIONS if condition[0] == "clean"]
+    study_module.run_study([kept], out, laps=5.0, conditions=clean)
+    assert driven == [(kept, "kept")]
+    assert "(attention-kept.png)" in (out / "report.md").read_text()
+
+
 def test_a_signal_to_the_study_ends_it_instead_of_counting_as_a_result(tmp_path, monkeypatch):
     """SIGTERM reaches the session, which stops the car and returns: a run cut short that way
     must not be kept as the model's result (and the study must not go on to the next run)."""

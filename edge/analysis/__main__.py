@@ -3,7 +3,7 @@
     python -m edge.analysis attention RUN/best.pt --frames SOURCE --out DIR [--count 32] [--mp4]
     python -m edge.analysis noise RUN/best.pt [MORE.pt …] --frames SOURCE --out DIR
     python -m edge.analysis smoothness RECORDING… [--posthoc M.onnx] --out smoothness.png
-    python -m edge.analysis closed-loop [RUN/best.pt …] [--sweep SWEEP] [--lidar L.onnx] --out DIR [--laps 5]
+    python -m edge.analysis closed-loop [RUN/best.pt | MODEL.onnx …] [--sweep SWEEP] [--lidar L.onnx] --out DIR [--laps 5]
     python -m edge.analysis validate RUN/best.pt OTHER/best.pt … --out DIR [--laps 1]
     python -m edge.analysis overhead VIDEO --calibration points.json --out DIR [--track test-hall]
 
@@ -199,7 +199,9 @@ def main(argv: list[str] | None = None) -> int:
     command.add_argument("--posthoc", type=Path, help="an ONNX model to run on every frame of each episode")
     command.add_argument("--out", type=Path, required=True)
     command = commands.add_parser("closed-loop", help="the paper's closed-loop study in the simulator")
-    command.add_argument("checkpoints", type=Path, nargs="*")
+    command.add_argument(
+        "checkpoints", type=Path, nargs="*", help="best.pt checkpoints or exported .onnx models"
+    )
     command.add_argument("--sweep", type=Path, help="pick models from this sweep by the double grouping")
     command.add_argument("--lidar", type=Path, help="an exported TinyLidarNet to drive beside them")
     command.add_argument("--out", type=Path, required=True)

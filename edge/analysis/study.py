@@ -1,8 +1,9 @@
 """The paper's closed-loop study, in the simulator: `python -m edge.analysis closed-loop`.
 
-Models: given as checkpoints, or picked from a sweep's open-loop table by the paper's double
-grouping (the best two cores of each extractor and the best two extractors of each core, by
-test MSE). Each is exported (parity-checked) and driven through `edge-run --sim` — the real
+Models: given as checkpoints or as their ONNX exports (the study's models kept in
+results/study/models, so a later sitting drives them without training again), or picked from a
+sweep's open-loop table by the paper's double grouping (the best two cores of each extractor and
+the best two extractors of each core, by test MSE). Each checkpoint is exported (parity-checked) and driven through `edge-run --sim` — the real
 loop, model file and serial bytes — on the test layout clean, with the paper's Gaussian noise
 of variance 0.1/0.2/0.3 at the model's input (clipped and unclipped), with sensor-like noise on
 the raw pixels, with the paper's frame drops (23 of 30 fps; `--drops-curve` adds 25 → 10), and
@@ -216,7 +217,11 @@ def run_study(
         runs.append(run)
         save()
     for checkpoint in checkpoints:
-        figures.append(attention_figure(checkpoint, out, model_name(checkpoint)))
+        name = model_name(checkpoint)
+        if checkpoint.suffix != ".onnx":  # the attention maps need the PyTorch model
+            figures.append(attention_figure(checkpoint, out, name))
+        elif (figure := out / f"attention-{name}.png").exists():
+            figures.append(figure)
     for condition, track in lidar_drives:
         if ("tinylidarnet", condition) not in done:
             runs.append(drive_lidar_row(lidar, condition, track, laps, duty or TRAINING_DUTY, out))
@@ -265,7 +270,8 @@ def model_name(checkpoint: Path) -> str:
 
 def study_models(checkpoints: list[Path], out: Path, int8_calibration=None) -> list[tuple[str, Path]]:
     """(name, ONNX file) of each checkpoint, exported into `out` once (named by its run
-    directory), and its int8 export after it with `int8_calibration`."""
+    directory), and its int8 export after it with `int8_calibration`. A model given as an
+    exported .onnx (a study's model kept from an earlier sitting) is driven as it is."""
     from export.onnx_export import export_checkpoint
     from export.quantize import quantize_model
 
@@ -274,7 +280,7 @@ def study_models(checkpoints: list[Path], out: Path, int8_calibration=None) -> l
         name = model_name(checkpoint)
         if any(name == known for known, _ in models):
             raise ValueError(f"{checkpoint}: two models named {name}; rename one run directory")
-        onnx = out / f"{name}.onnx"
+        onnx = checkpoint if checkpoint.suffix == ".onnx" else out / f"{name}.onnx"
         if not onnx.exists():
             export_checkpoint(checkpoint, onnx)
         models.append((name, onnx))
