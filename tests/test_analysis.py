@@ -339,8 +339,8 @@ def test_a_study_extended_by_a_model_keeps_the_rows_of_the_models_studied_before
 def test_a_study_model_kept_as_onnx_is_driven_as_it_is(tmp_path, monkeypatch):
     """A later sitting has the study's exported models (results/study/models), not the training
     runs: an .onnx given is driven without exporting, and its attention figure is kept."""
-    import export.onnx_export
     import edge.analysis.study as study_module
+    import export.onnx_export
     from edge.analysis.study_report import Run
 
     out, kept = tmp_path / "study", tmp_path / "models" / "kept.onnx"
@@ -353,7 +353,8 @@ def test_a_study_model_kept_as_onnx_is_driven_as_it_is(tmp_path, monkeypatch):
     def drive(onnx, name, condition, where, laps, duty, overrides, out):
         driven.append((onnx, name))
         (out / "kept-clean.png").write_bytes(b"png")
-        return Run(name, condition, "test-hall", 5.0, False, None, [50.0] * 5, 0.01, 4.0, 6.0, "kept-clean.png", laps)
+        return Run(name, condition, "test-hall", 5.0, False, None, [50.0] * 5, 0.01, 4.0, 6.0,
+                   "kept-clean.png", laps)  # fmt: skip
 
     def never(*_):
         raise AssertionError("needs the training run")

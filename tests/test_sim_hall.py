@@ -65,6 +65,29 @@ def test_exposure_and_white_balance_scale_the_rendered_colours():
     assert depth.max() > 0
 
 
+@pytest.mark.parametrize("floor", ["plain", "tiles"])
+def test_a_floor_tint_colours_the_floor(floor):
+    track = Track.load("oval")
+    state = start_state(track, 3.0)
+    frames = []
+    for tint in ((1.0, 1.0, 1.0), (1.0, 0.5, 0.25)):
+        hall = Hall(floor=floor, floor_shade=0.8, floor_rgb=tint, boxes=0, people=0)
+        with World(track, CAMERA, hall=hall) as world:
+            frames.append(world.render(state)[0][-8:].astype(float))  # the floor before the car
+    ratio = np.median(frames[1] / np.maximum(frames[0], 1), axis=(0, 1))
+    np.testing.assert_allclose(ratio, [1.0, 0.5, 0.25], atol=0.04)
+
+
+def test_randomized_halls_draw_any_pipe_hue_and_every_floor():
+    rng = np.random.default_rng(1)
+    halls = [Hall.randomized(rng) for _ in range(300)]
+    hues = {int(np.argmax(hall.pipe_rgb)) for hall in halls if np.ptp(hall.pipe_rgb) > 0.3}
+    assert hues == {0, 1, 2}  # red-, green- and blue-dominant pipes all drawn
+    assert {hall.floor for hall in halls} == {"concrete", "tiles", "carpet", "linoleum", "plain"}
+    assert any(hall.right_pipe_rgb for hall in halls) and any(not hall.right_pipe_rgb for hall in halls)
+    assert min(hall.exposure * hall.ambient for hall in halls) < 0.15  # as dim as a dark hall
+
+
 def test_randomized_halls_differ_and_render():
     rng = np.random.default_rng(0)
     halls = [Hall.randomized(rng) for _ in range(4)]

@@ -3,7 +3,8 @@
     python -m edge.analysis attention RUN/best.pt --frames SOURCE --out DIR [--count 32] [--mp4]
     python -m edge.analysis noise RUN/best.pt [MORE.pt …] --frames SOURCE --out DIR
     python -m edge.analysis smoothness RECORDING… [--posthoc M.onnx] --out smoothness.png
-    python -m edge.analysis closed-loop [RUN/best.pt | MODEL.onnx …] [--sweep SWEEP] [--lidar L.onnx] --out DIR [--laps 5]
+    python -m edge.analysis closed-loop [RUN/best.pt | MODEL.onnx …] [--sweep SWEEP] [--lidar L.onnx]
+        --out DIR [--laps 5]
     python -m edge.analysis validate RUN/best.pt OTHER/best.pt … --out DIR [--laps 1]
     python -m edge.analysis overhead VIDEO --calibration points.json --out DIR [--track test-hall]
 

@@ -3,15 +3,16 @@
 Models: given as checkpoints or as their ONNX exports (the study's models kept in
 results/study/models, so a later sitting drives them without training again), or picked from a
 sweep's open-loop table by the paper's double grouping (the best two cores of each extractor and
-the best two extractors of each core, by test MSE). Each checkpoint is exported (parity-checked) and driven through `edge-run --sim` — the real
-loop, model file and serial bytes — on the test layout clean, with the paper's Gaussian noise
-of variance 0.1/0.2/0.3 at the model's input (clipped and unclipped), with sensor-like noise on
-the raw pixels, with the paper's frame drops (23 of 30 fps; `--drops-curve` adds 25 → 10), and
-in the out-of-distribution hall (intersection, roundabout exit, static and moving obstacles,
-reflective foil). TinyLidarNet, when given, drives the clean test layout and the foil hall
-beside them. Output: `report.md` with the tables, one crash map per run, the drops curve and
-attention figures (VisualBackProp, clean and noisy). The conditions and the paper's outcomes are
-`edge.analysis.conditions`'; the rows and the report, `edge.analysis.study_report`'s.
+the best two extractors of each core, by test MSE). Each checkpoint is exported (parity-checked)
+and driven through `edge-run --sim` — the real loop, model file and serial bytes — on the test
+layout clean, with the paper's Gaussian noise of variance 0.1/0.2/0.3 at the model's input
+(clipped and unclipped), with sensor-like noise on the raw pixels, with the paper's frame drops
+(23 of 30 fps; `--drops-curve` adds 25 → 10), and in the out-of-distribution hall (intersection,
+roundabout exit, static and moving obstacles, reflective foil). TinyLidarNet, when given, drives
+the clean test layout and the foil hall beside them. Output: `report.md` with the tables, one
+crash map per run, the drops curve and attention figures (VisualBackProp, clean and noisy). The
+conditions and the paper's outcomes are `edge.analysis.conditions`'; the rows and the report,
+`edge.analysis.study_report`'s.
 """
 
 from __future__ import annotations

@@ -7,9 +7,9 @@ Two presets and a random draw:
   the track. A model cannot tell left from right by colour; it must see the geometry.
 - "classic": the first simulator's look (blue left wall, red right wall, an empty white void):
   the side of the track is written in colour, which no real hall offers. Kept for comparison.
-- `Hall.randomized(rng)`: domain randomization for training drives: pipe colour, floor texture
-  and shade, light direction and strength, wall colour and height, clutter, exposure and white
-  balance all drawn afresh.
+- `Hall.randomized(rng)`: domain randomization for training drives: pipe colour (any hue, now
+  and then unlike on the two sides), floor texture, tint and shade, light direction and strength,
+  wall colour and height, clutter, exposure and white balance all drawn afresh.
 
 A track file chooses with `"hall": "classic"` or a dict of fields (with an optional "preset" to
 start from); without one it gets "paper".
@@ -42,6 +42,13 @@ class HallError(EdgeError, ValueError):
     pass
 
 
+def _hsv(hue: float, saturation: float, value: float) -> np.ndarray:
+    """RGB of a colour given as hue, saturation, value (each 0..1)."""
+    import colorsys
+
+    return np.asarray(colorsys.hsv_to_rgb(hue, saturation, value))
+
+
 @dataclass(frozen=True)
 class Hall:
     pipe_rgb: tuple[float, float, float] = PIPE_COLOURS[1]  # white plastic
@@ -50,6 +57,7 @@ class Hall:
     wall_height_m: float | None = None  # pipe height; None: the track file's
     floor: str | None = None  # None: the track file's (concrete without one)
     floor_shade: float = 1.0  # brightness of the floor texture (1 = as generated)
+    floor_rgb: tuple[float, float, float] = (1.0, 1.0, 1.0)  # per-channel tint of the floor
     light_direction: tuple[float, float, float] | None = None  # None: the track file's light
     ambient: float | None = None  # light coefficients; None: the renderer's defaults
     diffuse: float | None = None
@@ -101,6 +109,7 @@ class Hall:
         for key in (
             "pipe_rgb",
             "right_pipe_rgb",
+            "floor_rgb",
             "branch_rgb",
             "light_direction",
             "room_rgb",
@@ -112,31 +121,43 @@ class Hall:
 
     @classmethod
     def randomized(cls, rng: np.random.Generator) -> Hall:
-        """A hall drawn for a training drive: everything a real hall can vary in."""
-        azimuth, elevation = rng.uniform(0, 2 * math.pi), rng.uniform(math.radians(25), math.radians(80))
+        """A hall drawn for a training drive: everything a real hall can vary in, wider than
+        any one hall: pipes of the common colours or of any hue (a model must not learn one
+        colour), now and then the two sides unlike; any floor, tinted; light from dim to bright
+        and from any side; exposure and white balance off by as much as an auto-exposure is."""
+        azimuth, elevation = rng.uniform(0, 2 * math.pi), rng.uniform(math.radians(15), math.radians(85))
         direction = (
             math.cos(elevation) * math.cos(azimuth),
             math.cos(elevation) * math.sin(azimuth),
             math.sin(elevation),
         )
-        pipe = np.asarray(PIPE_COLOURS[rng.integers(len(PIPE_COLOURS))])
-        pipe = np.clip(pipe * rng.uniform(0.8, 1.15) + rng.normal(0, 0.03, 3), 0.02, 1.0)
+
+        def pipe() -> tuple[float, float, float]:
+            if rng.random() < 0.5:  # a common pipe colour, a little off
+                rgb = np.asarray(PIPE_COLOURS[rng.integers(len(PIPE_COLOURS))]) * rng.uniform(0.8, 1.15)
+            else:  # any hue, from grey to saturated, dark to light
+                rgb = _hsv(rng.uniform(0, 1), rng.uniform(0, 0.9), rng.uniform(0.12, 0.95))
+            return tuple(float(v) for v in np.clip(rgb + rng.normal(0, 0.03, 3), 0.02, 1.0).round(3))
+
+        floor_tint = _hsv(rng.uniform(0, 1), rng.uniform(0, 0.45), 1.0)
         return cls(
-            pipe_rgb=tuple(pipe.round(3)),
+            pipe_rgb=pipe(),
+            right_pipe_rgb=pipe() if rng.random() < 0.15 else None,
             wall_height_m=float(rng.uniform(0.15, 0.35)),
-            floor=str(rng.choice(FLOORS[:4])),
-            floor_shade=float(rng.uniform(0.6, 1.3)),
+            floor=str(rng.choice(FLOORS)),
+            floor_shade=round(float(rng.uniform(0.4, 1.4)), 2),
+            floor_rgb=tuple(float(v) for v in (floor_tint / floor_tint.max()).round(2)),
             light_direction=direction,
-            ambient=float(rng.uniform(0.35, 0.8)),
-            diffuse=float(rng.uniform(0.2, 0.6)),
-            room_rgb=tuple(np.clip(rng.uniform(0.35, 0.95) + rng.normal(0, 0.06, 3), 0, 1).round(3)),
+            ambient=float(rng.uniform(0.15, 0.85)),
+            diffuse=float(rng.uniform(0.1, 0.7)),
+            room_rgb=tuple(np.clip(rng.uniform(0.25, 0.95) + rng.normal(0, 0.08, 3), 0, 1).round(3)),
             room_height_m=float(rng.uniform(2.5, 5.0)),
             windows=int(rng.integers(0, 7)),
             boxes=int(rng.integers(0, 16)),
             people=int(rng.integers(0, 9)),
             clearance_m=float(rng.uniform(0.4, 1.0)),
-            exposure=float(rng.uniform(0.75, 1.25)),
-            white_balance=tuple(np.clip(rng.normal(1.0, 0.06, 3), 0.85, 1.15).round(3)),
+            exposure=float(rng.uniform(0.45, 1.35)),
+            white_balance=tuple(np.clip(rng.normal(1.0, 0.08, 3), 0.8, 1.2).round(3)),
             seed=int(rng.integers(1 << 31)),
         )
 

@@ -182,11 +182,16 @@ class World:
         hall = self.hall
         texture = hall.floor or self.track.extras.get("floor", {}).get("texture", "concrete")
         textured = texture != "plain"
+        gain = tuple(round(float(v) * hall.floor_shade, 3) for v in hall.floor_rgb)
+        colour = (1.0, 1.0, 1.0)  # a texture carries the floor's colour; a plain floor is its own
         if textured:
-            texture_id = self._floor_texture(texture, hall.floor_shade)
+            texture_id = self._floor_texture(texture, gain)
             p.changeVisualShape(floor_body, -1, textureUniqueId=texture_id, physicsClientId=c)
+        else:
+            colour = tuple(min(v, 1.0) for v in gain)
+            p.changeVisualShape(floor_body, -1, rgbaColor=[*colour, 1], physicsClientId=c)
         self.geometry.box(
-            [half[0], half[1], 0.01], (centre[0], centre[1], -0.01), 0.0, (1, 1, 1), floor_body,
+            [half[0], half[1], 0.01], (centre[0], centre[1], -0.01), 0.0, colour, floor_body,
             uv_box=(tuple(low), tuple(high)) if textured else None,
         )  # fmt: skip
 
@@ -329,15 +334,15 @@ class World:
             )
             self.geometry.cylinder(radius, tall, (spot[0], spot[1], tall / 2), colour, body)
 
-    def _floor_texture(self, kind: str, shade: float = 1.0) -> int:
-        """A procedural floor (mottled concrete, tiles, carpet, linoleum), written once as a PNG
-        and loaded."""
+    def _floor_texture(self, kind: str, gain=(1.0, 1.0, 1.0)) -> int:
+        """A procedural floor (mottled concrete, tiles, carpet, linoleum) times a per-channel
+        `gain` (the hall's floor tint and shade), written once as a PNG and loaded."""
         import tempfile
 
         from PIL import Image
 
-        shade_tag = "" if shade == 1.0 else f"-{shade:.2f}"
-        path = Path(tempfile.gettempdir()) / f"edge-sim-floor-{kind}{shade_tag}-v1.png"
+        tag = "" if gain == (1.0, 1.0, 1.0) else "-" + "-".join(f"{v:.3f}" for v in gain)
+        path = Path(tempfile.gettempdir()) / f"edge-sim-floor-{kind}{tag}-v1.png"
         if path.exists():  # the same seed makes the same picture: make it once per machine
             self._floor_pixels = np.asarray(Image.open(path).convert("RGB"))
             return self.p.loadTexture(str(path), physicsClientId=self.client)
@@ -359,7 +364,7 @@ class World:
         else:  # concrete: low-frequency blotches plus grain
             blotches = np.kron(rng.normal(0, 1, (64, 64)), np.ones((size // 64, size // 64)))
             image = (150 + 15 * blotches + rng.normal(0, 12, (size, size)))[..., None].repeat(3, axis=2)
-        image = image * shade
+        image = image * np.asarray(gain)
         partial = path.with_suffix(f".{os.getpid()}.png")
         self._floor_pixels = np.clip(image, 0, 255).astype(np.uint8)
         Image.fromarray(self._floor_pixels).save(partial)
