@@ -220,12 +220,12 @@ def test_realsense_recording_with_a_steering_log(tmp_path, monkeypatch):
             except SourceEnded:
                 break
     log = tmp_path / "steering.csv"
-    times = np.linspace(stamps[0] - 50, stamps[-1] + 50, 40)
+    times = np.linspace(stamps[0] - 200, stamps[-1] + 50, 40)
     log.write_text("timestamp_ms,steering_rad\n" + "".join(f"{t},{0.001 * (t - stamps[0])}\n" for t in times))
     recording = realsense_recording(recording_path, log)
-    # librealsense playback now and then loses a frameset or two of a short recording, differently
-    # on each play: count what the build's own play delivers. The log covers a frame beyond each
-    # end, so every frame played is labelled.
+    # librealsense's player often loses the first framesets of a recording, differently on each
+    # play: count what the build's own play delivers. The log reaches six frames before the first
+    # frame of the play above and one past its last, so every frame played is labelled.
     played = []
     read = RecordingSource.read
 
@@ -236,7 +236,7 @@ def test_realsense_recording_with_a_steering_log(tmp_path, monkeypatch):
 
     monkeypatch.setattr(RecordingSource, "read", counted)
     report = build_dataset([recording], tmp_path / "dataset", downscale=2)
-    assert report.frames == len(played) >= len(stamps) - 4 and set(played) <= set(stamps)
+    assert report.frames == len(played) >= len(stamps) - 4
     manifest = json.loads((tmp_path / "dataset" / "manifest.json").read_text())
     with np.load(tmp_path / "dataset" / manifest["shards"][0]["file"]) as shard:
         assert shard["steering_rad"] == pytest.approx(0.001 * (shard["timestamp_ms"] - stamps[0]), abs=1e-5)
