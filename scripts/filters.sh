@@ -13,7 +13,8 @@ bin=${VENV:-.venv}/bin
 mkdir -p "$work"
 
 "scripts/sim-dataset.sh" "$work"
-[ -f "$work/dataset-lanczos/manifest.json" ] ||
+source scripts/lib.sh
+built "$work/dataset-lanczos" ||
     "$bin/edge-data" build "$work/episodes" --out "$work/dataset-lanczos" --downscale 2 --filter lanczos
 for seed in 0 1 2; do
     pids=()
