@@ -14,6 +14,7 @@ import contextlib
 import json
 import os
 import platform
+import resource
 import threading
 import time
 import urllib.request
@@ -165,7 +166,9 @@ def run_loop(model: Path, steps: int, fps: float | None, setting: Setting = EDGE
             )  # fmt: skip
             if setting.pinned:
                 os.sched_setaffinity(0, cores[:1])
+            used = resource.getrusage(resource.RUSAGE_SELF)
             result = loop.run(max_steps=steps)
+            after = resource.getrusage(resource.RUSAGE_SELF)
     finally:
         os.sched_setaffinity(0, cores)
         if halt is not None:
@@ -174,11 +177,15 @@ def run_loop(model: Path, steps: int, fps: float | None, setting: Setting = EDGE
     frame_to_command = [
         1e3 * (row["host_s"] - sent_at[row["frame_number"]]) for row in rows if row["frame_number"] in sent_at
     ]
+    # The CPU the whole process used per step, all its threads (the camera's and librealsense's
+    # the same in every setting): what spinning costs the camera driver and the watchdog.
+    cpu_s = after.ru_utime + after.ru_stime - used.ru_utime - used.ru_stime
     return {
         "rows": rows,
         "drops": int(result.drops),
         "frame_to_command_ms": frame_to_command,
         "offered_fps": fps,
+        "cpu_ms_per_step": 1e3 * cpu_s / max(steps, 1),
     }
 
 
@@ -191,6 +198,7 @@ def loop_record(chunks: list[dict]) -> dict:
     record["fps"] = float(intervals / sum(spans)) if sum(spans) > 0 else 0.0
     record["steps"] = int(len(rows))
     record["drops"] = sum(chunk["drops"] for chunk in chunks)
+    record["cpu_ms_per_step"] = float(np.mean([chunk["cpu_ms_per_step"] for chunk in chunks]))
     if chunks[0]["offered_fps"] is not None:
         record["frame_to_command_ms"] = percentiles(sum((c["frame_to_command_ms"] for c in chunks), []))
         record["offered_fps"] = chunks[0]["offered_fps"]
@@ -406,6 +414,7 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> t
         records.append(record)
     records[0]["paper"] = {"step_ms": percentiles(paper)}
     records[0]["ort_default"] = {"step_ms": loop_record(default)["total_ms"]}  # e2e, in the same loop
+    records[0]["ort_default"]["paced_30"] = loop_record([run_loop(path, args.paced_frames, 30, ORT_DEFAULTS)])
     records[0]["constant_job"] = {"step_ms": percentiles(constant)}
     return records, np.concatenate([chunk["rows"]["total_ms"] for chunk in chunks[settings[0].name]])
 

@@ -54,21 +54,26 @@ def table(paths: list[Path]) -> str:
 
 
 def against_ort_defaults(path: Path) -> str:
-    """Per model: ours and onnxruntime's defaults, e2e p50 and p99, and who is faster at each."""
+    """Per model: ours and onnxruntime's defaults, e2e p50 and p99, and who is faster at each;
+    where the run has them, the CPU each takes per frame at the camera's 30 fps (the share of
+    the 2 cores a spinning thread takes from the camera driver and the watchdog)."""
+    firsts = _firsts(json.loads(path.read_text()))
+    cpu = all("paced_30" in r["ort_default"] for r in firsts)
     lines = [
-        "| model | e2e p50: ours / ORT defaults | e2e p99: ours / ORT defaults |",
-        "|---|---:|---:|",
+        "| model | e2e p50: ours / ORT defaults | e2e p99: ours / ORT defaults |"
+        + (" CPU per frame at 30 fps: ours / ORT defaults |" if cpu else ""),
+        "|---|---:|---:|" + ("---:|" if cpu else ""),
     ]
     faster = {"p50": 0, "p99": 0}
-    firsts = _firsts(json.loads(path.read_text()))
     for r in firsts:
         ours, theirs = r["memory"]["total_ms"], r["ort_default"]["step_ms"]
         for key in faster:
             faster[key] += ours[key] <= theirs[key]
-        lines.append(
-            f"| {r['model'].upper()} | {ours['p50']:.2f} / {theirs['p50']:.2f} "
-            f"| {ours['p99']:.2f} / {theirs['p99']:.2f} |"
-        )
+        cells = [f"{ours['p50']:.2f} / {theirs['p50']:.2f}", f"{ours['p99']:.2f} / {theirs['p99']:.2f}"]
+        if cpu:
+            used = (r["paced_30"]["cpu_ms_per_step"], r["ort_default"]["paced_30"]["cpu_ms_per_step"])
+            cells.append(f"{used[0]:.1f} / {used[1]:.1f} ms")
+        lines.append(f"| {r['model'].upper()} | " + " | ".join(cells) + " |")
     lines += [
         "",
         f"edge-run's setting is as fast or faster at p50 for {faster['p50']} of {len(firsts)} models, "

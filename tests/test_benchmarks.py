@@ -68,6 +68,10 @@ def test_quick_run_writes_json_table_and_plot(tmp_path, capsys):
     assert record["paced_30"]["offered_fps"] == 30 and record["paced_30"]["drops"] >= 0
     assert record["paced_30"]["frame_to_command_ms"]["p50"] >= record["paced_30"]["total_ms"]["p50"]
     assert record["paper"]["step_ms"]["p50"] > 0 and record["ort_default"]["step_ms"]["p50"] > 0
+    # What each takes of the CPU per frame at the camera's pace: at least its own step, at
+    # most both cores for the whole frame interval.
+    for paced in (record["paced_30"], record["ort_default"]["paced_30"]):
+        assert paced["total_ms"]["p50"] * 0.5 <= paced["cpu_ms_per_step"] <= 2 * 1000 / 30
     constant = record["constant_job"]["step_ms"]  # the machine's own tail, in the same turns
     assert 0 < constant["p50"] <= constant["p99"] <= constant["max"]
     assert (tmp_path / "latency.png").stat().st_size > 1000
@@ -290,3 +294,8 @@ def test_every_model_is_set_against_onnxruntimes_defaults_at_p50_and_p99(tmp_pat
     out = capsys.readouterr().out
     assert "| EARLY-LSTM | 2.00 / 1.90 | 3.00 / 3.50 |" in out
     assert "as fast or faster at p50 for 1 of 2 models, at p99 for 1 of 2 (AMD EPYC, x86-64 AVX2)" in out
+    for r, (ours, theirs) in zip(run, ((3.5, 17.6), (2.9, 15.0)), strict=True):  # a run that has them
+        r["paced_30"], r["ort_default"]["paced_30"] = {"cpu_ms_per_step": ours}, {"cpu_ms_per_step": theirs}
+    (tmp_path / "avx2.json").write_text(json.dumps(run))
+    assert main(["--ort-defaults", str(tmp_path / "avx2.json")]) == 0
+    assert "| EARLY-LSTM | 2.00 / 1.90 | 3.00 / 3.50 | 3.5 / 17.6 ms |" in capsys.readouterr().out
