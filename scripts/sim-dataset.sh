@@ -18,11 +18,8 @@ depth=() align=()
 [ "${DEPTH:-}" = unaligned ] && depth=(--depth-unaligned) && align=(--depth-align-at model)
 mkdir -p "$work"
 # The episodes are only the dataset's source (tens of GB): a built dataset needs none.
-built() {  # the dataset is there and its build finished (an interrupted one says complete: false)
-    [ -f "$work/dataset/manifest.json" ] && "$bin/python" -c \
-        'import json, sys; sys.exit(not json.load(open(sys.argv[1])).get("complete", True))' "$work/dataset/manifest.json"
-}
-if ! built && [ ! -d "$work/episodes" ]; then
+source scripts/lib.sh
+if ! built "$work/dataset" && [ ! -d "$work/episodes" ]; then
     pids=()
     "$bin/python" -m edge.sim generate --out "$work/episodes.partial" --laps 1 --randomize --seed 0 "${depth[@]}" &
     pids+=("$!")
@@ -34,5 +31,5 @@ if ! built && [ ! -d "$work/episodes" ]; then
     for pid in "${pids[@]}"; do wait "$pid"; done  # any failing stops the script (set -e)
     mv "$work/episodes.partial" "$work/episodes"
 fi
-built || "$bin/edge-data" build "$work/episodes" --out "$work/dataset" --downscale 2 \
+built "$work/dataset" || "$bin/edge-data" build "$work/episodes" --out "$work/dataset" --downscale 2 \
     --filter area "${align[@]}"
