@@ -530,6 +530,15 @@ def test_validation_drives_each_model_on_its_own_layouts_and_picks_the_most_laps
     assert json.loads((out / "tracks" / "validation-700.json").read_text())["hall"] == VALIDATION_HALLS[0]
     assert main(["validate", str(tmp_path / "missing.pt"), "--out", str(out)]) == 2
 
+    def past_the_line(onnx, track, laps, duty, overrides, plot):  # both lap; b stops a hair later
+        report = SimReport(Path(track).stem)
+        report.laps, report.crashed = laps + (0.002 if Path(onnx).stem == "b" else 0.0), False
+        return type("Outcome", (), {"report": report})(), None
+
+    monkeypatch.setattr(study_module, "drive_model", past_the_line)
+    assert main(["validate", *argv]) == 0  # a tie: the first given is chosen
+    assert capsys.readouterr().out.endswith(f"chosen: {tmp_path / 'a' / 'best.pt'}\n")
+
 
 def test_the_alignment_comparison_puts_both_ways_side_by_side_and_says_what_has_not_run(tmp_path, capsys):
     from edge.analysis.__main__ import main as analysis_main

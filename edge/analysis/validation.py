@@ -3,13 +3,15 @@
     python -m edge.analysis validate runs/a/best.pt runs/b/best.pt --out out/validation [--laps 1]
 
 Open-loop losses say little about closed loop (seeds of one recipe lap from 3 to 15 of 16
-conditions, docs/benchmarks-history.md), so a choice between runs is made by driving them. Not on
-test-hall or the unseen layouts (that would tune to the test), but on layouts of their own:
+conditions, docs/benchmarks-history.md), so a choice between runs is made by driving them. Not
+on test-hall or the unseen layouts (that would tune to the test), but on layouts of their own:
 procedural layouts of `VALIDATION_SEEDS` (neither the training seeds, 1000 up, nor the unseen
-layouts', 1-3), each in a hall unlike the training halls' palette (pipe colours, floor, light and
-exposure outside what `Hall.randomized` draws), written under OUT. Each model drives each layout
-through edge-run's own session at its training duty; the one with the most laps wins (then the
-fewest crashes, then the first given). Writes `validation.md` and prints the winner.
+layouts', 1-3), each in a hall of its own, fixed (green, red, grey and purple pipes on tiles, a
+dark floor, carpet and a plain floor, with their own light and exposure; not among the training
+drives' draws, though `Hall.randomized` now reaches such colours), written under OUT. Each model
+drives each layout through edge-run's own session at its training duty; the one with the most
+laps wins (then the fewest crashes, then the first given). Writes `validation.md` and prints the
+winner.
 """
 
 from __future__ import annotations
@@ -51,8 +53,10 @@ def validate(checkpoints: list[Path], out: Path, laps: float = 1.0) -> Path:
         for track in tracks:
             outcome, _ = drive_model(onnx, str(track), laps, None, {}, out / f"{name}-{track.stem}.png")
             rows.setdefault(name, []).append(outcome.report)
+    # Laps count up to the target: a drive that stops a hair past the line does not beat one
+    # that stops on it (ties go to the first model given).
     score = {
-        name: (sum(r.laps for r in reports), -sum(r.crashed for r in reports))
+        name: (round(sum(min(r.laps, laps) for r in reports), 6), -sum(r.crashed for r in reports))
         for name, reports in rows.items()
     }
     order = [name for name, _ in models]
