@@ -336,6 +336,41 @@ def test_a_study_extended_by_a_model_keeps_the_rows_of_the_models_studied_before
     }  # fmt: skip
 
 
+def test_a_model_driven_again_keeps_its_column(tmp_path, monkeypatch):
+    """Retrained (other weights), the first model of a study is driven again and stays first,
+    in the table and in study.json, for the sitting after."""
+    import dataclasses
+
+    import edge.analysis.study as study_module
+    from edge.analysis.study_report import Run
+
+    out = tmp_path / "study"
+    out.mkdir()
+    earlier = []
+    for model in ("first", "second"):
+        (out / f"{model}-clean.png").write_bytes(b"png")
+        earlier.append(Run(model, "clean", "test-hall", 5.0, False, None, [50.0] * 5, 0.01, 4.0, 6.0,
+                           f"{model}-clean.png", 5.0, weights="old"))  # fmt: skip
+    (out / "study.json").write_text(json.dumps([dataclasses.asdict(run) for run in earlier]))
+
+    def drive(onnx, name, condition, where, laps, duty, overrides, out):
+        return Run(name, condition, "test-hall", 5.0, False, None, [49.0] * 5, 0.01, 4.0, 6.0,
+                   f"{name}-clean.png", laps)  # fmt: skip
+
+    models = lambda checkpoints, out, _: [("first", out / "first.onnx")]  # noqa: E731
+    monkeypatch.setattr(study_module, "study_models", models)
+    monkeypatch.setattr(study_module, "weights_sha", lambda path: "new")
+    monkeypatch.setattr(study_module, "attention_figure", lambda _, out, name: out / f"attention-{name}.png")
+    monkeypatch.setattr(study_module, "drive_row", drive)
+    clean = [condition for condition in study_module.CONDITIONS if condition[0] == "clean"]
+    study_module.run_study([tmp_path / "first.pt"], out, laps=5.0, conditions=clean)
+    assert (out / "table.md").read_text().splitlines()[0] == "| condition | first | second |"
+    rows = json.loads((out / "study.json").read_text())
+    assert [(row["model"], row["weights"], row["lap_times_s"][0]) for row in rows] == [
+        ("first", "new", 49.0), ("second", "old", 50.0)
+    ]  # fmt: skip
+
+
 def test_a_study_model_kept_as_onnx_is_driven_as_it_is(tmp_path, monkeypatch):
     """A later sitting has the study's exported models (results/study/models), not the training
     runs: an .onnx given is driven without exporting, and its attention figure is kept."""

@@ -186,11 +186,16 @@ def run_study(
     runs += [run for (model, cond), run in done.items() if model in kept and cond in names_of_conditions]
     figures += [path for name in kept if (path := out / f"attention-{name}.png").exists()]
     names = [name for name in kept if name != "tinylidarnet"] + [name for name, _ in models]
+    # A model studied before keeps its column, driven again or not; new models come after.
+    before = list(dict.fromkeys(row["model"] for row in _rows(out)))
+    names.sort(key=lambda name: before.index(name) if name in before else len(before))
     names += ["tinylidarnet"] if "tinylidarnet" in kept else []
 
     def save() -> None:
         """The rows, and the report of what has finished (the rest marked as not yet driven):
-        after every drive, so an interrupted study has its report."""
+        after every drive, so an interrupted study has its report. The rows in the columns'
+        order, so that the next sitting finds it."""
+        runs.sort(key=lambda run: names.index(run.model) if run.model in names else len(names))
         (out / "study.json").write_text(json.dumps([run.__dict__ for run in runs], indent=2))
         write_report(out, runs, names, names_of_conditions, laps, figures, expected)
 
@@ -241,12 +246,16 @@ def finished_runs(out: Path, laps: float, weights: dict | None = None) -> dict[t
     same."""
     done = {}
     weights = weights or {}
-    if (out / "study.json").is_file():
-        for row in json.loads((out / "study.json").read_text()):
-            same = row["model"] not in weights or row.get("weights") == weights[row["model"]]
-            if row.get("laps_target") == laps and (out / row["plot"]).exists() and same:
-                done[(row["model"], row["condition"])] = Run(**row)
+    for row in _rows(out):
+        same = row["model"] not in weights or row.get("weights") == weights[row["model"]]
+        if row.get("laps_target") == laps and (out / row["plot"]).exists() and same:
+            done[(row["model"], row["condition"])] = Run(**row)
     return done
+
+
+def _rows(out: Path) -> list[dict]:
+    """The study's rows so far (study.json), in the order they were driven."""
+    return json.loads((out / "study.json").read_text()) if (out / "study.json").is_file() else []
 
 
 def weights_sha(onnx_path: Path) -> str:
