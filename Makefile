@@ -25,7 +25,7 @@ lint: setup
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/lint-imports
 
-# The closed-loop study from nothing (data, models, drives, report) at the paper's scale: 5 laps a
+# The closed-loop study (data, the models not bundled, drives, report) at the paper's scale: 5 laps a
 # drive, its noise and drops on the unseen layouts too; hours, resumable; see scripts/study.sh.
 study: setup
 	VENV=$(VENV) LAPS=5 SCALE=paper scripts/study.sh

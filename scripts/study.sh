@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The closed-loop study from nothing to its report: the randomized simulator data
 # (scripts/sim-dataset.sh), TinyLidarNet, then the paper's closed-loop models trained on the data
-# two at a time (EARLY-LSTM and RGB-LSTM as bundled; LATE-CfC and RGB-CfC; ZACN-LRC and
-# DCN-LSTM), each pair driven through `edge-run --sim` in every condition as soon as it is
+# two at a time (EARLY-LSTM and RGB-LSTM as bundled, not trained here; LATE-CfC and RGB-CfC;
+# ZACN-LRC and DCN-LSTM), each pair driven through `edge-run --sim` in every condition as soon as it is
 # trained, and the report copied to results/study/ after each pair (the table in README.md and
 # docs/reproducing-the-paper.md is regenerated from it).
 #
@@ -16,7 +16,8 @@
 # (default: two drives at a time here), auto or host:port, the drives as Ray tasks. Everything
 # resumes: an interrupted run continues where it stopped (trained models and finished drives
 # are kept), and the report says which drives have not run yet. The models trained are kept in
-# results/study/models/ARCH.onnx and driven from there by later runs (delete one to train it again).
+# results/study/models/ARCH.onnx and driven from there by later runs (delete one to train it
+# again); the bundled EARLY-LSTM and RGB-LSTM are driven from edge/sim/models/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 work=${1:-out/bundled}
@@ -38,10 +39,12 @@ if ! grep -qs '"model": "tinylidarnet"' "$work/study/study.json"; then
 fi
 checkpoints=()
 for ((i = 0; i < ${#models[@]}; i += 2)); do
-    trained=()  # a model kept in results/study/models is driven as it is, not trained again
+    trained=()  # a model kept in results/study/models, or bundled, is driven as it is
     for arch in "${models[@]:i:2}"; do
         if [ -f "results/study/models/$arch.onnx" ]; then
             checkpoints+=("results/study/models/$arch.onnx")
+        elif [ -f "edge/sim/models/$arch.onnx" ]; then  # scripts/bundled-models.sh makes these
+            checkpoints+=("edge/sim/models/$arch.onnx")
         else
             trained+=("$arch") && checkpoints+=("$work/runs/$arch/best.pt")
         fi
