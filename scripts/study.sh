@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
-# The closed-loop study from nothing to its report: the randomized simulator data
-# (scripts/sim-dataset.sh), TinyLidarNet, then the paper's closed-loop models trained on the data
-# two at a time (EARLY-LSTM and RGB-LSTM as bundled, not trained here; LATE-CfC and RGB-CfC;
-# ZACN-LRC and DCN-LSTM), each pair driven through `edge-run --sim` in every condition as soon as it is
-# trained, and the report copied to results/study/ after each pair (the table in README.md and
-# docs/reproducing-the-paper.md is regenerated from it).
+# The closed-loop study from nothing to its report: the randomized simulator data (only if a model
+# is to be trained: scripts/sim-dataset.sh), TinyLidarNet, then the paper's closed-loop models
+# trained on the data two at a time (EARLY-LSTM and RGB-LSTM as bundled, not trained here; LATE-CfC
+# and RGB-CfC; ZACN-LRC and DCN-LSTM), each pair driven through `edge-run --sim` in every condition
+# as soon as it is trained, and the report copied to results/study/ after each pair (the table in
+# README.md and docs/reproducing-the-paper.md is regenerated from it).
 #
 #   scripts/study.sh [WORK_DIR]            (default out/bundled; finished steps are kept)
 #   LAPS=5 SCALE=paper RAY=auto scripts/study.sh
@@ -28,7 +28,14 @@ if [ "${MODELS:-}" = bundled ]; then models=(early-lstm rgb-lstm); elif [ -n "${
 scale=()
 [ "${SCALE:-}" = paper ] && scale=(--on-unseen-layouts)
 
-scripts/sim-dataset.sh "$work"
+kept() {  # the model to drive as it is: trained by an earlier sitting, or bundled
+    if [ -f "results/study/models/$1.onnx" ]; then echo "results/study/models/$1.onnx"
+    elif [ -f "edge/sim/models/$1.onnx" ]; then echo "edge/sim/models/$1.onnx"  # scripts/bundled-models.sh
+    fi
+}
+for arch in "${models[@]}"; do  # the training data, only if a model is to be trained
+    if [ -z "$(kept "$arch")" ]; then scripts/sim-dataset.sh "$work"; break; fi
+done
 lidar=()  # TinyLidarNet, unless the study already holds its drives
 if ! grep -qs '"model": "tinylidarnet"' "$work/study/study.json"; then
     if [ ! -f "$work/lidar/tinylidarnet.onnx" ]; then
@@ -39,15 +46,10 @@ if ! grep -qs '"model": "tinylidarnet"' "$work/study/study.json"; then
 fi
 checkpoints=()
 for ((i = 0; i < ${#models[@]}; i += 2)); do
-    trained=()  # a model kept in results/study/models, or bundled, is driven as it is
+    trained=()
     for arch in "${models[@]:i:2}"; do
-        if [ -f "results/study/models/$arch.onnx" ]; then
-            checkpoints+=("results/study/models/$arch.onnx")
-        elif [ -f "edge/sim/models/$arch.onnx" ]; then  # scripts/bundled-models.sh makes these
-            checkpoints+=("edge/sim/models/$arch.onnx")
-        else
-            trained+=("$arch") && checkpoints+=("$work/runs/$arch/best.pt")
-        fi
+        model=$(kept "$arch")
+        if [ -n "$model" ]; then checkpoints+=("$model"); else trained+=("$arch") && checkpoints+=("$work/runs/$arch/best.pt"); fi
     done
     [ ${#trained[@]} -eq 0 ] || scripts/train-models.sh "$work" "${trained[@]}"
     "$bin/python" -m edge.analysis closed-loop "${checkpoints[@]}" "${lidar[@]}" \
