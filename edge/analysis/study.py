@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import itertools
 import json
-import signal
 import time
 from pathlib import Path
 
@@ -27,6 +26,7 @@ import numpy as np
 
 from edge.analysis.conditions import CONDITIONS, slug, track_file
 from edge.analysis.study_report import Run, drops_curve, write_report
+from edge.ray_tasks import as_finished
 from edge.sim.expert import TRAINING_DUTY
 
 
@@ -335,29 +335,13 @@ def _drive_all(jobs: list[tuple], ray_address: str | None):
             yield drive_row(*job)
         return
     try:
-        import ray
-    except ImportError:
-        raise StudyError("--ray needs Ray: pip install -e '.[sweep]'") from None
-    if ray_address == "local":
-        ray.init(include_dashboard=False, log_to_driver=False)
-    else:
-        ray.init(address=ray_address, log_to_driver=False)
-    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)  # as Ctrl-C does
-    try:
-        remote = ray.remote(num_cpus=1)(drive_row)
-        pending = [remote.remote(*job) for job in jobs]
-        with tqdm(total=len(jobs), desc="study (Ray)", unit="run") as progress:
-            while pending:
-                finished, pending = ray.wait(pending, num_returns=1)
-                progress.update()
-                yield ray.get(finished[0])
+        yield from as_finished(
+            drive_row, jobs, ray_address, StudyError, "study (Ray)", sigterm_interrupts=True
+        )
     except KeyboardInterrupt:
         raise StudyError(
             "stopped by a signal: the drives in progress were cancelled; finished runs are kept in study.json"
         ) from None
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-        ray.shutdown()
 
 
 def sweep_checkpoints(sweep: Path) -> list[Path]:

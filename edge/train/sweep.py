@@ -29,6 +29,7 @@ from dataclasses import asdict, replace
 from pathlib import Path
 
 from edge.models.config import ARCHITECTURES, CORES, NORMALIZATIONS
+from edge.ray_tasks import as_finished
 from edge.train.trainer import TrainingError, TrainSettings, train
 
 # The paper's open-loop table: test MSE ×10⁻³, mean ± std over 3 seeds (DESIGN §3), by core.
@@ -228,26 +229,12 @@ def run_grid(
             rows.append(run_cell(dataset, str(out), cell))
             on_row(rows)
         return rows
-    try:
-        import ray
-    except ImportError:
-        raise TrainingError("--ray needs Ray: pip install -e '.[sweep]'") from None
-    if ray_address == "local":
-        ray.init(include_dashboard=False, log_to_driver=False)
-    else:
-        ray.init(address=ray_address, log_to_driver=False)
-    try:
-        # One CPU per run (each trains with torch's own threads), a GPU where the cluster has one.
-        gpus = 1 if ray.cluster_resources().get("GPU", 0) >= 1 else 0
-        remote = ray.remote(num_cpus=1, num_gpus=gpus)(run_cell)
-        pending = [remote.remote(dataset, str(out.resolve()), cell) for cell in cells]
-        while pending:
-            finished, pending = ray.wait(pending, num_returns=1)
-            rows.append(ray.get(finished[0]))
-            on_row(rows)
-        return rows
-    finally:
-        ray.shutdown()
+    # One CPU per run (each trains with torch's own threads), a GPU where the cluster has one.
+    jobs = [(dataset, str(out.resolve()), cell) for cell in cells]
+    for row in as_finished(run_cell, jobs, ray_address, TrainingError, "sweep (Ray)", gpu=True):
+        rows.append(row)
+        on_row(rows)
+    return rows
 
 
 def _parser() -> argparse.ArgumentParser:
