@@ -287,23 +287,30 @@ def test_the_car_is_tracked_in_an_overhead_video_where_the_true_path_is_known(tm
     assert main(argv) == 2 and "not a calibration file" in capsys.readouterr().err
 
 
+def _earlier_sitting(out: Path, models: tuple[str, ...], **fields) -> None:
+    """study.json and the figures of an earlier sitting: each model passed test-hall clean."""
+    import dataclasses
+
+    from edge.analysis.study_report import Run
+
+    out.mkdir()
+    earlier = []
+    for model in models:
+        (out / f"{model}-clean.png").write_bytes(b"png")
+        earlier.append(Run(model, "clean", "test-hall", 5.0, False, None, [50.0] * 5, 0.01, 4.0, 6.0,
+                           f"{model}-clean.png", 5.0, **fields))  # fmt: skip
+    (out / "study.json").write_text(json.dumps([dataclasses.asdict(run) for run in earlier]))
+
+
 def test_a_study_extended_by_a_model_keeps_the_rows_of_the_models_studied_before(tmp_path, monkeypatch):
     """The models of an earlier sitting need not be at hand: their rows, figures and columns stay
     in the report, and only the new model is driven (again only if its weights changed)."""
-    import dataclasses
-
     import edge.analysis.study as study_module
     from edge.analysis.study_report import Run
 
     out = tmp_path / "study"
-    out.mkdir()
-    earlier = []
-    for model in ("old", "tinylidarnet"):
-        (out / f"{model}-clean.png").write_bytes(b"png")
-        earlier.append(Run(model, "clean", "test-hall", 5.0, False, None, [50.0] * 5, 0.01, 4.0, 6.0,
-                           f"{model}-clean.png", 5.0))  # fmt: skip
+    _earlier_sitting(out, ("old", "tinylidarnet"))
     (out / "attention-old.png").write_bytes(b"png")
-    (out / "study.json").write_text(json.dumps([dataclasses.asdict(run) for run in earlier]))
     driven = []
 
     def drive(onnx, name, condition, where, laps, duty, overrides, out):
@@ -339,19 +346,11 @@ def test_a_study_extended_by_a_model_keeps_the_rows_of_the_models_studied_before
 def test_a_model_driven_again_keeps_its_column(tmp_path, monkeypatch):
     """Retrained (other weights), the first model of a study is driven again and stays first,
     in the table and in study.json, for the sitting after."""
-    import dataclasses
-
     import edge.analysis.study as study_module
     from edge.analysis.study_report import Run
 
     out = tmp_path / "study"
-    out.mkdir()
-    earlier = []
-    for model in ("first", "second"):
-        (out / f"{model}-clean.png").write_bytes(b"png")
-        earlier.append(Run(model, "clean", "test-hall", 5.0, False, None, [50.0] * 5, 0.01, 4.0, 6.0,
-                           f"{model}-clean.png", 5.0, weights="old"))  # fmt: skip
-    (out / "study.json").write_text(json.dumps([dataclasses.asdict(run) for run in earlier]))
+    _earlier_sitting(out, ("first", "second"), weights="old")
 
     def drive(onnx, name, condition, where, laps, duty, overrides, out):
         return Run(name, condition, "test-hall", 5.0, False, None, [49.0] * 5, 0.01, 4.0, 6.0,
