@@ -76,13 +76,12 @@ class SoftwareCamera:
             self.sensors[stream].on_video_frame(frame)
         self.sent += 1
 
-    def stream(self, count: int | None = None, sent_at: dict | None = None) -> threading.Event:
+    def stream(self, count: int | None = None, sent_at: dict | None = None) -> Feed:
         """Feeds framesets at the frame rate (on a fixed schedule, not drifting) from a thread
-        until the returned event is set; `sent_at[frame_number]` gets each send time
-        (time.perf_counter)."""
-        halt = threading.Event()
+        until the returned feed is stopped (`set()`); `sent_at[frame_number]` gets each send
+        time (time.perf_counter)."""
 
-        def feed():
+        def feed(halt: threading.Event) -> None:
             start = time.perf_counter()
             index = 0
             while not halt.is_set() and (count is None or index < count):
@@ -94,8 +93,22 @@ class SoftwareCamera:
                 self.send(index)
                 index += 1
 
-        threading.Thread(target=feed, name="software-camera", daemon=True).start()
-        return halt
+        return Feed(feed)
+
+
+class Feed:
+    """A thread feeding a SoftwareCamera; `set()` stops it and waits for it to end. (Left
+    running, a thread inside librealsense when Python exits aborts the process: "terminate
+    called without an active exception", exit status 134.)"""
+
+    def __init__(self, feed) -> None:
+        self._halt = threading.Event()
+        self._thread = threading.Thread(target=feed, args=(self._halt,), name="software-camera", daemon=True)
+        self._thread.start()
+
+    def set(self) -> None:
+        self._halt.set()
+        self._thread.join(timeout=5)
 
 
 def record(path, spec: FrameSpec, count: int) -> list[tuple[np.ndarray, np.ndarray]]:

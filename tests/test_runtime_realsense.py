@@ -16,6 +16,19 @@ from runtime.realsense import RealSenseSource, RecordingSource
 SPEC = FrameSpec(raw_width=424, raw_height=240, downscale=2)
 
 
+def test_a_stopped_camera_feed_has_ended():
+    """Stopping the mocked camera's feed waits for its thread: one still inside librealsense
+    when Python exits aborts the process (edge-bench ended with status 134 now and then)."""
+    import threading
+
+    camera = SoftwareCamera(SPEC, fps=10)
+    feed = camera.stream()
+    time.sleep(0.05)
+    feed.set()
+    assert camera.sent >= 1
+    assert "software-camera" not in [thread.name for thread in threading.enumerate()]
+
+
 def test_live_source_delivers_synthetic_framesets_through_librealsense():
     camera = SoftwareCamera(SPEC)
     source = RealSenseSource(424, 240, 30, align_depth_to_color=False, device=camera.device)
