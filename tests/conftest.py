@@ -39,3 +39,26 @@ def exported_model(tmp_path_factory):
     )
     export_checkpoint(checkpoint, directory / "early-lstm.onnx", parity_steps=2)
     return directory / "early-lstm.onnx"
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory):
+    """Expert laps of four shipped tracks (two reversed) seen by a 128×96 camera, built 2× down
+    (64×48 model input): a dataset of four recordings for training and analysis tests."""
+    pytest.importorskip("pybullet")
+    from edge.data.build import build_dataset
+    from edge.data.formats.episode import episode_recording
+    from edge.sim.generate import expert_episode
+    from edge.sim.track import Track
+    from edge.sim.world import CameraModel
+
+    root = tmp_path_factory.mktemp("train")
+    camera = CameraModel(width=128, height=96)
+    episodes = []
+    for index, name in enumerate(["oval", "kidney", "hairpin", "chicane"]):
+        track = Track.load(name)
+        episodes.append(
+            expert_episode(track if index % 2 else track.reversed(), root / "ep", camera, 0.12, seed=index)
+        )
+    build_dataset([episode_recording(e) for e in episodes], root / "dataset", downscale=2)
+    return root / "dataset"

@@ -10,31 +10,11 @@ import pytest
 
 pytest.importorskip("pybullet")
 
-from edge.data.build import build_dataset  # noqa: E402
-from edge.data.formats.episode import episode_recording  # noqa: E402
 from edge.models.checkpoint import load_checkpoint  # noqa: E402
 from edge.train.trainer import TrainingError, TrainSettings, train  # noqa: E402
 
 # 128×96 camera, 2× downscale → 64×48 model input (padded convolutions fit it).
 TINY = dict(architecture="early-lstm", padded=True, epochs=3, patience=3, learning_rate=3e-3)
-
-
-@pytest.fixture(scope="module")
-def tiny_dataset(tmp_path_factory):
-    from edge.sim.generate import expert_episode
-    from edge.sim.track import Track
-    from edge.sim.world import CameraModel
-
-    root = tmp_path_factory.mktemp("train")
-    camera = CameraModel(width=128, height=96)
-    episodes = []
-    for index, name in enumerate(["oval", "kidney", "hairpin", "chicane"]):
-        track = Track.load(name)
-        episodes.append(
-            expert_episode(track if index % 2 else track.reversed(), root / "ep", camera, 0.12, seed=index)
-        )
-    build_dataset([episode_recording(e) for e in episodes], root / "dataset", downscale=2)
-    return root / "dataset"
 
 
 def test_validation_loss_falls_and_the_best_checkpoint_exports(tiny_dataset, tmp_path):

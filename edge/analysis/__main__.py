@@ -7,6 +7,7 @@
         --out DIR [--laps 5]
     python -m edge.analysis validate RUN/best.pt OTHER/best.pt … --out DIR [--laps 1]
     python -m edge.analysis overhead VIDEO --calibration points.json --out DIR [--track test-hall]
+    python -m edge.analysis state RUN/best.pt [MORE.pt …] --dataset DATASET [--out drift.md]
 
 SOURCE: a dataset (edge-data build), an episode directory (edge-run --record, the simulator's
 generate) or a RealSense recording (.bag/.db3). RECORDING: a telemetry file (edge-run
@@ -181,6 +182,29 @@ def overhead(args) -> int:
     return 0
 
 
+def state(args) -> int:
+    from edge.analysis.state import drift_table, state_drift
+    from edge.models.checkpoint import CheckpointError, load_checkpoint
+
+    rows = {}
+    for path in args.checkpoints:
+        try:
+            checkpoint = load_checkpoint(path)
+        except CheckpointError as error:
+            raise AnalysisError(str(error)) from None
+        test = checkpoint.facts.get("split", {}).get("test")
+        if not test:
+            raise AnalysisError(f"{path}: names no test recordings (the checkpoints edge-train writes do)")
+        model = checkpoint.model.eval()
+        rows[f"{model.config.architecture} ({path})"] = state_drift(model, args.dataset, test, args.length)
+    table = drift_table(rows, args.length)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(table)
+    print(table, end="")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m edge.analysis", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True)
@@ -254,8 +278,17 @@ def main(argv: list[str] | None = None) -> int:
     command.add_argument("--calibration", type=Path, required=True, help="JSON: pixels ↔ world_m points")
     command.add_argument("--out", type=Path, required=True)
     command.add_argument("--track", help="also draw the path over this track's map")
+    command = commands.add_parser(
+        "state",
+        help="does the model hold its recurrent state over a drive (carried vs zeroed every 16 frames)",
+    )
+    command.add_argument("checkpoints", type=Path, nargs="+")
+    command.add_argument("--dataset", type=Path, required=True, help="the dataset the models were trained on")
+    command.add_argument("--length", type=int, default=256, help="frames the state is carried through")
+    command.add_argument("--out", type=Path, help="also write the table here (markdown)")
     args = parser.parse_args(argv)
     commands_by_name = {
+        "state": state,
         "attention": attention,
         "noise": noise,
         "smoothness": smoothness,
