@@ -28,7 +28,9 @@ class Counter(torch.nn.Module):
 
 
 def _recordings(dataset: Path) -> list[int]:
-    return [recording["index"] for recording in json.loads((dataset / "manifest.json").read_text())["recordings"]]
+    return [
+        recording["index"] for recording in json.loads((dataset / "manifest.json").read_text())["recordings"]
+    ]
 
 
 def test_a_drifting_state_is_told_from_one_that_holds(tiny_dataset):
@@ -49,7 +51,9 @@ def test_the_state_command_refuses_a_stretch_longer_than_the_recordings(tiny_dat
     from edge.models import build_model, save_checkpoint
 
     model = build_model("early-lstm", padded=True, input_height=48, input_width=64)
-    checkpoint = save_checkpoint(tmp_path / "best.pt", model, facts={"split": {"test": _recordings(tiny_dataset)}})
+    checkpoint = save_checkpoint(
+        tmp_path / "best.pt", model, facts={"split": {"test": _recordings(tiny_dataset)}}
+    )
     argv = ["state", str(checkpoint), "--dataset", str(tiny_dataset), "--length", "1000"]
     assert main(argv) == 2 and "no stretch of 1000 frames" in capsys.readouterr().err
     out = tmp_path / "drift.md"
