@@ -56,6 +56,7 @@ def test_the_state_command_refuses_a_stretch_longer_than_the_recordings(tiny_dat
     )
     argv = ["state", str(checkpoint), "--dataset", str(tiny_dataset), "--length", "1000"]
     assert main(argv) == 2 and "no stretch of 1000 frames" in capsys.readouterr().err
+    assert main([*argv[:-1], "8"]) == 2 and "at least 32 frames" in capsys.readouterr().err
     out = tmp_path / "drift.md"
     assert main([*argv[:-1], "32", "--out", str(out)]) == 0
     assert "| early-lstm (" in out.read_text() and out.read_text() in capsys.readouterr().out

@@ -25,6 +25,9 @@ def state_drift(model, dataset: Path, recordings: list[int], length: int = 256, 
 
     from edge.data.loader import SequenceDataset
 
+    if length < 2 * WINDOW:
+        raise AnalysisError(f"--length {length}: give at least {2 * WINDOW} frames (two training windows)")
+
     data = SequenceDataset(
         dataset, recordings, sequence=length, stride=length, with_depth=model.config.uses_depth
     )
@@ -44,7 +47,7 @@ def state_drift(model, dataset: Path, recordings: list[int], length: int = 256, 
                 [model(frames[:, k : k + WINDOW])[0].reshape(-1) for k in range(0, length, WINDOW)]
             )
             for name, prediction in (("carried", carried), ("windowed", windowed)):
-                squared = ((prediction[:length] - steering) ** 2).numpy()[None]
+                squared = ((prediction - steering) ** 2).numpy()[None]
                 errors[name] = np.concatenate([errors[name], squared])
     result = {
         name: [float(e[:, q * quarter : (q + 1) * quarter].mean()) for q in range(4)]
