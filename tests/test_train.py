@@ -281,3 +281,77 @@ def test_the_table_says_how_its_order_agrees_with_the_papers():
     assert "Spearman ρ = -1.00; the 1 RGB-only models' mean rank among them: 1.0 here, 4.0 there" in (
         rank_agreement(reversed_)
     )
+
+
+def test_carried_state_epochs_walk_lanes_of_consecutive_windows_zeroed_between_recordings(tiny_dataset):
+    import torch
+
+    from edge.data.loader import SequenceDataset, read_manifest
+    from edge.train.trainer import lanes
+
+    recordings = [r["index"] for r in read_manifest(tiny_dataset)["recordings"]]
+    windows = SequenceDataset(tiny_dataset, recordings, 16, with_depth=False)
+    follows = windows.follows()
+    shard_of = [shard for shard, _ in windows.windows]
+    recording_of = [windows.shards[shard]["recording"] for shard in shard_of]
+    # A window follows the one before it exactly when it is the same recording's next 16 frames.
+    assert follows[0] is False and sum(follows) == len(follows) - len(recordings)
+    for index in range(1, len(follows)):
+        assert follows[index] == (recording_of[index] == recording_of[index - 1])
+    order, carried = lanes(follows, 3, 40, torch.Generator().manual_seed(0))
+    assert len(order) == 3 * 40 and carried[0] == [False] * 3
+    for step in range(1, 40):
+        for lane in range(3):
+            before, now = order[(step - 1) * 3 + lane], order[step * 3 + lane]
+            assert now == (before + 1) % len(follows)  # each lane goes on with the next window
+            assert carried[step][lane] == follows[now]  # and carries its state unless it starts anew
+    assert not all(map(all, carried[1:]))  # 40 steps over these recordings cross into another
+
+
+def test_a_carried_state_training_steps_from_the_last_windows_state_detached(tiny_dataset, tmp_path):
+    import torch
+
+    from edge.models.policy import Policy
+
+    states, original = [], Policy.forward
+
+    def spy(self, frames, state=None):
+        states.append(state)
+        predicted, after = original(self, frames, state)
+        states.append(after)
+        return predicted, after
+
+    settings = TrainSettings(**dict(TINY, epochs=1), carry_state=True, batch_size=4, max_train_windows=40)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(Policy, "forward", spy)
+        train(tiny_dataset, tmp_path / "carried", settings, progress=False)
+    steps = 40 // 4
+    given, after = states[0 : 2 * steps : 2], states[1 : 2 * steps : 2]  # the training steps
+    assert given[0] is None
+    for before, now in zip(after[:-1], given[1:], strict=True):
+        (h_before, c_before), (h_now, c_now) = before, now
+        assert not h_now.requires_grad  # truncated: the gradient stops at the window's start
+        carried = (h_now != 0).any(dim=1)
+        assert carried.any()
+        assert torch.equal(h_now[carried], h_before[carried].detach())
+        assert torch.equal(c_now[carried], c_before[carried].detach())
+        assert (c_now[~carried] == 0).all()
+
+
+def test_a_run_saved_before_a_setting_existed_resumes_with_its_default(tiny_dataset, tmp_path):
+    import torch
+
+    train(tiny_dataset, tmp_path / "run", TrainSettings(**{**TINY, "epochs": 1}), progress=False)
+    saved = torch.load(tmp_path / "run" / "last.pt", weights_only=True)
+    del saved["settings"]["carry_state"]  # as runs trained before it was added
+    torch.save(saved, tmp_path / "run" / "last.pt")
+    resumed = train(tiny_dataset, tmp_path / "run", TrainSettings(**TINY), resume=True, progress=False)
+    assert resumed.epochs_run == 3
+    with pytest.raises(TrainingError, match="other settings"):
+        train(
+            tiny_dataset,
+            tmp_path / "run",
+            TrainSettings(**TINY, carry_state=True),
+            resume=True,
+            progress=False,
+        )

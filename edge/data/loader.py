@@ -93,6 +93,19 @@ class SequenceDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.windows)
 
+    def follows(self) -> list[bool]:
+        """For each window, whether it begins where the window before it ends (the same
+        recording, the next frames): a state carried from one into the next is the car's."""
+        shard_start, end = [], {}  # a recording's shards hold its frames in order
+        for shard in self.shards:
+            shard_start.append(end.get(shard["recording"], 0))
+            end[shard["recording"]] = shard_start[-1] + shard["frames"]
+        starts = [(self.shards[s]["recording"], shard_start[s] + first) for s, first in self.windows]
+        return [False] + [
+            (recording, start) == (previous[0], previous[1] + self.sequence)
+            for previous, (recording, start) in zip(starts, starts[1:], strict=False)
+        ]
+
     def _unpack(self, index: int) -> None:
         """Shard → one uncompressed .npy per array in the cache (atomic per file; a partial file
         of its own per process, since runs of a sweep share the dataset and its cache)."""

@@ -45,6 +45,12 @@ def add_training_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--patience", type=int, default=defaults.patience)
     parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
     parser.add_argument("--sequence", type=int, default=defaults.sequence)
+    parser.add_argument(
+        "--carry-state",
+        action="store_true",
+        help="carry the state from window to window of a recording (truncated backpropagation "
+        "through time), as the car carries it over a drive; for cores whose state drifts",
+    )
     parser.add_argument("--device", default=defaults.device, help="auto | cpu | cuda | cuda:N")
     parser.add_argument(
         "--max-train-windows", type=int, default=None, help="train on a random subset per epoch (quick runs)"

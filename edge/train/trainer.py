@@ -1,8 +1,9 @@
 """Training one architecture on a built dataset: the paper's recipe, resumable.
 
-Adam (eps 1e-7), MSE over all 16 outputs of each window (zero initial state per window),
-batch 20, at most 100 epochs, early stop after `patience` epochs without a better validation
-loss. The run directory holds:
+Adam (eps 1e-7), MSE over all 16 outputs of each window (zero initial state per window;
+`carry_state`: the state carried from window to window of a recording, truncated
+backpropagation through time), batch 20, at most 100 epochs, early stop after `patience`
+epochs without a better validation loss. The run directory holds:
 - `best.pt`: the best model so far, in the zoo's checkpoint format, with the facts export
   needs (`frame_spec`) and how it was trained (dataset, split, seed, losses);
 - `last.pt`: everything needed to resume after an interruption (weights, optimizer, epoch,
@@ -58,6 +59,10 @@ class TrainSettings:
     patience: int = 3
     batch_size: int = 20
     sequence: int = 16
+    # Each batch row a lane of consecutive windows, the state carried (detached) from one into
+    # the next, as on the car, where a drive is thousands of frames: a core trained only from
+    # zero states may drift past its windows' length (edge.analysis state measures it).
+    carry_state: bool = False
     device: str = "auto"  # auto: cuda when available, else cpu
     max_train_windows: int | None = None  # a random subset per epoch (quick runs); None: all
     # Validation on a fixed, evenly spread subset of the validation windows (the same every
@@ -158,7 +163,8 @@ def _restore(last_path: Path, settings: TrainSettings, dataset: Path, model, opt
     if saved.get("format") != RUN_FORMAT:
         raise TrainingError(f"{last_path}: not a training state file")
     extendable = ("epochs", "patience")  # a finished run may be continued for longer
-    same = {k: v for k, v in saved["settings"].items() if k not in extendable}
+    # A setting added since the run was saved had its default value then.
+    same = {k: v for k, v in {**asdict(TrainSettings()), **saved["settings"]}.items() if k not in extendable}
     if same != {k: v for k, v in asdict(settings).items() if k not in extendable} or saved["dataset"] != str(
         dataset
     ):
@@ -172,26 +178,53 @@ def _restore(last_path: Path, settings: TrainSettings, dataset: Path, model, opt
     return json.loads(saved["state"])
 
 
+def lanes(
+    follows: list[bool], count: int, steps: int, generator: torch.Generator
+) -> tuple[list[int], list[list[bool]]]:
+    """A carried-state epoch: `count` streams of consecutive windows, each from a random window
+    on, `steps` windows long. Returns the windows in batch order (step by step, a window per
+    lane) and, per step, which lanes carry their state on (False: it starts from zero — at the
+    first step and where a lane passes into another recording)."""
+    starts = torch.randint(len(follows), (count,), generator=generator).tolist()
+    order, carried = [], []
+    for step in range(steps):
+        windows = [(start + step) % len(follows) for start in starts]
+        order.extend(windows)
+        carried.append([step > 0 and follows[window] for window in windows])
+    return order, carried
+
+
 def _train_epoch(
     model, optimizer, train_set, settings: TrainSettings, epoch: int, device, progress: bool
 ) -> float:
     """One epoch over the training windows (a seeded subset and offset per epoch; in order
-    under the authors' fidelity, as their loader); returns the mean training loss."""
+    under the authors' fidelity, as their loader; lanes of consecutive windows with
+    `carry_state`); returns the mean training loss."""
     generator = torch.Generator().manual_seed(settings.seed * 1000 + epoch)
-    train_set.set_offset(int(torch.randint(settings.sequence, (1,), generator=generator)))
-    order = torch.randperm(len(train_set), generator=generator)
-    if settings.max_train_windows:
-        order = order[: settings.max_train_windows]
-    if settings.fidelity == "authors":  # their loader: not shuffled
-        order = order.sort().values
+    carried = None
+    if settings.carry_state:
+        train_set.set_offset(0)  # windows end to end: a shard's 256 frames are 16 of them
+        steps = max(1, (settings.max_train_windows or len(train_set)) // settings.batch_size)
+        order, carried = lanes(train_set.follows(), settings.batch_size, steps, generator)
+    else:
+        train_set.set_offset(int(torch.randint(settings.sequence, (1,), generator=generator)))
+        order = torch.randperm(len(train_set), generator=generator)
+        if settings.max_train_windows:
+            order = order[: settings.max_train_windows]
+        if settings.fidelity == "authors":  # their loader: not shuffled
+            order = order.sort().values
+        order = order.tolist()
     pin = device.type == "cuda"
     loader = torch.utils.data.DataLoader(
-        torch.utils.data.Subset(train_set, order.tolist()), batch_size=settings.batch_size, pin_memory=pin
+        torch.utils.data.Subset(train_set, order), batch_size=settings.batch_size, pin_memory=pin
     )
-    total, count = 0.0, 0
+    total, count, state = 0.0, 0, None
     bar = tqdm(loader, desc=f"epoch {epoch}", unit="batch", leave=False, disable=not progress)
-    for frames, steering in bar:
-        predicted, _ = model(frames.to(device, non_blocking=pin))
+    for step, (frames, steering) in enumerate(bar):
+        if carried is not None and state is not None:  # truncated: no gradient into the window before
+            keep = torch.tensor(carried[step], dtype=torch.float32, device=device)[:, None]
+            state = tuple(part.detach() * keep for part in state)
+        predicted, state = model(frames.to(device, non_blocking=pin), state if carried else None)
         loss = torch.nn.functional.mse_loss(predicted, steering.to(device, non_blocking=pin))
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
