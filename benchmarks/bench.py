@@ -455,10 +455,29 @@ def main(argv: list[str] | None = None) -> int:
         "default: an EARLY-LSTM at the car's resolution); --config CAR.toml gets the winner",
     )
     parser.add_argument("--config", type=Path, help="with --tune: the car's config to write the winner into")
+    parser.add_argument(
+        "--tune-fps",
+        type=float,
+        metavar="FPS",
+        help="with --tune: frames offered at the camera's rate (e.g. 30), the settings weighed by CPU too",
+    )
+    parser.add_argument(
+        "--cpu-budget",
+        type=float,
+        metavar="MS",
+        help="with --tune-fps: the most CPU per frame a setting may use (default half the frame period)",
+    )
     args = parser.parse_args(argv)
     if args.quick:
         args.models, args.explore = ["early-lstm"], []
         args.steps, args.paced_frames, args.baseline_steps, args.rounds = 100, 60, 20, 2
+    if (
+        args.tune_fps is not None
+        and args.tune is None
+        or args.cpu_budget is not None
+        and args.tune_fps is None
+    ):
+        parser.error("--tune-fps goes with --tune, and --cpu-budget with --tune-fps")
     if args.setting not in SETTINGS:
         parser.error(f"unknown setting {args.setting!r}; choose from: " + "; ".join(map(repr, SETTINGS)))
     unknown = sorted(set(args.models + args.explore) - set(ARCHITECTURES))
@@ -473,7 +492,8 @@ def main(argv: list[str] | None = None) -> int:
 
         model = Path(args.tune) if args.tune else None
         model = model or export_models(["early-lstm"], args.out / "models", 32)["early-lstm"]
-        tune(model, args.config, max(1, args.steps // args.rounds), args.rounds)
+        steps = args.paced_frames if args.tune_fps else args.steps
+        tune(model, args.config, max(1, steps // args.rounds), args.rounds, args.tune_fps, args.cpu_budget)
         return 0
     paths = export_models(
         sorted(set(args.models + args.explore)), args.out / "models", 2 if args.quick else 32

@@ -260,6 +260,36 @@ def test_tune_prefers_fewer_threads_and_no_spinning_when_they_are_as_fast():
     assert choose(settings, records).name == "2 threads, spin"
 
 
+def test_a_paced_tune_picks_the_fastest_setting_within_the_cpu_budget_per_frame():
+    from benchmarks.tune import candidates, choose
+
+    settings = candidates(2)
+    measured = {
+        "1 thread, no spin": (5.0, 5.9),
+        "1 thread, spin": (4.9, 34.0),
+        "2 threads, no spin": (5.2, 6.1),
+        "2 threads, spin": (3.4, 37.4),
+    }  # fmt: skip  (frame→command p50, CPU ms per frame)
+    records = {
+        name: {"frame_to_command_ms": {"p50": p50}, "total_ms": {"p50": 1.0}, "cpu_ms_per_step": cpu}
+        for name, (p50, cpu) in measured.items()
+    }
+    assert choose(settings, records).name == "2 threads, spin"  # no budget: the fastest
+    assert choose(settings, records, cpu_budget_ms=16.7).name == "1 thread, no spin"
+    assert choose(settings, records, cpu_budget_ms=2.0).name == "1 thread, no spin"  # none fits: least CPU
+
+
+def test_tune_at_the_cameras_rate_measures_paced_loops_and_says_its_budget(tmp_path, capsys):
+    model = export_untrained("early-lstm", tmp_path, 2)
+    arguments = ["--quick", "--tune", str(model), "--tune-fps", "60", "--out", str(tmp_path)]
+    assert bench_main(arguments) == 0
+    out = capsys.readouterr().out
+    assert "frame→cmd p50 ms" in out and "**(chosen)**" in out
+    assert "at 60 fps, CPU ≤ 8.3 ms per frame: frame→command p50" in out
+    with pytest.raises(SystemExit):
+        bench_main(["--quick", "--cpu-budget", "5", "--out", str(tmp_path)])
+
+
 def test_the_headline_by_cpu_class_is_one_row_per_run_with_the_range_over_its_models(tmp_path, capsys):
     from benchmarks.by_cpu import main
 
