@@ -355,3 +355,26 @@ def test_a_run_saved_before_a_setting_existed_resumes_with_its_default(tiny_data
             resume=True,
             progress=False,
         )
+
+
+def test_a_run_started_from_a_checkpoint_has_its_weights_and_refuses_another_model(tiny_dataset, tmp_path):
+    source = train(tiny_dataset, tmp_path / "source", TrainSettings(**{**TINY, "epochs": 2}), progress=False)
+    start = str(source.best_checkpoint)
+    # No learning: the started run's model is the checkpoint's, so it validates the same.
+    unmoved = TrainSettings(**{**TINY, "epochs": 1, "learning_rate": 0.0}, init_from=start)
+    result = train(tiny_dataset, tmp_path / "unmoved", unmoved, progress=False)
+    assert result.best_val_loss == pytest.approx(source.best_val_loss, rel=1e-5)
+    fresh = train(
+        tiny_dataset, tmp_path / "fresh", TrainSettings(**{**TINY, "epochs": 1, "learning_rate": 0.0})
+    )
+    assert fresh.best_val_loss != pytest.approx(source.best_val_loss, rel=1e-3)
+    other = TrainSettings(**{**TINY, "architecture": "rgb-lstm"}, init_from=start)
+    with pytest.raises(TrainingError, match="is not the one this run trains"):
+        train(tiny_dataset, tmp_path / "other", other, progress=False)
+    with pytest.raises(TrainingError, match="--init-from: .*no such checkpoint"):
+        train(
+            tiny_dataset,
+            tmp_path / "gone",
+            TrainSettings(**TINY, init_from=str(tmp_path / "no.pt")),
+            progress=False,
+        )

@@ -51,6 +51,13 @@ def add_training_options(parser: argparse.ArgumentParser) -> None:
         help="carry the state from window to window of a recording (truncated backpropagation "
         "through time), as the car carries it over a drive; for cores whose state drifts",
     )
+    parser.add_argument(
+        "--init-from",
+        default=defaults.init_from,
+        metavar="CHECKPOINT",
+        help="start from this checkpoint's weights (the same architecture and dataset), e.g. to "
+        "teach a trained model with --carry-state",
+    )
     parser.add_argument("--device", default=defaults.device, help="auto | cpu | cuda | cuda:N")
     parser.add_argument(
         "--max-train-windows", type=int, default=None, help="train on a random subset per epoch (quick runs)"

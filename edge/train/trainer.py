@@ -63,6 +63,9 @@ class TrainSettings:
     # the next, as on the car, where a drive is thousands of frames: a core trained only from
     # zero states may drift past its windows' length (edge.analysis state measures it).
     carry_state: bool = False
+    # A checkpoint whose weights the run starts from (the same architecture and input), e.g. a
+    # model trained from zero states, then taught with `carry_state` to hold its state.
+    init_from: str = ""
     device: str = "auto"  # auto: cuda when available, else cpu
     max_train_windows: int | None = None  # a random subset per epoch (quick runs); None: all
     # Validation on a fixed, evenly spread subset of the validation windows (the same every
@@ -323,6 +326,21 @@ def _model_to_train(config, settings: TrainSettings, device) -> torch.nn.Module:
             f"{settings.architecture} on {config.input_width}×{config.input_height} frames: {error}; "
             "train with --padded or build the dataset with a smaller --downscale"
         ) from None
+    if settings.init_from:
+        from edge.models.checkpoint import CheckpointError, load_checkpoint
+
+        try:
+            start = load_checkpoint(settings.init_from)
+        except CheckpointError as error:
+            raise TrainingError(f"--init-from: {error}") from None
+        if start.model.config != config:
+            raise TrainingError(
+                f"--init-from {settings.init_from}: its model ({start.model.config.architecture}, "
+                f"{start.model.config.input_width}×{start.model.config.input_height}) is not the one "
+                f"this run trains ({config.architecture}, {config.input_width}×{config.input_height}, "
+                "with these options); start from a checkpoint of the same architecture and dataset"
+            )
+        model.load_state_dict(start.model.state_dict())
     # NHWC convolutions: ~1.6× faster training on CPU here (oneDNN), no change in results.
     return model.to(memory_format=torch.channels_last)
 
