@@ -287,7 +287,7 @@ def test_carried_state_epochs_walk_lanes_of_consecutive_windows_zeroed_between_r
     import torch
 
     from edge.data.loader import SequenceDataset, read_manifest
-    from edge.train.trainer import lanes
+    from edge.train.trainer import _evaluation_lanes, lanes
 
     recordings = [r["index"] for r in read_manifest(tiny_dataset)["recordings"]]
     windows = SequenceDataset(tiny_dataset, recordings, 16, with_depth=False)
@@ -298,7 +298,8 @@ def test_carried_state_epochs_walk_lanes_of_consecutive_windows_zeroed_between_r
     assert follows[0] is False and sum(follows) == len(follows) - len(recordings)
     for index in range(1, len(follows)):
         assert follows[index] == (recording_of[index] == recording_of[index - 1])
-    order, carried = lanes(follows, 3, 40, torch.Generator().manual_seed(0))
+    starts = torch.randint(len(follows), (3,), generator=torch.Generator().manual_seed(0)).tolist()
+    order, carried = lanes(follows, starts, 40)
     assert len(order) == 3 * 40 and carried[0] == [False] * 3
     for step in range(1, 40):
         for lane in range(3):
@@ -306,6 +307,11 @@ def test_carried_state_epochs_walk_lanes_of_consecutive_windows_zeroed_between_r
             assert now == (before + 1) % len(follows)  # each lane goes on with the next window
             assert carried[step][lane] == follows[now]  # and carries its state unless it starts anew
     assert not all(map(all, carried[1:]))  # 40 steps over these recordings cross into another
+    # Validation and test: lanes over stretches of their own, the windows in order, each once.
+    loader, carried = _evaluation_lanes(windows, TrainSettings(batch_size=3), torch.device("cpu"))
+    stretch = len(windows) // 3
+    assert sorted(loader.dataset.indices) == list(range(3 * stretch))
+    assert loader.dataset.indices[:3] == [0, stretch, 2 * stretch] and len(carried) == stretch
 
 
 def test_a_carried_state_training_steps_from_the_last_windows_state_detached(tiny_dataset, tmp_path):
@@ -336,6 +342,8 @@ def test_a_carried_state_training_steps_from_the_last_windows_state_detached(tin
         assert torch.equal(h_now[carried], h_before[carried].detach())
         assert torch.equal(c_now[carried], c_before[carried].detach())
         assert (c_now[~carried] == 0).all()
+    # Validation and test carry it too: the model is chosen and tested as the car drives it.
+    assert sum(state is not None for state in states[2 * steps :: 2]) > 1
 
 
 def test_a_run_saved_before_a_setting_existed_resumes_with_its_default(tiny_dataset, tmp_path):

@@ -49,7 +49,8 @@ def add_training_options(parser: argparse.ArgumentParser) -> None:
         "--carry-state",
         action="store_true",
         help="carry the state from window to window of a recording (truncated backpropagation "
-        "through time), as the car carries it over a drive; for cores whose state drifts",
+        "through time), as the car carries it over a drive, in training, validation and test; "
+        "for cores whose state drifts",
     )
     parser.add_argument(
         "--init-from",

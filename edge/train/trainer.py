@@ -2,8 +2,8 @@
 
 Adam (eps 1e-7), MSE over all 16 outputs of each window (zero initial state per window;
 `carry_state`: the state carried from window to window of a recording, truncated
-backpropagation through time), batch 20, at most 100 epochs, early stop after `patience`
-epochs without a better validation loss. The run directory holds:
+backpropagation through time, in validation and test too), batch 20, at most 100 epochs,
+early stop after `patience` epochs without a better validation loss. The run directory holds:
 - `best.pt`: the best model so far, in the zoo's checkpoint format, with the facts export
   needs (`frame_spec`) and how it was trained (dataset, split, seed, losses);
 - `last.pt`: everything needed to resume after an interruption (weights, optimizer, epoch,
@@ -124,12 +124,24 @@ def _dataset_facts(manifest: dict, dataset: Path) -> tuple[dict, Intrinsics | No
     return recordings[0]["frame_spec"], Intrinsics.from_dict(intrinsics) if intrinsics else None
 
 
-def _evaluate(model, loader, device) -> float:
+def _carry(state, carried: list[list[bool]] | None, step: int, device):
+    """The state a batch starts from: None (zero) unless the batches are lanes (`carried`);
+    then the batch before's, detached (truncated backpropagation through time) and zeroed in
+    the rows whose lane starts anew."""
+    if carried is None or state is None:
+        return None
+    keep = torch.tensor(carried[step], dtype=torch.float32, device=device)[:, None]
+    return tuple(part.detach() * keep for part in state)
+
+
+def _evaluate(model, loader, device, carried: list[list[bool]] | None = None) -> float:
+    """The MSE over the loader's windows, each from a zero state, or with `carried` (lanes of
+    consecutive windows, `lane_batches`) from the state the window before left, as on the car."""
     model.eval()
-    total, count = 0.0, 0
+    total, count, state = 0.0, 0, None
     with torch.no_grad():
-        for frames, steering in loader:
-            predicted, _ = model(frames.to(device))
+        for step, (frames, steering) in enumerate(loader):
+            predicted, state = model(frames.to(device), _carry(state, carried, step, device))
             total += float(((predicted - steering.to(device)) ** 2).sum())
             count += steering.numel()
     model.train()
@@ -181,14 +193,11 @@ def _restore(last_path: Path, settings: TrainSettings, dataset: Path, model, opt
     return json.loads(saved["state"])
 
 
-def lanes(
-    follows: list[bool], count: int, steps: int, generator: torch.Generator
-) -> tuple[list[int], list[list[bool]]]:
-    """A carried-state epoch: `count` streams of consecutive windows, each from a random window
-    on, `steps` windows long. Returns the windows in batch order (step by step, a window per
-    lane) and, per step, which lanes carry their state on (False: it starts from zero — at the
-    first step and where a lane passes into another recording)."""
-    starts = torch.randint(len(follows), (count,), generator=generator).tolist()
+def lanes(follows: list[bool], starts: list[int], steps: int) -> tuple[list[int], list[list[bool]]]:
+    """Lanes of consecutive windows, one from each of `starts`, `steps` windows long. Returns
+    the windows in batch order (step by step, a window per lane) and, per step, which lanes
+    carry their state on (False: it starts from zero — at the first step and where a lane
+    passes into another recording)."""
     order, carried = [], []
     for step in range(steps):
         windows = [(start + step) % len(follows) for start in starts]
@@ -197,18 +206,38 @@ def lanes(
     return order, carried
 
 
+def lane_batches(windows, starts: list[int], steps: int, device) -> tuple[torch.utils.data.DataLoader, list]:
+    """A loader of `lanes` over a SequenceDataset (a batch per step) and the lanes' `carried`."""
+    windows.set_offset(0)  # windows end to end: a shard's 256 frames are 16 of them
+    order, carried = lanes(windows.follows(), starts, steps)
+    subset = torch.utils.data.Subset(windows, order)
+    return torch.utils.data.DataLoader(
+        subset, batch_size=len(starts), pin_memory=device.type == "cuda"
+    ), carried
+
+
+def _evaluation_lanes(windows, settings: TrainSettings, device, limit: int | None = None):
+    """Validation or test with the state carried: `batch_size` lanes, each over its own
+    stretch of the windows in order (all of them, or about `limit`), spread evenly."""
+    count = max(1, min(settings.batch_size, len(windows)))
+    stretch = len(windows) // count
+    steps = min(stretch, max(1, (limit or len(windows)) // count))
+    return lane_batches(windows, [lane * stretch for lane in range(count)], steps, device)
+
+
 def _train_epoch(
     model, optimizer, train_set, settings: TrainSettings, epoch: int, device, progress: bool
 ) -> float:
     """One epoch over the training windows (a seeded subset and offset per epoch; in order
-    under the authors' fidelity, as their loader; lanes of consecutive windows with
-    `carry_state`); returns the mean training loss."""
+    under the authors' fidelity, as their loader; with `carry_state`, lanes from random
+    windows on); returns the mean training loss."""
     generator = torch.Generator().manual_seed(settings.seed * 1000 + epoch)
+    pin = device.type == "cuda"
     carried = None
     if settings.carry_state:
-        train_set.set_offset(0)  # windows end to end: a shard's 256 frames are 16 of them
         steps = max(1, (settings.max_train_windows or len(train_set)) // settings.batch_size)
-        order, carried = lanes(train_set.follows(), settings.batch_size, steps, generator)
+        starts = torch.randint(len(train_set), (settings.batch_size,), generator=generator).tolist()
+        loader, carried = lane_batches(train_set, starts, steps, device)
     else:
         train_set.set_offset(int(torch.randint(settings.sequence, (1,), generator=generator)))
         order = torch.randperm(len(train_set), generator=generator)
@@ -216,18 +245,12 @@ def _train_epoch(
             order = order[: settings.max_train_windows]
         if settings.fidelity == "authors":  # their loader: not shuffled
             order = order.sort().values
-        order = order.tolist()
-    pin = device.type == "cuda"
-    loader = torch.utils.data.DataLoader(
-        torch.utils.data.Subset(train_set, order), batch_size=settings.batch_size, pin_memory=pin
-    )
+        subset = torch.utils.data.Subset(train_set, order.tolist())
+        loader = torch.utils.data.DataLoader(subset, batch_size=settings.batch_size, pin_memory=pin)
     total, count, state = 0.0, 0, None
     bar = tqdm(loader, desc=f"epoch {epoch}", unit="batch", leave=False, disable=not progress)
     for step, (frames, steering) in enumerate(bar):
-        if carried is not None and state is not None:  # truncated: no gradient into the window before
-            keep = torch.tensor(carried[step], dtype=torch.float32, device=device)[:, None]
-            state = tuple(part.detach() * keep for part in state)
-        predicted, state = model(frames.to(device, non_blocking=pin), state if carried else None)
+        predicted, state = model(frames.to(device, non_blocking=pin), _carry(state, carried, step, device))
         loss = torch.nn.functional.mse_loss(predicted, steering.to(device, non_blocking=pin))
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -246,16 +269,18 @@ def _test(model, test_set, run_dir: Path, settings: TrainSettings, facts: dict, 
     best_path = run_dir / "best.pt"
     if not len(test_set):
         return None, best_path
-    test_loader = torch.utils.data.DataLoader(test_set, batch_size=settings.batch_size)
+    test_loader, carried = torch.utils.data.DataLoader(test_set, batch_size=settings.batch_size), None
+    if settings.carry_state:  # tested as validated, the state carried
+        test_loader, carried = _evaluation_lanes(test_set, settings, device)
     if settings.fidelity == "authors":  # the last epoch's model, as their code tests it
         tested = run_dir / "final.pt"
-        test_loss = _evaluate(model, test_loader, device)
+        test_loss = _evaluate(model, test_loader, device, carried)
         last = state["history"][-1] if state["history"] else {}
         losses = {key: last[key] for key in ("train_loss", "val_loss") if key in last}
         save_checkpoint(tested, model, {**facts, "epoch": state["epoch"], **losses, "test_loss": test_loss})
         return test_loss, tested
     best = load_checkpoint(best_path)
-    test_loss = _evaluate(best.model.to(device), test_loader, device)
+    test_loss = _evaluate(best.model.to(device), test_loader, device, carried)
     save_checkpoint(best_path, best.model, {**best.facts, "test_loss": test_loss})
     return test_loss, best_path
 
@@ -266,13 +291,13 @@ def _fit(model, optimizer, data, settings: TrainSettings, state: dict, facts: di
     tensorboard's curves. `state` is updated in place."""
     from torch.utils.tensorboard import SummaryWriter
 
-    (train_set, val_loader), device = data, next(model.parameters()).device
+    (train_set, (val_loader, val_carried)), device = data, next(model.parameters()).device
     writer = SummaryWriter(str(run_dir / "tensorboard"))
     try:
         while state["epoch"] < settings.epochs and state["bad_epochs"] < settings.patience:
             epoch, started = state["epoch"] + 1, time.perf_counter()
             train_loss = _train_epoch(model, optimizer, train_set, settings, epoch, device, progress)
-            val_loss = _evaluate(model, val_loader, device)
+            val_loss = _evaluate(model, val_loader, device, val_carried)
             improved = val_loss < state["best_val_loss"]
             if improved:
                 state.update(best_val_loss=val_loss, best_epoch=epoch, bad_epochs=0)
@@ -388,7 +413,9 @@ def train(
     for name, part in (("training", train_set), ("validation", val_set)):
         if len(part) == 0:
             raise TrainingError(f"{dataset}: no {settings.sequence}-frame window in the {name} recordings")
-    val_loader = _validation_loader(val_set, settings, device)
+    validation = (_validation_loader(val_set, settings, device), None)
+    if settings.carry_state:  # validated as trained and driven, the state carried
+        validation = _evaluation_lanes(val_set, settings, device, settings.max_val_windows)
 
     facts = {
         "frame_spec": frame_spec,
@@ -398,7 +425,7 @@ def train(
         "training": asdict(settings),
         "device": str(device),
     }
-    _fit(model, optimizer, (train_set, val_loader), settings, state, facts, run_dir, progress)
+    _fit(model, optimizer, (train_set, validation), settings, state, facts, run_dir, progress)
     test_loss, tested = _test(model, test_set, run_dir, settings, facts, state, device)
     return TrainResult(
         run_dir,
