@@ -471,13 +471,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.quick:
         args.models, args.explore = ["early-lstm"], []
         args.steps, args.paced_frames, args.baseline_steps, args.rounds = 100, 60, 20, 2
-    if (
-        args.tune_fps is not None
-        and args.tune is None
-        or args.cpu_budget is not None
-        and args.tune_fps is None
-    ):
-        parser.error("--tune-fps goes with --tune, and --cpu-budget with --tune-fps")
+    if args.tune_fps is not None and args.tune is None:
+        parser.error("--tune-fps goes with --tune")
+    if args.cpu_budget is not None and args.tune_fps is None:
+        parser.error("--cpu-budget goes with --tune-fps")
     if args.setting not in SETTINGS:
         parser.error(f"unknown setting {args.setting!r}; choose from: " + "; ".join(map(repr, SETTINGS)))
     unknown = sorted(set(args.models + args.explore) - set(ARCHITECTURES))
