@@ -47,6 +47,27 @@ def test_a_drifting_state_is_told_from_one_that_holds(tiny_dataset):
     assert table.split("| steady |")[1].splitlines()[0].endswith("| holds |")
 
 
+def test_the_state_is_zeroed_at_the_models_own_training_windows(tiny_dataset, tmp_path, capsys):
+    from edge.models import build_model, save_checkpoint
+
+    recordings = _recordings(tiny_dataset)
+    short = state_drift(Counter(0.01), tiny_dataset, recordings, length=4 * WINDOW, window=WINDOW // 2)
+    long = state_drift(Counter(0.01), tiny_dataset, recordings, length=4 * WINDOW)
+    assert short["window"] == WINDOW // 2 and long["window"] == WINDOW
+    assert short["windowed"][1] < long["windowed"][1] and short["carried"] == long["carried"]
+    # The command takes the window from the checkpoint's training settings: 8 frames allow a
+    # 16-frame stretch (two windows), which 16-frame windows refuse.
+    model = build_model("early-lstm", padded=True, input_height=48, input_width=64)
+    facts = {"split": {"test": recordings}, "training": {"sequence": 8}}
+    checkpoint = save_checkpoint(tmp_path / "best.pt", model, facts=facts)
+    assert main(["state", str(checkpoint), "--dataset", str(tiny_dataset), "--length", "16"]) == 0
+    assert " | 8 | " in capsys.readouterr().out
+    del facts["training"]
+    save_checkpoint(checkpoint, model, facts=facts)
+    assert main(["state", str(checkpoint), "--dataset", str(tiny_dataset), "--length", "16"]) == 2
+    assert "at least 32 frames" in capsys.readouterr().err
+
+
 def test_the_state_command_refuses_a_stretch_longer_than_the_recordings(tiny_dataset, tmp_path, capsys):
     from edge.models import build_model, save_checkpoint
 

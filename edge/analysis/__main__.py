@@ -183,7 +183,7 @@ def overhead(args) -> int:
 
 
 def state(args) -> int:
-    from edge.analysis.state import drift_table, state_drift
+    from edge.analysis.state import WINDOW, drift_table, state_drift
     from edge.models.checkpoint import CheckpointError, load_checkpoint
 
     rows = {}
@@ -196,7 +196,10 @@ def state(args) -> int:
         if not test:
             raise AnalysisError(f"{path}: names no test recordings (the checkpoints edge-train writes do)")
         model = checkpoint.model.eval()
-        rows[f"{model.config.architecture} ({path})"] = state_drift(model, args.dataset, test, args.length)
+        window = checkpoint.facts.get("training", {}).get("sequence", WINDOW)
+        rows[f"{model.config.architecture} ({path})"] = state_drift(
+            model, args.dataset, test, args.length, window=window
+        )
     table = drift_table(rows, args.length)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -13,20 +13,22 @@ import numpy as np
 
 from edge.analysis.inputs import AnalysisError
 
-WINDOW = 16  # the training windows (edge.data.loader.SequenceDataset's default)
+WINDOW = 16  # the training windows where a checkpoint names none (edge-train's default)
 DRIFTS = 1.5  # carried / windowed MSE past the first quarter above which the state drifts
 
 
-def state_drift(model, dataset: Path, recordings: list[int], length: int = 256, spans: int = 8) -> dict:
+def state_drift(
+    model, dataset: Path, recordings: list[int], length: int = 256, spans: int = 8, window: int = WINDOW
+) -> dict:
     """MSE per quarter of `spans` spans of `length` frames of `recordings`, the state carried
-    through each span ("carried") and zeroed every WINDOW frames ("windowed"), and their ratio
-    past the first quarter (where both have warmed up)."""
+    through each span ("carried") and zeroed every `window` frames, the model's training
+    windows ("windowed"), and their ratio past the first quarter (where both have warmed up)."""
     import torch
 
     from edge.data.loader import SequenceDataset
 
-    if length < 2 * WINDOW:
-        raise AnalysisError(f"--length {length}: give at least {2 * WINDOW} frames (two training windows)")
+    if length < 2 * window:
+        raise AnalysisError(f"--length {length}: give at least {2 * window} frames (two training windows)")
 
     data = SequenceDataset(
         dataset, recordings, sequence=length, stride=length, with_depth=model.config.uses_depth
@@ -44,7 +46,7 @@ def state_drift(model, dataset: Path, recordings: list[int], length: int = 256, 
             frames, steering = torch.as_tensor(frames)[None], torch.as_tensor(steering)
             carried = model(frames)[0].reshape(-1)
             windowed = torch.cat(
-                [model(frames[:, k : k + WINDOW])[0].reshape(-1) for k in range(0, length, WINDOW)]
+                [model(frames[:, k : k + window])[0].reshape(-1) for k in range(0, length, window)]
             )
             for name, prediction in (("carried", carried), ("windowed", windowed)):
                 squared = ((prediction - steering) ** 2).numpy()[None]
@@ -55,7 +57,7 @@ def state_drift(model, dataset: Path, recordings: list[int], length: int = 256, 
     }
     later = {name: float(e[:, quarter:].mean()) for name, e in errors.items()}
     result["ratio"] = later["carried"] / max(later["windowed"], 1e-12)
-    result["spans"] = len(errors["carried"])
+    result["spans"], result["window"] = len(errors["carried"]), window
     return result
 
 
@@ -63,18 +65,21 @@ def drift_table(rows: dict[str, dict], length: int) -> str:
     """Markdown: one row per model, the MSE (×10⁻³) per quarter both ways, the ratio, a verdict."""
     quarters = [f"frames {q * length // 4}–{(q + 1) * length // 4}" for q in range(4)]
     lines = [
-        f"| model | spans | {' | '.join(quarters)} | carried / windowed past the first quarter | state |",
-        "|---|---:|" + "---:|" * 4 + "---:|---|",
+        f"| model | spans | window | {' | '.join(quarters)} "
+        "| carried / windowed past the first quarter | state |",
+        "|---|---:|---:|" + "---:|" * 4 + "---:|---|",
     ]
     for name, row in rows.items():
         cells = [
             f"{c * 1e3:.2f} / {w * 1e3:.2f}" for c, w in zip(row["carried"], row["windowed"], strict=True)
         ]
         verdict = "**drifts**" if row["ratio"] > DRIFTS else "holds"
-        lines.append(f"| {name} | {row['spans']} | {' | '.join(cells)} | {row['ratio']:.2f} | {verdict} |")
+        row_cells = [name, row["spans"], row["window"], *cells, f"{row['ratio']:.2f}", verdict]
+        lines.append("| " + " | ".join(str(cell) for cell in row_cells) + " |")
     lines.append("")
     lines.append(
         f"MSE ×10⁻³ (rad²) on the models' own test recordings, state carried through {length} frames / "
-        f"zeroed every {WINDOW} frames as in training; a ratio above {DRIFTS} says the state drifts."
+        "zeroed at each of the model's training windows (its window, in frames); "
+        f"a ratio above {DRIFTS} says the state drifts."
     )
     return "\n".join(lines) + "\n"
