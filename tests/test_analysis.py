@@ -613,6 +613,49 @@ def test_the_alignment_comparison_puts_both_ways_side_by_side_and_says_what_has_
     assert "no open-loop.json" in capsys.readouterr().err
 
 
+def test_the_alignment_comparison_of_two_trained_models_reads_their_checkpoints_and_studies(tmp_path, capsys):
+    from edge.analysis.__main__ import main as analysis_main
+    from edge.analysis.study_report import Run
+    from edge.models import build_model, save_checkpoint
+
+    model = build_model("early-lstm", padded=True, input_height=48, input_width=64)
+    arguments = []
+    for way, test, drives in (
+        ("camera", 0.0021, [("clean", 5.0, False), ("dark hall", 5.0, False)]),
+        ("model", 0.0034, [("clean", 1.61, True)]),  # the dark hall not driven yet
+    ):
+        facts = {"training": {"architecture": "early-lstm"}, "split": {"test": [3, 7]}, "epoch": 4}
+        (tmp_path / way / "early-lstm").mkdir(parents=True)
+        checkpoint = save_checkpoint(
+            tmp_path / way / "early-lstm" / "best.pt",
+            model,
+            facts={**facts, "val_loss": 0.003, "test_loss": test},
+        )
+        rows = [
+            Run("early-lstm", c, "test-hall", laps, crashed, None, [], 0.0, None, None, "", 5.0).__dict__
+            | {"e2e_p50_ms": 4.0 if way == "camera" else 4.5}
+            for c, laps, crashed in drives
+        ]
+        rows.append(
+            Run("rgb-lstm", "clean", "test-hall", 0.1, True, None, [], 0.0, None, None, "", 5.0).__dict__
+        )
+        (tmp_path / way / "study.json").write_text(json.dumps(rows))
+        arguments += [f"--{way}-run", str(checkpoint), str(tmp_path / way / "study.json")]
+    out = tmp_path / "early-lstm-study.md"
+    assert analysis_main(["alignment", *arguments, "--out", str(out)]) == 0
+    text = out.read_text()
+    assert "EARLY-LSTM at the study's recipe" in text and "on the same test recordings" in text
+    assert "| aligned by the camera, then downscaled | " in text and "| 4 | 3.00 | 2.10 |" in text
+    assert "| 4 | 3.00 | 3.40 |" in text
+    assert "| clean | 5.00 of 5 | 1.61 of 5 ✗ |" in text and "| dark hall | 5.00 of 5 | — |" in text
+    assert "passed 2 of 2 drives; the simulated loop's e2e p50, median over its drives, 4.00 ms" in text
+    assert "passed 0 of 1 drives" in text and "1 drives have not run yet" in text
+    assert analysis_main(["alignment", *arguments[:3], "--out", str(out)]) == 2
+    assert "--camera-run and --model-run" in capsys.readouterr().err
+    assert analysis_main(["alignment", *arguments[:5], str(tmp_path / "none.json"), "--out", str(out)]) == 2
+    assert "none.json: no such file" in capsys.readouterr().err
+
+
 def test_a_model_that_aligns_depth_itself_is_driven_and_drawn_on_the_depth_cameras_own_frames(tmp_path):
     pytest.importorskip("pybullet")
     from edge.analysis.__main__ import main

@@ -8,6 +8,8 @@
     python -m edge.analysis validate RUN/best.pt OTHER/best.pt … --out DIR [--laps 1]
     python -m edge.analysis overhead VIDEO --calibration points.json --out DIR [--track test-hall]
     python -m edge.analysis state RUN/best.pt [MORE.pt …] --dataset DATASET [--out drift.md]
+    python -m edge.analysis alignment --camera-sweep S --model-sweep S --study study.json --out F.md
+    python -m edge.analysis alignment --camera-run PT STUDY --model-run PT STUDY --out F.md
 
 SOURCE: a dataset (edge-data build), an episode directory (edge-run --record, the simulator's
 generate) or a RealSense recording (.bag/.db3). RECORDING: a telemetry file (edge-run
@@ -128,13 +130,28 @@ def closed_loop(args) -> int:
 
 
 def alignment(args) -> int:
-    from edge.analysis.alignment import compare
+    from edge.analysis.alignment import compare, compare_runs
 
-    for sweep in (args.camera_sweep, args.model_sweep):
-        if not (sweep / "open-loop.json").is_file():
-            raise AnalysisError(f"{sweep}: no open-loop.json; run edge-sweep first")
+    sweeps, runs = (args.camera_sweep, args.model_sweep, args.study), (args.camera_run, args.model_run)
+    if all(sweeps) and not any(runs):
+        for sweep in sweeps[:2]:
+            if not (sweep / "open-loop.json").is_file():
+                raise AnalysisError(f"{sweep}: no open-loop.json; run edge-sweep first")
+        text = compare(args.camera_sweep, args.model_sweep, args.study, args.arch)
+    elif all(runs) and not any(sweeps):
+        for run in runs:
+            for path in run:
+                if not path.is_file():
+                    raise AnalysisError(
+                        f"{path}: no such file (give a best.pt and the study.json of its drives)"
+                    )
+        text = compare_runs(tuple(args.camera_run), tuple(args.model_run))
+    else:
+        raise AnalysisError(
+            "give --camera-sweep, --model-sweep and --study, or --camera-run and --model-run (not both ways)"
+        )
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(compare(args.camera_sweep, args.model_sweep, args.study, args.arch))
+    args.out.write_text(text)
     print(f"wrote {args.out}")
     return 0
 
@@ -261,15 +278,20 @@ def main(argv: list[str] | None = None) -> int:
     )
     command = commands.add_parser(
         "alignment",
-        help="depth aligned by the camera against aligned at model resolution (two sweeps, a study)",
+        help="depth aligned by the camera against aligned at model resolution (two sweeps and a study, "
+        "or two trained models and their studies)",
     )
-    command.add_argument("--camera-sweep", type=Path, required=True, help="the sweep on camera-aligned depth")
-    command.add_argument(
-        "--model-sweep", type=Path, required=True, help="the sweep on depth aligned in the model"
-    )
-    command.add_argument(
-        "--study", type=Path, required=True, help="study.json of the camera-sN and model-sN drives"
-    )
+    command.add_argument("--camera-sweep", type=Path, help="the sweep on camera-aligned depth")
+    command.add_argument("--model-sweep", type=Path, help="the sweep on depth aligned in the model")
+    command.add_argument("--study", type=Path, help="study.json of the camera-sN and model-sN drives")
+    for way, depth in (("camera", "camera-aligned depth"), ("model", "depth aligned in the model")):
+        command.add_argument(
+            f"--{way}-run",
+            type=Path,
+            nargs=2,
+            metavar=("BEST_PT", "STUDY_JSON"),
+            help=f"a model trained on {depth} and the study.json of its drives",
+        )
     command.add_argument("--arch", default="early-lstm")
     command.add_argument("--out", type=Path, required=True, help="the markdown file to write")
     command = commands.add_parser("validate", help="choose between trained models on validation layouts")

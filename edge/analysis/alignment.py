@@ -1,8 +1,9 @@
 """Depth aligned to color by the camera (librealsense's rs.align at camera resolution, then
 downscaled) against aligned by the model's graph at model resolution (`depth_align_at =
-"model"`): one architecture trained on each dataset of the same drives (scripts/align-compare.sh),
-compared open loop (each sweep's test MSE per seed) and closed loop (the study's drives of the
-models named `camera-sN` and `model-sN`)."""
+"model"`): one architecture trained on each dataset of the same drives, compared open loop and
+closed loop. Two protocols: three seeds each at the open-loop sweep's (`compare`: two sweeps and
+a study of the models named `camera-sN` and `model-sN`, scripts/align-compare.sh), or one model
+each at the study's recipe (`compare_runs`: two checkpoints, each driven in its own study)."""
 
 from __future__ import annotations
 
@@ -69,6 +70,85 @@ def compare(camera_sweep: Path, model_sweep: Path, study: Path, architecture: st
                 )
             lines.append(f"| {label} | {seed} | " + " | ".join(cells) + " |")
     missing = sum(1 for way in WAYS for seed in seeds for c in conditions if (f"{way}-s{seed}", c) not in by)
+    if missing:
+        lines += ["", f"{missing} drives have not run yet (— above)."]
+    return "\n".join(lines) + "\n"
+
+
+def _study_rows(study: Path, name: str) -> dict[str, dict]:
+    """The drives of the model `name` in a study.json, by condition."""
+    rows = json.loads(study.read_text()) if study.is_file() else []
+    return {row["condition"]: row for row in rows if row["model"] == name}
+
+
+def _passed(row: dict) -> bool:
+    return not row["crashed"] and row["laps"] >= row["laps_target"]
+
+
+def compare_runs(camera: tuple[Path, Path], model: tuple[Path, Path]) -> str:
+    """The comparison of two trained models as markdown, each given as (best.pt, study.json of
+    its drives): open loop from the checkpoints (their test recordings must be the same), then
+    closed loop condition by condition, and the simulated loop's e2e latency of each."""
+    from edge.analysis.study import model_name
+    from edge.models.checkpoint import load_checkpoint
+
+    facts = {
+        way: load_checkpoint(checkpoint).facts
+        for way, (checkpoint, _) in (("camera", camera), ("model", model))
+    }
+    architecture = facts["camera"].get("training", {}).get("architecture", "?")
+    same_test = facts["camera"].get("split", {}).get("test") == facts["model"].get("split", {}).get("test")
+    lines = [
+        f"{architecture.upper()} at the study's recipe, the same drives, depth {WAYS['camera']} "
+        f"or {WAYS['model']}: one model each, driven through the study's conditions.",
+        "",
+        "Open loop, MSE ×10⁻³ (rad²) of the best epoch"
+        + (", on the same test recordings:" if same_test else " (**the test recordings differ**):"),
+        "",
+        "| depth | checkpoint | best epoch | validation | test |",
+        "|---|---|---:|---:|---:|",
+    ]
+    for way, (checkpoint, _) in (("camera", camera), ("model", model)):
+        fact = facts[way]
+        lines.append(
+            f"| {WAYS[way]} | {checkpoint} | {fact.get('epoch', '—')} | {1e3 * fact['val_loss']:.2f} "
+            f"| {1e3 * fact['test_loss']:.2f} |"
+        )
+    rows = {
+        way: _study_rows(study, model_name(checkpoint))
+        for way, (checkpoint, study) in (("camera", camera), ("model", model))
+    }
+    order = [name for name, _, _ in CONDITIONS]
+    conditions = sorted(
+        set(rows["camera"]) | set(rows["model"]), key=lambda c: order.index(c) if c in order else len(order)
+    )
+
+    def cell(row: dict | None) -> str:
+        if row is None:
+            return "—"
+        return f"{row['laps']:.2f} of {row['laps_target']:g}" + (" ✗" if row["crashed"] else "")
+
+    lines += [
+        "",
+        "Closed loop, laps completed (of the laps asked; ✗ where it crashed):",
+        "",
+        f"| condition | {WAYS['camera']} | {WAYS['model']} |",
+        "|---|---|---|",
+        *(f"| {c} | {cell(rows['camera'].get(c))} | {cell(rows['model'].get(c))} |" for c in conditions),
+        "",
+    ]
+    for way in WAYS:
+        driven = list(rows[way].values())
+        latency = [row["e2e_p50_ms"] for row in driven if row.get("e2e_p50_ms") is not None]
+        lines.append(
+            f"- {WAYS[way]}: passed {sum(map(_passed, driven))} of {len(driven)} drives"
+            + (
+                f"; the simulated loop's e2e p50, median over its drives, {statistics.median(latency):.2f} ms"
+                if latency
+                else ""
+            )
+        )
+    missing = sum(1 for way in WAYS for c in conditions if c not in rows[way])
     if missing:
         lines += ["", f"{missing} drives have not run yet (— above)."]
     return "\n".join(lines) + "\n"
