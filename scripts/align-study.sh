@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Depth alignment decided at the study's scale: EARLY-LSTM (ARCH) trained at the bundled recipe
 # (scripts/train-models.sh) on the same simulated drives recorded with the depth camera's own
-# frames and aligned at model resolution (DEPTH=unaligned scripts/sim-dataset.sh), driven
+# frames and aligned at model resolution (DEPTH=unaligned scripts/sim-dataset.sh into
+# WORK_DIR/drives; WORK_DIR/dataset its recordings in BASE_DIR/dataset's order, so that the split
+# by recording gives both models the same training, validation and test drives), driven
 # through every condition of the study (LAPS laps, default 5, the paper's noise and drops on the
 # unseen layouts too), and compared open and closed loop with the bundled model, trained on
 # camera-aligned depth (BASE_DIR/runs/ARCH/best.pt), whose drives are results/study's:
@@ -18,7 +20,9 @@ base=${2:-out/bundled}
 bin=${VENV:-.venv}/bin
 arch=${ARCH:-early-lstm}
 
-DEPTH=unaligned scripts/sim-dataset.sh "$work"
+DEPTH=unaligned scripts/sim-dataset.sh "$work/drives"
+[ -f "$work/dataset/manifest.json" ] ||
+    "$bin/edge-data" subset "$work/drives/dataset" --like "$base/dataset" --out "$work/dataset"
 scripts/train-models.sh "$work" "$arch"
 "$bin/python" -m edge.analysis closed-loop "$work/runs/$arch/best.pt" --out "$work/study" \
     --laps "${LAPS:-5}" --drops-curve --on-unseen-layouts --ray "${RAY:-local}"
