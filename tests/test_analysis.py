@@ -633,7 +633,6 @@ def test_the_alignment_comparison_of_two_trained_models_reads_their_checkpoints_
         )
         rows = [
             Run("early-lstm", c, "test-hall", laps, crashed, None, [], 0.0, None, None, "", 5.0).__dict__
-            | {"e2e_p50_ms": 4.0 if way == "camera" else 4.5}
             for c, laps, crashed in drives
         ]
         rows.append(
@@ -648,7 +647,7 @@ def test_the_alignment_comparison_of_two_trained_models_reads_their_checkpoints_
     assert "| aligned by the camera, then downscaled | " in text and "| 4 | 3.00 | 2.10 |" in text
     assert "| 4 | 3.00 | 3.40 |" in text
     assert "| clean | 5.00 of 5 | 1.61 of 5 ✗ |" in text and "| dark hall | 5.00 of 5 | — |" in text
-    assert "passed 2 of 2 drives; the simulated loop's e2e p50, median over its drives, 4.00 ms" in text
+    assert "then downscaled: passed 2 of 2 drives" in text
     assert "passed 0 of 1 drives" in text and "1 drives have not run yet" in text
     assert analysis_main(["alignment", *arguments[:3], "--out", str(out)]) == 2
     assert "--camera-run and --model-run" in capsys.readouterr().err

@@ -82,13 +82,14 @@ def _study_rows(study: Path, name: str) -> dict[str, dict]:
 
 
 def _passed(row: dict) -> bool:
-    return not row["crashed"] and row["laps"] >= row["laps_target"]
+    """The study's rule: every lap asked, without a crash."""
+    return not row["crashed"] and row["laps"] >= row["laps_target"] - 1e-6
 
 
 def compare_runs(camera: tuple[Path, Path], model: tuple[Path, Path]) -> str:
     """The comparison of two trained models as markdown, each given as (best.pt, study.json of
     its drives): open loop from the checkpoints (their test recordings must be the same), then
-    closed loop condition by condition, and the simulated loop's e2e latency of each."""
+    closed loop condition by condition."""
     from edge.analysis.study import model_name
     from edge.models.checkpoint import load_checkpoint
 
@@ -137,17 +138,11 @@ def compare_runs(camera: tuple[Path, Path], model: tuple[Path, Path]) -> str:
         *(f"| {c} | {cell(rows['camera'].get(c))} | {cell(rows['model'].get(c))} |" for c in conditions),
         "",
     ]
+    # (Latency is edge-bench's to tell: the simulator draws aligned depth for free, where the car
+    # pays librealsense's rs.align.)
     for way in WAYS:
         driven = list(rows[way].values())
-        latency = [row["e2e_p50_ms"] for row in driven if row.get("e2e_p50_ms") is not None]
-        lines.append(
-            f"- {WAYS[way]}: passed {sum(map(_passed, driven))} of {len(driven)} drives"
-            + (
-                f"; the simulated loop's e2e p50, median over its drives, {statistics.median(latency):.2f} ms"
-                if latency
-                else ""
-            )
-        )
+        lines.append(f"- {WAYS[way]}: passed {sum(map(_passed, driven))} of {len(driven)} drives")
     missing = sum(1 for way in WAYS for c in conditions if c not in rows[way])
     if missing:
         lines += ["", f"{missing} drives have not run yet (— above)."]
