@@ -119,10 +119,10 @@ def compare_runs(camera: tuple[Path, Path], model: tuple[Path, Path]) -> str:
         way: _study_rows(study, model_name(checkpoint))
         for way, (checkpoint, study) in (("camera", camera), ("model", model))
     }
+    # The study's order: its conditions, then the others (unseen layouts, drops curve) as driven.
     order = [name for name, _, _ in CONDITIONS]
-    conditions = sorted(
-        set(rows["camera"]) | set(rows["model"]), key=lambda c: order.index(c) if c in order else len(order)
-    )
+    conditions = list(dict.fromkeys([*rows["camera"], *rows["model"]]))
+    conditions.sort(key=lambda c: order.index(c) if c in order else len(order))
 
     def cell(row: dict | None) -> str:
         if row is None:
