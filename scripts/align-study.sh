@@ -7,8 +7,8 @@
 # through every condition of the study (LAPS laps, default 5, the paper's noise and drops on the
 # unseen layouts too), and compared open and closed loop with the bundled model, trained on
 # camera-aligned depth (BASE_DIR/runs/ARCH/best.pt), whose drives are results/study's:
-# results/analysis/alignment/ARCH-study.md. About 1 h 40 min on 2 cores (data ~25 min, training
-# ~40 min, drives ~35 min).
+# results/analysis/alignment/ARCH-study.md. About 2 h on 2 cores (data ~25 min, training ~1 h
+# on one core as scripts/train-models.sh runs it, drives ~35 min).
 #
 #   scripts/align-study.sh [WORK_DIR [BASE_DIR]]   (defaults out/unaligned and out/bundled)
 #
