@@ -653,6 +653,14 @@ def test_the_alignment_comparison_of_two_trained_models_reads_their_checkpoints_
     assert "--camera-run and --model-run" in capsys.readouterr().err
     assert analysis_main(["alignment", *arguments[:5], str(tmp_path / "none.json"), "--out", str(out)]) == 2
     assert "none.json: no such file" in capsys.readouterr().err
+    # Two models tested on other recordings are not compared as if alike.
+    save_checkpoint(
+        Path(arguments[4]),
+        model,
+        facts={**facts, "split": {"test": [1]}, "val_loss": 0.003, "test_loss": 0.1},
+    )
+    assert analysis_main(["alignment", *arguments, "--out", str(out)]) == 0
+    assert "(**the test recordings differ**)" in out.read_text()
 
 
 def test_a_model_that_aligns_depth_itself_is_driven_and_drawn_on_the_depth_cameras_own_frames(tmp_path):

@@ -292,7 +292,9 @@ def main(argv: list[str] | None = None) -> int:
             metavar=("BEST_PT", "STUDY_JSON"),
             help=f"a model trained on {depth} and the study.json of its drives",
         )
-    command.add_argument("--arch", default="early-lstm")
+    command.add_argument(
+        "--arch", default="early-lstm", help="with sweeps: the architecture compared (runs name their own)"
+    )
     command.add_argument("--out", type=Path, required=True, help="the markdown file to write")
     command = commands.add_parser("validate", help="choose between trained models on validation layouts")
     command.add_argument("checkpoints", type=Path, nargs="+")
