@@ -681,3 +681,30 @@ def test_a_model_that_aligns_depth_itself_is_driven_and_drawn_on_the_depth_camer
     (row,) = json.loads((out / "study.json").read_text())
     assert row["model"] == "aligning" and row["condition"] == "clean"
     assert (out / "attention-aligning.png").stat().st_size > 1000
+
+
+def test_the_out_of_distribution_family_is_the_one_declared_before_training_and_lies_outside_it():
+    import hashlib
+
+    from edge.analysis.conditions import OOD_FAMILY, OOD_FAMILY_SHA256, declared_ood, ood_family
+    from edge.sim.hall import Hall
+    from edge.sim.track import TRACKS
+
+    assert hashlib.sha256(OOD_FAMILY.read_bytes()).hexdigest() == OOD_FAMILY_SHA256
+    family = ood_family()
+    for layout in family["layouts"]:  # the track files are the declared ones
+        track_file = TRACKS / f"{layout['track']}.json"
+        assert hashlib.sha256(track_file.read_bytes()).hexdigest() == layout["track_sha256"]
+    rng = np.random.default_rng(1)
+    drawn = [Hall.randomized(rng) for _ in range(2000)]
+    for hall in family["halls"]:
+        declared = Hall.of({"hall": hall["hall"]})  # valid as a hall
+        outside = [
+            declared.pipe_stripe_rgb is not None,
+            declared.ambient is not None and declared.ambient < min(h.ambient for h in drawn),
+            declared.exposure > max(h.exposure for h in drawn),
+            declared.floor_shade < min(h.floor_shade for h in drawn),
+            max(declared.white_balance) > max(max(h.white_balance) for h in drawn),
+        ]
+        assert any(outside), hall["name"]
+    assert len(declared_ood()) == len(family["halls"]) + len(family["layouts"])

@@ -163,3 +163,30 @@ def test_the_layouts_tightest_bend_is_the_cars_turning_limit_at_the_training_spe
         return not drive.progress.crashed and drive.progress.laps >= 1.0
 
     assert laps(MIN_BEND_RADIUS_M) and not laps(MIN_BEND_RADIUS_M - 0.1)
+
+
+def test_striped_pipes_alternate_their_colours_along_the_track_and_are_never_drawn_for_training():
+    track = Track.load("oval")
+    hall = Hall(pipe_rgb=(0.9, 0.9, 0.9), pipe_stripe_rgb=(0.1, 0.1, 0.1), stripe_m=0.4)
+    with World(track, CAMERA, hall=hall) as world:
+        colours = _pipe_colours(world)
+    assert colours["left"] == colours["right"] == {(0.9, 0.9, 0.9, 1.0), (0.1, 0.1, 0.1, 1.0)}
+    rng = np.random.default_rng(0)
+    assert all(Hall.randomized(rng).pipe_stripe_rgb is None for _ in range(500))
+    with pytest.raises(HallError, match="stripe_m"):
+        Hall(stripe_m=0.05)
+
+
+def test_the_out_of_distribution_layouts_are_the_composed_generators_seeds_with_hairpins_and_s_bends():
+    from edge.sim.layouts import composed_layout
+
+    for seed in (1, 2, 3):
+        shipped = Track.load(f"ood-layout-{seed}")
+        track, _ = composed_layout(seed)
+        assert np.allclose(shipped.centreline, track.centreline, atol=1e-3)
+        heading = np.unwrap(np.arctan2(track.tangent[:, 1], track.tangent[:, 0]))
+        step = int(1.0 / 0.05)  # turning over a metre of track
+        turn = heading[step:] - heading[:-step]
+        assert turn.max() > 0.3 and turn.min() < -0.3, "bends both ways"
+        window = int(5.0 / 0.05)  # a hairpin: 150 degrees within 5 m
+        assert np.max(np.abs(heading[window:] - heading[:-window])) > np.radians(150)

@@ -3,6 +3,7 @@ paper reports for each model and condition on the real car."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -11,6 +12,43 @@ from edge.sim.layouts import TEST_SEEDS
 
 PAPER_DELIVERED_FPS = 23.0  # "about 7 of 30 fps dropped"
 DROPS_CURVE_FPS = (25.0, 20.0, 15.0, 10.0)  # with clean (30) and the paper's 23: the drops curve
+# The car's own delay, frame to wheels: a D435's color frame reaches the host ~60-70 ms after
+# exposure (realsense-ros users' measurements), then the loop; two and three frames at 30 fps.
+# Every other condition acts on a frame the instant it is rendered (0 ms).
+DELAYS_MS = (66.0, 100.0)
+
+# Out of distribution, declared before the study's seeds were trained: halls Hall.randomized
+# cannot draw and layouts of a generator training never used. The file is the declaration; its
+# hash is fixed here, and a test fails if the file changes (a new family is drawn instead).
+OOD_FAMILY = Path(__file__).with_name("ood_family.json")
+OOD_FAMILY_SHA256 = "ee5e43bd637e09826ebaf5a7680a969cac1c2905e929119a17e3003f47f96035"
+
+
+def ood_family() -> dict:
+    """The declared family, checked against its hash."""
+    data = OOD_FAMILY.read_bytes()
+    if hashlib.sha256(data).hexdigest() != OOD_FAMILY_SHA256:
+        raise ValueError(f"{OOD_FAMILY} is not the family declared before training (its sha256 differs)")
+    return json.loads(data)
+
+
+def declared_ood() -> tuple:
+    """The family's conditions: each hall on the test layout, each layout in its own hall."""
+    family = ood_family()
+    return (
+        *((hall["name"], ("test-hall", {"hall": hall["hall"]}), {}) for hall in family["halls"]),
+        *((layout["name"], layout["track"], {}) for layout in family["layouts"]),
+    )
+
+
+def delays(tracks=("test-hall", *(f"gen-test-{seed}" for seed in TEST_SEEDS))) -> tuple:
+    """The car's delay (DELAYS_MS) on the test layout and the unseen layouts."""
+    return tuple(
+        (f"delay {ms:g} ms" + ("" if track == "test-hall" else f", unseen layout {track[-1]}"), track,
+         {"sim.actuation_delay_ms": ms})
+        for ms in DELAYS_MS
+        for track in tracks
+    )  # fmt: skip
 
 
 def _drops(fps: float) -> tuple:

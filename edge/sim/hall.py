@@ -54,6 +54,10 @@ class Hall:
     pipe_rgb: tuple[float, float, float] = PIPE_COLOURS[1]  # white plastic
     right_pipe_rgb: tuple[float, float, float] | None = None  # None: both sides alike
     branch_rgb: tuple[float, float, float] | None = None  # corridors leaving the track; None: pipes'
+    # Striped pipes (hazard tape, two-tone insulation): every other `stripe_m` of both sides in
+    # this colour. `randomized` never draws stripes: they are for halls outside training.
+    pipe_stripe_rgb: tuple[float, float, float] | None = None
+    stripe_m: float = 0.2
     wall_height_m: float | None = None  # pipe height; None: the track file's
     floor: str | None = None  # None: the track file's (concrete without one)
     floor_shade: float = 1.0  # brightness of the floor texture (1 = as generated)
@@ -75,6 +79,8 @@ class Hall:
     def __post_init__(self) -> None:
         if self.floor is not None and self.floor not in FLOORS:
             raise HallError(f"hall floor: unknown {self.floor!r}; choose one of {', '.join(FLOORS)}")
+        if not self.stripe_m >= 0.2:
+            raise HallError(f"hall stripe_m = {self.stripe_m!r}: stripes of at least 0.2 m (a pipe segment)")
 
     @classmethod
     def preset(cls, name: str) -> Hall:
@@ -111,6 +117,7 @@ class Hall:
             "right_pipe_rgb",
             "floor_rgb",
             "branch_rgb",
+            "pipe_stripe_rgb",
             "light_direction",
             "room_rgb",
             "white_balance",

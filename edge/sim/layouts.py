@@ -57,9 +57,10 @@ def random_layout(seed: int, width_m: float | None = None) -> tuple[Track, list[
     raise LayoutError(f"seed {seed}: no feasible layout in {ATTEMPTS} draws")
 
 
-def _feasible(track: Track) -> bool:
+def _feasible(track: Track, apart_m: float | None = None) -> bool:
     """Bends no tighter than MIN_BEND_RADIUS_M; any two places further apart than two widths
-    along the track are at least two widths apart in the hall (no touching, no crossing)."""
+    along the track are at least `apart_m` apart in the hall (default two widths and 0.3 m: no
+    touching, no crossing)."""
     line, step = track.centreline, 6  # over ~30 cm
     heading = np.unwrap(np.arctan2(track.tangent[:, 1], track.tangent[:, 0]))
     turn, arc = np.abs(heading[step:] - heading[:-step]), track.s[step:] - track.s[:-step]
@@ -71,7 +72,8 @@ def _feasible(track: Track) -> bool:
     apart = np.abs(s[:, None] - s[None, :])
     apart = np.minimum(apart, track.length_m - apart)
     distance = np.linalg.norm(sampled[:, None] - sampled[None, :], axis=2)
-    return bool(np.all(distance[apart > 2.5 * track.width_m] > 2 * track.width_m + 0.3))
+    apart_m = 2 * track.width_m + 0.3 if apart_m is None else apart_m
+    return bool(np.all(distance[apart > 2.5 * track.width_m] > apart_m))
 
 
 def _expert_laps(track: Track) -> bool:
@@ -87,9 +89,12 @@ def _expert_laps(track: Track) -> bool:
     return True
 
 
-def write_layout(seed: int, path: Path, hall: str | dict = "paper", description: str = "") -> Path:
-    """The layout of `seed` as a track file (what `Track.load` reads)."""
-    track, points = random_layout(seed)
+def write_layout(
+    seed: int, path: Path, hall: str | dict = "paper", description: str = "", generator=None
+) -> Path:
+    """The layout of `seed` (by `generator`, default `random_layout`) as a track file (what
+    `Track.load` reads)."""
+    track, points = (generator or random_layout)(seed)
     data = {
         "name": path.stem,
         "description": description or f"Procedural layout, seed {seed}",
@@ -102,3 +107,87 @@ def write_layout(seed: int, path: Path, hall: str | dict = "paper", description:
     }
     path.write_text(json.dumps(data, indent=2) + "\n")
     return path
+
+
+# A second generator, for layouts outside training (the study's declared out-of-distribution
+# family, edge/analysis/ood_family.json): not `random_layout`'s star-shaped loop of low
+# harmonics but a polygon with rounded corners, hairpins (turns of 150 degrees and more) down to the
+# car's turning limit, and chicanes on its long sides (a lateral bump: S-bends turning both ways
+# in a row). Seeds of its own; kept only when the expert laps it both ways, as above.
+COMPOSED_RADIUS_M = (1.15, 1.6)  # corner and chicane radii (the right-hand limit is ~1.1 m)
+
+
+def composed_layout(seed: int) -> tuple[Track, list[list[float]]]:
+    """(track, its control points) for `seed` of the composed generator."""
+    rng = np.random.default_rng(50_000 + seed)
+    for _ in range(ATTEMPTS):
+        # A polygon around the origin with one or two spikes: a far corner between two near ones
+        # turns the track through a hairpin.
+        count = int(rng.integers(4, 7))
+        angles = (np.arange(count) + rng.uniform(-0.15, 0.15, count)) * (2 * math.pi / count)
+        radii = rng.uniform(3.0, 5.5, count)
+        spikes = [0] + ([count // 2] if count >= 5 and rng.random() < 0.5 else [])
+        radii[spikes] = rng.uniform(13.0, 17.0, len(spikes))
+        corners = np.stack((radii * np.cos(angles), radii * np.sin(angles)), axis=1)
+        try:
+            points = _rounded_polygon(corners, rng).round(3)
+        except LayoutError:
+            continue
+        width = round(float(rng.uniform(1.2, 1.35)), 3)
+        line = _catmull_rom_closed(points, SAMPLE_M)
+        track = Track(f"composed-{seed}", line, width, dict(WALL), {"seed": seed})
+        hairpin = np.max(np.abs(_corner_turns(corners))) >= math.radians(150)
+        # Corridors may run closer than random_layout's (a hairpin's arms 2.3 m apart): 0.6 m of
+        # floor between their walls.
+        if hairpin and _feasible(track, width + 0.6) and _expert_laps(track):
+            return track, points.tolist()
+    raise LayoutError(f"composed seed {seed}: no feasible layout in {ATTEMPTS} draws")
+
+
+def _corner_turns(corners: np.ndarray) -> np.ndarray:
+    """The signed turn at each corner (left +), radians."""
+    incoming = corners - np.roll(corners, 1, axis=0)
+    outgoing = np.roll(corners, -1, axis=0) - corners
+    cross = incoming[:, 0] * outgoing[:, 1] - incoming[:, 1] * outgoing[:, 0]
+    return np.arctan2(cross, (incoming * outgoing).sum(axis=1))
+
+
+def _rounded_polygon(corners: np.ndarray, rng: np.random.Generator, step_m: float = 0.25) -> np.ndarray:
+    """Points every ~`step_m` along the polygon with arcs at its corners (a radius each) and
+    chicanes on the sides long enough for one; LayoutError when the arcs do not fit."""
+    count, turns = len(corners), _corner_turns(corners)
+    radius = rng.uniform(*COMPOSED_RADIUS_M, count)
+    tangent = radius * np.tan(np.abs(turns) / 2)  # from a corner to where its arc begins and ends
+    points = []
+    for i in range(count):
+        corner, following = corners[i], corners[(i + 1) % count]
+        side = following - corner
+        length = float(np.linalg.norm(side))
+        direction = side / length
+        straight = length - tangent[i] - tangent[(i + 1) % count]
+        if straight < 1.0:
+            raise LayoutError("corners too close for their arcs")
+        # The arc at corner i, from the side before to this one.
+        before = corner - corners[i - 1]
+        before /= np.linalg.norm(before)
+        left = np.array((-before[1], before[0])) * np.sign(turns[i])
+        centre = corner - before * tangent[i] + left * radius[i]
+        start = math.atan2(*(corner - before * tangent[i] - centre)[::-1])
+        sweep = np.linspace(0, turns[i], max(int(abs(turns[i]) * radius[i] / step_m), 2), endpoint=False)
+        points += [centre + radius[i] * np.array((math.cos(start + a), math.sin(start + a))) for a in sweep]
+        # The side, with a chicane on it where there is room: an outward bump of amplitude A
+        # over a wavelength long enough for its bends to stay at or above the radius range.
+        offset = np.zeros(max(int(straight / step_m), 2))
+        along = np.linspace(0, straight, len(offset), endpoint=False)
+        amplitude = rng.uniform(0.5, 1.1)
+        wavelength = math.pi * math.sqrt(2 * amplitude * COMPOSED_RADIUS_M[0]) * rng.uniform(1.0, 1.4)
+        if straight > wavelength + 2.0 and rng.random() < 0.8:
+            first = rng.uniform(1.0, straight - wavelength - 1.0)
+            inside = (along >= first) & (along < first + wavelength)
+            outward = -np.sign(turns[(i + 1) % count]) or 1.0  # away from the turn that follows
+            phase = 2 * math.pi * (along[inside] - first) / wavelength
+            offset[inside] = outward * amplitude * (1 - np.cos(phase)) / 2
+        normal = np.array((-direction[1], direction[0]))
+        base = corner + direction * tangent[i]
+        points += [base + direction * a + normal * o for a, o in zip(along, offset, strict=True)]
+    return np.asarray(points)

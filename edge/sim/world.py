@@ -237,9 +237,9 @@ class World:
                 half = [float(np.linalg.norm(end - start)) / 2 + 0.01, radius, height / 2]
                 yaw = math.atan2(end[1] - start[1], end[0] - start[0])
                 middle = (start + end) / 2
-                body = self._body(
-                    half, (middle[0], middle[1], height / 2), yaw, [0.85, 0.85, 0.9, 1] if foiled else color
-                )
+                striped = hall.pipe_stripe_rgb is not None and int(s // hall.stripe_m) % 2 == 1
+                look = [0.85, 0.85, 0.9, 1] if foiled else [*hall.pipe_stripe_rgb, 1] if striped else color
+                body = self._body(half, (middle[0], middle[1], height / 2), yaw, look)
                 self.pipe_bodies[name].append(body)
                 if foiled:
                     self.foil_bodies.add(body)
