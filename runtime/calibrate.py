@@ -28,7 +28,7 @@ from pathlib import Path
 
 from runtime.config import load_config
 from runtime.errors import ConfigError, RuntimeFault
-from runtime.vesc import Vesc
+from runtime.vesc import Vesc, check_vesc_timeout
 from runtime.watchdog import Watchdog
 
 TICK_S = 0.02  # commands at 50 Hz
@@ -244,6 +244,9 @@ def main(argv: list[str] | None = None) -> int:
         with ExitStack() as stack:
             terminal = stack.enter_context(Terminal())
             stack.enter_context(vesc)
+            # The motor turns below: the VESC's own timeout must hold it if this computer hangs.
+            lifted = config.safety.beyond_caps.get("vesc_timeout", "")
+            check_vesc_timeout(vesc, terminal.say, terminal.say, lifted)
             stack.enter_context(Watchdog(vesc, config.safety.stale_ms))
             terminal.say(__doc__.split("\n\n")[2].replace("\n", " "))
             calibration = Calibration(vesc, terminal, config.steering.servo_offset, args.duty, args.wheelbase)

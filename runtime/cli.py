@@ -167,9 +167,13 @@ def stop_vesc(args) -> int:
     root: a live guard, or any other program that still has the tty open, keeps edge-run's claim."""
     import serial
 
+    from runtime.config import stop_settings
     from runtime.vesc import stop_bytes
 
-    config = load_config(args.config, {"vesc.port": args.port})
+    # Not load_config: a config edited into something it refuses must not keep the stop in.
+    config, problems = stop_settings(args.config, args.port)
+    for problem in problems:
+        print(f"edge-run stop --vesc: warning: {problem}", file=sys.stderr)
     try:
         with serial.Serial(config.vesc.port, config.vesc.baud, write_timeout=0.5) as port:
             port.write(stop_bytes(config.steering, config.speed))
@@ -188,16 +192,49 @@ def stop_vesc(args) -> int:
 
 
 def control(args) -> int:
-    """`edge-run arm | stop | status`: one request to the running edge-run."""
+    """`edge-run arm | stop | status`: one request to the running edge-run (ARM: held while this
+    runs)."""
     from runtime.control import ask, socket_path
 
     path = args.socket or socket_path(load_config(args.config).safety.control_socket)
+    if args.request == "arm":
+        return hold_arm(path)
     reply = ask(path, args.request)
     if args.request == "status":
         print(json.dumps(reply, indent=2))
     else:
         print(f"edge-run {args.request}: {reply.get('message', '')} ({reply.get('state', '')})")
     return 0 if reply.get("ok") else 1
+
+
+def hold_arm(path) -> int:
+    """`edge-run arm`: the car stays armed while this command runs. Ctrl-C, SIGTERM or a closed
+    terminal (SIGHUP) ends it, and so does being killed: the connection closes, the car
+    disarms. 0 when the person ended it, 1 when edge-run refused or disarmed."""
+    import signal
+
+    from runtime.control import ArmHold
+
+    with ArmHold(path) as hold:
+        print(f"edge-run arm: {hold.reply.get('message', '')} ({hold.reply.get('state', '')})", flush=True)
+        if not hold.armed:
+            return 1
+        print("edge-run arm: the car stays armed while this runs; Ctrl-C disarms it", flush=True)
+        previous = {signum: signal.signal(signum, lambda *_: hold.ended.set())
+                    for signum in (signal.SIGTERM, signal.SIGHUP)}  # fmt: skip
+        try:
+            while not hold.ended.wait(0.1):
+                pass
+        except KeyboardInterrupt:
+            hold.ended.set()
+        finally:
+            for signum, handler in previous.items():
+                signal.signal(signum, handler)
+        if hold.reply.get("ok"):
+            print("edge-run arm: ended; the car disarms", flush=True)
+            return 0
+        print(f"edge-run arm: {hold.reply.get('message', '')} ({hold.reply.get('state', '')})", flush=True)
+        return 1
 
 
 def main(argv: list[str] | None = None) -> int:

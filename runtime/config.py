@@ -36,6 +36,9 @@ class VescSettings:
     port: str = "/dev/sensors/vesc"
     baud: int = 115200
     values_hz: float = 5.0  # COMM_GET_VALUES requests a second (voltage, faults, ERPM); 0 = off
+    # Values older than this stop the car: a VESC that stopped answering (or a line too noisy to
+    # read) leaves its faults and the battery unwatched. At least two request periods.
+    values_stale_ms: int = 1000
     min_voltage: float = 0.0  # stop the car below this battery voltage (e.g. 9.9 for 3S); 0 = off
 
 
@@ -84,12 +87,15 @@ class SafetySettings:
     stale_ms: int = 100  # watchdog and guard: no fresh command for this long = stop
     arm_frames: int = 5  # valid steps (a fresh model state) before the car may move
     require_arm: bool = True  # a person arms (dead-man or edge-run arm); false: the simulator, benchmarks
+    # A person's ARM (edge-run arm, the dashboard) is a lease its holder renews: this long without
+    # a renewal (a phone off the Wi-Fi, a closed terminal) disarms the car.
+    arm_lease_ms: int = 500
     max_duty: float = 0.2  # speed.duty above this is refused
     max_speed_m_s: float = 3.0  # speed.speed_m_s above this is refused
     guard: bool = True  # the guard process that stops the car when edge-run dies or freezes
-    # Why this car may go past the caps of docs/car.md (higher duty or ERPM, a VESC timeout that
-    # cannot be confirmed, no teleop dead-man timeout); empty = the caps hold. Said at start.
-    beyond_caps: str = ""
+    # The caps of docs/car.md this car goes past, each named with its reason (CAPS), e.g.
+    # { max_duty = "a 1/8 car on carpet" }; empty = every cap holds. Said at every start.
+    beyond_caps: dict = field(default_factory=dict)
     control_socket: str = ""  # edge-run arm / stop / status; empty = see runtime.control.socket_path
 
 
@@ -178,8 +184,17 @@ class RunConfig:
             raise ConfigError("camera.bag: give the recording to replay when camera.source = 'bag'")
         _range("model.threads", self.model.threads, 1, 16)
         _range("vesc.baud", self.vesc.baud, 9600, 4_000_000)
-        _range("vesc.values_hz", self.vesc.values_hz, 0.0, 50.0)
-        _range("vesc.min_voltage", self.vesc.min_voltage, 0.0, 100.0)
+        vesc = self.vesc
+        _range("vesc.values_hz", vesc.values_hz, 0.0, 50.0)
+        if vesc.values_hz:
+            _range("vesc.values_stale_ms", vesc.values_stale_ms, max(100, 2000 / vesc.values_hz), 10_000,
+                   "vesc.values_hz: at least two of its periods")  # fmt: skip
+        _range("vesc.min_voltage", vesc.min_voltage, 0.0, 100.0)
+        if vesc.min_voltage and not vesc.values_hz:
+            raise ConfigError(
+                f"vesc.min_voltage = {vesc.min_voltage:g} needs the VESC's values, but vesc.values_hz = 0 "
+                "never asks for them: set vesc.values_hz (e.g. 5) or vesc.min_voltage = 0"
+            )
 
     def _validate_motion(self) -> None:
         """Steering, speed and their caps: past a cap only with a reason (safety.beyond_caps)."""
@@ -192,22 +207,23 @@ class RunConfig:
             raise ConfigError("steering.servo_gain = 0 would never steer; allowed -10.0 … 10.0 but not 0")
         _range("steering.servo_offset", steering.servo_offset, steering.servo_min, steering.servo_max)
         _range("steering.max_rate_rad_s", steering.max_rate_rad_s, 0.0, 100.0)
-        beyond = bool(safety.beyond_caps.strip())
-        caps = "the caps of docs/car.md; safety.beyond_caps says why a car goes past them"
-        if beyond:
-            _range("safety.max_duty", safety.max_duty, 0.0, 1.0)
-            _range("safety.max_speed_m_s", safety.max_speed_m_s, 0.0, 20.0)
-            _range("speed.erpm_per_m_s", speed.erpm_per_m_s, 1.0, 100_000.0)
-        else:
-            _range("safety.max_duty", safety.max_duty, 0.0, CAP_DUTY, caps)
-            _range("safety.max_speed_m_s", safety.max_speed_m_s, 0.0, CAP_SPEED_M_S, caps)
-            _range("speed.erpm_per_m_s", speed.erpm_per_m_s, *CAP_ERPM_PER_M_S, caps)
+        self._validate_caps()
+        _capped("safety.max_duty", safety.max_duty, 0.0, CAP_DUTY, 1.0, "max_duty", safety.beyond_caps)
+        _capped("safety.max_speed_m_s", safety.max_speed_m_s, 0.0, CAP_SPEED_M_S, 20.0, "max_speed_m_s",
+                safety.beyond_caps)  # fmt: skip
+        low, high = CAP_ERPM_PER_M_S
+        if "erpm_per_m_s" in safety.beyond_caps:
+            low, high = 1.0, 100_000.0
+        _range("speed.erpm_per_m_s", speed.erpm_per_m_s, low, high, _caps("erpm_per_m_s"))
         _choice("speed.mode", speed.mode, ("duty", "erpm"))
         _choice("speed.stop", speed.stop, ("coast", "brake"))
         low_duty, low_speed = (-safety.max_duty, -safety.max_speed_m_s) if speed.allow_reverse else (0.0, 0.0)
         _range("speed.duty", speed.duty, low_duty, safety.max_duty, "safety.max_duty and speed.allow_reverse")
         _range("speed.speed_m_s", speed.speed_m_s, low_speed, safety.max_speed_m_s,
                "safety.max_speed_m_s and speed.allow_reverse")  # fmt: skip
+        # The ERPM it may command, whatever the split between speed and gearing factor.
+        _capped("speed.speed_m_s × speed.erpm_per_m_s (ERPM)", abs(speed.speed_m_s) * speed.erpm_per_m_s, 0.0,
+                CAP_ERPM, 2_000_000.0, "max_erpm", safety.beyond_caps)  # fmt: skip
         _range("speed.brake_current_a", speed.brake_current_a, 0.0, 50.0)
         # Above the F1TENTH mux's 0.2 s the watchdog would act later than the mux does; below a
         # frame period it would stop the car between two frames.
@@ -216,16 +232,17 @@ class RunConfig:
     def _validate_the_rest(self) -> None:
         """Arming, summaries, the human driver, the dashboard, the simulator."""
         camera, safety, frame_ms = self.camera, self.safety, 1000.0 / self.camera.fps
-        beyond = bool(safety.beyond_caps.strip())
-        caps = "the caps of docs/car.md; safety.beyond_caps says why a car goes past them"
         _range("safety.arm_frames", safety.arm_frames, 1, 1000)
+        _range("safety.arm_lease_ms", safety.arm_lease_ms, max(200, 2 * frame_ms), 500,
+               "the F1TENTH mux's 0.2 s, at least two frames")  # fmt: skip
         _range("output.summary_s", self.output.summary_s, 0.0, 3600.0)
         _range("teleop.max_steering_rad", self.teleop.max_steering_rad, 0.0, 1.0)
-        if beyond:
+        if "teleop_stale_ms" in safety.beyond_caps:
             if self.teleop.stale_ms:
                 _range("teleop.stale_ms", self.teleop.stale_ms, max(30, frame_ms), 5000)
         else:
-            _range("teleop.stale_ms", self.teleop.stale_ms, max(30, frame_ms), CAP_TELEOP_STALE_MS, caps)
+            _range("teleop.stale_ms", self.teleop.stale_ms, max(30, frame_ms), CAP_TELEOP_STALE_MS,
+                   _caps("teleop_stale_ms"))  # fmt: skip
         _range("teleop.override_deadzone", self.teleop.override_deadzone, 0.0, 1.0)
         self._validate_dashboard()
         _choice("sim.renderer", self.sim.renderer, ("gl", "tiny"))
@@ -239,6 +256,18 @@ class RunConfig:
             )
         _range("sim.delivered_fps", self.sim.delivered_fps, 0.0, float(camera.fps))
 
+    def _validate_caps(self) -> None:
+        lifted = self.safety.beyond_caps
+        unknown = sorted(set(lifted) - set(CAPS))
+        if unknown:
+            raise ConfigError(
+                f"safety.beyond_caps: no cap named {', '.join(unknown)}; the caps are "
+                + "; ".join(f"{name} ({what})" for name, what in CAPS.items())
+            )
+        for name, reason in lifted.items():
+            if not isinstance(reason, str) or not reason.strip():
+                raise ConfigError(f"safety.beyond_caps.{name}: say why this car goes past it (text)")
+
     def _validate_dashboard(self) -> None:
         dashboard = self.dashboard
         for network in dashboard.arm_from:
@@ -250,6 +279,13 @@ class RunConfig:
                 ) from None
         if bool(dashboard.tls_cert) != bool(dashboard.tls_key):
             raise ConfigError("dashboard.tls_cert and dashboard.tls_key go together: give both or neither")
+        remote = [n for n in dashboard.arm_from if not ipaddress.ip_network(n, strict=False).is_loopback]
+        if remote and not dashboard.tls:
+            raise ConfigError(
+                f"dashboard.arm_from = {remote} reaches beyond this computer, but the page is plain HTTP: "
+                "ARM tokens would cross the network in clear; serve HTTPS (dashboard.tls_cert, tls_key: "
+                "docs/car.md) or keep arm_from to this computer"
+            )
         if not dashboard.address:
             return
         host, _ = parse_address(dashboard.address)
@@ -308,6 +344,50 @@ def load_config(path: str | Path | None = None, overrides: dict[str, object] | N
     return config.validate()
 
 
+def stop_settings(path: str | Path | None, port: str | None = None) -> tuple[RunConfig, list[str]]:
+    """What the final stop needs (the VESC's port and baud rate, the servo mapping, how to stop),
+    read from a config that may be broken (edited while driving into something `load_config`
+    refuses, or not TOML at all): every value that is missing, of the wrong type or out of its
+    range is the default's, and said. The stop must go out whatever else the file says."""
+    config, problems = RunConfig(), []
+    data: dict = {}
+    if path is not None:
+        try:
+            data = tomllib.loads(Path(path).read_text())
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as error:
+            problems.append(f"{path} unreadable ({error}): the default port and servo")
+    for dotted, allowed in (
+        ("vesc.port", lambda v: isinstance(v, str) and bool(v)),
+        ("vesc.baud", lambda v: type(v) is int and 9600 <= v <= 4_000_000),
+        ("steering.servo_gain", lambda v: _number(v) and v != 0),
+        ("steering.servo_offset", lambda v: _number(v) and 0 <= v <= 1),
+        ("steering.servo_min", lambda v: _number(v) and 0 <= v <= 1),
+        ("steering.servo_max", lambda v: _number(v) and 0 <= v <= 1),
+        ("speed.stop", lambda v: v in ("coast", "brake")),
+        ("speed.brake_current_a", lambda v: _number(v) and 0 <= v <= 50),
+    ):
+        section, key = dotted.split(".")
+        values = data.get(section, {})
+        if not isinstance(values, dict) or key not in values:
+            continue
+        if allowed(values[key]):
+            setattr(getattr(config, section), key, values[key])
+        else:
+            default = getattr(getattr(config, section), key)
+            problems.append(f"{dotted} = {values[key]!r} is not usable: the default, {default!r}")
+    steering = config.steering
+    if not steering.servo_min <= steering.servo_offset <= steering.servo_max:
+        problems.append("steering: servo_offset outside servo_min … servo_max: the default mapping")
+        config.steering = SteeringSettings()
+    if port:
+        config.vesc.port = port
+    return config, problems
+
+
+def _number(value) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
 def _set(config: RunConfig, dotted: str, value: object) -> None:
     section_name, _, key = dotted.partition(".")
     sections = {f.name for f in dataclasses.fields(config)}
@@ -320,6 +400,11 @@ def _set(config: RunConfig, dotted: str, value: object) -> None:
     if key not in known:
         raise ConfigError(f"unknown config key {dotted}; [{section_name}] has {', '.join(known)}")
     default = getattr(section, key)
+    if dotted == "safety.beyond_caps" and isinstance(value, str):
+        raise ConfigError(
+            "safety.beyond_caps names each cap it lifts with its reason, e.g. "
+            '{ max_duty = "a 1/8 car on a race track, marshals at the fence" }; caps: ' + ", ".join(CAPS)
+        )
     expected = type(default)
     if expected is float and isinstance(value, int) and not isinstance(value, bool):
         value = float(value)
@@ -328,15 +413,38 @@ def _set(config: RunConfig, dotted: str, value: object) -> None:
     setattr(section, key, value)
 
 
-# The caps (docs/car.md, "Limits"): a 1/10-scale car indoors. Past them only with a reason in
-# safety.beyond_caps.
+# The caps (docs/car.md, "Limits"): a 1/10-scale car indoors. Past one only with its name and a
+# reason in safety.beyond_caps (CAPS).
 CAP_DUTY = 0.35  # F1TENTH's Traxxas/VESC cars pass 5 m/s above it
 CAP_SPEED_M_S = 3.0
 # F1TENTH: 4614; other gearings and motors within ~2×. A factor outside (a typo: 100,000) would
 # turn max_speed_m_s into any speed; inside, edge-calibrate's measurement is what it is.
 CAP_ERPM_PER_M_S = (1000.0, 10_000.0)
+CAP_ERPM = 14_000.0  # 3 m/s on an F1TENTH car (4,614 ERPM per m/s), whatever the factor says
 MIN_TOKEN_CHARS = 12  # a fixed dashboard.token: 5 guesses a minute leave it unguessable
 CAP_TELEOP_STALE_MS = 300  # a gamepad that says nothing for longer has lost its person
+
+
+CAPS = {
+    "max_duty": f"safety.max_duty above {CAP_DUTY}",
+    "max_speed_m_s": f"safety.max_speed_m_s above {CAP_SPEED_M_S} m/s",
+    "erpm_per_m_s": "speed.erpm_per_m_s outside 1,000 … 10,000",
+    "max_erpm": f"more than {CAP_ERPM:,.0f} ERPM (speed.speed_m_s × speed.erpm_per_m_s)",
+    "teleop_stale_ms": f"teleop.stale_ms above {CAP_TELEOP_STALE_MS} ms, or 0 (off)",
+    "vesc_timeout": "a VESC timeout that is not confirmed, 0 (never) or over 250 ms",
+}
+
+
+def _caps(name: str) -> str:
+    return f"the caps of docs/car.md; past this one only with safety.beyond_caps.{name} = \"why\""
+
+
+def _capped(key: str, value: float, low: float, cap: float, wide: float, name: str, lifted: dict) -> None:
+    """`value` within [low, cap], or [low, wide] where safety.beyond_caps lifts cap `name`."""
+    if name in lifted:
+        _range(key, value, low, wide)
+    else:
+        _range(key, value, low, cap, _caps(name))
 
 
 def _range(key: str, value: float, low: float, high: float, limits: str = "") -> None:

@@ -13,16 +13,26 @@ It stays out of the loop's way: the loop hands over the newest frameset by refer
 immutable; no copy on the loop's thread) and the telemetry ring is read here, committed rows
 only, without a lock; previews are made here, a few a second, only while someone watches. A
 server of its own (`_Server`: one selector thread, a few workers) answers short requests (the
-page polls); each connection gets a few seconds and there are at most `MAX_CONNECTIONS` at once,
-so a slow or garbage client cannot take it, nor the car, down.
+page polls); each connection gets a few seconds, an address holds at most `MAX_PER_ADDRESS` and
+all at most `MAX_CONNECTIONS` (a newcomer then takes the place of the oldest connection of the
+address holding the most: never for a flood from another address), TLS handshakes take turns
+(`HANDSHAKES_PER_ROUND`, oldest first), and what it has to say of bad clients is rate-limited:
+a slow, garbage or flooding client cannot take it, nor the car, nor the car's journal down.
+
+ARM holds for a lease (`runtime.arming`): the page renews it (`POST /renew`, answered on the
+selector thread like STOP) while its ARM is on and the page is visible; a phone that loses
+Wi-Fi or sleeps disarms the car within `safety.arm_lease_ms`.
 """
 
 from __future__ import annotations
 
+import collections
 import hmac
 import io
 import ipaddress
+import itertools
 import json
+import math
 import os
 import secrets
 import selectors
@@ -41,8 +51,10 @@ from runtime.config import parse_address
 from runtime.errors import ConfigError
 
 PAGE = Path(__file__).with_name("dashboard.html")
-MAX_CONNECTIONS = 128  # open at once; the oldest is closed to make room for a new one
-WORKERS = 4  # threads answering requests other than STOP
+MAX_CONNECTIONS = 128  # open at once (a new one then takes the place of a flooder's oldest)
+MAX_PER_ADDRESS = 8  # open at once from one address; more are closed as they come
+HANDSHAKES_PER_ROUND = 4  # TLS handshake steps per turn of the selector, the oldest connections' first
+WORKERS = 4  # threads answering requests other than STOP and lease renewals
 QUEUED = 16  # requests waiting for a worker; more are answered 503 at once
 CONNECTION_S = 5.0  # a connection lives at most this long
 MAX_REQUEST_BYTES = 8192
@@ -52,6 +64,7 @@ STATE_EVERY_S = 0.1  # /state is made at most this often, whoever asks
 ARM_GUESSES = 5
 ARM_LOCKOUT_S = 60.0
 PREVIEW_EVERY_S = 0.2  # at most 5 previews a second
+SAY_EVERY_S = 10.0  # the dashboard's own complaints: at most a line this often (the journal is the car's)
 PREVIEW_WIDTH = 320
 SERIES_ROWS = 600  # 20 s at 30 fps
 DEPTH_RANGE_M = 5.0
@@ -71,6 +84,69 @@ class Preview:
     """The loop's mailbox: it sets `frameset`, the dashboard reads it (one reference, no copy)."""
 
     frameset = None
+
+
+class SeriesCache:
+    """The plots' numbers of the telemetry's last SERIES_ROWS committed rows, each row encoded
+    once as it comes (not once per request): a page may ask with any `since`, as often as the
+    server lets it, for the cost of a join."""
+
+    COLUMNS = (("t", "host_s", 3), ("steering", "steering_rad", 4), ("duty", "duty", 4),
+               ("e2e_ms", "total_ms", 3), ("drops", "drops", 0))  # fmt: skip
+
+    def __init__(self, telemetry):
+        self.telemetry = telemetry
+        self.rows: collections.deque[tuple[str, ...]] = collections.deque(maxlen=SERIES_ROWS)
+        self.count = 0  # the telemetry's rows encoded so far
+
+    def after(self, since: int) -> tuple[int, bytes]:
+        """(rows committed, the JSON object of the columns of the rows after `since`)."""
+        telemetry = self.telemetry
+        count = telemetry.count
+        new = min(count - self.count, SERIES_ROWS, len(telemetry.rows) - 1)
+        if new > 0:
+            rows = telemetry.recent(new)
+            columns = [[_number(value, digits) for value in rows[field].tolist()]
+                       for _, field, digits in self.COLUMNS]  # fmt: skip
+            self.rows.extend(zip(*columns, strict=True))
+        self.count = count
+        fresh = min(max(count - since, 0), len(self.rows))
+        chosen = list(itertools.islice(self.rows, len(self.rows) - fresh, None))
+        columns = list(zip(*chosen, strict=True)) if chosen else [()] * len(self.COLUMNS)
+        names = [name for name, _, _ in self.COLUMNS]
+        body = ", ".join(
+            f'"{name}": [{",".join(column)}]' for name, column in zip(names, columns, strict=True)
+        )
+        return count, ("{" + body + "}").encode()
+
+
+def _number(value: float, digits: int) -> str:
+    """A JSON number (null where not finite), rounded to `digits`."""
+    if not math.isfinite(value):
+        return "null"
+    return str(int(value)) if digits == 0 else f"{value:.{digits}f}"
+
+
+class RateLimited:
+    """`say`, at most once every `every_s`; the lines held back are counted in the next one. What
+    bad clients make the dashboard say must not crowd edge-run's own lines out of the journal
+    (journald drops a unit's lines past its rate limit)."""
+
+    def __init__(self, say, every_s: float, clock=time.monotonic):
+        self.say, self.every_s, self.clock = say, every_s, clock
+        self.held_back = 0
+        self._next_s = -math.inf
+        self._lock = threading.Lock()
+
+    def __call__(self, text: str) -> None:
+        with self._lock:
+            now = self.clock()
+            if now < self._next_s:
+                self.held_back += 1
+                return
+            more = f" (and {self.held_back} more such since)" if self.held_back else ""
+            self.held_back, self._next_s = 0, now + self.every_s
+        self.say(text + more)
 
 
 class Dashboard:
@@ -107,10 +183,11 @@ class Dashboard:
         except ValueError as error:
             raise ConfigError(f"dashboard.arm_from: {error}") from None
         self.say = say
+        self.complain = RateLimited(say, SAY_EVERY_S)  # for bad clients and the dashboard's own bugs
         self._images: dict[str, tuple[float, bytes]] = {}
         self._images_lock = threading.Lock()
         self._state_lock = threading.Lock()
-        self._state: tuple[float, int, bytes] = (-1.0, -1, b"")
+        self._series = SeriesCache(telemetry)
         self._arm_lock = threading.Lock()
         self._wrong_guesses: list[float] = []
         self.stop_ms: float | None = None  # the last STOP: request read → stop written to the VESC
@@ -157,44 +234,31 @@ class Dashboard:
     # what the page asks
 
     def state_json(self, since: int) -> bytes:
-        """`state(since)` as JSON, made at most every STATE_EVERY_S for the same `since` and
-        the same rows (every page polling at once costs one serialization)."""
-        now = time.monotonic()
+        """`state(since)` as JSON: the rows' numbers are encoded once, as they come, so a request
+        costs a join of the rows it asks for, whatever `since` it sends."""
         with self._state_lock:
-            made_s, key, body = self._state
-            wanted = (since, self.telemetry.count)
-            if now - made_s < STATE_EVERY_S and key == wanted:
-                return body
-            body = json.dumps(self.state(since)).encode()
-            self._state = (now, wanted, body)
-            return body
+            count, series = self._series.after(since)
+        rest = json.dumps(self.state(count))
+        return b'{"series": ' + series + b", " + rest[1:].encode()
 
-    def state(self, since: int) -> dict:
-        """The arming state, the VESC's report and the telemetry rows after `since`."""
-        telemetry = self.telemetry
-        count = telemetry.count
-        fresh = min(max(count - since, 0), SERIES_ROWS, len(telemetry.rows) - 1)
-        rows = telemetry.recent(fresh).copy() if fresh else telemetry.rows[:0]
-        series = {
-            "t": np.round(rows["host_s"], 3).tolist(),
-            "steering": np.round(rows["steering_rad"].astype(float), 4).tolist(),
-            "duty": np.round(rows["duty"].astype(float), 4).tolist(),
-            "e2e_ms": np.round(rows["total_ms"].astype(float), 3).tolist(),
-            "drops": rows["drops"].tolist(),
-        }
+    def state(self, count: int) -> dict:
+        """The arming state and the VESC's report (the rows are `state_json`'s)."""
         vesc = self.control.vesc
-        values = vesc.reports.values
+        reports = vesc.reports
+        values = reports.values
         report = {"description": vesc.description, "last_stop": vesc.last_stop_reason}
         if values is not None:
             report.update(voltage_v=values.voltage_in_v, erpm=values.erpm, current_a=values.current_motor_a,
                           fault=values.fault, temp_fet_c=values.temp_fet_c)  # fmt: skip
-        if vesc.reports.firmware is not None:
-            report["firmware"] = vesc.reports.firmware.version
-        if vesc.reports.app_timeout is not None:
-            report["timeout_ms"] = vesc.reports.app_timeout.timeout_ms
+        age_ms = reports.values_age_ms
+        if age_ms is not None:
+            report["values_age_ms"] = round(age_ms)
+        if reports.firmware is not None:
+            report["firmware"] = reports.firmware.version
+        if reports.app_timeout is not None:
+            report["timeout_ms"] = reports.app_timeout.timeout_ms
         return {
             "count": count,
-            "series": series,
             "vesc": report,
             "about": self.about,
             "stop_ms": self.stop_ms,
@@ -251,18 +315,36 @@ class Dashboard:
             address = address.ipv4_mapped
         if not any(address in network for network in self.arm_from):
             return f"ARM is not allowed from {address} (dashboard.arm_from)"
+        if self.tls is None and not address.is_loopback:
+            return f"ARM over plain HTTP only from this computer, not {address}: serve the page over HTTPS"
         if not hmac.compare_digest(token.encode(), self.token.encode()):
             self._wrong_guesses.append(now)
             return "wrong ARM token"
         return ""
 
+    def renew(self, request: _Request) -> tuple[HTTPStatus, dict]:
+        """The page's heartbeat for the ARM it holds: `{"lease": …}` (cheap: the selector
+        thread answers it, as STOP)."""
+        try:
+            lease = json.loads(request.body or b"{}").get("lease", "")
+        except (json.JSONDecodeError, UnicodeDecodeError, AttributeError):
+            lease = ""
+        if isinstance(lease, str) and self.control.arming.renew(lease):
+            return HTTPStatus.OK, {"ok": True, "message": "armed"}
+        return HTTPStatus.OK, {"ok": False, "message": "disarmed", **self.control.status()}
+
     def answer(self, request: _Request) -> tuple[HTTPStatus, bytes, str]:
-        """(status, body, content type) for any request but STOP (which `_Server` answers)."""
+        """(status, body, content type) for any request but STOP and renewals (which `_Server`
+        answers). Only to a Host that is this dashboard's address: a page of another site whose
+        name was rebound to the car's address (DNS rebinding) reads nothing."""
+        refused = _host_refused(request.headers, self.port)
+        if refused:
+            return HTTPStatus.FORBIDDEN, _json_bytes({"ok": False, "message": refused}), "application/json"
         if request.method == "GET" and request.path == "/":
             return HTTPStatus.OK, PAGE.read_bytes(), "text/html; charset=utf-8"
         if request.method == "GET" and request.path == "/state":
             since = request.query.partition("since=")[2].partition("&")[0]
-            return HTTPStatus.OK, self.state_json(int(since) if since.isdigit() else 0), "application/json"
+            return HTTPStatus.OK, self.state_json(int(since) if _digits(since) else 0), "application/json"
         if request.method == "GET" and request.path in ("/rgb.jpg", "/depth.jpg"):
             jpeg = self.image(request.path[1:].split(".")[0])
             return (HTTPStatus.OK if jpeg else HTTPStatus.NO_CONTENT), jpeg or b"", "image/jpeg"
@@ -272,12 +354,19 @@ class Dashboard:
         return HTTPStatus.NOT_FOUND, _json_bytes({"ok": False, "message": "not found"}), "application/json"
 
 
+def _digits(text: str, most: int = 18) -> bool:
+    """ASCII digits only (str.isdigit also takes '²' and other digits int() refuses)."""
+    return 0 < len(text) <= most and text.isascii() and text.isdigit()
+
+
 def _write_private(path: Path, text: str) -> None:
-    """`text` into `path`, mode 0600 from its first byte, replaced whole (never half written)."""
+    """`text` into `path`, mode 0600 from its first byte, replaced whole (never half written):
+    written to a new file of a random name that must not exist (O_EXCL) and is not followed if
+    it is a link (O_NOFOLLOW), so a link planted in the directory writes the token nowhere."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_suffix(".new")
-    descriptor = os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(descriptor, "w") as file:
+    temporary = path.with_name(f".{path.name}.{secrets.token_hex(8)}")
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW
+    with os.fdopen(os.open(temporary, flags, 0o600), "w") as file:
         file.write(text)
     os.replace(temporary, path)
 
@@ -299,10 +388,9 @@ def tls_context(cert: str, key: str) -> ssl.SSLContext:
     return context
 
 
-def _cross_origin(headers: dict, port: int, scheme: str) -> str:
-    """Why a request did not come from this dashboard's own page ("" if it did): its Host must
-    be an address (or localhost) and this port, and its Origin, when a browser sends one, that
-    same host."""
+def _host_refused(headers: dict, port: int) -> str:
+    """Why a request's Host is not this dashboard's ("" if it is): an address (or localhost)
+    and this port. A name could be one rebound to the car's address by someone else's page."""
     host = headers.get("host", "")
     name, _, given_port = host.rpartition(":") if not host.endswith("]") else (host, "", "")
     name = name.strip("[]")
@@ -311,7 +399,17 @@ def _cross_origin(headers: dict, port: int, scheme: str) -> str:
     except ValueError:
         literal = False
     if not literal or given_port != str(port):
-        return f"Host {host!r:.80} is not this dashboard's address"
+        return f"Host {host!r:.80} is not this dashboard's address (open it by its address and port)"
+    return ""
+
+
+def _cross_origin(headers: dict, port: int, scheme: str) -> str:
+    """Why a request did not come from this dashboard's own page ("" if it did): its Host must
+    be this dashboard's (`_host_refused`), and its Origin, when a browser sends one, that host."""
+    refused = _host_refused(headers, port)
+    if refused:
+        return refused
+    host = headers.get("host", "")
     origin = headers.get("origin")
     if origin is not None and origin != f"{scheme}://{host}":
         return f"a page from {origin!r:.80} may not arm the car"
@@ -371,6 +469,11 @@ class _Connection:
             self._send_raw(self._outgoing.read())
         return plain
 
+    @property
+    def handshaking(self) -> bool:
+        """A TLS session whose handshake is not done (each step costs the selector thread)."""
+        return self.tls is not None and not self._handshaken
+
     def send(self, data: bytes) -> None:
         if self.tls is not None:
             self.tls.write(data)
@@ -408,9 +511,15 @@ class _Server:
 
     STOP is answered first, by the selector thread itself, as soon as a request line starts
     with `POST /stop`: before its headers and body arrive, whatever they hold, and whatever the
-    workers are doing. No client can hold a slot for long: a connection gets CONNECTION_S to
-    send its request, at most MAX_REQUEST_BYTES, and when MAX_CONNECTIONS are open the oldest
-    is closed to make room (so a flood of idle connections never keeps a STOP out).
+    workers are doing; lease renewals (`POST /renew`) are answered there too. No client can
+    hold a slot for long or take another's: a connection gets CONNECTION_S to send its request,
+    at most MAX_REQUEST_BYTES; an address holds at most MAX_PER_ADDRESS connections (a newcomer
+    from it takes the place of its own oldest); when MAX_CONNECTIONS are open, a newcomer takes
+    the place of the oldest connection of the address that holds the most, and is turned away
+    when every address holds one. So a connection that has said nothing yet, which may be
+    someone's STOP, is never closed for a flood from another address. Plain reads go before TLS
+    handshakes in each round, and handshakes take turns, oldest first, HANDSHAKES_PER_ROUND a
+    round: a flood of handshakes delays a STOP that came before it by a few, not by all.
     """
 
     def __init__(self, host: str, port: int, owner: Dashboard, tls: ssl.SSLContext | None = None):
@@ -439,14 +548,22 @@ class _Server:
     def serve(self) -> None:
         try:
             while self._running:
-                for key, _ in self.selector.select(timeout=0.25):
+                handshakes = 0
+                for key, _ in sorted(self.selector.select(timeout=0.25), key=self._turn):
                     try:
                         if key.fileobj is self.listener:
                             self._accept()
-                        elif key.fileobj in self.connections:  # not closed earlier in this round
-                            self._read(self.connections[key.fileobj])
+                            continue
+                        connection = self.connections.get(key.fileobj)  # None: closed earlier in this round
+                        if connection is None:
+                            continue
+                        if connection.handshaking:
+                            if handshakes >= HANDSHAKES_PER_ROUND:
+                                continue  # still readable: its turn comes in a later round
+                            handshakes += 1
+                        self._read(connection)
                     except Exception as error:  # noqa: BLE001 - STOP must outlive any one bug
-                        self.owner.say(f"edge-run: dashboard: {error!r}")
+                        self.owner.complain(f"edge-run: dashboard: {error!r}")
                 self._expire(time.monotonic())
         finally:
             for connection in list(self.connections.values()):
@@ -464,6 +581,14 @@ class _Server:
             pass  # the server saw _running first and is gone already
         self.pool.shutdown(wait=False, cancel_futures=True)
 
+    def _turn(self, ready) -> tuple:
+        """The order of a round: new connections, then plain reads, then handshakes, each oldest
+        first."""
+        connection = self.connections.get(ready[0].fileobj)
+        if connection is None:
+            return (0, 0.0)
+        return (2 if connection.handshaking else 1, connection.opened_s)
+
     def _accept(self) -> None:
         while True:
             try:
@@ -472,12 +597,24 @@ class _Server:
                 return
             except OSError:  # out of descriptors, say: the connections below make room
                 return
-            if len(self.connections) >= MAX_CONNECTIONS:
-                self._drop(min(self.connections.values(), key=lambda c: c.opened_s))
+            held = collections.Counter(c.address[0] for c in self.connections.values())
+            if held[address[0]] >= MAX_PER_ADDRESS:
+                self._drop_oldest_of(address[0])  # its share is full: its own oldest gives way
+            elif len(self.connections) >= MAX_CONNECTIONS:
+                flooder, most = held.most_common(1)[0]
+                if most < 2:
+                    _close(sock)  # one each: nobody's connection is given up for a newcomer
+                    continue
+                self._drop_oldest_of(flooder)
             sock.setblocking(False)
             connection = _Connection(sock, address, time.monotonic(), self.tls)
             self.connections[sock] = connection
             self.selector.register(sock, selectors.EVENT_READ)
+
+    def _drop_oldest_of(self, host: str) -> None:
+        self._drop(
+            min((c for c in self.connections.values() if c.address[0] == host), key=lambda c: c.opened_s)
+        )
 
     def _read(self, connection: _Connection) -> None:
         try:
@@ -511,6 +648,10 @@ class _Server:
         self._release(connection)
         if not isinstance(request, _Request):
             _refuse(connection, HTTPStatus.BAD_REQUEST, request or "request too large")
+        elif request.method == "POST" and request.path == "/renew":  # the page's heartbeat: now
+            status, reply = self.owner.renew(request)
+            _reply(connection, status, _json_bytes(reply))
+            connection.close()
         elif not self._queued.acquire(blocking=False):
             _refuse(connection, HTTPStatus.SERVICE_UNAVAILABLE, "busy; try again")
         else:
@@ -523,7 +664,7 @@ class _Server:
             status, body, content_type = self.owner.answer(request)
             _reply(connection, status, body, content_type)
         except Exception as error:  # noqa: BLE001 - one request's bug must not end the dashboard
-            self.owner.say(f"edge-run: dashboard: {request.method} {request.path} failed: {error!r}")
+            self.owner.complain(f"edge-run: dashboard: {request.method} {request.path} failed: {error!r}")
         finally:
             connection.close()
             self._queued.release()
@@ -559,7 +700,7 @@ def _parse(buffer: bytes, client: str):
     if not version.startswith("HTTP/1.") or not target.startswith("/"):
         return "malformed request"
     length = headers.get("content-length", "0")
-    if not length.isdigit() or int(length) > MAX_BODY_BYTES:
+    if not (_digits(length) or length == "0") or int(length) > MAX_BODY_BYTES:
         return "Content-Length must be a number of at most 1024 bytes"
     if len(rest) < int(length):
         return None

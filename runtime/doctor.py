@@ -23,8 +23,8 @@ from pathlib import Path
 from edge.preprocess import FrameSpec
 from runtime.config import RunConfig, load_config
 from runtime.errors import RuntimeFault
-from runtime.session import SAFE_VESC_TIMEOUT_MS
 from runtime.versions import versions
+from runtime.vesc_reader import SAFE_TIMEOUT_MS
 
 OK, FAIL, INFO = "✔", "✘", "·"
 RECORD_MB_S = 60  # 848×480 RGB-D at 30 fps, uncompressed
@@ -121,10 +121,10 @@ def check_vesc(config: RunConfig, port: str) -> list[Check]:
             )
         ]
     checks.append(Check(OK, "VESC firmware", f"{firmware.version} {firmware.hardware}".strip()))
-    advice = f"VESC Tool: App Settings → General → Timeout ≤ {SAFE_VESC_TIMEOUT_MS} ms, a brake current"
+    advice = f"VESC Tool: App Settings → General → Timeout ≤ {SAFE_TIMEOUT_MS} ms, a brake current"
     if timeout is None:
         checks.append(Check(FAIL, "VESC timeout", "not told (firmware older than 3.50?)", advice))
-    elif not 0 < timeout.timeout_ms <= SAFE_VESC_TIMEOUT_MS:
+    elif not 0 < timeout.timeout_ms <= SAFE_TIMEOUT_MS:
         checks.append(Check(FAIL, "VESC timeout", f"{timeout.timeout_ms} ms", advice))
     else:
         checks.append(

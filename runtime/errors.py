@@ -54,3 +54,8 @@ class UnsafeOutput(RuntimeFault):
 
 class SafetyFault(RuntimeFault):
     """A safety layer is gone (the watchdog, the guard): the car was stopped; edge-run ends."""
+
+
+class RecordingFailed(RuntimeFault):
+    """What was asked to be kept (the recording, the telemetry) could not be written: the car
+    was stopped; edge-run ends."""

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 from runtime.arming import Arming
 from runtime.config import RunConfig
-from runtime.errors import SafetyFault, SourceEnded, SourceStalled, UnsafeOutput
+from runtime.errors import RecordingFailed, SafetyFault, SourceEnded, SourceStalled, UnsafeOutput
 from runtime.frames import Frameset, FrameSource
 from runtime.gamepad import PadState
 from runtime.telemetry import Telemetry, summary_line
@@ -93,8 +93,8 @@ class DriveLoop:
         self.preview = preview  # the dashboard's mailbox: the newest frameset, by reference
 
     def run(self, max_steps: int | None = None) -> LoopResult:
-        """Exceptions (UnsafeOutput from a NaN steering, a SafetyFault, any bug) propagate after
-        the car was stopped."""
+        """Exceptions (UnsafeOutput from a NaN steering, a SafetyFault, a RecordingFailed, any
+        bug) propagate after the car was stopped."""
         self.result = LoopResult()
         self._last_frame_number: int | None = None
         self._last_steering, self._last_time_s = 0.0, None
@@ -236,12 +236,17 @@ class DriveLoop:
         return command
 
     def _log(self, frameset: Frameset, command: Command | None, steering: float, drops: int, times) -> None:
+        """The telemetry row and the recording; when either could not be written (a full disk),
+        the drive ends with why: what was asked for is no longer kept."""
         values = self.vesc.reports.values
         row = self.telemetry.row()
         fill_row(row, frameset, command, steering, drops, times, self._armed, self.vesc.stops, values)
         self.telemetry.commit()
         if self.recorder is not None:
             self.recorder.write(frameset, steering, command, values)
+        failure = self.telemetry.failure or (self.recorder.failure if self.recorder is not None else "")
+        if failure:  # the way out stops the car
+            raise RecordingFailed(f"{failure}; the car was stopped")
 
     def _summarize(self, now_s: float) -> None:
         telemetry = self.telemetry

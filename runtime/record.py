@@ -1,6 +1,9 @@
 """`edge-run --record DIR`: raw framesets and the commands actually sent, as episodes
 (format in edge.episodes). Chunks are written by a thread; if the disk falls behind, frames
-are dropped from the recording (and counted), never held up in the loop."""
+are dropped from the recording (and counted), never held up in the loop. A write that fails (a
+full disk, a pulled USB stick) ends the recording: `failure` says why (the loop then ends the
+drive: recording was asked for), the thread goes on taking chunks without writing them, and
+leaving never waits for it for long."""
 
 from __future__ import annotations
 
@@ -19,6 +22,7 @@ from runtime.vesc import Command
 from runtime.vesc_protocol import Values
 
 CHUNK_FRAMES = 32
+EXIT_WAIT_S = 30.0  # at most this long for the writer to finish when the recording ends
 NO_VALUES = (np.nan, np.nan, np.nan)
 
 
@@ -58,6 +62,7 @@ class EpisodeRecorder:
             **(extra or {}),
         }
         self.frames = self.chunks = self.dropped = 0
+        self.failure = ""  # why recording stopped, once a write failed
         self._pending: list = []
 
     def __enter__(self) -> EpisodeRecorder:
@@ -102,25 +107,43 @@ class EpisodeRecorder:
     def __exit__(self, *exc) -> None:
         if self._pending:
             self._hand_over()
-        self._queue.put(None)
-        self._thread.join(timeout=30)
-        self._write_meta()
+        try:
+            self._queue.put(None, timeout=EXIT_WAIT_S)
+        except queue.Full:
+            pass  # the writer is stuck in a write: it is a daemon, and the episode says so below
+        self._thread.join(timeout=EXIT_WAIT_S)
+        if self._thread.is_alive() and not self.failure:
+            self.failure = f"recording to {self.directory}: its writer did not finish in {EXIT_WAIT_S:g} s"
+        try:
+            self._write_meta()
+        except OSError as error:
+            self.failure = self.failure or f"recording to {self.directory} failed: {error}"
 
     def _write(self) -> None:
         while (batch := self._queue.get()) is not None:
-            arrays = {
-                "rgb": np.stack([item[0].rgb for item in batch]),
-                "frame_number": np.array([item[0].frame_number for item in batch], np.int64),
-                "timestamp_ms": np.array([item[0].timestamp_ms for item in batch], np.float64),
-            }
-            if batch[0][0].depth is not None:
-                arrays["depth"] = np.stack([item[0].depth for item in batch])
-            for index, name in enumerate(FIELDS[2:] + VESC_FIELDS, start=1):
-                arrays[name] = np.array([item[index] for item in batch], np.float32)
-            # Uncompressed: zlib at 60 MB/s of raw frames would need a core of its own.
-            np.savez(self.directory / f"chunk-{self.chunks:05d}.npz", **arrays)
-            self.chunks += 1
-            self.frames += len(batch)
+            if self.failure:
+                self.dropped += len(batch)
+                continue  # taken and let go: the loop's hand-over never waits
+            try:
+                self._write_chunk(batch)
+            except Exception as error:  # noqa: BLE001 - whatever failed, the recording is over
+                self.failure = f"recording to {self.directory} failed: {error}"
+                self.dropped += len(batch)
+
+    def _write_chunk(self, batch: list) -> None:
+        arrays = {
+            "rgb": np.stack([item[0].rgb for item in batch]),
+            "frame_number": np.array([item[0].frame_number for item in batch], np.int64),
+            "timestamp_ms": np.array([item[0].timestamp_ms for item in batch], np.float64),
+        }
+        if batch[0][0].depth is not None:
+            arrays["depth"] = np.stack([item[0].depth for item in batch])
+        for index, name in enumerate(FIELDS[2:] + VESC_FIELDS, start=1):
+            arrays[name] = np.array([item[index] for item in batch], np.float32)
+        # Uncompressed: zlib at 60 MB/s of raw frames would need a core of its own.
+        np.savez(self.directory / f"chunk-{self.chunks:05d}.npz", **arrays)
+        self.chunks += 1
+        self.frames += len(batch)
 
     def _write_meta(self) -> None:
         meta = {**self.meta, "frames": self.frames, "chunks": self.chunks, "dropped": self.dropped}

@@ -12,7 +12,6 @@ import queue
 import signal
 import sys
 import threading
-import time
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.arming import Arming
-from runtime.config import RunConfig
+from runtime.config import CAPS, RunConfig
 from runtime.control import Control, ControlServer, socket_path
 from runtime.errors import ConfigError
 from runtime.frames import FrameSource
@@ -28,8 +27,7 @@ from runtime.inference import OnnxPolicy
 from runtime.loop import DriveLoop, LoopResult, StopRequest, say_now
 from runtime.systemd import Notifier
 from runtime.telemetry import Telemetry
-from runtime.vesc import Vesc
-from runtime.vesc_protocol import APPCONF_LAYOUT_SINCE
+from runtime.vesc import Vesc, check_vesc_timeout
 
 # Every signal that would otherwise end the process without a word to the VESC stops the car
 # from the handler and ends the loop, like SIGTERM. (SIGKILL, SIGSTOP and crashes in native
@@ -40,8 +38,6 @@ STOP_SIGNALS = (
 )  # fmt: skip
 REQUESTED_STOPS = ("SIGINT", "SIGTERM")  # a person or the service manager asked: exit 0
 NON_REALTIME_STALE_MS = 5000  # watchdog and guard for sources played frame by frame (see below)
-FIRMWARE_WAIT_S = 0.5  # how long the VESC may take to tell its firmware and timeout
-SAFE_VESC_TIMEOUT_MS = 250
 
 
 def warn_now(text: str) -> None:
@@ -110,40 +106,6 @@ def stop_on_signals(stop: StopRequest, vesc: Vesc):
         sender.join(timeout=1.0)
 
 
-def check_vesc_timeout(vesc: Vesc, say, warn, beyond_caps: str = "") -> None:
-    """The VESC's own communication timeout is the last line of defence (a hung computer, a
-    lost USB link): say what it is; when it cannot be confirmed, is 0 (never) or long, refuse
-    the car (ConfigError), or only warn where `beyond_caps` (safety.beyond_caps) says why."""
-
-    def refuse(problem: str) -> None:
-        if not beyond_caps:
-            raise ConfigError(f"{problem}; edge-run does not drive this car: {advice}")
-        warn(f"edge-run: WARNING: {problem} (safety.beyond_caps: {beyond_caps}): {advice}")
-
-    deadline = time.monotonic() + FIRMWARE_WAIT_S
-    while (vesc.reports.firmware is None or vesc.reports.app_timeout is None) and time.monotonic() < deadline:
-        time.sleep(0.01)
-    firmware, timeout = vesc.reports.firmware, vesc.reports.app_timeout
-    advice = (
-        f"set App Settings → General → Timeout to {SAFE_VESC_TIMEOUT_MS} ms or less, with a brake current, "
-        "in VESC Tool (docs/car.md)"
-    )
-    if firmware is None:
-        return refuse("the VESC did not tell its firmware version, so its timeout is not confirmed")
-    if timeout is None or (firmware.major, firmware.minor) < APPCONF_LAYOUT_SINCE:
-        return refuse(
-            f"VESC firmware {firmware.version} did not report its communication timeout in a layout this "
-            "version reads"
-        )
-    if not 0 < timeout.timeout_ms <= SAFE_VESC_TIMEOUT_MS:
-        keeps = "forever" if timeout.timeout_ms == 0 else f"for {timeout.timeout_ms} ms"
-        return refuse(f"the VESC keeps its last command {keeps} when commands stop")
-    say(
-        f"edge-run: VESC firmware {firmware.version} {firmware.hardware}, communication timeout "
-        f"{timeout.timeout_ms} ms, brake {timeout.brake_current_a:g} A"
-    )
-
-
 def run_session(
     config: RunConfig,
     driver,
@@ -175,7 +137,7 @@ def run_session(
             if notice:
                 warn(notice)
             if port is not None:
-                check_vesc_timeout(vesc, say, warn, safety.beyond_caps.strip())
+                check_vesc_timeout(vesc, say, warn, safety.beyond_caps.get("vesc_timeout", ""))
             stack.enter_context(stop_on_signals(stop, vesc))
             arming, control = _arming(safety, vesc, gamepad is not None, stack)
             stack.enter_context(telemetry)
@@ -206,7 +168,8 @@ def run_session(
 
 def _arming(safety, vesc: Vesc, deadman: bool, stack: ExitStack) -> tuple[Arming, Control]:
     """Who lets the car move, and the control channel a person arms and stops it through."""
-    arming = Arming(safety.require_arm, safety.arm_frames, deadman=deadman)
+    arming = Arming(safety.require_arm, safety.arm_frames, deadman=deadman,
+                    lease_ms=safety.arm_lease_ms if safety.require_arm else 0)  # fmt: skip
     control = Control(arming, vesc)
     if safety.require_arm:
         stack.enter_context(ControlServer(socket_path(safety.control_socket), control))
@@ -226,6 +189,8 @@ def _vesc(config: RunConfig, port: str | None, stale_ms: float) -> Vesc:
         port, config.steering, config.speed, config.vesc.baud,
         guard_stale_ms=stale_ms if config.safety.guard and port is not None else None,
         values_hz=config.vesc.values_hz, min_voltage=config.vesc.min_voltage,
+        values_stale_ms=config.vesc.values_stale_ms if config.vesc.values_hz else 0,
+        safe_timeout=port is not None and "vesc_timeout" not in config.safety.beyond_caps,
     )  # fmt: skip
 
 
@@ -243,8 +208,8 @@ def _refuse_unsafe_settings(safety, port: str | None, warn) -> bool:
             f"safety.guard = false is for the simulator and benchmarks only; a VESC on {port} "
             "is driven only with the guard process watching edge-run"
         )
-    if safety.beyond_caps.strip():
-        warn(f"edge-run: WARNING: past the caps of docs/car.md: {safety.beyond_caps.strip()}")
+    for name, reason in safety.beyond_caps.items():
+        warn(f"edge-run: WARNING: past the caps of docs/car.md: {CAPS[name]} ({reason})")
     return practice
 
 

@@ -47,6 +47,7 @@ class Telemetry:
         self.rows = np.zeros(capacity, ROW)
         self.count = 0
         self.path = Path(path) if path else None
+        self.failure = ""  # why writing the file stopped (a full disk), once it did
         self._queue: queue.Queue | None = None
 
     def __enter__(self) -> Telemetry:
@@ -87,10 +88,17 @@ class Telemetry:
         self._queue = None
 
     def _write_chunks(self) -> None:
-        with open(self.path, "ab") as file:
-            while (chunk := self._queue.get()) is not None:
-                chunk.tofile(file)
-                file.flush()
+        """Appends the chunks as they come; after a failed write it takes them without writing
+        (`failure` says why: the loop ends the drive), so nothing ever waits on it."""
+        try:
+            with open(self.path, "ab") as file:
+                while (chunk := self._queue.get()) is not None:
+                    chunk.tofile(file)
+                    file.flush()
+        except Exception as error:  # noqa: BLE001 - whatever failed, the file is no longer written
+            self.failure = f"telemetry to {self.path} failed: {error}"
+            while self._queue.get() is not None:
+                pass
 
 
 def read_telemetry(path: str | Path) -> np.ndarray:

@@ -27,7 +27,7 @@ import time
 from dataclasses import dataclass
 
 from runtime.config import SpeedSettings, SteeringSettings
-from runtime.errors import ActuatorError
+from runtime.errors import ActuatorError, ConfigError
 from runtime.serial_port import open_for_good, release
 from runtime.vesc_guard import PortGuard
 from runtime.vesc_link import VescLink
@@ -41,11 +41,13 @@ from runtime.vesc_protocol import (
     encode_request,
     encode_servo,
 )
-from runtime.vesc_reader import VescReports
+from runtime.vesc_reader import TIMEOUT_ADVICE, VescReports, timeout_problem
 
 REQUEST_VALUES = encode_request(GET_VALUES)
+ASK_WHO = encode_request(FW_VERSION) + encode_request(GET_APPCONF)  # its firmware and its timeout
 ZERO_DUTY = encode_duty(0.0)  # sent with the servo on every step the car may not move
 SINK = "no VESC: commands recorded, not sent"
+FIRMWARE_WAIT_S = 0.5  # how long the VESC may take to tell its firmware and timeout
 
 
 @dataclass(frozen=True, slots=True)
@@ -78,6 +80,8 @@ class Vesc:
         guard_stale_ms: float | None = None,
         values_hz: float = 0.0,
         min_voltage: float = 0.0,
+        values_stale_ms: float = 0.0,
+        safe_timeout: bool = False,
     ):
         self.port_name, self.steering, self.speed, self.clock = port, steering, speed, clock
         self.values_period_s = 1.0 / values_hz if values_hz else 0.0
@@ -85,9 +89,10 @@ class Vesc:
         self._stop_bytes = stop_bytes(steering, speed)
         self.guard = PortGuard(guard_stale_ms, self._latch)
         self.link = VescLink(port, baud, self._stop_bytes, self._latch, self.guard, clock,
-                             reconnect_interval_s)  # fmt: skip
+                             reconnect_interval_s, on_reconnect=self._reconnected)  # fmt: skip
         self.reports = VescReports(lambda: self.link.port, lambda: self.link.closed, self.stop,
-                                   self._reader_failed, min_voltage, clock)  # fmt: skip
+                                   self._reader_failed, min_voltage, clock, values_stale_ms,
+                                   safe_timeout)  # fmt: skip
         self._next_values_s = 0.0
         self._may_move = False
         self._refused = False  # for good: the run is ending (a signal)
@@ -114,7 +119,7 @@ class Vesc:
                     link.port = None
                     raise ActuatorError(f"{self.guard.failure}; edge-run does not drive without it")
             self.reports.start()
-            link.write(encode_request(FW_VERSION) + encode_request(GET_APPCONF))
+            link.write(ASK_WHO)
         self.stop("start")
         return self
 
@@ -147,6 +152,7 @@ class Vesc:
             if self.values_period_s and now >= self._next_values_s:
                 tail += REQUEST_VALUES
                 self._next_values_s = now + self.values_period_s
+                self.reports.asked()
             # A driving command is encoded before the last checks, so that as little as can be
             # lies between them and the write: a process frozen there (SIGSTOP, a stalled VM)
             # wakes up to send what it had decided before the guard stopped the car.
@@ -176,6 +182,7 @@ class Vesc:
     def request_values(self) -> bool:
         """Asks the VESC for COMM_GET_VALUES now (the reply lands in `values`); moves nothing."""
         with self._lock:
+            self.reports.asked()
             return self.link.write(REQUEST_VALUES)
 
     def repeat_stop(self) -> bool:
@@ -212,8 +219,37 @@ class Vesc:
         """The guard's heartbeat (PortGuard.beat): raises SafetyFault when it is gone."""
         self.guard.beat(driving)
 
+    def _reconnected(self, port) -> None:
+        """The port came back: it may be another VESC (swapped, reflashed), so it is asked again
+        who it is and what its timeout is; with `safe_timeout`, the car may not move until it
+        has answered a safe one (`VescReports.fault`)."""
+        self.reports.forget_firmware()
+        port.write(ASK_WHO)
+
     def _reader_failed(self, error: BaseException) -> None:
         """Should the reader fail, the car stops for the rest of the run: without it nobody
         sees a VESC fault or a low battery."""
         self.refuse_motion()
         self.stop(f"the VESC reader failed ({error!r:.80}); faults and the battery were unwatched")
+
+
+def check_vesc_timeout(vesc: Vesc, say, warn, beyond_caps: str = "") -> None:
+    """The VESC's own communication timeout is the last line of defence (a hung computer, a
+    lost USB link): say what it is; when it cannot be confirmed, is 0 (never) or long, refuse
+    the car (ConfigError), or only warn where `beyond_caps` (safety.beyond_caps.vesc_timeout)
+    says why. (After a reconnect the Vesc checks it again itself: `VescReports.fault`.)"""
+    deadline = time.monotonic() + FIRMWARE_WAIT_S
+    while (vesc.reports.firmware is None or vesc.reports.app_timeout is None) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    firmware, timeout = vesc.reports.firmware, vesc.reports.app_timeout
+    problem = timeout_problem(firmware, timeout)
+    if problem and not beyond_caps:
+        raise ConfigError(f"{problem}; edge-run does not drive this car: {TIMEOUT_ADVICE}")
+    if problem:
+        warn(f"edge-run: WARNING: {problem} (safety.beyond_caps.vesc_timeout: {beyond_caps}): "
+             + TIMEOUT_ADVICE)  # fmt: skip
+        return
+    say(
+        f"edge-run: VESC firmware {firmware.version} {firmware.hardware}, communication timeout "
+        f"{timeout.timeout_ms} ms, brake {timeout.brake_current_a:g} A"
+    )

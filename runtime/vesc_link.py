@@ -1,7 +1,8 @@
 """The serial port as the Vesc writes to it, always under the Vesc's lock.
 
 It reconnects by itself, at most every `reconnect_interval_s` unless a stop forces it; the first
-bytes after reconnecting are a stop (latched) and the guard is started again for the new port.
+bytes after reconnecting are a stop (latched), the guard is started again for the new port and
+`on_reconnect` is told (the Vesc asks the VESC again who it is).
 A write that times out throws away what is queued (older commands only) and puts the stop in
 front; a lost port gets a stop tried before it is let go. `port=None` is the sink: the bytes are
 kept in `sent`.
@@ -32,8 +33,10 @@ class VescLink:
         guard: PortGuard,
         clock=time.monotonic,
         reconnect_interval_s: float = 0.5,
+        on_reconnect: Callable[[serial.Serial], None] = lambda port: None,
     ):
         self.name, self.baud, self.stop_bytes = name, baud, stop
+        self.on_reconnect = on_reconnect
         self._latch, self.guard, self.clock = latch, guard, clock
         self.reconnect_interval_s = reconnect_interval_s
         self.port: serial.Serial | None = None
@@ -105,4 +108,8 @@ class VescLink:
         self._latch("VESC port reconnected")
         self.stopped = True
         self.guard.start(port.fd, self.stop_bytes)
+        try:
+            self.on_reconnect(port)
+        except (serial.SerialException, OSError):
+            pass  # the next write finds the port gone
         return True

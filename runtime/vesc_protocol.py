@@ -3,12 +3,12 @@ encoding and decoding. `runtime.vesc` writes it; the virtual VESC (`runtime.pty_
 the simulator, the benchmarks and the tests) reads it.
 
 A packet is 0x02, length, payload, CRC16-XMODEM, 0x03 (0x03 and a 2-byte length for payloads
-above 255 bytes); the payload's first byte is the message id. pyvesc frames and unframes
-packets and encodes the setters it has. pyvesc 1.0.5 (the release on the package index) has no
-servo or alive message, takes duty as a raw integer and decodes COMM_GET_VALUES in a layout
-of old firmware, so the missing setters are declared here with its own message metaclass, and
-payloads are decoded here, following the firmware's own code (vedderb/bldc, comm/commands.c,
-confgenerator.c).
+above 255 bytes); the payload's first byte is the message id. pyvesc frames packets and
+encodes the setters it has. pyvesc 1.0.5 (the release on the package index) has no servo or
+alive message, takes duty as a raw integer, decodes COMM_GET_VALUES in a layout of old firmware
+and loses its place on a corrupt byte, so the missing setters are declared here with its own
+message metaclass, and packets are unframed (`decode`) and payloads decoded here, following the
+firmware's own code (vedderb/bldc, comm/packet.c, comm/commands.c, confgenerator.c).
 """
 
 from __future__ import annotations
@@ -18,9 +18,10 @@ import struct
 from dataclasses import dataclass
 
 import pyvesc
+from PyCRC.CRCCCITT import CRCCCITT
 from pyvesc.messages.base import VESCMessage
 from pyvesc.messages.setters import SetCurrentBrake, SetDutyCycle, SetRPM
-from pyvesc.packet.codec import frame, unframe
+from pyvesc.packet.codec import frame
 
 FW_VERSION = 0  # COMM_FW_VERSION
 GET_VALUES = 4  # COMM_GET_VALUES
@@ -202,33 +203,48 @@ def encode_reply(message: Values | Firmware | AppTimeout) -> bytes:
 
 
 def decode(buffer: bytes) -> tuple[list[Message], int]:
-    """Every complete packet at the start of `buffer`, decoded; and how many bytes they used.
-    Corrupt bytes are skipped (pyvesc resynchronizes on the next start byte)."""
-    messages, used = [], 0
-    while used < len(buffer):
-        payload, consumed = _unframe(buffer[used:])
-        if consumed == 0:
-            break
-        used += consumed
-        if payload:
-            messages.append(_message(payload))
+    """Every complete packet in `buffer`, decoded; and how many bytes may be dropped (what is
+    left is at most one packet still arriving, never more than MAX_FRAME_BYTES).
+
+    A serial line flips bits, so nothing a corrupt byte says is trusted for long: a byte that
+    starts no packet, a length no VESC packet has, a bad CRC or terminator each cost one byte,
+    and decoding goes on at the next. pyvesc's own unframe is not used here: on a start byte
+    with a length over its window it answered "incomplete" for ever (one flipped bit blinded
+    the reader for the rest of the run), and its resynchronization recursed once per start byte.
+    """
+    messages, used, end = [], 0, len(buffer)
+    while used < end:
+        start = buffer.find(b"\x02", used)
+        long_start = buffer.find(b"\x03", used)
+        if start < 0 or 0 <= long_start < start:
+            start = long_start
+        if start < 0:
+            return messages, end  # no start byte: nothing to keep
+        used = start
+        header = 2 if buffer[start] == 2 else 3
+        if end - start < header:
+            break  # the length has not arrived
+        length = buffer[start + 1] if header == 2 else int.from_bytes(buffer[start + 1 : start + 3], "big")
+        if not 0 < length <= MAX_PAYLOAD_BYTES:
+            used = start + 1  # no VESC packet is that long: not a start byte
+            continue
+        size = header + length + 3
+        if end - start < size:
+            break  # the rest is still arriving (at most MAX_FRAME_BYTES)
+        payload = bytes(buffer[start + header : start + header + length])
+        crc = int.from_bytes(buffer[start + header + length : start + size - 1], "big")
+        if buffer[start + size - 1] != 3 or _CRC.calculate(payload) != crc:
+            used = start + 1
+            continue
+        messages.append(_message(payload))
+        used = start + size
     return messages, used
 
 
-# pyvesc looks at most this far ahead (the VESC's longest packet, COMM_GET_APPCONF, is shorter).
-MAX_FRAME_BYTES = 2048
-
-
-def _unframe(buffer: bytes) -> tuple[bytes | None, int]:
-    """pyvesc's unframe, bounded: on a corrupt packet it resynchronizes by calling itself once
-    per start byte ahead, so a run of them (noise on the line, b"\\x02" * 1000) raised
-    RecursionError and ended the reader. It sees at most MAX_FRAME_BYTES here, and what made it
-    recurse too deep is dropped (noise, with nothing to recover in it)."""
-    window = buffer[:MAX_FRAME_BYTES]
-    try:
-        return unframe(window)
-    except RecursionError:
-        return None, len(window)
+# The firmware's PACKET_MAX_PL_LEN (comm/packet.h): no packet carries more.
+MAX_PAYLOAD_BYTES = 512
+MAX_FRAME_BYTES = 3 + MAX_PAYLOAD_BYTES + 3
+_CRC = CRCCCITT()  # CRC16-XMODEM, the module pyvesc checks packets with
 
 
 def _message(payload: bytes) -> Message:

@@ -1,7 +1,10 @@
 """What the VESC says, read by a thread of its own from the port the Vesc holds: its values
 (COMM_GET_VALUES), its firmware and its communication timeout. A fault code or a low battery in
 its values is handed to `on_fault` (the Vesc stops the car), and a reader that dies to
-`on_failure`: without it nobody would see a fault or a low battery."""
+`on_failure`: without it nobody would see a fault or a low battery. Values expire: once they
+are asked for, values older than `stale_ms` are a fault of their own (the battery and the
+fault code are unwatched), so the car does not drive on the last good report of a VESC that
+stopped answering or a line too noisy to read."""
 
 from __future__ import annotations
 
@@ -11,9 +14,30 @@ from collections.abc import Callable
 
 import serial
 
-from runtime.vesc_protocol import AppTimeout, Firmware, Values, decode
+from runtime.vesc_protocol import APPCONF_LAYOUT_SINCE, AppTimeout, Firmware, Values, decode
 
 IDLE_S = 0.05  # while the port is down or being replaced
+SAFE_TIMEOUT_MS = 250  # the longest communication timeout of a VESC that edge-run drives
+TIMEOUT_ADVICE = (
+    f"set App Settings → General → Timeout to {SAFE_TIMEOUT_MS} ms or less, with a brake current, in VESC "
+    "Tool (docs/car.md)"
+)
+
+
+def timeout_problem(firmware: Firmware | None, timeout: AppTimeout | None) -> str:
+    """Why the VESC's own communication timeout, the last line of defence (a hung computer, a
+    lost USB link), is not confirmed safe; "" when it is (1 … SAFE_TIMEOUT_MS)."""
+    if firmware is None:
+        return "the VESC did not tell its firmware version, so its timeout is not confirmed"
+    if timeout is None or (firmware.major, firmware.minor) < APPCONF_LAYOUT_SINCE:
+        return (
+            f"VESC firmware {firmware.version} did not report its communication timeout in a layout this "
+            "version reads"
+        )
+    if not 0 < timeout.timeout_ms <= SAFE_TIMEOUT_MS:
+        keeps = "forever" if timeout.timeout_ms == 0 else f"for {timeout.timeout_ms} ms"
+        return f"the VESC keeps its last command {keeps} when commands stop"
+    return ""
 
 
 class VescReports:
@@ -25,12 +49,16 @@ class VescReports:
         on_failure: Callable[[BaseException], None],
         min_voltage: float = 0.0,
         clock=time.monotonic,
+        stale_ms: float = 0.0,
+        safe_timeout: bool = False,
     ):
         self._port_of, self._closed = port_of, closed
         self.on_fault, self._on_failure = on_fault, on_failure
-        self.min_voltage, self.clock = min_voltage, clock
+        self.min_voltage, self.clock, self.stale_ms = min_voltage, clock, stale_ms
+        self.safe_timeout = safe_timeout  # driving needs the VESC's timeout confirmed safe
         self.values: Values | None = None
         self.values_s = 0.0  # clock time of the last COMM_GET_VALUES reply
+        self.asked_s: float | None = None  # clock time values were first asked for
         self.firmware: Firmware | None = None
         self.app_timeout: AppTimeout | None = None
         self._thread: threading.Thread | None = None
@@ -47,8 +75,35 @@ class VescReports:
         if self._thread is not None:
             self._thread.join(timeout=timeout_s)
 
+    def asked(self) -> None:
+        """Values were asked for (COMM_GET_VALUES written): from now on they must keep coming."""
+        if self.asked_s is None:
+            self.asked_s = self.clock()
+
+    @property
+    def values_age_ms(self) -> float | None:
+        """How old the newest values are (since they were first asked for, before the first
+        reply); None before they are asked for."""
+        if self.asked_s is None:
+            return None
+        return (self.clock() - max(self.values_s, self.asked_s)) * 1e3
+
+    def forget_firmware(self) -> None:
+        """A VESC was (re)connected: what the last one said of itself may not hold for this one."""
+        self.firmware = self.app_timeout = None
+
     def fault(self) -> str:
-        """Why the VESC's own report forbids driving (a fault code, a low battery), or ""."""
+        """Why the VESC's own report forbids driving (a fault code, a low battery, values too
+        old to tell either, with `safe_timeout` a timeout not confirmed since it connected), or
+        ""."""
+        if self.safe_timeout and (problem := timeout_problem(self.firmware, self.app_timeout)):
+            return problem
+        age_ms = self.values_age_ms
+        if self.stale_ms and age_ms is not None and age_ms > self.stale_ms:
+            return (
+                f"no VESC values for {age_ms:.0f} ms (vesc.values_stale_ms = {self.stale_ms:g}): its faults "
+                "and the battery are unwatched"
+            )
         values = self.values
         if values is None:
             return ""

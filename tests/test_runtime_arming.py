@@ -20,7 +20,7 @@ def request_during_steps(arming: Arming, **kwargs) -> tuple[bool, str]:
     while thread.is_alive():
         steps(arming, 1, **kwargs)
         thread.join(0.005)
-    return answer["result"]
+    return tuple(answer["result"][:2])
 
 
 def test_without_a_person_the_car_arms_itself_once_warm():
@@ -52,7 +52,7 @@ def test_a_request_while_warming_up_or_faulted_is_refused_with_the_reason():
 
 def test_a_request_to_a_frozen_loop_times_out_and_is_not_kept():
     arming = Arming(require_person=True, warmup_steps=0)
-    assert arming.request("a person", timeout_s=0.05) == (
+    assert arming.request("a person", timeout_s=0.05)[:2] == (
         False,
         "not armed: the loop did not answer within 0.05 s",
     )
@@ -93,7 +93,8 @@ def test_a_deadman_of_unknown_state_disarms_and_does_not_count_as_released():
 
 def test_the_control_channel_cannot_arm_a_car_armed_by_its_deadman():
     arming = Arming(require_person=True, warmup_steps=0, deadman=True)
-    assert arming.request("a person") == (False, "not armed: this car arms by its gamepad's dead-man button")
+    refused = (False, "not armed: this car arms by its gamepad's dead-man button")
+    assert arming.request("a person")[:2] == refused
 
 
 def test_a_stop_starts_the_warm_up_again():
@@ -110,3 +111,76 @@ def test_a_fault_while_armed_disarms():
     assert request_during_steps(arming)[0] and steps(arming, 1) == [True]
     assert steps(arming, 1, fault="VESC fault: over voltage") == [False]
     assert arming.status.startswith("disarmed: VESC fault: over voltage")
+
+
+class Clock:
+    def __init__(self):
+        self.now_s = 100.0
+
+    def __call__(self) -> float:
+        return self.now_s
+
+
+def leased(lease_ms: float = 500.0) -> tuple[Arming, Clock]:
+    clock = Clock()
+    return Arming(require_person=True, warmup_steps=0, lease_ms=lease_ms, clock=clock), clock
+
+
+def arm_on_a_lease(arming: Arming) -> str:
+    answer = {}
+    thread = threading.Thread(target=lambda: answer.update(result=arming.request("the dashboard")))
+    thread.start()
+    while thread.is_alive():
+        steps(arming, 1)
+        thread.join(0.005)
+    accepted, _, lease = answer["result"]
+    assert accepted and lease
+    return lease
+
+
+def test_an_arm_lasts_only_while_its_lease_is_renewed():
+    arming, clock = leased(500)
+    lease = arm_on_a_lease(arming)
+    for _ in range(10):  # renewed every 100 ms: armed for a whole second
+        clock.now_s += 0.1
+        assert arming.renew(lease) and steps(arming, 1) == [True]
+    clock.now_s += 0.499
+    assert steps(arming, 1) == [True]
+    clock.now_s += 0.002  # 501 ms of silence
+    assert steps(arming, 1) == [False]
+    assert "the ARM from the dashboard lapsed: no renewal for 501 ms" in arming.status
+    assert not arming.renew(lease)  # a lapsed lease is not taken up again
+    clock.now_s += 0.1
+    assert steps(arming, 5) == [False] * 5
+
+
+def test_a_lease_ends_with_its_holder_and_no_other_client_renews_or_takes_it():
+    arming, clock = leased(500)
+    lease = arm_on_a_lease(arming)
+    assert not arming.renew("a guess") and not arming.renew("")
+    answer = request_during_steps(arming)
+    assert answer == (False, "not armed by you: the dashboard holds the ARM")
+    arming.release("a guess", "someone else hung up")
+    assert steps(arming, 1) == [True]
+    arming.release(lease, "edge-run arm ended (its connection closed)")
+    assert steps(arming, 1) == [False] and "edge-run arm ended" in arming.status
+
+
+def test_a_request_answered_as_its_wait_ends_reports_what_the_loop_did(monkeypatch):
+    """The loop takes the request just as the requester's wait times out: the requester must
+    say armed (it is), not "the loop did not answer"."""
+    arming = Arming(require_person=True, warmup_steps=0)
+    answered = threading.Event()
+    original = threading.Event.wait
+
+    def late_wait(event, timeout=None):
+        if event is not answered and not answered.is_set():
+            answered.set()
+            steps(arming, 1)  # the loop arms while the wait is timing out
+            return False
+        return original(event, timeout)
+
+    monkeypatch.setattr(threading.Event, "wait", late_wait)
+    accepted, message, _ = arming.request("a person", timeout_s=0.05)
+    monkeypatch.undo()
+    assert arming.armed and accepted and message == "armed by a person"

@@ -108,3 +108,14 @@ def test_a_speed_step_above_the_duty_cap_is_refused(tmp_path, wire):
     child.expect(re.escape("--duty 0.5: allowed above 0 and at most safety.max_duty = 0.2"))
     child.expect(pexpect.EOF)
     assert wire.messages == []
+
+
+def test_a_vesc_that_would_keep_its_last_command_is_never_driven_by_calibration(tmp_path, wire):
+    wire.timeout_ms = 1000  # the firmware's default
+    child, config = start(tmp_path, wire)
+    before = config.read_text()
+    child.expect_exact("keeps its last command for 1000 ms")
+    child.expect(pexpect.EOF)
+    child.close()
+    assert child.exitstatus == 2 and config.read_text() == before
+    assert not wire.moving() and wire.ends_stopped()

@@ -20,7 +20,7 @@ from benchmarks.mock_devices import record
 from edge.episodes import iter_chunks, read_episode_meta
 from edge.preprocess import FrameSpec
 from runtime.cli import main as run_main
-from runtime.control import ask
+from runtime.control import ArmHold, ask
 from runtime.telemetry import read_telemetry
 from runtime.versions import cpu
 from tests.support import assert_stopped_for_good
@@ -53,6 +53,7 @@ class EdgeRun:
         self.command = [sys.executable, "-m", "runtime.cli", "--config", self.config, "--model", str(model),
                         "--port", wire.port, "--source", "synthetic", "--duty", "0.08"]  # fmt: skip
         self.wire = wire
+        self.holds: list[ArmHold] = []
         self.start()
 
     def start(self):
@@ -61,12 +62,14 @@ class EdgeRun:
         )
 
     def arm(self, within_s: float = 30.0) -> float:
-        """Asks to arm until the car moves (the model warms up first); the time it moved."""
+        """Asks to arm until the car moves (the model warms up first), and holds the ARM (as
+        `edge-run arm` does) until `finish`; the time it moved."""
         deadline = time.monotonic() + within_s
         while time.monotonic() < deadline:
             assert self.process.poll() is None, self.process.communicate()
             try:
-                if ask(self.socket, "arm")["ok"]:
+                self.holds.append(ArmHold(self.socket).__enter__())
+                if self.holds[-1].armed:
                     break
             except Exception:  # noqa: BLE001 - not listening yet
                 pass
@@ -76,6 +79,8 @@ class EdgeRun:
         return armed_at
 
     def finish(self, timeout_s: float = 10.0) -> tuple[int, str, str]:
+        for hold in self.holds:
+            hold.__exit__()
         try:
             out, err = self.process.communicate(timeout=timeout_s)
         finally:
@@ -122,7 +127,24 @@ def test_the_guard_stops_the_car_when_edge_run_dies_or_freezes(tmp_path, wire, e
         run.finish()
 
 
-def test_a_restarted_edge_run_waits_for_a_person_and_edge_run_arm_arms_it(tmp_path, wire, exported_model):
+def arm_command(run: EdgeRun, wire, within_s: float = 30.0) -> tuple[subprocess.Popen, float]:
+    """`edge-run arm`, run until the car drives (asked again while edge-run warms up); the
+    command, still running (it holds the ARM), and when the car moved."""
+    deadline = time.monotonic() + within_s
+    while time.monotonic() < deadline:
+        asked_at = time.monotonic()
+        holder = subprocess.Popen([sys.executable, "-m", "runtime.cli", "arm", "--socket", str(run.socket)],
+                                  stdout=subprocess.PIPE, text=True)  # fmt: skip
+        if wire.wait_for(lambda w, since=asked_at: any(duty > 0 for duty in w.duty_after(since)), 2.0):
+            return holder, asked_at
+        holder.kill()
+        holder.wait()
+    raise AssertionError("edge-run arm never armed the car")
+
+
+def test_a_restarted_edge_run_waits_for_a_person_and_edge_run_arm_arms_it_while_it_runs(
+    tmp_path, wire, exported_model
+):
     run = EdgeRun(tmp_path, wire, exported_model)
     run.arm()
     run.process.kill()
@@ -136,17 +158,35 @@ def test_a_restarted_edge_run_waits_for_a_person_and_edge_run_arm_arms_it(tmp_pa
             == "disarmed: not armed yet; arm with edge-run arm (or the dashboard)"
         )
         assert all(duty == 0 for duty in wire.duty_after(restarted_at))
-        result = subprocess.run(
-            [sys.executable, "-m", "runtime.cli", "arm", "--socket", str(run.socket)],
-            capture_output=True, text=True, timeout=30,
-        )  # fmt: skip
-        assert result.returncode == 0 and "armed by the control channel" in result.stdout, result.stdout
-        assert wire.wait_for(lambda w: any(duty > 0 for duty in w.duty_after(restarted_at)), 5.0)
-        stopped = subprocess.run(
-            [sys.executable, "-m", "runtime.cli", "stop", "--socket", str(run.socket)],
-            capture_output=True, text=True, timeout=30,
-        )  # fmt: skip
-        assert stopped.returncode == 0 and "stopped" in stopped.stdout
+        holder, _ = arm_command(run, wire)
+        time.sleep(1.0)  # armed for longer than a lease: it renews
+        assert ask(run.socket, "status")["armed"]
+        ended_at = time.monotonic()
+        holder.send_signal(signal.SIGINT)  # Ctrl-C
+        out, _ = holder.communicate(timeout=10)
+        assert holder.returncode == 0 and "armed by the control channel" in out and "Ctrl-C" in out, out
+        assert_stopped_for_good(wire, ended_at)
+        assert "edge-run arm ended" in ask(run.socket, "status")["state"]
+    finally:
+        run.process.terminate()
+        run.finish()
+
+
+def test_an_edge_run_arm_that_falls_silent_disarms_the_car_within_its_lease(tmp_path, wire, exported_model):
+    """The operator's link is gone but its connection stays open (a frozen laptop, a dead
+    Wi-Fi without a reset): silence for safety.arm_lease_ms disarms."""
+    run = EdgeRun(tmp_path, wire, exported_model)
+    try:
+        holder, _ = arm_command(run, wire)
+        silent_at = time.monotonic()
+        holder.send_signal(signal.SIGSTOP)
+        assert wire.stop_delay(silent_at, within_s=3.0) <= 0.500 + 0.150
+        assert all(duty == 0 for duty in wire.duty_after_stop(silent_at))
+        assert "lapsed: no renewal for" in ask(run.socket, "status")["state"]
+        holder.send_signal(signal.SIGCONT)  # it wakes up: the lapsed lease is not taken up again
+        time.sleep(0.5)
+        assert all(duty == 0 for duty in wire.duty_after_stop(silent_at))
+        assert holder.wait(timeout=10) == 1
     finally:
         run.process.terminate()
         run.finish()
@@ -370,3 +410,22 @@ def test_the_unit_stays_safe_by_systemd_analyze_security():
                             capture_output=True, text=True, timeout=60).stdout  # fmt: skip
     exposure = float(report.split("Overall exposure level for edge-run.service:")[1].split()[0])
     assert exposure <= 1.0, report
+
+
+@pytest.mark.parametrize(
+    "broken",
+    [
+        '[vesc]\nport = "PORT"\n[speed]\nduty = 5.0\n[safety]\nmax_duty = "fast"\n',  # refused by load_config
+        '[vesc]\nport = "PORT"\nbaud = "fast"\n[steering]\nservo_offset = 7\n',  # unusable values
+        "this is = not [ toml\n",  # no TOML at all: the port from --port
+    ],
+)
+def test_the_final_stop_goes_out_whatever_the_config_became(tmp_path, wire, capsys, broken):
+    """car.toml edited into an invalid state while driving: systemd's ExecStopPost must stop anyway."""
+    config = tmp_path / "car.toml"
+    config.write_text(broken.replace("PORT", wire.port))
+    since = time.monotonic()
+    port = [] if "PORT" in broken else ["--port", wire.port]
+    assert run_main(["stop", "--vesc", "--config", str(config), *port]) == 0
+    assert wire.wait_for(lambda w: w.first_stop_after(since) is not None, 2.0) and wire.ends_stopped()
+    assert "warning" in capsys.readouterr().err or "safety" in broken

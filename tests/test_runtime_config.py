@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from runtime.config import load_config
+from runtime.config import CAPS, load_config
 from runtime.errors import ConfigError
 
 
@@ -94,21 +94,53 @@ def test_reverse_and_faster_speeds_need_their_own_keys():
 
 
 @pytest.mark.parametrize(
-    "overrides",
+    ("overrides", "cap"),
     [
-        {"speed.erpm_per_m_s": 100_000.0},  # 21× the default: speed_m_s ≤ 3 would mean ~65 m/s
-        {"safety.max_duty": 1.0},
-        {"teleop.stale_ms": 0},  # the dead-man's timeout off
-        {"teleop.stale_ms": 5000},
+        ({"speed.erpm_per_m_s": 100_000.0, "speed.speed_m_s": 0.1}, "erpm_per_m_s"),  # 21× F1TENTH's
+        ({"safety.max_duty": 1.0}, "max_duty"),
+        ({"teleop.stale_ms": 0}, "teleop_stale_ms"),  # the dead-man's timeout off
+        ({"teleop.stale_ms": 5000}, "teleop_stale_ms"),
+        # Within each cap, 3 m/s × 10,000 ERPM per m/s is 30,000 ERPM: 6.5 m/s on an F1TENTH car.
+        ({"safety.max_speed_m_s": 3.0, "speed.speed_m_s": 3.0, "speed.erpm_per_m_s": 10_000.0}, "max_erpm"),
     ],
 )
-def test_limits_past_the_caps_need_a_reason_in_safety_beyond_caps(overrides):
-    with pytest.raises(ConfigError, match="the caps of docs/car.md"):
+def test_limits_past_the_caps_need_that_cap_named_with_a_reason(overrides, cap):
+    with pytest.raises(ConfigError, match=f"past this one only with safety.beyond_caps.{cap}"):
         load_config(None, overrides)
-    config = load_config(None, {**overrides, "safety.beyond_caps": "a race track, marshals at the fence"})
-    assert config.safety.beyond_caps
+    other = next(name for name in CAPS if name != cap)
+    with pytest.raises(ConfigError, match="the caps of docs/car.md"):  # another cap lifted lifts not this one
+        load_config(None, {**overrides, "safety.beyond_caps": {other: "a race track"}})
+    reason = {cap: "a race track, marshals at the fence"}
+    assert load_config(None, {**overrides, "safety.beyond_caps": reason}).safety.beyond_caps == reason
+
+
+@pytest.mark.parametrize(
+    ("beyond", "says"),
+    [
+        ("a race track", "names each cap it lifts with its reason"),  # the old form lifted them all
+        ({"everything": "why not"}, "no cap named everything"),
+        ({"max_duty": ""}, "say why this car goes past it"),
+    ],
+)
+def test_beyond_caps_must_name_real_caps_each_with_a_reason(beyond, says):
+    with pytest.raises(ConfigError, match=says):
+        load_config(None, {"safety.beyond_caps": beyond})
+
+
+def test_a_battery_check_without_values_to_check_is_refused():
+    with pytest.raises(ConfigError, match="vesc.min_voltage = 9.9 needs the VESC's values"):
+        load_config(None, {"vesc.min_voltage": 9.9, "vesc.values_hz": 0.0})
+    with pytest.raises(ConfigError, match="vesc.values_stale_ms = 300 is out of range"):
+        load_config(None, {"vesc.values_hz": 5.0, "vesc.values_stale_ms": 300})  # under two periods
+    assert load_config(None, {"vesc.min_voltage": 9.9}).vesc.values_stale_ms == 1000
 
 
 def test_missing_config_file_is_named(tmp_path):
     with pytest.raises(ConfigError, match="nope.toml: no such config file"):
         load_config(tmp_path / "nope.toml")
+
+
+def test_arm_from_the_network_needs_the_page_over_https():
+    with pytest.raises(ConfigError, match="reaches beyond this computer, but the page is plain HTTP"):
+        load_config(None, {"dashboard.arm_from": ["127.0.0.0/8", "192.168.1.0/24"]})
+    assert load_config(None, {"dashboard.arm_from": ["127.0.0.0/8", "::1/128"]})

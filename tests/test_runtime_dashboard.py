@@ -3,6 +3,7 @@ edge-run, and against clients that misbehave."""
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import shutil
 import socket
@@ -54,7 +55,7 @@ def post(url: str, body: dict, headers: dict | None = None) -> tuple[int, dict]:
         return error.code, json.loads(error.read())
 
 
-def serve_dashboard(tls: tuple[str, str] | None = None):
+def serve_dashboard(tls: tuple[str, str] | None = None, say=lambda *a: None):
     """A dashboard over a sink, a telemetry ring with rows, and one frameset to preview."""
     arming = Arming(require_person=True, warmup_steps=0)
     telemetry = Telemetry()
@@ -70,7 +71,7 @@ def serve_dashboard(tls: tuple[str, str] | None = None):
     with Vesc(None, SteeringSettings(), SpeedSettings()) as vesc:
         control = Control(arming, vesc)
         board = Dashboard(f"127.0.0.1:{free_port()}", control, telemetry, preview, {"model": "m.onnx"},
-                          token=TOKEN, say=lambda *a: None, tls=tls)  # fmt: skip
+                          token=TOKEN, say=say, tls=tls)  # fmt: skip
         with board:
             yield board
 
@@ -318,7 +319,7 @@ def command_rate(wire, seconds: float = 1.0) -> float:
 @pytest.mark.skipif(
     shutil.which("chromium") is None, reason="Debian's chromium (scripts/setup.sh installs it)"
 )
-def test_in_a_real_browser_frames_and_plots_update_stop_stops_and_arm_wants_the_token(
+def test_in_a_real_browser_frames_and_plots_update_stop_stops_arm_wants_the_token_and_lasts_with_the_page(
     tmp_path, wire, exported_model
 ):
     playwright = pytest.importorskip("playwright.sync_api")
@@ -339,6 +340,9 @@ def test_in_a_real_browser_frames_and_plots_update_stop_stops_and_arm_wants_the_
             page.click("#arm")
             page.wait_for_function("document.getElementById('state').textContent === 'ARMED'", timeout=10000)
             assert wire.wait_for(lambda w: w.moving(), 5.0)
+            held_from = time.monotonic()
+            time.sleep(1.5)  # three leases: the page renews its ARM
+            assert wire.duty_after(held_from) and all(duty > 0 for duty in wire.duty_after(held_from))
             pressed_at = time.monotonic()
             page.click("#stop")
             # Where the stop is decided: request read → zero duty written, measured by edge-run.
@@ -359,6 +363,14 @@ def test_in_a_real_browser_frames_and_plots_update_stop_stops_and_arm_wants_the_
             time.sleep(0.5)
             assert all(duty == 0 for duty in wire.duty_after(refused_at))
             page.screenshot(path=str(tmp_path / "dashboard.png"))
+
+            page.fill("#token", TOKEN)  # armed again, then the page goes away: its lease lapses
+            page.click("#arm")
+            assert wire.wait_for(lambda w: any(duty > 0 for duty in w.duty_after(refused_at)), 10.0)
+            closed_at = time.monotonic()
+            page.close()
+            assert wire.stop_delay(closed_at) <= 0.5 + STOP_WITHIN_S + 0.1  # the lease, and the last renewal
+            assert "lapsed" in json.loads(get(run.url + "state")[1])["state"]
             browser.close()
     finally:
         output = run.finish()
@@ -399,3 +411,116 @@ def test_misbehaving_clients_change_neither_the_loop_rate_nor_the_cars_state(tmp
         for each in sockets:
             each.close()
         run.finish()
+
+
+def connect_from(dashboard, source: str) -> socket.socket:
+    """A connection from another address of the loopback network (127.0.0.0/8 is all lo)."""
+    client = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    client.settimeout(5)
+    client.bind((source, 0))
+    client.connect(("127.0.0.1", dashboard.port))
+    return client
+
+
+def test_a_stop_client_that_connected_before_a_flood_is_answered_and_stops_the_car(dashboard):
+    """It had not yet said POST /stop when 128 newer connections came: it was closed to make
+    room (an empty reply, no stop)."""
+    stopper = connect_from(dashboard, "127.0.0.1")
+    flood = []
+    try:
+        for index in range(160):  # from 20 other addresses, 8 each and more
+            flood.append(connect_from(dashboard, f"127.0.1.{index % 20 + 1}"))
+        time.sleep(0.3)  # the server has taken them all in
+        stopper.sendall(b"POST /stop HTTP/1.1\r\n\r\n")
+        reply = stopper.recv(4096)
+    finally:
+        stopper.close()
+        for client in flood:
+            client.close()
+    assert reply.startswith(b"HTTP/1.1 200 OK") and b'"message": "stopped"' in reply
+    assert dashboard.control.vesc.last_stop_reason == "STOP from the dashboard"
+
+
+def test_malformed_requests_are_refused_without_filling_the_journal():
+    said = []
+    for board in serve_dashboard(say=said.append):
+        before = len(said)
+        for index in range(20):
+            garbage = (
+                f"GET /state?since=²³¹{index} HTTP/1.1\r\nHost: 127.0.0.1:{board.port}\r\n\r\n".encode(),
+                b"POST /arm HTTP/1.1\r\nContent-Length: \xb2\xb3\r\n\r\n",
+                b"\x00\xff" * 50 + b"\r\n\r\n",
+            )[index % 3]
+            reply = raw(board, garbage)
+            assert reply.startswith((b"HTTP/1.1 200", b"HTTP/1.1 400")), reply[:40]
+        assert len(said) - before <= 2
+        assert get(board.url + "state")[0] == 200
+
+
+def test_the_state_holds_the_rows_asked_for_whatever_since_is(dashboard):
+    for since in (0, 10, 37, 49, 50, 80):
+        state = json.loads(get(dashboard.url + f"state?since={since}")[1])
+        steering = state["series"]["steering"]
+        assert state["count"] == 50 and len(steering) == max(50 - since, 0)
+        assert steering == pytest.approx([0.01 * index for index in range(min(since, 50), 50)], abs=1e-4)
+
+
+def test_nothing_is_read_by_a_page_that_calls_the_car_by_another_name(dashboard):
+    """DNS rebinding: a page of evil.example, its name rebound to the car's address."""
+    for path in ("/state", "/rgb.jpg", "/depth.jpg", "/"):
+        reply = raw(dashboard, f"GET {path} HTTP/1.1\r\nHost: evil.example:{dashboard.port}\r\n\r\n".encode())
+        assert reply.startswith(b"HTTP/1.1 403") and b"not this dashboard's address" in reply, path
+    here = f"GET /state HTTP/1.1\r\nHost: 127.0.0.1:{dashboard.port}\r\n\r\n".encode()
+    assert raw(dashboard, here).startswith(b"HTTP/1.1 200")
+
+
+def test_arm_over_plain_http_comes_only_from_this_computer(dashboard):
+    dashboard.arm_from = (ipaddress.ip_network("0.0.0.0/0"),)
+    assert "plain HTTP only from this computer" in dashboard.may_arm("192.168.1.20", TOKEN)
+    assert dashboard.may_arm("127.0.0.1", TOKEN) == ""
+
+
+def test_the_page_holds_its_arm_by_renewing_the_lease_and_loses_it_when_it_stops(tmp_path):
+    arming = Arming(require_person=True, warmup_steps=0, lease_ms=300)
+    with Vesc(None, SteeringSettings(), SpeedSettings()) as vesc:
+        board = Dashboard(f"127.0.0.1:{free_port()}", Control(arming, vesc), Telemetry(), Preview(), {},
+                          token=TOKEN, say=lambda *a: None)  # fmt: skip
+        with board:
+            stepping = threading.Event()
+
+            def loop():
+                while not stepping.is_set():
+                    arming.update(True, "", None, "")
+                    time.sleep(0.01)
+
+            threading.Thread(target=loop, daemon=True).start()
+            try:
+                reply = json.loads(arm_request(board, TOKEN).split(b"\r\n\r\n", 1)[1])
+                assert reply["ok"] and reply["lease"]
+                for _ in range(8):  # 0.8 s: longer than the lease, renewed
+                    time.sleep(0.1)
+                    assert post(board.url + "renew", {"lease": reply["lease"]})[1]["ok"]
+                assert arming.armed
+                assert not post(board.url + "renew", {"lease": "guessed"})[1]["ok"]
+                time.sleep(0.5)  # silence
+                assert not arming.armed and "lapsed" in arming.status
+                assert not post(board.url + "renew", {"lease": reply["lease"]})[1]["ok"]
+            finally:
+                stepping.set()
+
+
+def test_the_token_file_replaces_a_planted_link_and_never_writes_through_it(tmp_path):
+    from runtime.dashboard import _write_private
+
+    target = tmp_path / "elsewhere"
+    target.write_text("keep me")
+    token_file = tmp_path / "edge-run.dashboard-token"
+    token_file.symlink_to(target)
+    planted = tmp_path / "edge-run.new"  # where a fixed name for the new file would have been
+    planted.symlink_to(target)
+    _write_private(token_file, "secret\n")
+    assert target.read_text() == "keep me"
+    assert not token_file.is_symlink() and token_file.read_text() == "secret\n"
+    assert token_file.stat().st_mode & 0o777 == 0o600
+    left = sorted(path.name for path in tmp_path.iterdir())
+    assert left == sorted(["elsewhere", planted.name, token_file.name])  # no temporary file left

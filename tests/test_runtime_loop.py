@@ -217,3 +217,74 @@ def test_the_watchdog_says_its_stop_again_while_the_loop_stays_silent(wire):
     hang_started = max(when for when, d in duty if d > 0 and when < duty[0][0] + 0.9)
     stops = [when for when, d in duty if d == 0 and hang_started < when < hang_started + 0.85]
     assert len(stops) >= 3  # the first stop, then the same again every stale_ms or so
+
+
+def test_a_vesc_that_stops_answering_stops_the_car_once_its_values_are_stale(wire):
+    """The last good values must not stand in for a battery and fault check that no longer
+    runs: a VESC that goes silent (or a line too noisy to read) stops the car, with why."""
+    config = load_config(None, {"output.summary_s": 0.0, "safety.arm_frames": 3, "speed.duty": 0.1,
+                                "safety.require_arm": False, "vesc.values_hz": 50.0,
+                                "vesc.values_stale_ms": 150})  # fmt: skip
+    vesc = Vesc(wire.port, config.steering, config.speed, values_hz=50.0, values_stale_ms=150)
+    loop = DriveLoop(FakeSource(SPEC), ScriptedPolicy([0.05]), vesc, config, Telemetry(), stop=StopRequest())
+    with vesc:
+        thread, errors = run_in_thread(loop, max_steps=60)
+        assert wire.wait_for(lambda w: w.moving() and vesc.reports.values is not None, 3.0)
+        silent_s = time.monotonic()
+        wire.answer = False
+        assert wire.wait_for(lambda w: "no VESC values" in vesc.last_stop_reason, 2.0)
+        assert "unwatched" in vesc.last_stop_reason
+        thread.join(10)
+    assert not errors
+    assert wire.stop_delay(silent_s) <= 0.150 + STOP_WITHIN_S
+    assert all(duty == 0 for duty in wire.duty_after_stop(silent_s))
+
+
+def test_a_vesc_that_comes_back_with_an_unsafe_timeout_is_never_driven(wire):
+    """A reconnect may bring another VESC (swapped, reflashed to the default 1000 ms): its
+    timeout is asked again and the car does not move on it."""
+    config = load_config(None, {"output.summary_s": 0.0, "safety.arm_frames": 3, "speed.duty": 0.1,
+                                "safety.require_arm": False})  # fmt: skip
+    vesc = Vesc(wire.port, config.steering, config.speed, reconnect_interval_s=0.0, safe_timeout=True)
+    loop = DriveLoop(FakeSource(SPEC), ScriptedPolicy([0.05]), vesc, config, Telemetry(), stop=StopRequest())
+    with vesc:
+        thread, errors = run_in_thread(loop, max_steps=90)
+        assert wire.wait_for(lambda w: w.moving(), 3.0)
+        wire.vanish()
+        wire.timeout_ms = 1000
+        wire.replug()
+        back_at = time.monotonic()
+        assert wire.wait_for(lambda w: "keeps its last command for 1000 ms" in vesc.reports.fault(), 3.0)
+        thread.join(10)
+    assert not errors
+    assert all(duty == 0 for duty in wire.duty_after(back_at))
+
+
+@pytest.mark.parametrize("what", ["recording", "telemetry"])
+def test_a_full_disk_ends_the_drive_with_why_and_the_exit_never_hangs(wire, tmp_path, what):
+    """The writer's file is /dev/full (every write: ENOSPC): the writer thread must not die
+    silently, nor its queue hold the loop or the exit."""
+    from runtime.errors import RecordingFailed
+    from runtime.record import EpisodeRecorder
+
+    source = FakeSource(SPEC, fps=200)
+    config = load_config(None, {"output.summary_s": 0.0, "safety.arm_frames": 3, "speed.duty": 0.1,
+                                "safety.require_arm": False})  # fmt: skip
+    vesc = Vesc(wire.port, config.steering, config.speed)
+    telemetry_file = tmp_path / "run.telemetry"
+    if what == "telemetry":
+        telemetry_file.symlink_to("/dev/full")
+    telemetry = Telemetry(telemetry_file if what == "telemetry" else None, capacity=512)
+    recorder = EpisodeRecorder(tmp_path / "episodes", source.info, driver="model") if what == "recording" else None
+    loop = DriveLoop(source, ScriptedPolicy([0.05]), vesc, config, telemetry, recorder, stop=StopRequest())
+    started = time.monotonic()
+    with vesc, telemetry:
+        if recorder is not None:
+            recorder.__enter__()
+            (recorder.directory / "chunk-00000.npz").symlink_to("/dev/full")
+        with pytest.raises(RecordingFailed, match=f"{what} to .* failed: "):
+            loop.run(max_steps=3000)
+        if recorder is not None:
+            recorder.__exit__(None, None, None)
+    assert time.monotonic() - started < 10  # neither the loop's hand-over nor the exit waited on it
+    assert wire.wait_for(lambda w: w.ends_stopped(), 2.0)

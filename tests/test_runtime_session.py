@@ -89,10 +89,11 @@ def test_a_vesc_whose_own_timeout_is_never_or_long_is_refused_unless_a_reason_is
         with pytest.raises(ConfigError, match="the VESC keeps its last command"):
             run_session(config, ScriptedPolicy([0.0]), FakeSource(SPEC), wire.port, max_steps=3, say=print)
         said = []
-        config = load_config(None, {"safety.require_arm": False, "safety.beyond_caps": "bench test"})
+        lifted = {"vesc_timeout": "bench test"}
+        config = load_config(None, {"safety.require_arm": False, "safety.beyond_caps": lifted})
         run_session(config, ScriptedPolicy([0.0]), FakeSource(SPEC), wire.port, max_steps=3,
                     say=lambda *a: None, warn=said.append)  # fmt: skip
-        assert any("safety.beyond_caps: bench test" in line for line in said)
+        assert any("safety.beyond_caps.vesc_timeout: bench test" in line for line in said)
         assert wire.ends_stopped()
 
 

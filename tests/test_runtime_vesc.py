@@ -94,9 +94,11 @@ def test_lost_port_reconnects_sends_a_stop_first_and_latches(wire):
         command = vesc.drive(0.2, moving=True)
         assert command is not None and command.duty == 0.0  # back, but latched: not moving
         assert vesc.last_stop_reason == "VESC port reconnected"
-    assert wire.wait_for(lambda w: len(w.messages) >= before + 4)
+    assert wire.wait_for(lambda w: len(w.messages) >= before + 6)
     after = [(kind, round(value, 3)) for _, kind, value in wire.messages[before:]]
-    assert after[:4] == [("duty", 0.0), ("servo", 0.53), ("duty", 0.0), ("servo", 0.287)]  # stop first
+    assert after[:2] == [("duty", 0.0), ("servo", 0.53)]  # stop first
+    assert {kind for kind, _ in after[2:4]} == {"id0", "id17"}  # then: who are you, what is your timeout?
+    assert after[4:6] == [("duty", 0.0), ("servo", 0.287)]
 
 
 def test_a_stop_is_never_refused_by_the_reconnect_lockout(wire):

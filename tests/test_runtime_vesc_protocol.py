@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import random
 import struct
 
 import pytest
 
 from runtime.vesc_protocol import (
     GET_VALUES,
+    MAX_FRAME_BYTES,
     AppTimeout,
     Firmware,
     KeepAlive,
@@ -84,3 +86,52 @@ def test_the_firmware_float_encoding_is_ieee_for_normal_numbers(number):
     # buffer_append_float32_auto: sign, 8-bit exponent, 23-bit significand, as IEEE 754 single.
     assert _float32_auto(number) == struct.unpack(">I", struct.pack(">f", number))[0]
     assert _from_float32_auto(_float32_auto(number)) == pytest.approx(number, rel=1e-6)
+
+
+def read_as_the_reader_does(stream: bytes, rng: random.Random) -> tuple[list, int]:
+    """`stream` in chunks of 1-64 bytes, decoded after each as the VESC reader does; the
+    messages and the most bytes ever held over."""
+    buffer, messages, held, position = b"", [], 0, 0
+    while position < len(stream):
+        step = rng.randint(1, 64)
+        buffer += stream[position : position + step]
+        position += step
+        decoded, used = decode(buffer)
+        buffer = buffer[used:]
+        messages += decoded
+        held = max(held, len(buffer))
+    return messages, held
+
+
+def test_one_flipped_bit_costs_the_one_reply_it_hit_and_never_blinds_the_reader():
+    """pyvesc, shown a 0x03 start byte with a length past its window, answered "incomplete" for
+    ever: 42 of 300 such streams were never read again."""
+    stuck = 0
+    for trial in range(300):
+        rng = random.Random(trial)
+        replies = [encode_reply(Values(voltage_in_v=10 + i / 10, tachometer=i)) for i in range(60)]
+        stream = bytearray(b"".join(replies))
+        bit = rng.randrange(len(stream) * 8)
+        stream[bit // 8] ^= 1 << (bit % 8)
+        messages, held = read_as_the_reader_does(bytes(stream), rng)
+        hit = bit // 8 // len(replies[0])
+        read = [m.tachometer for m in messages if isinstance(m, Values)]
+        stuck += read != [i for i in range(60) if i != hit]
+        assert held <= MAX_FRAME_BYTES
+    assert stuck == 0
+
+
+def test_a_start_byte_with_a_length_no_vesc_sends_is_skipped_at_once():
+    reply = encode_reply(Values(voltage_in_v=11.1))
+    for garbage in (b"\x03\xff\xff", b"\x03\x08\x00", b"\x02\x00"):
+        messages, used = decode(garbage + reply)
+        assert messages == [Values(voltage_in_v=11.1)] and used == len(garbage + reply)
+
+
+def test_what_is_held_over_is_at_most_one_packet_whatever_the_noise():
+    rng = random.Random(5)
+    noise = bytes(rng.choice((2, 3, rng.randrange(256))) for _ in range(20_000))
+    replies = b"".join(encode_reply(Values(tachometer=i)) for i in range(10))  # more than a packet
+    messages, held = read_as_the_reader_does(noise + replies, rng)
+    assert held <= MAX_FRAME_BYTES
+    assert [m for m in messages if isinstance(m, Values)][-1].tachometer == 9

@@ -126,6 +126,7 @@ class Sandbox:
     def __init__(self, stage: Path):
         self.stage = stage
         self.pid: int | None = None
+        self.holders: list[subprocess.Popen] = []  # `edge-run arm`s started, each holding an ARM
 
     def __enter__(self) -> Sandbox:
         try:
@@ -162,6 +163,9 @@ class Sandbox:
         # sandbox dies with it, its mounts with its mount namespace.
         subprocess.run(["pkill", "-KILL", "-P", str(self.process.pid)], check=False)
         self.process.wait()
+        for holder in self.holders:
+            holder.kill()
+            holder.wait()
         os.rmdir(self.base)
         self.log.close()
 
@@ -178,6 +182,15 @@ class Sandbox:
             ["nsenter", "-t", str(self.pid), "-a", "-r", "-w", *command],
             capture_output=True, text=True, check=check, timeout=60,
         )  # fmt: skip
+
+    def start(self, *command: str) -> subprocess.Popen:
+        """A command in the sandbox, left running (e.g. `edge-run arm`, which holds the ARM)."""
+        process = subprocess.Popen(
+            ["nsenter", "-t", str(self.pid), "-a", "-r", "-w", *command],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        )  # fmt: skip
+        self.holders.append(process)
+        return process
 
     def unit_pids(self) -> list[int]:
         """This machine's PIDs of every process in the unit (edge-run and its guard)."""
@@ -232,15 +245,14 @@ def drive(sandbox: Sandbox, wire: RawVesc) -> float:
     if not wire.wait_for(lambda w: any(when > started for when, _, _ in w.messages), 30):
         raise SystemExit("edge-run did not talk to the VESC:\n" + status(sandbox))
     deadline = time.monotonic() + 30
-    while time.monotonic() < deadline:
-        if (
-            sandbox.run(
-                f"{VENV}/bin/edge-run", "arm", "--config", "/etc/edge/car.toml", check=False
-            ).returncode
-            == 0
-        ):
-            break
-        time.sleep(0.3)
+    while time.monotonic() < deadline:  # `edge-run arm` holds the ARM while it runs: in the background
+        holder = sandbox.start(f"{VENV}/bin/edge-run", "arm", "--config", "/etc/edge/car.toml")
+        try:
+            if holder.wait(timeout=2.0) is not None:
+                time.sleep(0.3)  # refused (warming up, not listening yet): ask again
+                continue
+        except subprocess.TimeoutExpired:
+            break  # still running: it holds the ARM
     armed = time.monotonic()
     if not wire.wait_for(lambda w: any(d > 0 for d in w.duty_after(armed)), 30):
         raise SystemExit("edge-run did not drive after ARM:\n" + status(sandbox))
