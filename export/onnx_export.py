@@ -27,6 +27,8 @@ from export.graph import StepGraph
 MIN_OPSET = 17
 DEFORM_CONV_OPSET = 19  # DeformConv entered the standard ONNX domain in opset 19
 TOLERANCE = 1e-4
+# For checkpoints whose data did not say its car's steering range (datasets built before recordings
+# said it: training then records the range, edge.train.trainer._steering_limits).
 DEFAULT_STEERING_LIMITS_RAD = (-0.4, 0.4)
 
 

@@ -64,6 +64,13 @@ class SteeringSettings:
     def neutral_servo(self) -> float:
         return self.servo_for(0.0)
 
+    @property
+    def limits_rad(self) -> tuple[float, float]:
+        """The steering range of this car: the angles its servo range reaches (the one owner of
+        it; with the F1TENTH mapping −0.263 … +0.313 rad)."""
+        ends = sorted(self.angle_for(servo) for servo in (self.servo_min, self.servo_max))
+        return round(ends[0], 4), round(ends[1], 4)
+
 
 @dataclass
 class SpeedSettings:
@@ -436,7 +443,7 @@ CAPS = {
 
 
 def _caps(name: str) -> str:
-    return f"the caps of docs/car.md; past this one only with safety.beyond_caps.{name} = \"why\""
+    return f'the caps of docs/car.md; past this one only with safety.beyond_caps.{name} = "why"'
 
 
 def _capped(key: str, value: float, low: float, cap: float, wide: float, name: str, lifted: dict) -> None:

@@ -243,27 +243,8 @@ class Dashboard:
 
     def state(self, count: int) -> dict:
         """The arming state and the VESC's report (the rows are `state_json`'s)."""
-        vesc = self.control.vesc
-        reports = vesc.reports
-        values = reports.values
-        report = {"description": vesc.description, "last_stop": vesc.last_stop_reason}
-        if values is not None:
-            report.update(voltage_v=values.voltage_in_v, erpm=values.erpm, current_a=values.current_motor_a,
-                          fault=values.fault, temp_fet_c=values.temp_fet_c)  # fmt: skip
-        age_ms = reports.values_age_ms
-        if age_ms is not None:
-            report["values_age_ms"] = round(age_ms)
-        if reports.firmware is not None:
-            report["firmware"] = reports.firmware.version
-        if reports.app_timeout is not None:
-            report["timeout_ms"] = reports.app_timeout.timeout_ms
-        return {
-            "count": count,
-            "vesc": report,
-            "about": self.about,
-            "stop_ms": self.stop_ms,
-            **self.control.status(),
-        }
+        return {"count": count, "vesc": vesc_report(self.control.vesc), "about": self.about,
+                "stop_ms": self.stop_ms, **self.control.status()}  # fmt: skip
 
     def image(self, kind: str) -> bytes | None:
         """The newest preview as JPEG, made at most every PREVIEW_EVERY_S (here, not in the loop)."""
@@ -352,6 +333,23 @@ class Dashboard:
             status, reply = self.arm(request)
             return status, _json_bytes(reply), "application/json"
         return HTTPStatus.NOT_FOUND, _json_bytes({"ok": False, "message": "not found"}), "application/json"
+
+
+def vesc_report(vesc) -> dict:
+    """What the page shows of the VESC: its port, last stop, values and how old they are."""
+    reports = vesc.reports
+    values = reports.values
+    report = {"description": vesc.description, "last_stop": vesc.last_stop_reason}
+    if values is not None:
+        report.update(voltage_v=values.voltage_in_v, erpm=values.erpm, current_a=values.current_motor_a,
+                      fault=values.fault, temp_fet_c=values.temp_fet_c)  # fmt: skip
+    if (age_ms := reports.values_age_ms) is not None:
+        report["values_age_ms"] = round(age_ms)
+    if reports.firmware is not None:
+        report["firmware"] = reports.firmware.version
+    if reports.app_timeout is not None:
+        report["timeout_ms"] = reports.app_timeout.timeout_ms
+    return report
 
 
 def _digits(text: str, most: int = 18) -> bool:

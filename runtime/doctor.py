@@ -30,6 +30,7 @@ OK, FAIL, INFO = "✔", "✘", "·"
 RECORD_MB_S = 60  # 848×480 RGB-D at 30 fps, uncompressed
 UNIT = Path("/etc/systemd/system/edge-run.service")
 RULES = Path("/etc/udev/rules.d/99-edge-car.rules")
+PLACEHOLDER = "YOUR-VESC-SERIAL"  # in the shipped rule, until a person puts the VESC's serial there
 
 
 @dataclass(frozen=True)
@@ -182,11 +183,14 @@ def check_computer(record_dir: str, loop_cores: int = 2) -> list[Check]:
     checks.append(Check(mark, "free cores", f"{free:.1f} of {cores} (load {load:.2f})", remedy))
     checks.append(_disk_speed(Path(record_dir or tempfile.gettempdir())))
     for path, what in ((UNIT, "systemd unit"), (RULES, "udev rule")):
-        if path.is_file():
-            checks.append(Check(OK, what, str(path)))
-        else:
+        if not path.is_file():
             install = f"sudo cp runtime/deploy/{path.name} {path.parent}/"
             checks.append(Check(FAIL, what, f"{path} is not installed", install))
+        elif path == RULES and PLACEHOLDER in path.read_text():
+            remedy = "put your VESC's serial there (udevadm info -a /dev/ttyACM0 | grep serial)"
+            checks.append(Check(FAIL, what, f"{path} still says {PLACEHOLDER}: no VESC is named", remedy))
+        else:
+            checks.append(Check(OK, what, str(path)))
     return checks
 
 

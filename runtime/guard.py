@@ -11,7 +11,9 @@ command it writes (counted before the stop is written, so that edge-run sees it 
 can): once the guard has stopped the car, edge-run does not drive again until a person arms it.
 A second word says whether the last heartbeat the guard read was "driving": edge-run writes no
 driving command until the guard has acknowledged so (`heard_driving`), so there is never a
-moving car that the guard does not watch.
+moving car that the guard does not watch. A third says when the guard last looked (it looks at
+least every stale_ms / 4): a guard that is gone or frozen (SIGSTOP) lets no driving command out,
+and one silent for SILENT_S is a lost safety layer (`responsive`).
 
 This file is also the guard's program: it runs as `python -I guard.py …` and imports nothing
 but the standard library, so it starts in a few tens of milliseconds and needs no memory to
@@ -31,8 +33,11 @@ import termios
 import time
 
 DRIVING, IDLE = b"D", b"I"  # heartbeats: the car may move / the car is stopped and stays so
-SHARED_SIZE = 12  # uint32 fired count, uint32 ready flag, uint32 "the last beat said driving"
+# uint32 fired count, uint32 ready flag, uint32 "the last beat said driving", float64 the
+# monotonic time the guard last looked (CLOCK_MONOTONIC: the same clock in both processes)
+SHARED_SIZE = 20
 START_TIMEOUT_S = 3.0
+SILENT_S = 0.5  # a guard that has not looked for this long is stopped or frozen
 
 
 class GuardLost(Exception):
@@ -121,6 +126,11 @@ class Guard:
     def alive(self) -> bool:
         return self.process is not None and self.process.poll() is None
 
+    @property
+    def responsive(self) -> bool:
+        """Alive, and it looked within SILENT_S (not stopped, not frozen)."""
+        return self.alive and time.monotonic() - struct.unpack_from("<d", self._shared, 12)[0] <= SILENT_S
+
 
 def _send_stop(fd: int, stop: bytes, within_s: float = 0.5) -> bool:
     """Discards what is still queued for the VESC (older commands) and writes the stop; False
@@ -154,11 +164,13 @@ def _guard(serial_fd: int, pipe: int, shared: mmap.mmap, stale_s: float, stop: b
         signal.SIGALRM,
     ):
         signal.signal(signum, signal.SIG_IGN)  # fmt: skip
+    struct.pack_into("<d", shared, 12, time.monotonic())
     struct.pack_into("<I", shared, 4, 1)  # ready
     last_beat_s, driving, stopped_at_s = time.monotonic(), False, None
     while True:
         readable, _, _ = select.select([pipe], [], [], stale_s / 4)
         now = time.monotonic()
+        struct.pack_into("<d", shared, 12, now)  # still looking
         if readable:
             data = os.read(pipe, 4096)
             if not data:  # end of file: edge-run is gone

@@ -80,15 +80,11 @@ class DriveLoop:
     ):
         self.source, self.policy, self.vesc, self.config = source, policy, vesc, config
         self.telemetry = telemetry if telemetry is not None else Telemetry()
-        self.recorder = recorder
+        self.recorder, self.print, self.clock, self.gamepad = recorder, print_fn, clock, gamepad
         self.stop = stop if stop is not None else StopRequest()
-        self.print = print_fn
-        self.clock = clock
         safety = config.safety
         self.arming = arming or Arming(safety.require_arm, safety.arm_frames, deadman=gamepad is not None)
-        self.gamepad = gamepad
-        self.stale_ms = stale_ms or safety.stale_ms
-        self.steering_limits_rad = steering_limits_rad
+        self.stale_ms, self.steering_limits_rad = stale_ms or safety.stale_ms, steering_limits_rad
         self.notifier = notifier  # systemd's watchdog, told every step that the loop is alive
         self.preview = preview  # the dashboard's mailbox: the newest frameset, by reference
 
@@ -236,16 +232,14 @@ class DriveLoop:
         return command
 
     def _log(self, frameset: Frameset, command: Command | None, steering: float, drops: int, times) -> None:
-        """The telemetry row and the recording; when either could not be written (a full disk),
-        the drive ends with why: what was asked for is no longer kept."""
+        """The telemetry row and the recording; a drive whose either failed (a full disk) ends."""
         values = self.vesc.reports.values
         row = self.telemetry.row()
         fill_row(row, frameset, command, steering, drops, times, self._armed, self.vesc.stops, values)
         self.telemetry.commit()
         if self.recorder is not None:
             self.recorder.write(frameset, steering, command, values)
-        failure = self.telemetry.failure or (self.recorder.failure if self.recorder is not None else "")
-        if failure:  # the way out stops the car
+        if failure := self.telemetry.failure or getattr(self.recorder, "failure", ""):  # the way out stops
             raise RecordingFailed(f"{failure}; the car was stopped")
 
     def _summarize(self, now_s: float) -> None:

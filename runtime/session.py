@@ -51,9 +51,32 @@ class SessionOutcome:
     final_stop_delivered: bool = True
 
 
-def is_pseudo_terminal(port: str | None) -> bool:
-    """A pseudo-terminal (the simulator's virtual VESC, the benchmarks, the tests), not a car."""
-    return port is not None and os.path.realpath(port).startswith(("/dev/pts/", "/dev/pty"))
+def is_virtual_vesc(port: str | None) -> bool:
+    """A virtual VESC made by this process or the one that started it (the simulator's, the
+    benchmarks', the tests'): a pseudo-terminal whose other end, /dev/ptmx, one of the two holds.
+    Not any pseudo-terminal: a real VESC bridged onto one (socat, ser2net, a Bluetooth serial
+    daemon) is a car, and its pty's other end is held by that bridge."""
+    if port is None:
+        return False
+    name = os.path.realpath(port)
+    if not name.startswith("/dev/pts/"):
+        return False
+    index = name.rsplit("/", 1)[1]
+    for pid in (os.getpid(), os.getppid()):
+        try:
+            descriptors = os.listdir(f"/proc/{pid}/fd")
+        except OSError:
+            continue
+        for fd in descriptors:
+            try:
+                if os.readlink(f"/proc/{pid}/fd/{fd}") != "/dev/ptmx":
+                    continue
+                with open(f"/proc/{pid}/fdinfo/{fd}") as info:
+                    if f"tty-index:\t{index}\n" in info.read():
+                        return True
+            except OSError:
+                continue  # closed meanwhile, or not ours to read
+    return False
 
 
 def open_driver(config: RunConfig):
@@ -151,7 +174,7 @@ def run_session(
             stack.callback(notifier.close)
             loop = DriveLoop(
                 source, driver, vesc, config, telemetry, recorder, stop, print_fn=say, arming=arming,
-                gamepad=gamepad, stale_ms=stale_ms, steering_limits_rad=driver.steering_limits_rad,
+                gamepad=gamepad, stale_ms=stale_ms, steering_limits_rad=binding_limits(config, driver, say),
                 notifier=notifier if notifier.active else None, preview=preview,
             )  # fmt: skip
             notifier.ready(arming.status)
@@ -164,6 +187,18 @@ def run_session(
             warn(f"edge-run: error: the final stop did not reach {opened.description}; the motor is held "
                  "only by the VESC's own timeout")  # fmt: skip
     return SessionOutcome(result, telemetry.recent(len(telemetry.rows)).copy(), vesc.final_stop_delivered)
+
+
+def binding_limits(config: RunConfig, driver, say) -> tuple[float, float]:
+    """The steering range the loop holds every command to: the driver's (a model's metadata)
+    within the car's own (its servo calibration, `steering.limits_rad`); said when the car's
+    binds, so that nobody takes a model's ±0.4 rad for what this car turns."""
+    car, wanted = config.steering.limits_rad, tuple(driver.steering_limits_rad)
+    binding = (max(car[0], wanted[0]), min(car[1], wanted[1]))
+    if binding != wanted:
+        say(f"edge-run: steering held to {binding[0]:+.3f} … {binding[1]:+.3f} rad, the car's servo range "
+            f"(steering.servo_*); {driver.name} may ask {wanted[0]:+.3f} … {wanted[1]:+.3f}")  # fmt: skip
+    return binding
 
 
 def _arming(safety, vesc: Vesc, deadman: bool, stack: ExitStack) -> tuple[Arming, Control]:
@@ -195,9 +230,10 @@ def _vesc(config: RunConfig, port: str | None, stale_ms: float) -> Vesc:
 
 
 def _refuse_unsafe_settings(safety, port: str | None, warn) -> bool:
-    """Whether this is practice (no VESC, or the virtual one); on a real port, the settings that
-    are for practice only are refused with what to do. Settings past the caps are announced."""
-    practice = port is None or is_pseudo_terminal(port)
+    """Whether this is practice (no VESC, or a virtual one: `is_virtual_vesc`); on a real port,
+    the settings that are for practice only are refused with what to do. Settings past the caps
+    are announced."""
+    practice = port is None or is_virtual_vesc(port)
     if not safety.require_arm and not practice:
         raise ConfigError(
             f"safety.require_arm = false is for the simulator and benchmarks only; a VESC on "
@@ -263,6 +299,7 @@ def _recorder(config: RunConfig, driver, source: FrameSource, stack: ExitStack, 
 
     human = not isinstance(driver, OnnxPolicy)
     extra = {} if human else {"model": str(driver.path), "architecture": driver.metadata.architecture}
+    extra["steering_limits_rad"] = list(config.steering.limits_rad)  # this car's, for the model trained on it
     recorder = EpisodeRecorder(
         Path(config.output.record), source.info, driver="human" if human else "model", extra=extra
     )

@@ -7,7 +7,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from runtime.errors import SafetyFault
-from runtime.guard import Guard, GuardLost
+from runtime.guard import SILENT_S, Guard, GuardLost
 
 GUARD_ACK_S = 0.005  # how long a first driving command waits for the guard to have read "driving"
 
@@ -44,12 +44,13 @@ class PortGuard:
             guard.__exit__()
 
     def watches(self) -> bool:
-        """A driving command may go out: no guard is wanted here, or a live one has read that
-        the car drives (`beat(True)` before the command; it answers within GUARD_ACK_S)."""
+        """A driving command may go out: no guard is wanted here, or a live, responsive one has
+        read that the car drives (`beat(True)` before the command; it answers within
+        GUARD_ACK_S). What a dead guard last acknowledged counts for nothing."""
         if self.stale_ms is None:
             return True
         guard = self.current
-        return guard is not None and guard.wait_heard_driving(GUARD_ACK_S)
+        return guard is not None and guard.responsive and guard.wait_heard_driving(GUARD_ACK_S)
 
     def heed(self) -> bool:
         """Latches the stop when the guard process stopped the car since we last looked."""
@@ -71,3 +72,6 @@ class PortGuard:
             guard.beat(driving)
         except GuardLost as error:  # the loop's way out stops the car
             raise SafetyFault(f"{error}; the car was stopped") from None
+        if not guard.responsive:
+            raise SafetyFault(f"the guard process has not looked for {SILENT_S:g} s (stopped or frozen); "
+                              "the car was stopped")  # fmt: skip

@@ -3,6 +3,8 @@ model, and with each of them missing or wrong."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pyrealsense2 as rs
 import pytest
 
@@ -91,3 +93,25 @@ def test_another_distributions_package_of_one_of_our_names_fails():
     (check,) = doctor.check_packages({**ours, "runtime": ["edge-drive", "other-runtime"]})
     assert check.mark == "✘" and check.detail == "runtime also from other-runtime"
     assert "virtual environment of its own" in check.remedy
+
+
+def test_the_shipped_udev_rule_names_no_vesc_until_its_serial_is_filled_in(tmp_path, monkeypatch):
+    """0483:5740 is every STM32 board's: a generic rule would name whichever one enumerated."""
+    shipped = Path("runtime/deploy/99-edge-car.rules").read_text()
+    vesc_rules = [line for line in shipped.splitlines() if 'SYMLINK+="sensors/vesc"' in line]
+    assert vesc_rules and all('ATTRS{serial}=="' in line for line in vesc_rules)
+    installed = tmp_path / "99-edge-car.rules"
+    monkeypatch.setattr(doctor, "RULES", installed)
+    installed.write_text(shipped)
+    rule = next(check for check in doctor.check_computer(str(tmp_path)) if check.name == "udev rule")
+    assert rule.mark == "✘" and "YOUR-VESC-SERIAL" in rule.detail
+    installed.write_text(shipped.replace("YOUR-VESC-SERIAL", "3A0033001247"))
+    rule = next(check for check in doctor.check_computer(str(tmp_path)) if check.name == "udev rule")
+    assert rule.mark == "✔"
+
+
+def test_the_unit_reads_input_devices_only_with_the_gamepad_drop_in():
+    unit = Path("runtime/deploy/edge-run.service").read_text()
+    assert "input" not in unit.split("SupplementaryGroups=")[1].splitlines()[0] and "char-input" not in unit
+    drop_in = Path("runtime/deploy/gamepad.conf").read_text()
+    assert "SupplementaryGroups=input" in drop_in and "DeviceAllow=char-input r" in drop_in

@@ -275,7 +275,9 @@ def test_a_full_disk_ends_the_drive_with_why_and_the_exit_never_hangs(wire, tmp_
     if what == "telemetry":
         telemetry_file.symlink_to("/dev/full")
     telemetry = Telemetry(telemetry_file if what == "telemetry" else None, capacity=512)
-    recorder = EpisodeRecorder(tmp_path / "episodes", source.info, driver="model") if what == "recording" else None
+    recorder = None
+    if what == "recording":
+        recorder = EpisodeRecorder(tmp_path / "episodes", source.info, driver="model")
     loop = DriveLoop(source, ScriptedPolicy([0.05]), vesc, config, telemetry, recorder, stop=StopRequest())
     started = time.monotonic()
     with vesc, telemetry:

@@ -100,7 +100,45 @@ def test_a_vesc_whose_own_timeout_is_never_or_long_is_refused_unless_a_reason_is
 def test_no_guard_is_refused_on_a_real_port(monkeypatch, wire):
     from runtime.errors import ConfigError
 
-    monkeypatch.setattr("runtime.session.is_pseudo_terminal", lambda port: False)
+    monkeypatch.setattr("runtime.session.is_virtual_vesc", lambda port: False)
     config = load_config(None, {"safety.guard": False})
     with pytest.raises(ConfigError, match="safety.guard = false is for the simulator"):
         run_session(config, ScriptedPolicy([0.0]), FakeSource(SPEC), wire.port, max_steps=3, say=print)
+
+
+def test_a_real_vesc_bridged_onto_a_pseudo_terminal_is_no_practice(wire, tmp_path):
+    """socat or ser2net put a real VESC behind a pty: only a virtual VESC of this process or its
+    parent lets safety.require_arm = false through."""
+    import subprocess
+    import sys
+
+    from runtime.errors import ConfigError
+    from runtime.session import is_virtual_vesc
+
+    assert is_virtual_vesc(wire.port)  # the test's own, as the simulator's is the simulator's
+    assert not is_virtual_vesc("/dev/null") and not is_virtual_vesc(None)
+    # A pty held by an unrelated process (as a bridge would hold it).
+    script = "import os, sys, time; m, s = os.openpty(); print(os.ttyname(s), flush=True); time.sleep(30)"
+    bridge = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True,
+                              start_new_session=True)  # fmt: skip
+    try:
+        bridged = bridge.stdout.readline().strip()
+        assert bridged.startswith("/dev/pts/") and not is_virtual_vesc(bridged)
+        config = load_config(None, {"safety.require_arm": False})
+        with pytest.raises(ConfigError, match="safety.require_arm = false is for the simulator"):
+            run_session(config, ScriptedPolicy([0.0]), FakeSource(SPEC), bridged, max_steps=3, say=print)
+    finally:
+        bridge.kill()
+        bridge.wait()
+
+
+def test_the_cars_servo_range_binds_a_model_that_asks_for_more_and_it_is_said(wire):
+    """One clamp, the car's calibration's: a model's ±1 rad does not pass for what the car turns."""
+    config = load_config(None, {"safety.require_arm": False})
+    said = []
+    outcome = run_session(config, ScriptedPolicy([0.9, -0.9, 0.1]), FakeSource(SPEC), wire.port, max_steps=3,
+                          say=said.append)  # fmt: skip
+    assert config.steering.limits_rad == (-0.2634, 0.3135)
+    assert any("steering held to -0.263 … +0.314 rad" in line and "may ask -1.000 … +1.000" in line
+               for line in said)  # fmt: skip
+    assert list(outcome.telemetry["steering_rad"]) == pytest.approx([0.3135, -0.2634, 0.1], abs=1e-6)

@@ -374,3 +374,39 @@ def test_a_guard_that_is_gone_ends_the_run_at_the_next_heartbeat(wire):
             for _ in range(3):  # the first beats may still fit in the pipe
                 vesc.beat(driving=False)
                 time.sleep(0.01)
+
+
+def test_what_a_dead_guard_last_heard_lets_no_command_through(wire):
+    with Vesc(wire.port, SteeringSettings(), SpeedSettings(duty=0.1), guard_stale_ms=100) as vesc:
+        assert vesc.allow_motion(vesc.stops)
+        vesc.beat(driving=True)
+        assert vesc.drive(0.0, moving=True).duty == 0.1  # heard: it drives
+        vesc.guard.current.process.kill()
+        vesc.guard.current.process.wait()
+        assert vesc.guard.current.heard_driving  # what it last said stays in the shared page
+        assert vesc.drive(0.0, moving=True).duty == 0.0  # but it watches nothing any more
+
+
+def test_a_stopped_guard_is_noticed_and_ends_the_run(wire):
+    import signal
+
+    from runtime.errors import SafetyFault
+    from runtime.guard import SILENT_S
+
+    with Vesc(wire.port, SteeringSettings(), SpeedSettings(duty=0.1), guard_stale_ms=100) as vesc:
+        assert vesc.allow_motion(vesc.stops)
+        vesc.beat(driving=True)
+        assert vesc.drive(0.0, moving=True).duty == 0.1
+        pid = vesc.guard.current.process.pid
+        os.kill(pid, signal.SIGSTOP)  # alive, its pipe with room for 65,536 beats: it would go unseen
+        stopped_at = time.monotonic()
+        try:
+            with pytest.raises(SafetyFault, match="the guard process has not looked"):
+                while time.monotonic() < stopped_at + 5:
+                    vesc.beat(driving=True)
+                    vesc.drive(0.0, moving=True)
+                    time.sleep(0.02)
+            assert time.monotonic() - stopped_at < SILENT_S + 0.5
+            assert vesc.drive(0.0, moving=True).duty == 0.0
+        finally:
+            os.kill(pid, signal.SIGCONT)

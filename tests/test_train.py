@@ -40,6 +40,13 @@ def test_validation_loss_falls_and_the_best_checkpoint_exports(tiny_dataset, tmp
 
     assert facts["duty"] == TRAINING_DUTY != load_config().speed.duty
     assert trained_duty(load_config(None, {"model.path": str(tmp_path / "model.onnx")})) == TRAINING_DUTY
+    # So does the steering range of the car that drove (its servo calibration), not export's ±0.4.
+    from edge.metadata import read_metadata
+    from runtime.config import SteeringSettings
+
+    car = SteeringSettings().limits_rad
+    assert facts["steering_limits_rad"] == list(car)
+    assert read_metadata(tmp_path / "model.onnx").steering_limits_rad == pytest.approx(car)
     from edge.train.plot import main as plot
 
     assert plot([str(tmp_path / "run"), "--out", str(tmp_path / "curves.png")]) == 0

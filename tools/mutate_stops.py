@@ -269,7 +269,7 @@ MUTATIONS = (
     ),
     Mutation(
         "a VESC whose own timeout is off or long is refused",
-        "runtime/session.py", "        if not beyond_caps:\n            raise ConfigError", "        if False:\n            raise ConfigError",
+        "runtime/vesc.py", "    if problem and not beyond_caps:\n", "    if False:\n",
         (SESSION + "test_a_vesc_whose_own_timeout_is_never_or_long_is_refused_unless_a_reason_is_given",),
     ),
     Mutation(
@@ -314,14 +314,116 @@ MUTATIONS = (
     ),
     Mutation(
         "the caps hold",
-        "runtime/config.py", '            _range("safety.max_duty", safety.max_duty, 0.0, CAP_DUTY, caps)\n', "            pass\n",
-        (CONFIG + "test_limits_past_the_caps_need_a_reason_in_safety_beyond_caps",),
+        "runtime/config.py", '        _range(key, value, low, cap, _caps(name))\n', "        pass\n",
+        (CONFIG + "test_limits_past_the_caps_need_that_cap_named_with_a_reason",),
     ),
     Mutation(
         "a model's steering limits must limit",
         "edge/metadata.py", "        or not -MAX_STEERING_LIMIT_RAD <= value[0] < 0 < value[1] <= MAX_STEERING_LIMIT_RAD\n",
         "        or False\n",
         (METADATA + "test_a_model_file_with_steering_limits_that_do_not_limit_is_refused",),
+    ),
+    # The third round (a dirty line, a dropped operator link, a flood, a full disk).
+    Mutation(
+        "the VESC decoder skips a start byte whose length no packet has",
+        "runtime/vesc_protocol.py", "            used = start + 1  # no VESC packet is that long: not a start byte\n",
+        "            break\n",
+        ("tests/test_runtime_vesc_protocol.py::test_one_flipped_bit_costs_the_one_reply_it_hit_and_never_blinds_the_reader",),
+    ),
+    Mutation(
+        "stale VESC values stop the car",
+        "runtime/vesc_reader.py", "        if self.stale_ms and age_ms is not None and age_ms > self.stale_ms:\n",
+        "        if False:\n",
+        (LOOP + "test_a_vesc_that_stops_answering_stops_the_car_once_its_values_are_stale",),
+    ),
+    Mutation(
+        "a reconnected VESC is asked its timeout again",
+        "runtime/vesc.py", "        self.reports.forget_firmware()\n        port.write(ASK_WHO)\n", "        pass\n",
+        (LOOP + "test_a_vesc_that_comes_back_with_an_unsafe_timeout_is_never_driven",),
+    ),
+    Mutation(
+        "an unsafe VESC timeout is a fault",
+        "runtime/vesc_reader.py", "        if self.safe_timeout and (problem := timeout_problem(self.firmware, self.app_timeout)):\n",
+        "        if False:\n",
+        (LOOP + "test_a_vesc_that_comes_back_with_an_unsafe_timeout_is_never_driven",),
+    ),
+    Mutation(
+        "edge-calibrate checks the VESC's timeout before the motor turns",
+        "runtime/calibrate.py", "            check_vesc_timeout(vesc, terminal.say, terminal.say, lifted)\n", "            pass\n",
+        ("tests/test_runtime_calibrate.py::test_a_vesc_that_would_keep_its_last_command_is_never_driven_by_calibration",),
+    ),
+    Mutation(
+        "a lapsed ARM lease disarms",
+        "runtime/arming.py", "                if silent_ms > self.lease_ms:\n", "                if False:\n",
+        (ARMING + "test_an_arm_lasts_only_while_its_lease_is_renewed",
+         CLI + "test_an_edge_run_arm_that_falls_silent_disarms_the_car_within_its_lease"),
+    ),
+    Mutation(
+        "an ARM's connection that closes disarms",
+        "runtime/control.py", "            if lease and reason:\n", "            if False:\n",
+        (CONTROL + "test_an_arm_lasts_while_its_connection_renews_it_and_ends_with_it",),
+    ),
+    Mutation(
+        "the control channel answers STOP without a thread",
+        "runtime/control.py", '            reply = self.control.stop("the control channel")\n',
+        '            threading.Thread(target=self.control.stop, args=("the control channel",)).start()\n'
+        "            reply = self.control.status()\n",
+        (CONTROL + "test_stop_is_acted_on_when_no_thread_can_be_started",),
+    ),
+    Mutation(
+        "the control channel outlives a failing accept",
+        "runtime/control.py", "                time.sleep(ACCEPT_RETRY_S)\n                continue\n", "                return\n",
+        (CONTROL + "test_the_channel_outlives_failing_accepts",),
+    ),
+    Mutation(
+        "ARM from the control channel is for edge-run's user",
+        "runtime/control.py", "        if uid in (0, os.getuid()):\n", "        if True:\n",
+        (CONTROL + "test_arm_is_refused_to_another_user_who_may_still_stop",),
+    ),
+    Mutation(
+        "a flood from other addresses never closes a waiting STOP",
+        "runtime/dashboard.py", "                self._drop_oldest_of(flooder)\n",
+        "                self._drop(min(self.connections.values(), key=lambda c: c.opened_s))\n",
+        (DASHBOARD + "test_a_stop_client_that_connected_before_a_flood_is_answered_and_stops_the_car",),
+    ),
+    Mutation(
+        "ARM over plain HTTP only from this computer",
+        "runtime/dashboard.py", "        if self.tls is None and not address.is_loopback:\n", "        if False:\n",
+        (DASHBOARD + "test_arm_over_plain_http_comes_only_from_this_computer",),
+    ),
+    Mutation(
+        "a dead guard lets no command through",
+        "runtime/vesc_guard.py",
+        "        return guard is not None and guard.responsive and guard.wait_heard_driving(GUARD_ACK_S)\n",
+        "        return guard is not None and guard.wait_heard_driving(GUARD_ACK_S)\n",
+        (VESC + "test_what_a_dead_guard_last_heard_lets_no_command_through",),
+    ),
+    Mutation(
+        "a stopped guard ends the run",
+        "runtime/vesc_guard.py", "        if not guard.responsive:\n", "        if False:\n",
+        (VESC + "test_a_stopped_guard_is_noticed_and_ends_the_run",),
+    ),
+    Mutation(
+        "a failed recording or telemetry write ends the drive",
+        "runtime/loop.py", '        if failure := self.telemetry.failure or getattr(self.recorder, "failure", ""):', "        if False:",
+        (LOOP + "test_a_full_disk_ends_the_drive_with_why_and_the_exit_never_hangs",),
+    ),
+    Mutation(
+        "a practice-only setting needs a virtual VESC of this process tree",
+        "runtime/session.py", "    practice = port is None or is_virtual_vesc(port)\n",
+        '    practice = port is None or os.path.realpath(port).startswith("/dev/pts/")\n',
+        (SESSION + "test_a_real_vesc_bridged_onto_a_pseudo_terminal_is_no_practice",),
+    ),
+    Mutation(
+        "edge-run stop --vesc stops whatever the config became",
+        "runtime/cli.py", "    config, problems = stop_settings(args.config, args.port)\n",
+        '    config, problems = load_config(args.config, {"vesc.port": args.port}), []\n',
+        (CLI + "test_the_final_stop_goes_out_whatever_the_config_became",),
+    ),
+    Mutation(
+        "the car's servo range binds the model's steering",
+        "runtime/session.py", "    binding = (max(car[0], wanted[0]), min(car[1], wanted[1]))\n", "    binding = wanted\n",
+        (SESSION + "test_the_cars_servo_range_binds_a_model_that_asks_for_more_and_it_is_said",),
     ),
 )  # fmt: skip
 

@@ -201,6 +201,8 @@ def build_dataset(
                 "frame_spec": spec.to_dict(),
                 "intrinsics": meta.get("intrinsics"),
                 "duty": round(float(np.median(np.concatenate(duties))), 4) if duties else None,
+                # The steering range of the car that drove it (its servo calibration); None: not said.
+                "steering_limits_rad": meta.get("steering_limits_rad"),
                 "notes": recording.notes,
             }
         )

@@ -15,7 +15,6 @@ from runtime.config import SpeedSettings, SteeringSettings
 @dataclass
 class CarParameters:
     wheelbase_m: float = 0.33
-    max_steering_rad: float = 0.4
     motor_time_constant_s: float = 0.2
     speed_per_duty_m_s: float = 10.0  # steady-state speed at duty 1.0 (0.05 → 0.5 m/s)
     actuation_delay_s: float = 0.0
@@ -52,10 +51,9 @@ class Car:
         self.time_s = 0.0
 
     def steering_for(self, servo: float) -> float:
-        """The wheel angle a servo position gives, within the car's mechanical limit."""
-        angle = self.steering_settings.angle_for(servo)
-        limit = self.parameters.max_steering_rad
-        return float(np.clip(angle, -limit, limit))
+        """The wheel angle a servo position gives, within the car's range (its calibration's:
+        `SteeringSettings.limits_rad`, as on the real car)."""
+        return float(np.clip(self.steering_settings.angle_for(servo), *self.steering_settings.limits_rad))
 
     def command(
         self, servo: float | None = None, duty: float | None = None, erpm: float | None = None

@@ -35,13 +35,15 @@ class PurePursuit:
         track: Track,
         lookahead_m: float = 0.7,
         wheelbase_m: float = 0.33,
-        max_steering_rad: float = 0.4,
+        limits_rad: tuple[float, float] | None = None,
         lag_s: float = 0.1,
         noise_rad: float = 0.01,
         seed: int = 0,
     ):
         self.track, self.lookahead_m, self.wheelbase_m = track, lookahead_m, wheelbase_m
-        self.max_steering_rad, self.lag_s, self.noise_rad = max_steering_rad, lag_s, noise_rad
+        # What the car can turn (its servo calibration, the one owner): the expert asks no more.
+        self.limits_rad = limits_rad or SteeringSettings().limits_rad
+        self.lag_s, self.noise_rad = lag_s, noise_rad
         self.rng = np.random.default_rng(seed)
         self._output = 0.0
 
@@ -52,11 +54,7 @@ class PurePursuit:
         alpha = np.arctan2(dy, dx) - state.yaw
         distance = max(np.hypot(dx, dy), 1e-6)
         wanted = np.arctan2(2 * self.wheelbase_m * np.sin(alpha), distance)
-        wanted = float(
-            np.clip(
-                wanted + self.rng.normal(0, self.noise_rad), -self.max_steering_rad, self.max_steering_rad
-            )
-        )
+        wanted = float(np.clip(wanted + self.rng.normal(0, self.noise_rad), *self.limits_rad))
         blend = 1 - np.exp(-dt / self.lag_s) if self.lag_s > 0 else 1.0
         self._output += (wanted - self._output) * blend
         return self._output

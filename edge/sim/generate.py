@@ -60,7 +60,8 @@ def expert_episode(
         **camera.calibration(),
     )
     direction = "reversed" if track.name.endswith("-reversed") else "forward"
-    extra = {"track": track.name, "direction": direction, "seed": seed, "perturbation_rad": perturbation_rad}
+    extra = {"track": track.name, "direction": direction, "seed": seed, "perturbation_rad": perturbation_rad,
+             "steering_limits_rad": list(drive.steering.limits_rad)}  # fmt: skip
     if hall is not None:
         extra["hall"] = hall.to_dict()
         extra["camera"] = {"mount_height_m": camera.mount_height_m, "pitch_down_deg": camera.pitch_down_deg}

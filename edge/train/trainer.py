@@ -107,6 +107,15 @@ def _training_duty(manifest: dict) -> float | None:
     return None if None in duties else round(float(np.median(duties)), 4)
 
 
+def _steering_limits(manifest: dict) -> dict:
+    """{"steering_limits_rad": …}: the steering range of the car(s) the recordings were driven
+    with, when every recording says and they agree (export writes it into the model); else {}."""
+    limits = {json.dumps(recording.get("steering_limits_rad")) for recording in manifest["recordings"]}
+    if len(limits) != 1 or limits == {"null"}:
+        return {}
+    return {"steering_limits_rad": json.loads(limits.pop())}
+
+
 def _dataset_facts(manifest: dict, dataset: Path) -> tuple[dict, Intrinsics | None]:
     """The one frame spec every recording shares (the model's input), and its intrinsics."""
     recordings = manifest["recordings"]
@@ -421,6 +430,7 @@ def train(
         "frame_spec": frame_spec,
         "dataset": str(dataset),
         "duty": _training_duty(manifest),
+        **_steering_limits(manifest),
         "split": split,
         "training": asdict(settings),
         "device": str(device),
