@@ -10,14 +10,10 @@ Writes `results.json` (one record per model × setting), `results.md` (every fig
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import platform
-import resource
-import threading
 import time
-import urllib.request
 import warnings
 from pathlib import Path
 
@@ -26,6 +22,7 @@ import onnxruntime as ort
 from tqdm import tqdm
 
 import edge
+from benchmarks.measure import loop_record, percentiles, run_loop, steady
 from benchmarks.report import markdown, plot, summary
 from benchmarks.settings import (
     ALIGNED_IN_MODEL,
@@ -38,40 +35,14 @@ from benchmarks.settings import (
     with_dashboard,
 )
 from edge.camera import nominal_depth_to_color
+from edge.errors import EdgeError
 from edge.metadata import read_metadata
 from edge.models import ARCHITECTURES
 from edge.preprocess import FrameSpec, frame_feeds
 from edge.synthetic_frames import synthetic_frames
-from runtime.config import ModelSettings, load_config
-from runtime.inference import OnnxPolicy, session_options
-from runtime.loop import DriveLoop, StopRequest
-from runtime.synthetic_camera import SyntheticCamera
-from runtime.telemetry import Telemetry
+from runtime.config import ModelSettings
+from runtime.inference import session_options
 from runtime.versions import cpu
-from runtime.vesc import Vesc
-
-STAGES = ("wait_ms", "infer_ms", "write_ms", "total_ms")
-WARMUP_STEPS = 5  # left out of each measurement: a session's first calls are slower
-
-
-def pin_workers(options: ort.SessionOptions, cpus: list[int]) -> ort.SessionOptions:
-    """onnxruntime's worker threads one per CPU, from the second on (the thread that calls
-    `run` takes the first share of every node; onnxruntime leaves its affinity alone)."""
-    workers = options.intra_op_num_threads - 1
-    if workers > 0:  # onnxruntime numbers processors from 1; one entry per worker thread
-        pins = [str(cpus[(i + 1) % len(cpus)] + 1) for i in range(workers)]
-        options.add_session_config_entry("session.intra_op_thread_affinities", ";".join(pins))
-    return options
-
-
-def percentiles(values: np.ndarray) -> dict[str, float]:
-    values = np.asarray(values, dtype=np.float64)
-    return {
-        "p50": float(np.percentile(values, 50)),
-        "p90": float(np.percentile(values, 90)),
-        "p99": float(np.percentile(values, 99)),
-        "max": float(values.max()),
-    }
 
 
 def export_models(
@@ -86,182 +57,84 @@ def export_models(
     }
 
 
-class Browser:
-    """What the dashboard page does, from a thread: the state every 200 ms, both previews
-    every 250 ms."""
+class PaperPipeline:
+    """The paper's way on the car, as a driver the loop runs like the exported model: Pillow's
+    Lanczos resize of the camera's frames to the model's input, then one torch eager step of the
+    architecture (seeded weights: latency does not depend on them)."""
 
-    def __init__(self, url: str):
-        self.url, self.requests = url, 0
-        self._halt = threading.Event()
-        self._thread = threading.Thread(target=self._poll, name="browser", daemon=True)
+    throttle = 1.0
+    steering_limits_rad = (-1.0, 1.0)
 
-    def __enter__(self) -> Browser:
-        self._thread.start()
-        return self
+    def __init__(self, architecture: str, frame: FrameSpec):
+        import torch
 
-    def __exit__(self, *exc) -> None:
-        self._halt.set()
-        self._thread.join(timeout=5)
+        from edge.camera import D435I_NOMINAL
+        from edge.models import build_model
 
-    def _poll(self) -> None:
-        since, next_images_s = 0, 0.0
-        while not self._halt.wait(0.2):
-            with urllib.request.urlopen(f"{self.url}state?since={since}", timeout=5) as response:
-                since = json.loads(response.read())["count"]
-            if time.monotonic() >= next_images_s:
-                for kind in ("rgb", "depth"):
-                    urllib.request.urlopen(f"{self.url}{kind}.jpg", timeout=5).read()
-                next_images_s = time.monotonic() + 0.25
-            self.requests += 1
+        torch.manual_seed(0)
+        self.model = build_model(architecture, intrinsics=D435I_NOMINAL).eval()
+        self.frame, self.uses_depth = frame, self.model.config.uses_depth
+        self.name = f"paper-style {architecture}"
+        self.reset()
 
+    def check_source(self, info) -> None:
+        pass
 
-def run_loop(model: Path, steps: int, fps: float | None, setting: Setting = EDGE_RUN) -> dict:
-    """The edge-run loop for `steps` steps. fps None: frames from memory as fast as the loop
-    takes them (throughput); otherwise frames pushed through a librealsense software_device
-    at `fps` (drops, and latency from the moment a frameset was handed to librealsense).
-    Returns a chunk for `loop_record`: telemetry rows, drops, frame→command latencies."""
-    from benchmarks.mock_devices import DrainedPort, SoftwareCamera
-    from runtime.arming import Arming
-    from runtime.control import Control
-    from runtime.dashboard import Dashboard, Preview
-    from runtime.realsense import RealSenseSource
+    def reset(self) -> None:
+        self.state = self.model.initial_state(1)
 
-    settings = {"output.summary_s": 0.0, "model.threads": setting.threads, "camera.timeout_ms": 1000}
-    # Nobody stands beside a benchmark: the loop arms itself, as in the simulator.
-    config = load_config(None, {**settings, "safety.require_arm": False})
-    cores = sorted(os.sched_getaffinity(0))
-    options = session_options(setting.threads, setting.spinning)
-    if setting.ort_defaults:
-        options = ort.SessionOptions()
-    policy = OnnxPolicy(model, options=pin_workers(options, cores) if setting.pinned else options)
-    steps += WARMUP_STEPS
-    telemetry = Telemetry(capacity=max(steps, 256))
-    arming = Arming(require_person=False, warmup_steps=config.safety.arm_frames)
-    preview = Preview() if setting.dashboard else None
-    sent_at: dict[int, float] = {}
-    halt = None
-    if fps is None:
-        source = SyntheticCamera(spec_of(setting), paced=False)
-    else:
-        camera = SoftwareCamera(SPEC, fps=int(fps))
-        source = RealSenseSource(
-            848, 480, int(fps), align_depth_to_color=setting.aligned, device=camera.device
-        )
-    try:
-        with contextlib.ExitStack() as stack:
-            port = stack.enter_context(DrainedPort())
-            stack.enter_context(source)
-            if policy.metadata.frame.aligns_in_graph:  # the camera's map, as edge-run takes it
-                policy.check_source(source.info)
-            vesc = stack.enter_context(Vesc(port.port, config.steering, config.speed))
-            if setting.dashboard:
-                about = {"model": model.name}
-                board = Dashboard("127.0.0.1:0", Control(arming, vesc), telemetry, preview, about, say=str)
-                stack.enter_context(Browser(stack.enter_context(board).url))
-            if fps is not None:
-                halt = camera.stream(sent_at=sent_at)
-            loop = DriveLoop(
-                source, policy, vesc, config, telemetry, stop=StopRequest(), print_fn=lambda *a, **k: None,
-                arming=arming, preview=preview,
-            )  # fmt: skip
-            if setting.pinned:
-                os.sched_setaffinity(0, cores[:1])
-            used = resource.getrusage(resource.RUSAGE_SELF)
-            result = loop.run(max_steps=steps)
-            after = resource.getrusage(resource.RUSAGE_SELF)
-    finally:
-        os.sched_setaffinity(0, cores)
-        if halt is not None:
-            halt.set()
-    rows = telemetry.recent(steps)[WARMUP_STEPS:].copy()
-    frame_to_command = [
-        1e3 * (row["host_s"] - sent_at[row["frame_number"]]) for row in rows if row["frame_number"] in sent_at
-    ]
-    # The CPU the whole process used per step, all its threads (the camera's and librealsense's
-    # the same in every setting): what spinning costs the camera driver and the watchdog.
-    cpu_s = after.ru_utime + after.ru_stime - used.ru_utime - used.ru_stime
-    return {
-        "rows": rows,
-        "drops": int(result.drops),
-        "frame_to_command_ms": frame_to_command,
-        "offered_fps": fps,
-        "cpu_ms_per_step": 1e3 * cpu_s / max(steps, 1),
-    }
+    def step(self, frameset) -> float:
+        import torch
+        from PIL import Image
+
+        size = (self.frame.model_width, self.frame.model_height)
+        with torch.no_grad():
+            small = np.asarray(Image.fromarray(frameset.rgb).resize(size, Image.LANCZOS), dtype=np.float32)
+            channels = [torch.from_numpy(small / 255.0).permute(2, 0, 1)]
+            if self.uses_depth:
+                metres = frameset.depth.astype(np.float32) * self.frame.depth_units_m
+                small_depth = Image.fromarray(metres, mode="F").resize(size, Image.LANCZOS)
+                channels.append(torch.from_numpy(np.asarray(small_depth))[None])
+            steering, self.state = self.model.step(torch.cat(channels)[None], self.state)
+        return float(steering[0])
 
 
-def loop_record(chunks: list[dict]) -> dict:
-    """One record from the chunks of one setting, taken in turns with the other settings."""
-    rows = np.concatenate([chunk["rows"] for chunk in chunks])
-    record = {stage: percentiles(rows[stage]) for stage in STAGES}
-    spans = [chunk["rows"]["host_s"][-1] - chunk["rows"]["host_s"][0] for chunk in chunks]
-    intervals = sum(len(chunk["rows"]) - 1 for chunk in chunks)
-    record["fps"] = float(intervals / sum(spans)) if sum(spans) > 0 else 0.0
-    record["steps"] = int(len(rows))
-    record["drops"] = sum(chunk["drops"] for chunk in chunks)
-    record["cpu_ms_per_step"] = float(np.mean([chunk["cpu_ms_per_step"] for chunk in chunks]))
-    if chunks[0]["offered_fps"] is not None:
-        record["frame_to_command_ms"] = percentiles(sum((c["frame_to_command_ms"] for c in chunks), []))
-        record["offered_fps"] = chunks[0]["offered_fps"]
-    return record
+def paper_baseline(architecture: str, steps: int, frame: FrameSpec = SPEC) -> list[float]:
+    """The paper's way, unthrottled: ms per step of `PaperPipeline` (the first few left out)."""
+    from runtime.frames import Frameset
 
-
-def paper_baseline(architecture: str, steps: int) -> list[float]:
-    """The paper's way on the car: Pillow Lanczos resize, then a torch eager step (ms per step,
-    the first few left out)."""
-    import torch
-    from PIL import Image
-
-    from edge.camera import D435I_NOMINAL
-    from edge.models import build_model
-
-    torch.manual_seed(0)
-    model = build_model(architecture, intrinsics=D435I_NOMINAL).eval()
-    state = model.initial_state(1)
-    frames = list(synthetic_frames(SPEC, 8, seed=4))
-    size = (SPEC.model_width, SPEC.model_height)
+    pipeline = PaperPipeline(architecture, frame)
+    frames = [Frameset.of(rgb, depth, 1, 0.0) for rgb, depth in synthetic_frames(frame, 8, seed=4)]
     times = []
-    with torch.no_grad():
-        for index in range(steps):
-            rgb, depth = frames[index % len(frames)]
-            start = time.perf_counter()
-            small = np.asarray(Image.fromarray(rgb).resize(size, Image.LANCZOS), dtype=np.float32) / 255.0
-            channels = [torch.from_numpy(small).permute(2, 0, 1)]
-            if model.config.uses_depth:
-                metres = Image.fromarray(depth.astype(np.float32) * 0.001, mode="F").resize(
-                    size, Image.LANCZOS
-                )
-                channels.append(torch.from_numpy(np.asarray(metres))[None])
-            steering, state = model.step(torch.cat(channels)[None], state)
-            float(steering[0])
-            times.append((time.perf_counter() - start) * 1e3)
-    return _steady(times)
+    for index in range(steps):
+        start = time.perf_counter()
+        pipeline.step(frames[index % len(frames)])
+        times.append((time.perf_counter() - start) * 1e3)
+    return steady(times)
 
 
-def _steady(times: list[float]) -> list[float]:
-    """The times without the first few calls: a session's first calls are slower."""
-    return times[min(WARMUP_STEPS, len(times) // 10) :]
-
-
-def preprocess_alone(uses_depth: bool, steps: int, setting: Setting = EDGE_RUN) -> list[float]:
+def preprocess_alone(
+    uses_depth: bool, steps: int, setting: Setting = EDGE_RUN, base: FrameSpec = SPEC
+) -> list[float]:
     """The preprocessing graph by itself (raw frames → the network's frames), with edge-run's
     session options: its share of a step, measured rather than inferred (ms per call)."""
     from edge.preprocess_graph import build_preprocess_graph
 
-    spec = spec_of(setting)
+    spec = spec_of(setting, base)
     graph = build_preprocess_graph(spec, uses_depth, planar=True).SerializeToString()
     session = ort.InferenceSession(graph, session_options(setting.threads, setting.spinning))
     calibration = nominal_depth_to_color(spec.model_width, spec.model_height, spec.depth_units_m)
     calibration = calibration if uses_depth and spec.aligns_in_graph else None
     frames = [
         frame_feeds(rgb, depth if uses_depth else None, None, calibration)
-        for rgb, depth in synthetic_frames(SPEC, 8, seed=4)
+        for rgb, depth in synthetic_frames(spec, 8, seed=4)
     ]
     times = []
     for index in range(steps):
         start = time.perf_counter()
         session.run(None, frames[index % len(frames)])
         times.append((time.perf_counter() - start) * 1e3)
-    return _steady(times)
+    return steady(times)
 
 
 def _matmul_session(op: str, a: np.ndarray, b: np.ndarray, options: ort.SessionOptions):
@@ -313,7 +186,7 @@ def constant_job(steps: int, setting: Setting = EDGE_RUN) -> list[float]:
     rng = np.random.default_rng(1)
     a, b = rng.random((128, 1024), np.float32), rng.random((1024, 1024), np.float32)
     session = _matmul_session("MatMul", a, b, session_options(setting.threads, setting.spinning))
-    return _steady([1e3 * _seconds(lambda: session.run(None, {"a": a})) for _ in range(steps)])
+    return steady([1e3 * _seconds(lambda: session.run(None, {"a": a})) for _ in range(steps)])
 
 
 def _seconds(call) -> float:
@@ -361,14 +234,21 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> t
     from benchmarks.macs import count_bytes, count_macs
 
     metadata = read_metadata(path)
-    uses_depth = metadata.uses_depth
+    uses_depth, base = metadata.uses_depth, metadata.frame
+    # What a setting derives (another filter or depth path: that model, untrained; an int8 copy)
+    # goes into the run's own directory, never beside the file measured (a shipped model's).
+    resolution = f"{base.raw_width}x{base.raw_height}"
+    derived = Path(args.out) / "models" / resolution if getattr(args, "out", None) else path.parent
     models, int8_errors = {}, {}
     for setting in settings:
         models[setting.name] = path
-        if spec_of(setting) != metadata.frame:
-            (models[setting.name],) = export_models([architecture], path.parent, 2, spec_of(setting)).values()
+        if spec_of(setting, base) != base:
+            exported = export_models([architecture], derived, 2, spec_of(setting, base))
+            models[setting.name] = exported[architecture]
         if setting.int8:
-            models[setting.name], report = int8_variant(models[setting.name], 16)
+            derived.mkdir(parents=True, exist_ok=True)
+            int8 = derived / f"{models[setting.name].stem}.int8.onnx"
+            models[setting.name], report = int8_variant(models[setting.name], 16, int8)
             int8_errors[setting.name] = report.steering_max_abs_error_rad
     chunks = {setting.name: [] for setting in settings}
     paper, default, constant = [], [], []
@@ -376,7 +256,7 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> t
     # The preprocessing alone, once per filter and session options the settings use (with the
     # first setting that uses them), in the same turns.
     def alone(setting: Setting) -> tuple:
-        return spec_of(setting), setting.threads, setting.spinning
+        return spec_of(setting, base), setting.threads, setting.spinning
 
     first: dict[tuple, Setting] = {}
     for setting in settings:
@@ -386,44 +266,82 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> t
     for _ in range(args.rounds):
         for setting in settings:
             chunks[setting.name].append(run_loop(models[setting.name], steps, None, setting))
-        paper += paper_baseline(architecture, baseline_steps)
+        paper += paper_baseline(architecture, baseline_steps, base)
         default.append(run_loop(path, steps, None, ORT_DEFAULTS))
         for key in preprocess:
-            preprocess[key] += preprocess_alone(uses_depth, steps, first[key])
+            preprocess[key] += preprocess_alone(uses_depth, steps, first[key], base)
         constant += constant_job(steps, settings[0])
+    paced = paced_turns(architecture, models, settings, args)
     records = []
     for setting in settings:
         macs = count_macs(models[setting.name])
         record = {
             "setting": setting.name,
-            "filter": setting.filter,
-            "aligned_by_librealsense": setting.aligned,
+            "filter": spec_of(setting, base).filter,
+            "resolution": resolution,
+            "aligned_by_librealsense": paced[setting.name, 30][0]["aligned"],
             "macs": macs["total"],
             "macs_int8": macs["int8"],
         }
         record["bytes"] = count_bytes(models[setting.name])
         record["memory"] = loop_record(chunks[setting.name])
-        # At the camera's pace, where a spinning thread competes with the camera's own.
-        record["paced_30"] = loop_record([run_loop(models[setting.name], args.paced_frames, 30, setting)])
-        if setting is settings[0] or setting.dashboard:
-            record["paced_60"] = loop_record([run_loop(models[setting.name], args.paced_frames, 60, setting)])
+        for fps in (30, 60):  # at the camera's pace, where a spinning thread competes with the camera's own
+            if (setting.name, fps) in paced:
+                record[f"paced_{fps}"] = loop_record(paced[setting.name, fps])
         if setting.name in int8_errors:
             record["int8_steering_max_abs_error_rad"] = int8_errors[setting.name]
         if first[alone(setting)] is setting:
             record["preprocess"] = {"step_ms": percentiles(preprocess[alone(setting)])}
         records.append(record)
     records[0]["paper"] = {"step_ms": percentiles(paper)}
+    for fps in (30, 60):  # the paper's way through the same loop, camera and alignment
+        records[0]["paper"][f"paced_{fps}"] = loop_record(paced[PAPER, fps])
     records[0]["ort_default"] = {"step_ms": loop_record(default)["total_ms"]}  # e2e, in the same loop
     records[0]["ort_default"]["paced_30"] = loop_record([run_loop(path, args.paced_frames, 30, ORT_DEFAULTS)])
     records[0]["constant_job"] = {"step_ms": percentiles(constant)}
     return records, np.concatenate([chunk["rows"]["total_ms"] for chunk in chunks[settings[0].name]])
 
 
+PAPER = "paper-style pipeline"
+
+
+def paced_turns(architecture: str, models: dict, settings: list[Setting], args) -> dict[tuple, list]:
+    """Frames offered at the camera's rate, 30 fps for every setting and 60 for the first (and
+    those with the dashboard), beside the paper-style pipeline at both (through the same loop,
+    camera and alignment as the first setting), all in turns, `args.rounds` times: chunks by
+    (setting name or PAPER, fps)."""
+    frames = max(1, args.paced_frames // args.rounds)
+    runs = [(setting.name, models[setting.name], setting, 30) for setting in settings]
+    runs += [(s.name, models[s.name], s, 60) for s in settings if s is settings[0] or s.dashboard]
+    frame = read_metadata(models[settings[0].name]).frame
+    runs += [(PAPER, None, settings[0], fps) for fps in (30, 60)]
+    chunks: dict[tuple, list] = {}
+    for _ in range(args.rounds):
+        for name, model, setting, fps in runs:
+            driver = PaperPipeline(architecture, frame) if model is None else model
+            chunks.setdefault((name, fps), []).append(run_loop(driver, frames, fps, setting))
+    return chunks
+
+
+BUNDLED = Path(edge.__file__).parent / "sim" / "models"  # the models the package ships
+
+
+def bundled_models() -> list[Path]:
+    """The bundled models, EARLY-LSTM (the headline's) first."""
+    return sorted(BUNDLED.glob("*.onnx"), key=lambda path: (path.stem != "early-lstm", path.name))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="edge-bench", description=__doc__.splitlines()[0])
     parser.add_argument(
-        "--models", nargs="*", default=list(ARCHITECTURES), help="architectures (default: all 20)"
-    )
+        "files", nargs="*", type=Path, metavar="MODEL.onnx",
+        help="exported models to measure as they are (their resolution, depth path and threads); "
+        "default: the bundled models, then the architectures",
+    )  # fmt: skip
+    parser.add_argument(
+        "--models", nargs="*", default=None,
+        help="architectures, untrained at the paper's 848x480 (default: all 20, after the bundled models)",
+    )  # fmt: skip
     parser.add_argument("--steps", type=int, default=1000, help="loop steps per model (unthrottled)")
     parser.add_argument("--paced-frames", type=int, default=300, help="frames offered at 30 and at 60 fps")
     parser.add_argument("--baseline-steps", type=int, default=100, help="steps for each baseline")
@@ -468,8 +386,10 @@ def main(argv: list[str] | None = None) -> int:
         help="with --tune-fps: the most CPU per frame a setting may use (default half the frame period)",
     )
     args = parser.parse_args(argv)
+    shipped = list(args.files) if args.files or args.models is not None else bundled_models()
+    args.models = args.models if args.models is not None else [] if args.files else list(ARCHITECTURES)
     if args.quick:
-        args.models, args.explore = ["early-lstm"], []
+        shipped, args.models, args.explore = [], ["early-lstm"], []
         args.steps, args.paced_frames, args.baseline_steps, args.rounds = 100, 60, 20, 2
     if args.tune_fps is not None and args.tune is None:
         parser.error("--tune-fps goes with --tune")
@@ -480,6 +400,13 @@ def main(argv: list[str] | None = None) -> int:
     unknown = sorted(set(args.models + args.explore) - set(ARCHITECTURES))
     if unknown:
         parser.error(f"unknown architectures {', '.join(unknown)}; choose from {', '.join(ARCHITECTURES)}")
+    for file in shipped:
+        if not file.is_file():
+            parser.error(f"{file}: no such model file")
+        try:
+            read_metadata(file)
+        except EdgeError as error:
+            parser.error(f"{file}: {error}")
     cores = {int(core) for core in args.cores.split(",")}
     os.sched_setaffinity(0, cores & set(range(os.cpu_count() or 1)) or cores)
     warnings.simplefilter("ignore")
@@ -492,9 +419,7 @@ def main(argv: list[str] | None = None) -> int:
         steps = args.paced_frames if args.tune_fps else args.steps
         tune(model, args.config, max(1, steps // args.rounds), args.rounds, args.tune_fps, args.cpu_budget)
         return 0
-    paths = export_models(
-        sorted(set(args.models + args.explore)), args.out / "models", 2 if args.quick else 32
-    )
+    paths = export_models(sorted(set(args.models)), args.out / "models", 2 if args.quick else 32)
     here = cpu()
     cpu_label = f"{here['model']} ({here['cpu_class']}: {' '.join(here['isa'])})"
     environment = {
@@ -515,16 +440,21 @@ def main(argv: list[str] | None = None) -> int:
         pass
     peaks = machine_peaks()
     records, latencies = [], {}
-    for architecture in tqdm(list(dict.fromkeys(args.models + args.explore)), desc="bench", unit="model"):
+    # The shipped files as they are first, then the architectures at the paper's resolution.
+    targets = [(file.name, read_metadata(file).architecture, file, True) for file in shipped]
+    targets += [(name, name, paths[name], False) for name in args.models]
+    for name, architecture, path, as_shipped in tqdm(targets, desc="bench", unit="model"):
         first = SETTINGS[args.setting]
         settings = [first] + ([with_dashboard(first)] if args.dashboard else [])
-        if read_metadata(paths[architecture]).uses_depth and first.align_at != "model":
-            settings.append(ALIGNED_IN_MODEL)  # the car's RGB-D path, aligned in the graph
+        metadata = read_metadata(path)
+        if metadata.uses_depth and spec_of(first, metadata.frame).depth_align_at != "model":
+            settings.append(ALIGNED_IN_MODEL)  # the RGB-D path aligned in the graph, beside rs.align
         if architecture in args.explore:
             settings += [setting for setting in SETTINGS.values() if setting not in settings]
-        measured, latencies[architecture] = bench_model(architecture, paths[architecture], settings, args)
+        measured, latencies[name] = bench_model(architecture, path, settings, args)
         measured[0].update(peaks=peaks, roofline=roofline(measured[0], peaks))
-        records += [{"model": architecture, **record, **environment} for record in measured]
+        extra = {"architecture": architecture, "shipped": str(path) if as_shipped else ""}
+        records += [{"model": name, **extra, **record, **environment} for record in measured]
     (args.out / "results.json").write_text(json.dumps(records, indent=2))
     table = markdown(records, cpu_label)
     (args.out / "results.md").write_text(table)

@@ -4,11 +4,14 @@ With `--ort-defaults`: each model of one run against the same loop on onnxruntim
 session options (e2e p50 and p99 of both, measured in turns), for results files made since
 that baseline is the same loop (2026-12-17).
 
-One row per results file (one edge-bench run): the CPU and its class, the setting and filter
-every model was measured in first, EARLY-LSTM's e2e p50 / p99 and its ratio to the paper-style
-pipeline of the same run, and the range of e2e p50 and p99 over every model of the run. README
-shows it (generated), so the figures quoted are the range across the CPU classes measured, not
-one machine's best run.
+One row per results file (one edge-bench run): the CPU and its class, then what the car waits
+for with the bundled EARLY-LSTM as shipped (its 424×240 frames, depth aligned by librealsense's
+rs.align as its metadata asks): frame → command bytes at the camera's 30 fps, p50 / p99 and the
+CPU it takes per frame, the same at 60 fps, the paper-style pipeline through the same loop,
+camera and alignment at 30 fps (and how many times slower), and its unthrottled e2e; then the
+architectures at the paper's 848×480 (frame → command at 30 fps, rs.align where their metadata
+asks). A run made before these were measured shows "—" there. README shows it (generated), so
+the figures quoted are the range across the CPU classes measured, not one machine's best run.
 """
 
 from __future__ import annotations
@@ -23,32 +26,41 @@ def _firsts(records: list[dict]) -> list[dict]:
     return [r for r in records if "paper" in r]  # each model's first setting carries the baselines
 
 
+def _pair(record: dict, key: str) -> str:
+    return f"{record[key]['p50']:.2f} / {record[key]['p99']:.2f}"
+
+
 def row(path: Path) -> str:
     firsts = _firsts(json.loads(path.read_text()))
     if not firsts:
         raise ValueError(f"{path}: no edge-bench record with the paper-style baseline")
     first = firsts[0]
-    cpu_class = first.get("cpu_class", "?")
-    early = next((r for r in firsts if r["model"] == "early-lstm"), None)
-    if early is None:
-        headline = "—"
-    else:
-        loop, paper = early["memory"]["total_ms"], early["paper"]["step_ms"]["p50"]
-        headline = f"{loop['p50']:.2f} / {loop['p99']:.2f} ({paper / loop['p50']:.1f}×)"
-    p50s = [r["memory"]["total_ms"]["p50"] for r in firsts]
-    p99s = [r["memory"]["total_ms"]["p99"] for r in firsts]
-    setting = first["setting"] + ("" if "filter" not in first else f", {first['filter']} filter")
-    return (
-        f"| {cpu_class} | {first['cpu']} | {setting} | {headline} | {min(p50s):.2f}–{max(p50s):.2f} "
-        f"| {min(p99s):.2f}–{max(p99s):.2f} | {len(firsts)} | [{path.name}]({path.as_posix()}) |"
-    )
+    shipped = next((r for r in firsts if r.get("shipped") and r.get("architecture") == "early-lstm"), None)
+    cells = ["—"] * 5
+    if shipped is not None and "paced_30" in shipped.get("paper", {}):
+        ours, theirs = shipped["paced_30"], shipped["paper"]["paced_30"]
+        cells = [
+            f"{_pair(ours, 'frame_to_command_ms')}, {ours['cpu_ms_per_step']:.1f}",
+            _pair(shipped["paced_60"], "frame_to_command_ms"),
+            f"{theirs['frame_to_command_ms']['p50']:.2f} "
+            f"({theirs['frame_to_command_ms']['p50'] / ours['frame_to_command_ms']['p50']:.1f}×)",
+            _pair(shipped["memory"], "total_ms"),
+            f"{ours['drops']} / {shipped['paced_60']['drops']}",
+        ]
+    # Runs before the paced figures went through each model's own depth path say "—" here too.
+    wide = [r for r in firsts if "architecture" in r and not r["shipped"] and "paced_30" in r]
+    p50s = [r["paced_30"]["frame_to_command_ms"]["p50"] for r in wide]
+    cells.append(f"{min(p50s):.2f}–{max(p50s):.2f} ({len(wide)})" if wide else "—")
+    where = f"| {first.get('cpu_class', '?')} | {first['cpu']} | "
+    return where + " | ".join(cells) + f" | [{path.name}]({path.as_posix()}) |"
 
 
 def table(paths: list[Path]) -> str:
     lines = [
-        "| CPU class | CPU | setting | EARLY-LSTM e2e p50 / p99 ms (× paper-style) | e2e p50, all models "
-        "| e2e p99, all models | models | results |",
-        "|---|---|---|---:|---:|---:|---:|---|",
+        "| CPU class | CPU | bundled EARLY-LSTM: frame→command @30 fps p50 / p99 ms, CPU ms a frame "
+        "| @60 fps p50 / p99 | paper-style @30 p50 (× slower) | unthrottled e2e p50 / p99 | drops @30 / @60 "
+        "| 848×480 architectures @30 p50 (models) | results |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---|",
     ]
     return "\n".join(lines + [row(path) for path in paths]) + "\n"
 

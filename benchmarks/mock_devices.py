@@ -14,6 +14,7 @@ import pyrealsense2 as rs
 
 from edge.preprocess import FrameSpec
 from edge.synthetic_frames import synthetic_frames
+from runtime.frames import host_now_ms
 
 # The D435i's color camera sits about 15 mm beside the depth origin (the left imager).
 COLOR_BASELINE_M = 0.015
@@ -24,8 +25,8 @@ class SoftwareCamera:
     color camera COLOR_BASELINE_M to the side, so that aligning depth to color has work to do
     (`rotation`, row-major [3, 3]: the color camera also turned by it; default none)."""
 
-    def __init__(self, spec: FrameSpec, fps: int = 30, rotation=None):
-        self.spec, self.fps = spec, fps
+    def __init__(self, spec: FrameSpec, fps: int = 30, rotation=None, late_ms: float = 0.0):
+        self.spec, self.fps, self.late_ms = spec, fps, late_ms
         self.device = rs.software_device()
         self.device.register_info(rs.camera_info.name, "software D435i")
         width, height = spec.raw_width, spec.raw_height
@@ -62,15 +63,20 @@ class SoftwareCamera:
         self.device.create_matcher(rs.matchers.default)
         self.frames = list(synthetic_frames(spec, 8, seed=11))
         self.sent = 0
+        self._first_ms: float | None = None
 
     def send(self, index: int) -> None:
-        """One frameset: frame number index + 1, timestamp on a 1/fps clock."""
+        """One frameset: frame number index + 1, stamped on a 1/fps clock in the host's time (as
+        a D4xx's global time is) that starts at the first send, `late_ms` early: a camera whose
+        frames reach the host late."""
         rgb, depth = self.frames[index % len(self.frames)]
-        timestamp_ms = index * 1000.0 / self.fps
+        if self._first_ms is None:
+            self._first_ms = host_now_ms() - index * 1000.0 / self.fps
+        timestamp_ms = self._first_ms + index * 1000.0 / self.fps - self.late_ms
         for stream, pixels, bpp in ((rs.stream.depth, depth, 2), (rs.stream.color, rgb, 3)):
             frame = rs.software_video_frame()
             frame.pixels, frame.stride, frame.bpp = pixels, self.spec.raw_width * bpp, bpp
-            frame.timestamp, frame.domain = timestamp_ms, rs.timestamp_domain.hardware_clock
+            frame.timestamp, frame.domain = timestamp_ms, rs.timestamp_domain.system_time
             frame.frame_number = index + 1
             frame.profile = self.profiles[stream].as_video_stream_profile()
             self.sensors[stream].on_video_frame(frame)

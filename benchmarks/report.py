@@ -52,6 +52,7 @@ def markdown(records: list[dict], cpu: str) -> str:
         paced = r.get("paced_30", {}).get("frame_to_command_ms")
         cells.append(f"{paced['p50']:.2f} / {paced['p99']:.2f}" if paced else "")
         lines.append("| " + " | ".join(cells) + " |")
+    lines += levers(records)
     lines += dashboard_cost(records)
     lines += filter_cost(records)
     lines += alignment_cost(records)
@@ -101,6 +102,35 @@ def tail(times: dict[str, float]) -> float:
 def _span(values) -> str:
     low, high = min(values := list(values)), max(values)
     return f"{low:.2f}" if f"{low:.2f}" == f"{high:.2f}" else f"{low:.2f}–{high:.2f}"
+
+
+def levers(records: list[dict]) -> list[str]:
+    """Each explored model's settings side by side at the camera's 30 fps (measured in turns):
+    frame → command and the CPU per frame, against the model's first setting."""
+    lines = []
+    for model in dict.fromkeys(r["model"] for r in records):
+        mine = [r for r in records if r["model"] == model and "paced_30" in r]
+        if len(mine) < 3:
+            continue
+        first = mine[0]["paced_30"]
+        lines += [
+            "",
+            f"{model}: the levers at 30 fps, side by side in one run (frame→cmd against the first setting's "
+            f"{first['frame_to_command_ms']['p50']:.2f} ms p50).",
+            "",
+            "| setting | frame→cmd p50 / p99 | Δ p50 | CPU ms a frame | Δ CPU | drops |",
+            "|---|---:|---:|---:|---:|---:|",
+        ]
+        for r in mine:
+            paced = r["paced_30"]
+            latency = paced["frame_to_command_ms"]
+            faster = latency["p50"] - first["frame_to_command_ms"]["p50"]
+            cpu = paced["cpu_ms_per_step"]
+            lines.append(
+                f"| {r['setting']} | {latency['p50']:.2f} / {latency['p99']:.2f} | {faster:+.2f} "
+                f"| {cpu:.1f} | {cpu - first['cpu_ms_per_step']:+.1f} | {paced['drops']} |"
+            )
+    return lines
 
 
 def dashboard_cost(records: list[dict]) -> list[str]:
@@ -180,9 +210,16 @@ def summary(records: list[dict]) -> str:
         ]
     aligned = {r["model"]: r for r in records if r["setting"] == ALIGNED_IN_MODEL.name}
     lines += [
-        "| model | preprocess p50 | e2e p50 | e2e p99 | unthrottled fps | paper-style p50 | × paper "
-        "| drops @30 / @60 | depth aligned in the graph: e2e p50 / p99 |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "Frame → command: from the frameset handed to librealsense to the command bytes written, frames "
+        "offered at the camera's rate, through each model's own depth path (`rs.align` where its metadata "
+        "says the camera aligns depth); CPU: the whole process's, per frame. e2e: unthrottled, frameset "
+        "ready → bytes written. The paper-style pipeline runs in the same loop, camera and alignment.",
+        "",
+        "| model | frames | depth aligned by | frame→cmd @30 p50 / p99 | CPU ms a frame @30 | frame→cmd @60 "
+        "p50 / p99 | paper-style frame→cmd @30 p50 (×) | preprocess p50 | e2e p50 | e2e p99 "
+        "| unthrottled fps | paper-style step p50 | × paper | drops @30 / @60 "
+        "| depth aligned in the graph: e2e p50 / p99 |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in firsts:
         loop, paper = r["memory"]["total_ms"], r["paper"]["step_ms"]["p50"]
@@ -194,8 +231,24 @@ def summary(records: list[dict]) -> str:
             if other is not None and other is not r
             else "–"
         )
+        ours, theirs = (
+            r["paced_30"]["frame_to_command_ms"],
+            r["paper"].get("paced_30", {}).get("frame_to_command_ms"),
+        )
+        versus = f"{theirs['p50']:.2f} ({theirs['p50'] / ours['p50']:.1f}×)" if theirs else "–"
+        by = (
+            "librealsense"
+            if r.get("aligned_by_librealsense")
+            else "the graph"
+            if r["setting"] == ALIGNED_IN_MODEL.name
+            else "–"
+        )
+        sixty = r["paced_60"]["frame_to_command_ms"]
         lines.append(
-            f"| {r['model'].upper()} | {preprocess:.2f} | {loop['p50']:.2f} | {loop['p99']:.2f} "
+            f"| {r['model'].upper()} | {r.get('resolution', '848x480')} | {by} "
+            f"| {ours['p50']:.2f} / {ours['p99']:.2f} "
+            f"| {r['paced_30']['cpu_ms_per_step']:.1f} | {sixty['p50']:.2f} / {sixty['p99']:.2f} | {versus} "
+            f"| {preprocess:.2f} | {loop['p50']:.2f} | {loop['p99']:.2f} "
             f"| {r['memory']['fps']:.0f} | {paper:.1f} | {paper / loop['p50']:.1f} | {drops} "
             f"| {with_alignment} |"
         )

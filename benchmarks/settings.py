@@ -27,10 +27,14 @@ class Setting:
     int8: bool = False
     dashboard: bool = False
     pinned: bool = False  # onnxruntime's worker on the second core, the loop thread on the first
-    aligned: bool = False  # librealsense aligns depth to color in the paced runs, as on the car
-    filter: str = SPEC.filter  # the model's antialiasing filter (edge.preprocess.FILTERS)
-    align_at: str = SPEC.depth_align_at  # "model": the model's graph aligns depth (ALIGN_AT)
+    # librealsense aligns depth to color in the paced runs: None as edge-run decides for the model
+    # (its metadata), True or False whatever it says (what alignment costs)
+    aligned: bool | None = None
+    filter: str | None = None  # another antialiasing filter (edge.preprocess.FILTERS); None: the model's
+    align_at: str | None = None  # "model": the model's graph aligns depth (ALIGN_AT); None: the model's
     ort_defaults: bool = False  # onnxruntime's own session options (threads, spinning) instead
+    cpu_latency_us: int | None = None  # a PM QoS request held while it runs (cores kept out of deep idle)
+    fifo_priority: int | None = None  # the loop's thread under SCHED_FIFO at this priority
 
 
 # The baseline every model's first setting is set against: the same loop on onnxruntime's
@@ -47,6 +51,7 @@ ALIGNED_IN_MODEL = Setting(
 )
 
 
+_TWO = setting_name(ModelSettings.threads, False)
 EXPLORE = [
     Setting(setting_name(threads, spinning), threads, spinning)
     for threads in (1, 2)
@@ -55,7 +60,9 @@ EXPLORE = [
 ] + [
     Setting(f"int8, {setting_name(ModelSettings.threads, False)}", int8=True),
     Setting(f"{setting_name(ModelSettings.threads, False)}, pinned", pinned=True),
-    Setting(f"{setting_name(ModelSettings.threads, False)}, depth aligned to color", aligned=True),
+    Setting(f"{_TWO}, depth not aligned (what rs.align costs)", aligned=False),
+    Setting(f"{_TWO}, cores held awake (PM QoS 0 µs)", cpu_latency_us=0),
+    Setting(f"{_TWO}, loop thread under SCHED_FIFO", fifo_priority=10),
     ALIGNED_IN_MODEL,
     Setting(f"{setting_name(ModelSettings.threads, False)}, lanczos filter", filter="lanczos"),
     Setting(f"{setting_name(1, False)}, int8", 1, int8=True),
@@ -65,9 +72,12 @@ EXPLORE = [
 SETTINGS = {setting.name: setting for setting in [EDGE_RUN, *EXPLORE]}
 
 
-def spec_of(setting: Setting) -> FrameSpec:
-    """The frames of the model a setting runs."""
-    return dataclasses.replace(SPEC, filter=setting.filter, depth_align_at=setting.align_at)
+def spec_of(setting: Setting, base: FrameSpec = SPEC) -> FrameSpec:
+    """The frames of the model a setting runs: `base` (the paper's 848×480, or a shipped file's
+    own), with the setting's filter and depth path where it names them."""
+    return dataclasses.replace(
+        base, filter=setting.filter or base.filter, depth_align_at=setting.align_at or base.depth_align_at
+    )
 
 
 DASHBOARD = " + dashboard, a browser polling"

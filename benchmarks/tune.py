@@ -24,7 +24,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from benchmarks.bench import loop_record, run_loop
+from benchmarks.measure import loop_record, run_loop
 from benchmarks.settings import Setting, setting_name
 from runtime.versions import cpu
 

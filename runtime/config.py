@@ -29,6 +29,9 @@ class CameraSettings:
     fps: int = 30
     serial: str = ""  # RealSense serial number; empty = the first camera found
     timeout_ms: int = 100  # no fresh frameset for this long = a stall: stop the car
+    # A frame older than this (from its own timestamp: exposure, or arrival) is not acted on; only
+    # such frames for timeout_ms is a stall. A D435's color frame is ~60-70 ms old when it arrives.
+    max_frame_age_ms: int = 100
 
 
 @dataclass
@@ -187,6 +190,7 @@ class RunConfig:
         _choice("camera.fps", camera.fps, (6, 15, 30, 60, 90))
         frame_ms = 1000.0 / camera.fps
         _range("camera.timeout_ms", camera.timeout_ms, max(10, frame_ms), 5000)
+        _range("camera.max_frame_age_ms", camera.max_frame_age_ms, 20, 2000)
         if camera.source == "bag" and not camera.bag:
             raise ConfigError("camera.bag: give the recording to replay when camera.source = 'bag'")
         _range("model.threads", self.model.threads, 1, 16)

@@ -49,6 +49,7 @@ import numpy as np
 
 from runtime.config import parse_address
 from runtime.errors import ConfigError
+from runtime.telemetry import frame_to_command
 
 PAGE = Path(__file__).with_name("dashboard.html")
 MAX_CONNECTIONS = 128  # open at once (a new one then takes the place of a flooder's oldest)
@@ -92,7 +93,7 @@ class SeriesCache:
     server lets it, for the cost of a join."""
 
     COLUMNS = (("t", "host_s", 3), ("steering", "steering_rad", 4), ("duty", "duty", 4),
-               ("e2e_ms", "total_ms", 3), ("drops", "drops", 0))  # fmt: skip
+               ("e2e_ms", "total_ms", 3), ("frame_ms", "frame_age_ms", 1), ("drops", "drops", 0))  # fmt: skip
 
     def __init__(self, telemetry):
         self.telemetry = telemetry
@@ -242,9 +243,13 @@ class Dashboard:
         return b'{"series": ' + series + b", " + rest[1:].encode()
 
     def state(self, count: int) -> dict:
-        """The arming state and the VESC's report (the rows are `state_json`'s)."""
+        """The arming state, the VESC's report and the last second's frame→command p50 and p99
+        (the rows are `state_json`'s)."""
+        recent = self.telemetry.recent(min(count, 256))  # more than a second at 90 fps
+        last_second = recent[recent["host_s"] >= recent["host_s"][-1] - 1.0] if len(recent) else recent
+        latency = frame_to_command(last_second) if len(last_second) else None
         return {"count": count, "vesc": vesc_report(self.control.vesc), "about": self.about,
-                "stop_ms": self.stop_ms, **self.control.status()}  # fmt: skip
+                "stop_ms": self.stop_ms, "frame_to_command_ms": latency, **self.control.status()}  # fmt: skip
 
     def image(self, kind: str) -> bytes | None:
         """The newest preview as JPEG, made at most every PREVIEW_EVERY_S (here, not in the loop)."""

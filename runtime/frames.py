@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+import time
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -15,20 +17,36 @@ class Frameset:
     """Color and depth taken together, with the device's frame number and timestamp.
 
     rgb: uint8 [H, W, 3]; depth: uint16 [H, W] in the camera's units (0 = no data) or None.
-    The arrays are read-only: a frameset never changes after it was made.
+    `host_time_ms`: when the color frame was taken on the host's clock (`host_now_ms`): its
+    exposure where the camera's clock is mapped to the host's (librealsense's global time), else
+    when it arrived; NaN where not known (a recording). The arrays are read-only: a frameset
+    never changes after it was made.
     """
 
     rgb: np.ndarray
     depth: np.ndarray | None
     frame_number: int
     timestamp_ms: float
+    host_time_ms: float = math.nan
 
     @staticmethod
-    def of(rgb: np.ndarray, depth: np.ndarray | None, frame_number: int, timestamp_ms: float) -> Frameset:
+    def of(
+        rgb: np.ndarray,
+        depth: np.ndarray | None,
+        frame_number: int,
+        timestamp_ms: float,
+        host_time_ms: float = math.nan,
+    ) -> Frameset:
         rgb.flags.writeable = False
         if depth is not None:
             depth.flags.writeable = False
-        return Frameset(rgb, depth, int(frame_number), float(timestamp_ms))
+        return Frameset(rgb, depth, int(frame_number), float(timestamp_ms), float(host_time_ms))
+
+
+def host_now_ms() -> float:
+    """The host's clock as librealsense's global and system time domains give it (ms since the
+    epoch): frame ages are this minus a frameset's `host_time_ms`."""
+    return time.time() * 1e3
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,7 @@ can): once the guard has stopped the car, edge-run does not drive again until a 
 A second word says whether the last heartbeat the guard read was "driving": edge-run writes no
 driving command until the guard has acknowledged so (`heard_driving`), so there is never a
 moving car that the guard does not watch. A third says when the guard last looked (it looks at
-least every stale_ms / 4): a guard that is gone or frozen (SIGSTOP) lets no driving command out,
+least every 0.1 s): a guard that is gone or frozen (SIGSTOP) lets no driving command out,
 and one silent for SILENT_S is a lost safety layer (`responsive`).
 
 This file is also the guard's program: it runs as `python -I guard.py …` and imports nothing
@@ -54,6 +54,7 @@ class Guard:
         self.process: subprocess.Popen | None = None
         self._pipe: int | None = None
         self._shared: mmap.mmap | None = None
+        self._old_since: float | None = None  # when its stamp was first found old
 
     def __enter__(self) -> Guard:
         shared_fd = os.memfd_create("edge-run-guard")
@@ -128,8 +129,17 @@ class Guard:
 
     @property
     def responsive(self) -> bool:
-        """Alive, and it looked within SILENT_S (not stopped, not frozen)."""
-        return self.alive and time.monotonic() - struct.unpack_from("<d", self._shared, 12)[0] <= SILENT_S
+        """Alive, and it looked within SILENT_S (not stopped, not frozen). A stamp found old is
+        given SILENT_S / 2 more: after a pause of the whole machine (a VM's host busy elsewhere)
+        edge-run may look before the guard has run again."""
+        now = time.monotonic()
+        if not self.alive:
+            return False
+        if now - struct.unpack_from("<d", self._shared, 12)[0] <= SILENT_S:
+            self._old_since = None
+            return True
+        self._old_since = self._old_since or now
+        return now - self._old_since < SILENT_S / 2
 
 
 def _send_stop(fd: int, stop: bytes, within_s: float = 0.5) -> bool:
@@ -167,8 +177,8 @@ def _guard(serial_fd: int, pipe: int, shared: mmap.mmap, stale_s: float, stop: b
     struct.pack_into("<d", shared, 12, time.monotonic())
     struct.pack_into("<I", shared, 4, 1)  # ready
     last_beat_s, driving, stopped_at_s = time.monotonic(), False, None
-    while True:
-        readable, _, _ = select.select([pipe], [], [], stale_s / 4)
+    while True:  # it looks at least every 0.1 s (SILENT_S / 5), whatever stale_s is (5 s in the simulator)
+        readable, _, _ = select.select([pipe], [], [], min(stale_s / 4, SILENT_S / 5))
         now = time.monotonic()
         struct.pack_into("<d", shared, 12, now)  # still looking
         if readable:

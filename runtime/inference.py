@@ -69,6 +69,7 @@ class OnnxPolicy:
             spec.input: buffer for spec, buffer in zip(meta.state, self._state, strict=True)
         }
         self.uses_depth = meta.uses_depth
+        self.frame = meta.frame  # what the source must deliver
         # Files exported before the integer preprocessing take depth once.
         self._depth_bytes = any(spec.name == "depth_bytes" for spec in meta.inputs)
         self.name = meta.architecture

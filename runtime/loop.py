@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from runtime.arming import Arming
 from runtime.config import RunConfig
 from runtime.errors import RecordingFailed, SafetyFault, SourceEnded, SourceStalled, UnsafeOutput
-from runtime.frames import Frameset, FrameSource
+from runtime.frames import Frameset, FrameSource, host_now_ms
 from runtime.gamepad import PadState
 from runtime.telemetry import Telemetry, summary_line
 from runtime.vesc import Command, Vesc
@@ -32,6 +32,7 @@ class LoopResult:
     steps: int = 0
     stalls: int = 0
     drops: int = 0
+    late: int = 0  # frames older than camera.max_frame_age_ms: not acted on
     reason: str = "max_steps"  # "max_steps", "signal SIGTERM", "end of recording", ...
 
 
@@ -48,6 +49,35 @@ class StopRequest:
 
     def is_set(self) -> bool:
         return self.event.is_set()
+
+
+class YoungFrames:
+    """The loop's frame source, for frames young enough to act on: `read(started_s)` returns
+    the next frameset not older than camera.max_frame_age_ms by its own timestamp (a USB link
+    that backs up, a driver that stalls); older ones are counted (`result.late`), said once a
+    second and not acted on, and only such frames for camera.timeout_ms is a stall
+    (SourceStalled). Sources that cannot tell a frame's age (recordings, the simulator in
+    lockstep) pass as they are."""
+
+    def __init__(self, source: FrameSource, camera, result: LoopResult, say, clock):
+        self.source, self.camera, self.result, self.say, self.clock = source, camera, result, say, clock
+        self._next_said_s = 0.0
+
+    def read(self, started_s: float) -> Frameset:
+        camera = self.camera
+        while True:
+            left_s = camera.timeout_ms / 1000.0 - (self.clock() - started_s)
+            frameset = self.source.read(max(left_s, 0.001))
+            age_ms = host_now_ms() - frameset.host_time_ms  # NaN where the source cannot tell
+            if not age_ms > camera.max_frame_age_ms or not self.source.info.realtime:
+                return frameset
+            self.result.late += 1
+            if self.clock() >= self._next_said_s:
+                self.say(f"edge-run: a frame {age_ms:.0f} ms old, past camera.max_frame_age_ms = "
+                         f"{camera.max_frame_age_ms}: not acted on ({self.result.late} so far)")  # fmt: skip
+                self._next_said_s = self.clock() + 1.0
+            if self.clock() - started_s >= camera.timeout_ms / 1000.0:
+                raise SourceStalled(f"only frames older than camera.max_frame_age_ms ({age_ms:.0f} ms)")
 
 
 class DriveLoop:
@@ -99,6 +129,7 @@ class DriveLoop:
         self._armed = False
         self._pad_problem = ""
         self._summary_from, self._next_summary_s = 0, self.clock() + self.config.output.summary_s
+        self.young = YoungFrames(self.source, self.config.camera, self.result, self.print, self.clock)
         watchdog = Watchdog(self.vesc, self.stale_ms, on_failure=self.stop.set)
         with watchdog as self._watchdog:
             try:
@@ -121,7 +152,7 @@ class DriveLoop:
         if self.notifier is not None:
             self.notifier.alive()
         try:
-            frameset = self.source.read(self.config.camera.timeout_ms / 1000.0)
+            frameset = self.young.read(started_s)
         except SourceStalled as stall:
             self._on_stall(started_s, str(stall))
             return True
@@ -137,8 +168,8 @@ class DriveLoop:
         steering = self._steer(frameset, ready_s, pad)
         inferred_s = clock()
         command = self._command(steering, pad)
-        written_s = clock()
-        self._log(frameset, command, steering, drops, (started_s, ready_s, inferred_s, written_s))
+        written_s, age_ms = clock(), host_now_ms() - frameset.host_time_ms
+        self._log(frameset, command, steering, drops, (started_s, ready_s, inferred_s, written_s, age_ms))
         self.result.steps += 1
         if self.config.output.summary_s and written_s >= self._next_summary_s:
             self._summarize(written_s)
@@ -256,8 +287,9 @@ def fill_row(
     stops: int, values,
 ) -> None:  # fmt: skip
     """One step's telemetry row: the frame, the step's times (`times`: started, frame ready,
-    inferred, written), what was sent, and what the VESC last said (`values`, or None)."""
-    started_s, ready_s, inferred_s, written_s = times
+    inferred, written, and the frame's age when written), what was sent, and what the VESC last
+    said (`values`, or None)."""
+    started_s, ready_s, inferred_s, written_s, age_ms = times
     row["frame_number"] = frameset.frame_number
     row["timestamp_ms"] = frameset.timestamp_ms
     row["host_s"] = written_s
@@ -265,6 +297,7 @@ def fill_row(
     row["infer_ms"] = (inferred_s - ready_s) * 1e3
     row["write_ms"] = (written_s - inferred_s) * 1e3
     row["total_ms"] = (written_s - ready_s) * 1e3
+    row["frame_age_ms"] = age_ms
     row["steering_rad"] = steering
     row["servo"] = command.servo if command else math.nan
     row["duty"] = command.duty if command else 0.0

@@ -7,6 +7,7 @@ D435i or a `software_device` (how the tests drive it without a camera).
 
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 
@@ -41,7 +42,23 @@ def _intrinsics(profile) -> Intrinsics:
     return Intrinsics(intr.width, intr.height, intr.fx, intr.fy, intr.ppx, intr.ppy)
 
 
-def _to_frameset(frames, align) -> Frameset | None:
+# Timestamps on the host's clock (ms since the epoch): the D4xx's default global time maps the
+# sensor's own clock (its exposure) onto it; the system time domain is the host's clock too.
+HOST_DOMAINS = (rs.timestamp_domain.global_time, rs.timestamp_domain.system_time)
+
+
+def host_time_ms(frame) -> float:
+    """When `frame` was taken on the host's clock (`runtime.frames.host_now_ms`): its own
+    timestamp where the domain is the host's, else its arrival (librealsense's time of
+    arrival metadata), else NaN."""
+    if frame.get_frame_timestamp_domain() in HOST_DOMAINS:
+        return frame.get_timestamp()
+    if frame.supports_frame_metadata(rs.frame_metadata_value.time_of_arrival):
+        return float(frame.get_frame_metadata(rs.frame_metadata_value.time_of_arrival))
+    return math.nan
+
+
+def _to_frameset(frames, align, realtime: bool = True) -> Frameset | None:
     """A complete frameset as numpy copies (librealsense recycles its buffers), or None."""
     frames = frames.as_frameset()
     if align is not None:
@@ -54,6 +71,7 @@ def _to_frameset(frames, align) -> Frameset | None:
         np.array(depth.get_data(), dtype=np.uint16, copy=True),
         color.get_frame_number(),
         color.get_timestamp(),
+        host_time_ms(color) if realtime else math.nan,
     )
 
 
@@ -253,7 +271,7 @@ class RecordingSource:
             ok, frames = self._pipeline.try_wait_for_frames(max(int(timeout_s * 1000), 1000))
             if not ok:
                 raise SourceEnded("end of recording")
-            frameset = _to_frameset(frames, self._align)
+            frameset = _to_frameset(frames, self._align, realtime=False)
             if frameset is not None:
                 return frameset
 

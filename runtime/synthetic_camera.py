@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -10,7 +11,7 @@ import numpy as np
 from edge.camera import D435I_COLOR_BESIDE_DEPTH_M, D435I_DEPTH_NOMINAL, D435I_NOMINAL
 from edge.preprocess import FrameSpec
 from edge.synthetic_frames import synthetic_frames
-from runtime.frames import Frameset, SourceInfo
+from runtime.frames import Frameset, SourceInfo, host_now_ms
 
 _DISTINCT_FRAMES = 16  # made once at start, then cycled: no generation cost per frame
 
@@ -58,7 +59,8 @@ class SyntheticCamera:
                 time.sleep(delay)
         rgb, depth = self._frames[self._count % _DISTINCT_FRAMES]
         self._count += 1
-        return Frameset(rgb, depth, self._count, 1000.0 * (self._count - 1) / self.fps)
+        taken = host_now_ms() if self.paced else math.nan  # its "exposure": now
+        return Frameset(rgb, depth, self._count, 1000.0 * (self._count - 1) / self.fps, taken)
 
     def reopen(self) -> bool:
         return True

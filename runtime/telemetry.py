@@ -19,6 +19,7 @@ ROW = np.dtype(
         ("infer_ms", "<f4"),  # preprocessing + inference (one onnxruntime call)
         ("write_ms", "<f4"),  # serial write
         ("total_ms", "<f4"),  # frameset available → command bytes written
+        ("frame_age_ms", "<f4"),  # the frame taken (its own timestamp) → command bytes written; NaN unknown
         ("steering_rad", "<f4"),
         ("servo", "<f4"),
         ("duty", "<f4"),
@@ -108,6 +109,16 @@ def read_telemetry(path: str | Path) -> np.ndarray:
     return np.fromfile(path, dtype=dtype)
 
 
+def frame_to_command(rows: np.ndarray) -> tuple[float, float] | None:
+    """p50 and p99 of how old the frames were when their commands went out (ms), or None where
+    no row knows (a recording, the simulator)."""
+    ages = rows["frame_age_ms"]
+    ages = ages[np.isfinite(ages)]
+    if not len(ages):
+        return None
+    return float(np.percentile(ages, 50)), float(np.percentile(ages, 99))
+
+
 def summary_line(rows: np.ndarray, seconds: float, stalls: int, state: str = "") -> str:
     """fps, latency percentiles, drops, battery, state: one line for stdout or the journal.
     `state` is the arming status (default: ARMED or disarmed from the last row)."""
@@ -118,9 +129,11 @@ def summary_line(rows: np.ndarray, seconds: float, stalls: int, state: str = "")
     state = state or ("ARMED" if rows["armed"][-1] else "disarmed")
     voltage = rows["vesc_voltage_v"][-1]
     battery = f" | {voltage:.1f} V" if np.isfinite(voltage) else ""
+    age = frame_to_command(rows)
+    frame = f" | frame→cmd p50 {age[0]:5.1f} p99 {age[1]:5.1f} ms" if age else ""
     return (
         f"{len(rows) / seconds:5.1f} fps | e2e p50 {np.percentile(total, 50):5.2f} "
-        f"p99 {np.percentile(total, 99):5.2f} ms | infer p50 {np.percentile(infer, 50):5.2f} ms | "
+        f"p99 {np.percentile(total, 99):5.2f} ms{frame} | infer p50 {np.percentile(infer, 50):5.2f} ms | "
         f"drops {int(rows['drops'].sum())} | stalls {stalls} | steer {rows['steering_rad'][-1]:+.3f} rad "
         f"| duty {rows['duty'][-1]:.3f}{battery} | {state}"
     )

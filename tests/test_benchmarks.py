@@ -11,10 +11,13 @@ import onnx
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
+from benchmarks.bench import BUNDLED
 from benchmarks.bench import main as bench_main
 from benchmarks.macs import count_macs
 from export.onnx_export import export_untrained
 from runtime.versions import cpu
+
+BUNDLED_EARLY = BUNDLED / "early-lstm.onnx"
 
 
 def test_macs_are_counted_per_conv_matmul_and_gemm(tmp_path):
@@ -89,7 +92,7 @@ def test_quick_run_writes_json_table_and_plot(tmp_path, capsys):
 
 
 def test_pinning_puts_each_onnxruntime_worker_on_its_own_cpu_and_the_loop_gets_its_cores_back(tmp_path):
-    from benchmarks.bench import pin_workers, run_loop
+    from benchmarks.measure import pin_workers, run_loop
     from benchmarks.settings import EXPLORE
     from runtime.inference import session_options
 
@@ -111,10 +114,10 @@ def test_the_lanczos_setting_runs_its_own_model_and_measures_its_own_preprocessi
 
     from benchmarks.bench import bench_model
     from benchmarks.report import filter_cost
-    from benchmarks.settings import EDGE_RUN, EXPLORE, SPEC
+    from benchmarks.settings import EDGE_RUN, EXPLORE, SPEC, spec_of
     from edge.metadata import read_metadata
 
-    assert EDGE_RUN.filter == SPEC.filter == "area"  # edge-run's headline is the data new models get
+    assert spec_of(EDGE_RUN).filter == SPEC.filter == "area"  # edge-run's headline is the data new models get
     lanczos = next(setting for setting in EXPLORE if setting.filter == "lanczos")
     model = export_untrained("early-lstm", tmp_path, 2, SPEC)
     args = Namespace(steps=10, rounds=1, baseline_steps=4, paced_frames=6)
@@ -135,7 +138,7 @@ def test_the_int8_settings_quantize_the_area_model(tmp_path):
     from benchmarks.settings import EDGE_RUN, EXPLORE, SPEC
     from edge.metadata import read_metadata
 
-    two, one = (setting for setting in EXPLORE if setting.filter == "area" and setting.int8)
+    two, one = (setting for setting in EXPLORE if setting.filter is None and setting.int8)
     model = export_untrained("early-lstm", tmp_path, 2, SPEC)
     args = Namespace(steps=10, rounds=1, baseline_steps=4, paced_frames=6)
     (_, record, single), _ = bench_model("early-lstm", model, [EDGE_RUN, two, one], args)
@@ -152,10 +155,10 @@ def test_another_first_setting_is_the_one_measured_against_the_baselines(tmp_pat
 
     from benchmarks.bench import bench_model
     from benchmarks.report import summary
-    from benchmarks.settings import SETTINGS
+    from benchmarks.settings import SETTINGS, SPEC
 
     setting = SETTINGS["1 thread, no spin, int8"]
-    model = export_untrained("early-lstm", tmp_path, 2)
+    model = export_untrained("early-lstm", tmp_path, 2, SPEC)  # as edge-bench exports the architectures
     args = Namespace(steps=10, rounds=1, baseline_steps=4, paced_frames=6)
     (record,), latencies = bench_model("early-lstm", model, [setting], args)
     assert record["setting"] == setting.name and record["filter"] == "area"
@@ -290,22 +293,37 @@ def test_tune_at_the_cameras_rate_measures_paced_loops_and_says_its_budget(tmp_p
         bench_main(["--quick", "--cpu-budget", "5", "--out", str(tmp_path)])
 
 
-def test_the_headline_by_cpu_class_is_one_row_per_run_with_the_range_over_its_models(tmp_path, capsys):
+def test_the_headline_is_the_bundled_model_as_shipped_at_the_cameras_rate_beside_the_paper_way(
+    tmp_path, capsys
+):
     from benchmarks.by_cpu import main
 
-    def record(model, p50, p99, **extra):
-        loop = {"total_ms": {"p50": p50, "p99": p99}}
-        return {"model": model, "setting": "2 threads, no spin (edge-run)", "cpu": "AMD EPYC",
-                "cpu_class": "x86-64 AVX2", "filter": "area", "memory": loop, **extra}  # fmt: skip
+    def paced(p50, p99, cpu=4.0, drops=0):
+        return {"frame_to_command_ms": {"p50": p50, "p99": p99}, "cpu_ms_per_step": cpu, "drops": drops}
 
-    paper = {"paper": {"step_ms": {"p50": 12.0}}}
-    run = [record("early-lstm", 1.5, 2.5, **paper), record("dcn-lstm", 3.0, 6.0, **paper), record("x", 9, 9)]
-    (tmp_path / "avx2.json").write_text(json.dumps(run))
-    assert main([str(tmp_path / "avx2.json")]) == 0
+    def record(model, shipped, **extra):
+        return {"model": model, "architecture": model.removesuffix(".onnx"), "shipped": shipped,
+                "setting": "2 threads, no spin (edge-run)", "cpu": "AMD EPYC", "cpu_class": "x86-64 AVX2",
+                "memory": {"total_ms": {"p50": 1.9, "p99": 2.6}}, **extra}  # fmt: skip
+
+    paper = {"step_ms": {"p50": 6.0}, "paced_30": paced(8.75, 9.9)}
+    bundled = record("early-lstm.onnx", "edge/sim/models/early-lstm.onnx", paced_30=paced(3.5, 4.4, 5.2),
+                     paced_60=paced(3.1, 4.0, drops=1), paper=paper)  # fmt: skip
+    wide = [record(name, "", paced_30=paced(p50, p50 + 1), paper={"step_ms": {"p50": 12.0}})
+            for name, p50 in (("early-lstm", 5.5), ("dcn-lstm", 7.25))]  # fmt: skip
+    (tmp_path / "run.json").write_text(
+        json.dumps([bundled, *wide, record("x", "")])
+    )  # x: not a first setting
+    assert main([str(tmp_path / "run.json")]) == 0
     (row,) = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| x86-64")]
-    assert "| x86-64 AVX2 | AMD EPYC | 2 threads, no spin (edge-run), area filter " in row
-    assert "| 1.50 / 2.50 (8.0×) |" in row
-    assert "| 1.50–3.00 | 2.50–6.00 | 2 |" in row  # the record without baselines is not a model's first
+    assert row.startswith(
+        "| x86-64 AVX2 | AMD EPYC | 3.50 / 4.40, 5.2 | 3.10 / 4.00 | 8.75 (2.5×) | 1.90 / 2.60 | 0 / 1 |"
+    )
+    assert "| 5.50–7.25 (2) |" in row
+    old = {k: v for k, v in wide[0].items() if k not in ("architecture", "shipped")}  # before this headline
+    (tmp_path / "old.json").write_text(json.dumps([old]))
+    assert main([str(tmp_path / "old.json")]) == 0
+    assert "| — | — | — | — | — | — |" in capsys.readouterr().out
     (tmp_path / "empty.json").write_text("[]")
     assert main([str(tmp_path / "empty.json")]) == 2 and "no edge-bench record" in capsys.readouterr().err
 
@@ -329,3 +347,23 @@ def test_every_model_is_set_against_onnxruntimes_defaults_at_p50_and_p99(tmp_pat
     (tmp_path / "avx2.json").write_text(json.dumps(run))
     assert main(["--ort-defaults", str(tmp_path / "avx2.json")]) == 0
     assert "| EARLY-LSTM | 2.00 / 1.90 | 3.00 / 3.50 | 3.5 / 17.6 ms |" in capsys.readouterr().out
+
+
+def test_a_shipped_model_file_is_measured_as_it_is_beside_the_paper_way(tmp_path):
+    """Its own raw resolution and depth path (rs.align where its metadata says the camera
+    aligns), and the paper-style pipeline through the same loop at both rates; what it derives
+    (the graph-aligned variant) lands in the run's directory, not beside the shipped file."""
+    shipped_before = sorted(BUNDLED.iterdir())
+    assert bench_main([str(BUNDLED_EARLY), "--steps", "20", "--paced-frames", "24", "--baseline-steps", "6",
+                       "--rounds", "2", "--explore", "--out", str(tmp_path)]) == 0  # fmt: skip
+    first, aligned = json.loads((tmp_path / "results.json").read_text())
+    assert first["model"] == "early-lstm.onnx" and first["shipped"] == str(BUNDLED_EARLY)
+    assert first["resolution"] == "424x240" and first["aligned_by_librealsense"] is True
+    assert aligned["aligned_by_librealsense"] is False  # the graph aligns instead
+    assert sorted(BUNDLED.iterdir()) == shipped_before and list((tmp_path / "models").rglob("*.onnx"))
+    for fps in (30, 60):
+        ours, theirs = first[f"paced_{fps}"], first["paper"][f"paced_{fps}"]
+        assert ours["offered_fps"] == theirs["offered_fps"] == fps
+        assert ours["frame_to_command_ms"]["p50"] > 0 and theirs["frame_to_command_ms"]["p50"] > 0
+    with pytest.raises(SystemExit):
+        bench_main([str(tmp_path / "missing.onnx"), "--out", str(tmp_path)])

@@ -7,6 +7,7 @@ import ctypes
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from edge.preprocess import FrameSpec
@@ -290,3 +291,38 @@ def test_a_full_disk_ends_the_drive_with_why_and_the_exit_never_hangs(wire, tmp_
             recorder.__exit__(None, None, None)
     assert time.monotonic() - started < 10  # neither the loop's hand-over nor the exit waited on it
     assert wire.wait_for(lambda w: w.ends_stopped(), 2.0)
+
+
+def test_frames_too_old_to_act_on_are_not_and_only_such_frames_stop_the_car_as_a_stall(wire):
+    """A camera whose frames reach the host late (a USB link that backs up): by their own
+    timestamps (a D4xx's global time), frames past camera.max_frame_age_ms move nothing."""
+    from benchmarks.mock_devices import SoftwareCamera
+    from runtime.realsense import RealSenseSource
+
+    said = []
+    config = load_config(None, {"output.summary_s": 0.0, "safety.arm_frames": 3, "speed.duty": 0.1,
+                                "safety.require_arm": False, "camera.max_frame_age_ms": 100})  # fmt: skip
+    camera = SoftwareCamera(SPEC, fps=30)
+    vesc = Vesc(wire.port, config.steering, config.speed)
+    with RealSenseSource(424, 240, 30, align_depth_to_color=False, device=camera.device) as source, vesc:
+        loop = DriveLoop(source, ScriptedPolicy([0.05]), vesc, config, Telemetry(), stop=StopRequest(),
+                         print_fn=said.append)  # fmt: skip
+        feed = camera.stream()
+        thread, errors = run_in_thread(loop, max_steps=150)
+        try:
+            assert wire.wait_for(lambda w: w.moving(), 5.0)  # young frames: it drives
+            late_at = time.monotonic()
+            camera.late_ms = 150.0  # from now on every frame is 150 ms old when it arrives
+            assert wire.wait_for(lambda w: loop.result.stalls > 0, 3.0)
+            assert all(duty == 0 for duty in wire.duty_after_stop(late_at))
+            assert wire.stop_delay(late_at) <= 0.100 + 0.033 + STOP_WITHIN_S
+            camera.late_ms = 0.0
+            thread.join(15)
+        finally:
+            loop.stop.set("the test is over")  # whatever failed: no loop left reading a stopped camera
+            thread.join(10)
+            feed.set()
+    assert not errors and loop.result.late > 0
+    assert any("past camera.max_frame_age_ms = 100: not acted on" in line for line in said)
+    ages = loop.telemetry.recent(50)["frame_age_ms"]
+    assert np.all(np.isfinite(ages)) and np.all(ages < 100)  # every frame acted on was young

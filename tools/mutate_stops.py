@@ -425,6 +425,12 @@ MUTATIONS = (
         "runtime/session.py", "    binding = (max(car[0], wanted[0]), min(car[1], wanted[1]))\n", "    binding = wanted\n",
         (SESSION + "test_the_cars_servo_range_binds_a_model_that_asks_for_more_and_it_is_said",),
     ),
+    Mutation(
+        "a frame too old to act on is not acted on",
+        "runtime/loop.py", "            if not age_ms > camera.max_frame_age_ms or not self.source.info.realtime:\n",
+        "            if True:\n",
+        (LOOP + "test_frames_too_old_to_act_on_are_not_and_only_such_frames_stop_the_car_as_a_stall",),
+    ),
 )  # fmt: skip
 
 

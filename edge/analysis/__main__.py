@@ -93,7 +93,7 @@ def smoothness(args) -> int:
 
 
 def closed_loop(args) -> int:
-    from edge.analysis.conditions import CONDITIONS, DROPS_CURVE, on_unseen_layouts
+    from edge.analysis.conditions import CONDITIONS, DROPS_CURVE, declared_ood, delays, on_unseen_layouts
     from edge.analysis.study import StudyError, run_study, sweep_checkpoints
 
     checkpoints = list(args.checkpoints)
@@ -119,6 +119,7 @@ def closed_loop(args) -> int:
         conditions = tuple(known[c] for c in args.conditions)
     if args.on_unseen_layouts:
         conditions += tuple(c for c in on_unseen_layouts(conditions) if c not in conditions)
+    conditions += (delays() if args.delays else ()) + (declared_ood() if args.declared_ood else ())
     try:
         report = run_study(
             checkpoints, args.out, args.laps, args.duty, args.lidar, conditions, args.ray, args.int8
@@ -275,6 +276,16 @@ def main(argv: list[str] | None = None) -> int:
         "--on-unseen-layouts",
         action="store_true",
         help="the noise and drops conditions also on the 3 unseen layouts (the paper's scale)",
+    )
+    command.add_argument(
+        "--delays",
+        action="store_true",
+        help="the car's delay: 66 and 100 ms from frame to wheels, on the test and unseen layouts",
+    )
+    command.add_argument(
+        "--declared-ood",
+        action="store_true",
+        help="the out-of-distribution family declared before training (edge/analysis/ood_family.json)",
     )
     command = commands.add_parser(
         "alignment",

@@ -1,0 +1,239 @@
+"""The measurement core under both edge-bench CLIs (`benchmarks.bench`, `benchmarks.tune`): the
+real edge-run loop with mocked devices (a librealsense software camera, a drained
+pseudo-terminal VESC), unthrottled or paced at the camera's rate, and its figures.
+
+A model runs as edge-run runs it: at its own raw resolution, with the depth path its metadata
+asks for (librealsense's `rs.align` where depth is aligned by the camera; the graph's own where
+it is aligned at model resolution), unless a setting says otherwise.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import resource
+import struct
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from benchmarks.settings import EDGE_RUN, Setting
+from runtime.config import load_config
+from runtime.inference import OnnxPolicy, session_options
+from runtime.loop import DriveLoop, StopRequest
+from runtime.telemetry import Telemetry
+
+STAGES = ("wait_ms", "infer_ms", "write_ms", "total_ms")
+WARMUP_STEPS = 5  # left out of each measurement: a session's first calls are slower
+PM_QOS = Path("/dev/cpu_dma_latency")
+
+
+def percentiles(values) -> dict[str, float]:
+    values = np.asarray(values, dtype=np.float64)
+    return {
+        "p50": float(np.percentile(values, 50)),
+        "p90": float(np.percentile(values, 90)),
+        "p99": float(np.percentile(values, 99)),
+        "max": float(values.max()),
+    }
+
+
+def steady(times: list[float]) -> list[float]:
+    """The times without the first few calls: a session's first calls are slower."""
+    return times[min(WARMUP_STEPS, len(times) // 10) :]
+
+
+def pin_workers(options: ort.SessionOptions, cpus: list[int]) -> ort.SessionOptions:
+    """onnxruntime's worker threads one per CPU, from the second on (the thread that calls
+    `run` takes the first share of every node; onnxruntime leaves its affinity alone)."""
+    workers = options.intra_op_num_threads - 1
+    if workers > 0:  # onnxruntime numbers processors from 1; one entry per worker thread
+        pins = [str(cpus[(i + 1) % len(cpus)] + 1) for i in range(workers)]
+        options.add_session_config_entry("session.intra_op_thread_affinities", ";".join(pins))
+    return options
+
+
+def open_policy(model: Path, setting: Setting, cores: list[int]) -> OnnxPolicy:
+    """The model with the setting's session options (onnxruntime's own, for ORT_DEFAULTS)."""
+    options = session_options(setting.threads, setting.spinning)
+    options = ort.SessionOptions() if setting.ort_defaults else options
+    return OnnxPolicy(model, options=pin_workers(options, cores) if setting.pinned else options)
+
+
+class Browser:
+    """What the dashboard page does, from a thread: the state every 200 ms, both previews
+    every 250 ms."""
+
+    def __init__(self, url: str):
+        self.url, self.requests = url, 0
+        self._halt = threading.Event()
+        self._thread = threading.Thread(target=self._poll, name="browser", daemon=True)
+
+    def __enter__(self) -> Browser:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._halt.set()
+        self._thread.join(timeout=5)
+
+    def _poll(self) -> None:
+        since, next_images_s = 0, 0.0
+        while not self._halt.wait(0.2):
+            with urllib.request.urlopen(f"{self.url}state?since={since}", timeout=5) as response:
+                since = json.loads(response.read())["count"]
+            if time.monotonic() >= next_images_s:
+                for kind in ("rgb", "depth"):
+                    urllib.request.urlopen(f"{self.url}{kind}.jpg", timeout=5).read()
+                next_images_s = time.monotonic() + 0.25
+            self.requests += 1
+
+
+@contextlib.contextmanager
+def cores_held_awake(latency_us: int | None):
+    """Linux's PM QoS request: while `/dev/cpu_dma_latency` is held open with a value written,
+    no core enters an idle state slower to leave than `latency_us`; closing releases it. None:
+    no request. Yields whether the request is in force (it needs root)."""
+    if latency_us is None:
+        yield False
+        return
+    try:
+        descriptor = os.open(PM_QOS, os.O_WRONLY)
+    except OSError:
+        yield False
+        return
+    try:
+        os.write(descriptor, struct.pack("<i", latency_us))
+        yield True
+    finally:
+        os.close(descriptor)
+
+
+@contextlib.contextmanager
+def real_time(priority: int | None):
+    """The calling thread under SCHED_FIFO at `priority` (None: as it is), put back after."""
+    if priority is None:
+        yield False
+        return
+    before, parameters = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (PermissionError, OSError):
+        yield False
+        return
+    try:
+        yield True
+    finally:
+        os.sched_setscheduler(0, before, parameters)
+
+
+def _aligned(policy, setting: Setting, fps: float | None) -> bool:
+    """Whether librealsense aligns depth to color in this run: as edge-run decides for the model
+    (`runtime.cli.aligns_depth`), unless the setting says; never unthrottled (no librealsense)."""
+    from runtime.cli import aligns_depth
+
+    if fps is None:
+        return False
+    if setting.aligned is not None:
+        return setting.aligned
+    return aligns_depth(load_config(), policy, policy.frame)
+
+
+def run_loop(model, steps: int, fps: float | None, setting: Setting = EDGE_RUN) -> dict:
+    """The edge-run loop for `steps` steps on `model` (an ONNX file, opened with the setting's
+    session options, or a policy that fits the loop, such as the paper-style pipeline). fps
+    None: frames from memory as fast as the loop takes them (throughput); otherwise frames
+    pushed through a librealsense software_device at `fps`, at the model's raw resolution
+    (drops, and latency from the moment a frameset was handed to librealsense). Returns a
+    chunk for `loop_record`: telemetry rows, drops, frame→command latencies, CPU per step."""
+    from benchmarks.mock_devices import DrainedPort, SoftwareCamera
+    from runtime.arming import Arming
+    from runtime.control import Control
+    from runtime.dashboard import Dashboard, Preview
+    from runtime.realsense import RealSenseSource
+    from runtime.synthetic_camera import SyntheticCamera
+    from runtime.vesc import Vesc
+
+    settings = {"output.summary_s": 0.0, "model.threads": setting.threads, "camera.timeout_ms": 1000}
+    # Nobody stands beside a benchmark: the loop arms itself, as in the simulator.
+    config = load_config(None, {**settings, "safety.require_arm": False})
+    cores = sorted(os.sched_getaffinity(0))
+    policy = open_policy(model, setting, cores) if isinstance(model, str | Path) else model
+    spec = policy.frame
+    steps += WARMUP_STEPS
+    telemetry = Telemetry(capacity=max(steps, 256))
+    arming = Arming(require_person=False, warmup_steps=config.safety.arm_frames)
+    preview = Preview() if setting.dashboard else None
+    sent_at: dict[int, float] = {}
+    halt, aligned = None, _aligned(policy, setting, fps)
+    if fps is None:
+        source = SyntheticCamera(spec, paced=False)
+    else:
+        camera = SoftwareCamera(spec, fps=int(fps))
+        source = RealSenseSource(
+            spec.raw_width, spec.raw_height, int(fps), align_depth_to_color=aligned, device=camera.device
+        )
+    try:
+        with contextlib.ExitStack() as stack:
+            port = stack.enter_context(DrainedPort())
+            stack.enter_context(source)
+            if spec.aligns_in_graph and getattr(policy, "uses_depth", True):  # the camera's map, as edge-run
+                policy.check_source(source.info)
+            vesc = stack.enter_context(Vesc(port.port, config.steering, config.speed))
+            if setting.dashboard:
+                about = {"model": getattr(policy, "name", "model")}
+                board = Dashboard("127.0.0.1:0", Control(arming, vesc), telemetry, preview, about, say=str)
+                stack.enter_context(Browser(stack.enter_context(board).url))
+            stack.enter_context(cores_held_awake(setting.cpu_latency_us))
+            if fps is not None:
+                halt = camera.stream(sent_at=sent_at)
+            loop = DriveLoop(
+                source, policy, vesc, config, telemetry, stop=StopRequest(), print_fn=lambda *a, **k: None,
+                arming=arming, preview=preview,
+            )  # fmt: skip
+            if setting.pinned:
+                os.sched_setaffinity(0, cores[:1])
+            with real_time(setting.fifo_priority):
+                used = resource.getrusage(resource.RUSAGE_SELF)
+                result = loop.run(max_steps=steps)
+                after = resource.getrusage(resource.RUSAGE_SELF)
+    finally:
+        os.sched_setaffinity(0, cores)
+        if halt is not None:
+            halt.set()
+    rows = telemetry.recent(steps)[WARMUP_STEPS:].copy()
+    frame_to_command = [
+        1e3 * (row["host_s"] - sent_at[row["frame_number"]]) for row in rows if row["frame_number"] in sent_at
+    ]
+    # The CPU the whole process used per step, all its threads (the camera's and librealsense's
+    # the same in every setting): what spinning costs the camera driver and the watchdog.
+    cpu_s = after.ru_utime + after.ru_stime - used.ru_utime - used.ru_stime
+    return {
+        "rows": rows,
+        "drops": int(result.drops),
+        "frame_to_command_ms": frame_to_command,
+        "offered_fps": fps,
+        "aligned": aligned,
+        "cpu_ms_per_step": 1e3 * cpu_s / max(steps, 1),
+    }
+
+
+def loop_record(chunks: list[dict]) -> dict:
+    """One record from the chunks of one setting, taken in turns with the other settings."""
+    rows = np.concatenate([chunk["rows"] for chunk in chunks])
+    record = {stage: percentiles(rows[stage]) for stage in STAGES}
+    spans = [chunk["rows"]["host_s"][-1] - chunk["rows"]["host_s"][0] for chunk in chunks]
+    intervals = sum(len(chunk["rows"]) - 1 for chunk in chunks)
+    record["fps"] = float(intervals / sum(spans)) if sum(spans) > 0 else 0.0
+    record["steps"] = int(len(rows))
+    record["drops"] = sum(chunk["drops"] for chunk in chunks)
+    record["cpu_ms_per_step"] = float(np.mean([chunk["cpu_ms_per_step"] for chunk in chunks]))
+    if chunks[0]["offered_fps"] is not None:
+        record["frame_to_command_ms"] = percentiles(sum((c["frame_to_command_ms"] for c in chunks), []))
+        record["offered_fps"] = chunks[0]["offered_fps"]
+    return record

@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# Drives every model scripts/seed-study-train.sh trained through the study as soon as it is
+# trained: at 5 laps, every condition (the paper's at its scale, the drops curve, the car's delay,
+# the out-of-distribution family declared before training), two drives at a time, into
+# WORK_DIR/study (one study: its report covers every seed). Waits for models still training; a
+# finished model is not driven again (the study keeps its rows). Then the noise to failure.
+# Usage: scripts/seed-study-drive.sh WORK_DIR   (runs beside the training; ends when all are driven)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+work=${1:?usage: scripts/seed-study-drive.sh WORK_DIR}
+bin=${VENV:-.venv}/bin
+names=()
+for seed in 0 1 2; do
+    for arch in late-cfc dcn-lstm early-lstm zacn-lrc rgb-lstm rgb-cfc; do names+=("$arch-s$seed"); done
+done
+mkdir -p "$work/study"
+while true; do
+    ready=() left=0
+    for name in "${names[@]}"; do
+        [ -f "$work/study/$name.driven" ] && continue
+        left=$((left + 1))
+        [ -f "$work/runs/$name/done" ] && ready+=("$name")
+    done
+    [ "$left" -eq 0 ] && break
+    if [ ${#ready[@]} -eq 0 ]; then sleep 60 && continue; fi
+    checkpoints=()
+    for name in "${ready[@]}"; do checkpoints+=("$work/runs/$name/best.pt"); done
+    nice -n 5 "$bin/python" -m edge.analysis closed-loop "${checkpoints[@]}" --out "$work/study" --laps 5 \
+        --drops-curve --on-unseen-layouts --delays --declared-ood --ray local
+    for name in "${ready[@]}"; do touch "$work/study/$name.driven"; done
+done
