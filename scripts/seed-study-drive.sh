@@ -29,3 +29,7 @@ while true; do
         --drops-curve --on-unseen-layouts --delays --declared-ood --ray local
     for name in "${ready[@]}"; do touch "$work/study/$name.driven"; done
 done
+# Then the noise until each model fails, past the paper's 0.3 (the study's own noise drives reused).
+checkpoints=()
+for name in "${names[@]}"; do checkpoints+=("$work/runs/$name/best.pt"); done
+nice -n 5 "$bin/python" -m edge.analysis noise-to-failure "${checkpoints[@]}" --out "$work/study" --laps 5

@@ -430,6 +430,7 @@ def test_the_papers_outcomes_sit_beside_ours_where_it_reports_them():
     assert paper_outcome("early-ltc", "clean") == ""  # not driven in the paper
     assert paper_outcome("early-lstm", "carpet") == ""
     assert paper_outcome("early-lstm", "noise 0.1, unseen layout 2") == ""  # the paper drove one track
+    assert paper_outcome("rgb-lstm", "noise 0.1") == paper_outcome("rgb-cfc", "noise 0.1 unclipped") == ""
 
 
 def test_the_papers_scale_puts_its_noise_and_drops_on_every_unseen_layout():
@@ -708,3 +709,70 @@ def test_the_out_of_distribution_family_is_the_one_declared_before_training_and_
         ]
         assert any(outside), hall["name"]
     assert len(declared_ood()) == len(family["halls"]) + len(family["layouts"])
+
+
+def test_the_verdicts_count_each_architectures_seeds_with_a_wilson_interval():
+    from edge.analysis.evidence import architecture_of, group_of, kn, rank_correlation, verdicts, wilson
+    from edge.analysis.study_report import Run
+
+    assert architecture_of("early-lstm-s2") == ("early-lstm", 2) and architecture_of("rgb-cfc") == (
+        "rgb-cfc",
+        0,
+    )
+    low, high = wilson(8, 10)  # the textbook case: 0.49 … 0.94
+    assert round(low, 2) == 0.49 and round(high, 2) == 0.94 and wilson(0, 5)[0] == 0.0
+    assert kn(3, 3) == "3/3 (44–100 %)" and kn(0, 0) == "—"
+    assert group_of("noise 0.2") == group_of("clean") != group_of("noise 0.2 unclipped")
+    assert group_of("delay 66 ms, unseen layout 2").startswith("the car's delay")
+    assert group_of("ood layout 1").endswith("layouts") and group_of("ood hall: dim").endswith("halls")
+
+    def run(model, condition, crashed):
+        return Run(model, condition, "t", 1.0 if crashed else 5.0, crashed, 0.5 if crashed else None, [], 0.0,
+                   None, None, "p.png", 5.0)  # fmt: skip
+
+    runs = [run(f"early-lstm-s{seed}", "clean", crashed=seed == 2) for seed in range(3)]
+    runs += [run("rgb-lstm-s0", "clean", True), run("rgb-lstm-s0", "ood hall: dim", True)]
+    lines = verdicts(runs, ["early-lstm", "rgb-lstm"])
+    assert lines[2].startswith("| early-lstm | 3 | 2/3 (21–94 %) |") and "0/2" in lines[3]
+    assert "+1.00" in rank_correlation([1, 2, 3, 4, 5], [0.1, 0.2, 0.3, 0.5, 0.9]) and "does not" in (
+        rank_correlation([1, 2, 3, 4, 5], [0.1, 0.2, 0.3, 0.5, 0.9])
+    )
+    assert "predicts" in rank_correlation([1, 2, 3, 4, 5], [0.9, 0.6, 0.5, 0.2, 0.1])
+
+
+def test_noise_to_failure_stops_at_each_models_first_failure_reuses_the_study_and_resumes(
+    tmp_path, monkeypatch
+):
+    from edge.analysis import noise_failure
+    from edge.analysis.study_report import Run
+
+    driven = []
+    limit = {"a-s0": (1.0, 0.5), "a-s1": (None, 0.2)}  # fails from this variance on (clipped, unclipped)
+
+    def drive_row(onnx, name, condition, where, laps, duty, overrides, out):
+        variance, clip = overrides["sim.noise_variance"], overrides["sim.noise_clip"]
+        driven.append((name, condition))
+        fails_from = limit[name][0 if clip else 1]
+        crashed = fails_from is not None and variance >= fails_from
+        (out / f"{name}-{len(driven)}.png").write_bytes(b"x")
+        reached, at = (0.5, 0.5) if crashed else (laps, None)
+        plot = f"{name}-{len(driven)}.png"
+        return Run(name, condition, where, reached, crashed, at, [], 0.0, None, None, plot, laps)
+
+    monkeypatch.setattr(noise_failure, "drive_row", drive_row)
+    monkeypatch.setattr(
+        noise_failure, "study_models", lambda checkpoints, out: [(c.stem, c) for c in checkpoints]
+    )
+    (tmp_path / "old.png").write_bytes(b"x")  # the study drove noise 0.1 already
+    old = Run("a-s0", "noise 0.1", "test-hall", 5.0, False, None, [], 0.0, None, None, "old.png", 5.0)
+    (tmp_path / "study.json").write_text(json.dumps([old.__dict__]))
+    models = [tmp_path / "a-s0.onnx", tmp_path / "a-s1.onnx"]
+    results = noise_failure.noise_to_failure(models, tmp_path, laps=5.0)
+    assert results == {
+        "a-s0": {"clipped": 1.0, "unclipped": 0.5},
+        "a-s1": {"clipped": None, "unclipped": 0.2},
+    }
+    assert ("a-s0", "noise 0.1") not in driven and ("a-s0", "noise 2") not in driven  # reused; stopped
+    assert (tmp_path / "noise-to-failure.png").stat().st_size > 1000
+    before = len(driven)
+    assert noise_failure.noise_to_failure(models, tmp_path, laps=5.0) == results and len(driven) == before

@@ -393,3 +393,26 @@ def test_a_run_started_from_a_checkpoint_has_its_weights_and_refuses_another_mod
             TrainSettings(**TINY, init_from=str(tmp_path / "no.pt")),
             progress=False,
         )
+
+
+def test_the_open_loop_table_says_how_many_runs_only_predict_the_mean_and_how_sure_its_rho_is():
+    from edge.train.sweep import PAPER_OPEN_LOOP, rank_agreement
+
+    archs = ["rgb-lstm", "early-lstm", "late-lstm", "late-lrc", "dcn-lstm"]
+    table = {a: {"test_mse_e3_mean": PAPER_OPEN_LOOP[a][0], "seeds": [0, 1]} for a in archs}
+    runs = [
+        {
+            "architecture": a,
+            "seed": s,
+            "test_loss": (9.3 if a == "rgb-lstm" else 5.0) * 1e-3,
+            "label_variance": 9.3e-3,
+        }
+        for a in archs
+        for s in (0, 1)
+    ]
+    said = rank_agreement(table, runs)
+    assert "Spearman ρ = 1.00" in said and "2 of 10 runs only predict their test labels' mean" in said
+    assert (
+        "ρ lies within" in said and "among the 4 architectures whose seeds mostly learnt it is 1.00" in said
+    )
+    assert "only predict" not in rank_agreement(table, [])  # runs that do not know their labels' variance

@@ -92,6 +92,18 @@ def smoothness(args) -> int:
     return 0
 
 
+def noise_to_failure(args) -> int:
+    from edge.analysis.noise_failure import noise_to_failure as run
+
+    for path in args.checkpoints:
+        if not path.is_file():
+            raise AnalysisError(f"{path}: no such file")
+    for name, found in run(list(args.checkpoints), args.out, args.laps).items():
+        print(f"{name}: fails at {found['clipped']} clipped, {found['unclipped']} unclipped (None: never)")
+    print(f"wrote {args.out / 'noise-to-failure.png'}")
+    return 0
+
+
 def closed_loop(args) -> int:
     from edge.analysis.conditions import CONDITIONS, DROPS_CURVE, declared_ood, delays, on_unseen_layouts
     from edge.analysis.study import StudyError, run_study, sweep_checkpoints
@@ -288,6 +300,17 @@ def main(argv: list[str] | None = None) -> int:
         help="the out-of-distribution family declared before training (edge/analysis/ood_family.json)",
     )
     command = commands.add_parser(
+        "noise-to-failure",
+        help="the paper's input noise past 0.3, clipped and unclipped, until each model fails (test layout)",
+    )
+    command.add_argument(
+        "checkpoints", type=Path, nargs="+", help="best.pt checkpoints or exported .onnx models"
+    )
+    command.add_argument(
+        "--out", type=Path, required=True, help="the study's directory (its drives are reused)"
+    )
+    command.add_argument("--laps", type=float, default=5.0)
+    command = commands.add_parser(
         "alignment",
         help="depth aligned by the camera against aligned at model resolution (two sweeps and a study, "
         "or two trained models and their studies)",
@@ -331,6 +354,7 @@ def main(argv: list[str] | None = None) -> int:
         "noise": noise,
         "smoothness": smoothness,
         "closed-loop": closed_loop,
+        "noise-to-failure": noise_to_failure,
         "validate": validate,
         "alignment": alignment,
         "overhead": overhead,

@@ -138,16 +138,17 @@ def paper_outcome(architecture: str, condition: str) -> str:
     """What the paper reports on the real car for this architecture and condition ("" where it
     reports nothing). Its drives ran at about 23 of 30 fps (so "clean" and the paper's drops are
     one condition there): no RGB model passed; EARLY-LSTM, LATE-CfC, ZACN-LRC and DCN-LSTM did;
-    with noise of variance 0.1 only EARLY-LSTM did, and it kept driving at 0.2 and 0.3. The
-    paper does not say whether its noise was clipped. It drove one track: nothing for ours."""
+    those four were driven with noise: of variance 0.1 only EARLY-LSTM passed, and it kept
+    driving at 0.2 and 0.3 (no RGB model was driven with noise: nothing said). The paper does
+    not say whether its noise was clipped. It drove one track: nothing for ours."""
     if "unseen layout" in condition:
         return ""
     passed_clean = architecture in PAPER_PASSED_CLEAN
     if condition in ("clean", f"drops ({PAPER_DELIVERED_FPS:g} of 30 fps)"):
         return "paper: passed" if passed_clean else "paper: failed" if architecture.startswith("rgb-") else ""
-    if condition.startswith("noise "):
+    if condition.startswith("noise "):  # only the four that passed clean were driven with noise
         if architecture == "early-lstm":
             return "paper: passed"
-        if condition.startswith("noise 0.1") and (passed_clean or architecture.startswith("rgb-")):
+        if condition.startswith("noise 0.1") and passed_clean:
             return "paper: failed"
     return ""

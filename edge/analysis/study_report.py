@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from edge.analysis.conditions import PAPER_DELIVERED_FPS, paper_outcome
+from edge.analysis.evidence import architecture_of, delay_note, seed_rows, verdicts
 
 
 @dataclass
@@ -34,11 +35,60 @@ class Run:
 
 
 def write_report(out: Path, runs, names, conditions, laps: float, figures, expected: int, curve=None) -> Path:
-    """report.md and table.md from the runs so far; `expected`: how many the study has."""
+    """report.md, table.md (a row per condition, a column per model) and verdicts.md (k of n
+    per architecture over its seeds and per group of conditions) from the runs so far;
+    `expected`: how many the study has."""
     report = out / "report.md"
-    report.write_text(_markdown(runs, names, conditions, laps, figures, curve, expected))
+    report.write_text(_markdown(runs, names, conditions, laps, figures, curve, expected, evidence(out, runs)))
     (out / "table.md").write_text("\n".join(outcome_table(runs, names, conditions, laps)) + "\n")
+    (out / "verdicts.md").write_text("\n".join(verdicts(runs, _architectures(names))) + "\n")
     return report
+
+
+def _architectures(names: list[str]) -> list[str]:
+    return list(dict.fromkeys(architecture_of(name)[0] for name in names))
+
+
+def test_losses(out: Path, names) -> dict[str, float]:
+    """Each model's test MSE, from the training facts of its export in the study's directory."""
+    from edge.metadata import MetadataError, read_metadata
+
+    losses = {}
+    for name in names:
+        try:
+            loss = read_metadata(out / f"{name}.onnx").training.get("test_loss")
+        except (MetadataError, OSError):
+            continue
+        if isinstance(loss, float):
+            losses[name] = loss
+    return losses
+
+
+def evidence(out: Path, runs) -> list[str]:
+    """The report's verdicts: k of n per architecture and group, each seed's test MSE and pass
+    rate, the rank correlation between them, what the conditions assume of the car's delay and
+    where the declared out-of-distribution family comes from."""
+    from edge.analysis.conditions import OOD_FAMILY, OOD_FAMILY_SHA256
+
+    names = list(dict.fromkeys(run.model for run in runs))
+    rows, correlation = seed_rows(runs, test_losses(out, names))
+    return [
+        "## The verdicts: drives passed, k of n (95 % Wilson interval), per architecture over its seeds",
+        "",
+        *verdicts(runs, _architectures(names)),
+        "",
+        delay_note(),
+        f"The declared out-of-distribution family ({OOD_FAMILY.name}, sha256 {OOD_FAMILY_SHA256[:16]}…) was "
+        "written before the study's seeds were trained; the dark hall lies inside the training "
+        "halls' range since they were widened, and is reported as such.",
+        "",
+        "## Each seed: its test MSE and its drives",
+        "",
+        *rows,
+        "",
+        correlation,
+        "",
+    ]
 
 
 def drops_curve(runs: list[Run], out: Path) -> Path | None:
@@ -95,7 +145,7 @@ def outcome_table(runs: list[Run], names: list[str], conditions: list[str], laps
         cells = []
         for name in names:
             cell = _cell(by[(name, condition)], laps) if (name, condition) in by else "—"
-            paper = paper_outcome(name.removesuffix("-int8"), condition)  # the same architecture
+            paper = paper_outcome(architecture_of(name.removesuffix("-int8"))[0], condition)
             cells.append(f"{cell} ({paper})" if paper else cell)
         lines.append(f"| {condition} | " + " | ".join(cells) + " |")
     return lines
@@ -109,6 +159,7 @@ def _markdown(
     figures: list[Path],
     curve: Path | None = None,
     expected: int | None = None,
+    verdict_lines: list[str] | None = None,
 ) -> str:
     walls = [run.wall_s for run in runs if run.wall_s is not None]
     finished = f"{len(runs)} of {expected} drives finished" if expected else f"{len(runs)} drives"
@@ -125,6 +176,9 @@ def _markdown(
         "to pass), where it reports anything.",
         "",
         finished + ".",
+        "",
+        *(verdict_lines or []),
+        "## Every drive",
         "",
         *outcome_table(runs, names, conditions, laps),
     ]

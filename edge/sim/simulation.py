@@ -26,7 +26,7 @@ from runtime.frames import Frameset, SourceInfo
 from runtime.pty_vesc import PtyVesc
 from runtime.vesc_protocol import SetDuty, SetRpm, SetServo, Values
 
-COMMAND_WAIT_S = 1.0  # wall-clock wait for the loop's command before the next frame
+COMMAND_WAIT_S = 5.0  # wall-clock wait for the loop's command before the next frame (seconds, loaded)
 
 
 @dataclass

@@ -115,7 +115,9 @@ def summarize(rows: list[dict]) -> dict[str, dict]:
     return table
 
 
-def markdown(table: dict[str, dict], note: str = "", archs=None, finished=None, expected=None) -> str:
+def markdown(
+    table: dict[str, dict], note: str = "", archs=None, finished=None, expected=None, runs=None
+) -> str:
     """The table; with `archs`, a row for each of them (— where none of its runs has finished),
     and with `expected`, how many of the runs have finished. Ranks are among the architectures
     shown: ours among those with results, the paper's among all of them."""
@@ -148,24 +150,84 @@ def markdown(table: dict[str, dict], note: str = "", archs=None, finished=None, 
             f"{row['mean_epochs']:.1f} |"
         )
     if len(table) >= 3:
-        lines += ["", rank_agreement(table)]
+        lines += ["", rank_agreement(table, runs)]
     return "\n".join(lines) + ("\n\n" + note if note else "") + "\n"
 
 
-def rank_agreement(table: dict[str, dict]) -> str:
-    """How our order of the architectures run agrees with the paper's order of the same ones:
-    Spearman's ρ, and where the RGB-only models rank here and in the paper (its reading: depth
-    helps)."""
-    archs = list(table)
+def _spearman(table: dict[str, dict], archs: list[str]) -> float:
     ours = {a: rank for rank, a in enumerate(sorted(archs, key=lambda a: table[a]["test_mse_e3_mean"]), 1)}
     paper = {a: rank for rank, a in enumerate(sorted(archs, key=lambda a: PAPER_OPEN_LOOP[a][0]), 1)}
-    rho = statistics.correlation([ours[a] for a in archs], [paper[a] for a in archs])
+    return statistics.correlation([ours[a] for a in archs], [paper[a] for a in archs])
+
+
+AT_THE_MEAN = (
+    0.95  # a run whose test MSE is at least this share of its test labels' variance predicts their mean
+)
+
+
+def rank_agreement(table: dict[str, dict], runs: list[dict] | None = None) -> str:
+    """How our order of the architectures run agrees with the paper's order of the same ones:
+    Spearman's ρ, and where the RGB-only models rank here and in the paper (its reading: depth
+    helps). With `runs` that know their test labels' variance (`label_variance`, edge-sweep
+    --recount): how many runs only predict the labels' mean, ρ's bootstrap interval over the
+    architectures, and ρ among the architectures whose seeds mostly learnt."""
+    archs = list(table)
+    rho = _spearman(table, archs)
     said = f"Rank agreement with the paper over the {len(archs)} architectures run: Spearman ρ = {rho:.2f}"
+    ours = {a: rank for rank, a in enumerate(sorted(archs, key=lambda a: table[a]["test_mse_e3_mean"]), 1)}
+    paper = {a: rank for rank, a in enumerate(sorted(archs, key=lambda a: PAPER_OPEN_LOOP[a][0]), 1)}
     rgb = [a for a in archs if a.startswith("rgb-")]
     if rgb and len(rgb) < len(archs):
         here, there = (statistics.fmean(ranks[a] for a in rgb) for ranks in (ours, paper))
         said += f"; the {len(rgb)} RGB-only models' mean rank among them: {here:.1f} here, {there:.1f} there"
+    said += "."
+    known = [run for run in runs or [] if run.get("label_variance")]
+    if not known:
+        return said
+    import numpy as np
+
+    at_mean = [run for run in known if run["test_loss"] >= AT_THE_MEAN * run["label_variance"]]
+    rng, draws = np.random.default_rng(0), []
+    for _ in range(2000):
+        picked = list(rng.choice(archs, len(archs)))
+        if len({table[a]["test_mse_e3_mean"] for a in picked}) > 2:
+            draws.append(_spearman(table, picked))
+    low, high = np.percentile(draws, [5, 95])
+    stalled = {id(run) for run in at_mean}
+    learnt = [
+        a
+        for a in archs
+        if 2 * sum(id(r) in stalled for r in known if r["architecture"] == a) < len(table[a]["seeds"])
+    ]
+    variance = 1e3 * statistics.fmean(run["label_variance"] for run in known)
+    said += (
+        f" {len(at_mean)} of {len(known)} runs only predict their test labels' mean (test MSE at least "
+        f"{AT_THE_MEAN:.0%} of the labels' variance, ≈ {variance:.1f} ×10⁻³); bootstrapped over the "
+        f"architectures, ρ lies within {low:.2f}–{high:.2f} (5–95 %)"
+    )
+    if len(learnt) >= 3:
+        rho_learnt = _spearman(table, learnt)
+        said += (
+            f", and among the {len(learnt)} architectures whose seeds mostly learnt it is {rho_learnt:.2f}"
+        )
     return said + "."
+
+
+def label_variance(dataset: Path, split_seed: int) -> float:
+    """The variance of the steering labels of a split's test recordings: the MSE of a model that
+    predicts their mean."""
+    import numpy as np
+
+    from edge.data.loader import read_manifest, split_recordings
+
+    manifest = read_manifest(dataset)
+    test = set(split_recordings(len(manifest["recordings"]), split_seed)["test"])
+    labels = []
+    for shard in manifest["shards"]:
+        if shard["recording"] in test:
+            with np.load(Path(dataset) / shard["file"]) as data:
+                labels.append(data["steering_rad"].astype(np.float64))
+    return float(np.concatenate(labels).var())
 
 
 def grid(
@@ -198,12 +260,13 @@ def finished_rows(table_file: Path, cells: list[TrainSettings]) -> list[dict]:
     if not table_file.is_file():
         return []
     wanted = {cell_name(cell): asdict(cell) for cell in cells}
+    defaults = asdict(TrainSettings())  # a setting added since a row was trained had its default then
     rows = json.loads(table_file.read_text())["runs"]
     return [
         row
         for row in rows
         if (settings := wanted.get(Path(row["run"]).name)) is not None
-        and all(row.get(key) == value for key, value in settings.items() if key != "device")
+        and all(row.get(key, defaults[key]) == value for key, value in settings.items() if key != "device")
     ]
 
 
@@ -295,9 +358,16 @@ def main(argv: list[str] | None = None) -> int:
         for row in finished_rows(place / "open-loop.json", cells)
     }
 
+    variances: dict[int, float] = {}
+
     def save(rows: list[dict]) -> str:
+        for row in rows:  # what predicting the test labels' mean would score, per split
+            if "label_variance" not in row:
+                seed = row["split_seed"]
+                variances.setdefault(seed, label_variance(args.dataset, seed))
+                row["label_variance"] = variances[seed]
         table = summarize(rows)
-        text = markdown(table, args.note, args.archs, len(rows), len(cells))
+        text = markdown(table, args.note, args.archs, len(rows), len(cells), rows)
         for place in places:
             place.mkdir(parents=True, exist_ok=True)
             data = {"table": table, "runs": rows, "expected_runs": len(cells)}
