@@ -8,7 +8,15 @@ them. An episode is a directory:
   `frame_number` int64, `timestamp_ms` float64 (device clock), `steering_rad`, `servo`, `duty`,
   `erpm` float32 [n] (servo NaN where no command reached the VESC); and what the VESC last
   reported at each frame, `vesc_voltage_v`, `vesc_erpm`, `vesc_current_a` float32 [n] (NaN
-  where it had not answered; not in episodes recorded before these fields existed).
+  where it had not answered; not in episodes recorded before these fields existed); who drove
+  each frame, `driver` uint8 [n] (DRIVER_MODEL, DRIVER_PERSON: a person took over, or drove),
+  and what the model asked, `model_steering_rad` float32 [n] (NaN without a model).
+
+`episode.json` also says what `steering_rad` is (`labels`: "sent", the command sent, as on the
+car; "expert", the simulator's expert's label for the state, whatever was sent), where a person
+took over (`takeovers_ms`: [start, end] in frame timestamps), what a person dropped as a bad take
+(`dropped_ms`, the same), and the recording's own check of itself (`integrity`: ok, frames, the
+fps reached against the camera's, frame-number gaps, frames lost to a slow disk, depth, problems).
 """
 
 from __future__ import annotations
@@ -26,6 +34,8 @@ FORMAT = "edge-episode"
 FORMAT_VERSION = 1
 FIELDS = ("frame_number", "timestamp_ms", "steering_rad", "servo", "duty", "erpm")
 VESC_FIELDS = ("vesc_voltage_v", "vesc_erpm", "vesc_current_a")
+DRIVER_FIELDS = ("driver", "model_steering_rad")
+DRIVER_MODEL, DRIVER_PERSON = 0, 1
 
 
 class EpisodeError(EdgeError):

@@ -140,6 +140,7 @@ class TeleopSettings:
     stale_ms: int = 150  # no event (not even a SYN report) for this long: the person is gone; 0 = off
     override_button: str = "BTN_TL"  # left shoulder: the person takes steering and throttle
     override_deadzone: float = 0.15  # the stick moved further than this (of full travel) overrides too
+    drop_button: str = "BTN_WEST"  # a bad take: the last output.drop_last_s of the recording left out
 
 
 @dataclass
@@ -162,6 +163,7 @@ class OutputSettings:
     telemetry: str = ""  # per-step log file; empty = none
     summary_s: float = 1.0  # stdout summary period; 0 = none
     record: str = ""  # directory for recorded episodes; empty = none
+    drop_last_s: float = 5.0  # a bad take: what the drop button (gamepad, dashboard) leaves out of datasets
 
 
 @dataclass
@@ -247,6 +249,7 @@ class RunConfig:
         _range("safety.arm_lease_ms", safety.arm_lease_ms, max(200, 2 * frame_ms), 500,
                "the F1TENTH mux's 0.2 s, at least two frames")  # fmt: skip
         _range("output.summary_s", self.output.summary_s, 0.0, 3600.0)
+        _range("output.drop_last_s", self.output.drop_last_s, 0.1, 600.0)
         _range("teleop.max_steering_rad", self.teleop.max_steering_rad, 0.0, 1.0)
         if "teleop_stale_ms" in safety.beyond_caps:
             if self.teleop.stale_ms:
@@ -259,7 +262,7 @@ class RunConfig:
         _choice("sim.renderer", self.sim.renderer, ("gl", "tiny"))
         _range("sim.laps", self.sim.laps, 0.01, 1000.0)
         _range("sim.actuation_delay_ms", self.sim.actuation_delay_ms, 0.0, 1000.0)
-        _range("sim.noise_variance", self.sim.noise_variance, 0.0, 1.0)
+        _range("sim.noise_variance", self.sim.noise_variance, 0.0, 16.0)  # past the paper's 0.3, to failure
         _range("sim.camera_noise_variance", self.sim.camera_noise_variance, 0.0, 1.0)
         if self.sim.noise_channels not in ("rgbd", "rgb", "depth"):
             raise ConfigError(

@@ -52,6 +52,8 @@ class Control:
 
     def __init__(self, arming, vesc, describe=lambda: {}):
         self.arming, self.vesc, self.describe = arming, vesc, describe
+        self.recorder = None  # the run's EpisodeRecorder, when it records
+        self.drop_s = 5.0  # what `drop_last` drops (output.drop_last_s)
 
     def stop(self, who: str) -> dict:
         reason = f"STOP from {who}"
@@ -64,6 +66,12 @@ class Control:
         """ARM through the arming rule; `lease` in the reply is what the requester renews."""
         accepted, message, lease = self.arming.request(who)
         return {"ok": accepted, "message": message, "lease": lease, **self.status()}
+
+    def drop_last(self, who: str) -> dict:
+        """The last `drop_s` seconds of the recording marked as a bad take (moves nothing)."""
+        if self.recorder is None:
+            return {"ok": False, "message": "not recording (edge-run --record)", **self.status()}
+        return {"ok": True, "message": f"{self.recorder.drop_last(self.drop_s)}, by {who}", **self.status()}
 
     def status(self) -> dict:
         return {"armed": self.arming.armed, "state": self.arming.status, **self.describe()}

@@ -337,6 +337,12 @@ class Dashboard:
         if request.method == "POST" and request.path == "/arm":
             status, reply = self.arm(request)
             return status, _json_bytes(reply), "application/json"
+        if request.method == "POST" and request.path == "/drop":  # a bad take, from the page only
+            refused = _cross_origin(request.headers, self.port, self.scheme)
+            if refused or request.headers.get("content-type", "").split(";")[0].strip() != "application/json":
+                reply = {"ok": False, "message": f"not dropped: {refused or 'send JSON'}"}
+                return HTTPStatus.FORBIDDEN, _json_bytes(reply), "application/json"
+            return HTTPStatus.OK, _json_bytes(self.control.drop_last("the dashboard")), "application/json"
         return HTTPStatus.NOT_FOUND, _json_bytes({"ok": False, "message": "not found"}), "application/json"
 
 

@@ -29,6 +29,7 @@ class PadState:
     throttle: float  # the trigger, 0 … 1; 0 unless the dead-man button is held
     problem: str = ""  # why the state cannot be trusted; "" when it is fresh
     released: bool = False  # the dead-man button was up at some moment since the last poll
+    drop: bool = False  # the drop button was pressed since the last poll: a bad take
 
 
 NO_PERSON = PadState(False, False, 0.0, 0.0, "no gamepad state yet")
@@ -55,11 +56,13 @@ class Gamepad:
             self._throttle_code = ecodes.ecodes[settings.throttle_axis]
             self._deadman_code = ecodes.ecodes[settings.deadman_button]
             self._override_code = ecodes.ecodes[settings.override_button]
+            self._drop_code = ecodes.ecodes[settings.drop_button]
         except KeyError as error:
             raise GamepadError(f"teleop: unknown input code {error}; use evdev names like ABS_X") from None
         self.device = None
         self.state = NO_PERSON
         self._reopen_at_s = 0.0
+        self._drop = False
 
     def __enter__(self) -> Gamepad:
         self.device = self._open()
@@ -108,6 +111,7 @@ class Gamepad:
         if not self._problem and stale_s and now - self._last_event_s > stale_s:
             self._problem = f"the gamepad has been silent for {(now - self._last_event_s) * 1000:.0f} ms"
         self.state = self._state(self._problem)
+        self._drop = False
         return self.state
 
     def _drain(self, now: float) -> None:
@@ -143,6 +147,8 @@ class Gamepad:
                 self._released = self._released or not self._deadman
             elif event.type == ecodes.EV_KEY and event.code == self._override_code:
                 self._override = event.value != 0
+            elif event.type == ecodes.EV_KEY and event.code == self._drop_code and event.value == 1:
+                self._drop = True  # pressed (not held, not released)
         if events:
             if silent:
                 self._resync()  # it speaks again: start from what the device says now
@@ -175,6 +181,7 @@ class Gamepad:
             stick * settings.max_steering_rad,
             trigger if held else 0.0,
             released=self._released,
+            drop=self._drop,
         )
 
 

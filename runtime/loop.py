@@ -19,7 +19,7 @@ from runtime.config import RunConfig
 from runtime.errors import RecordingFailed, SafetyFault, SourceEnded, SourceStalled, UnsafeOutput
 from runtime.frames import Frameset, FrameSource, host_now_ms
 from runtime.gamepad import PadState
-from runtime.telemetry import Telemetry, summary_line
+from runtime.telemetry import Summaries, Telemetry
 from runtime.vesc import Command, Vesc
 from runtime.watchdog import Watchdog
 
@@ -128,7 +128,7 @@ class DriveLoop:
         self._stops_seen = self.vesc.stops
         self._armed = False
         self._pad_problem = ""
-        self._summary_from, self._next_summary_s = 0, self.clock() + self.config.output.summary_s
+        self.summaries = Summaries(self.telemetry, self.config.output.summary_s, self.print, self.clock())
         self.young = YoungFrames(self.source, self.config.camera, self.result, self.print, self.clock)
         watchdog = Watchdog(self.vesc, self.stale_ms, on_failure=self.stop.set)
         with watchdog as self._watchdog:
@@ -165,14 +165,15 @@ class DriveLoop:
             self.preview.frameset = frameset  # immutable: no copy
         drops = self._count_drops(frameset)
         pad = self._poll_gamepad()  # after the frame came: a release is seen within one frame
+        if pad is not None and pad.drop and self.recorder is not None:
+            self.print(f"edge-run: {self.recorder.drop_last(self.config.output.drop_last_s)}, by the gamepad")
         steering = self._steer(frameset, ready_s, pad)
         inferred_s = clock()
         command = self._command(steering, pad)
         written_s, age_ms = clock(), host_now_ms() - frameset.host_time_ms
         self._log(frameset, command, steering, drops, (started_s, ready_s, inferred_s, written_s, age_ms))
         self.result.steps += 1
-        if self.config.output.summary_s and written_s >= self._next_summary_s:
-            self._summarize(written_s)
+        self.summaries.due(written_s, self.result.stalls, "ARMED" if self._armed else self.arming.status)
         return True
 
     def _check_safety_layers(self) -> None:
@@ -210,18 +211,17 @@ class DriveLoop:
 
     def _count_drops(self, frameset: Frameset) -> int:
         """Frames missed before this one: the gap in the device's frame numbers."""
-        drops = 0
-        if self._last_frame_number is not None:
-            drops = max(frameset.frame_number - self._last_frame_number - 1, 0)
-        self._last_frame_number = frameset.frame_number
+        last, self._last_frame_number = self._last_frame_number, frameset.frame_number
+        drops = 0 if last is None else max(frameset.frame_number - last - 1, 0)
         self.result.drops += drops
         return drops
 
     def _steer(self, frameset: Frameset, ready_s: float, pad: PadState | None) -> float:
         """The policy's steering angle (the person's when they override), refused when not
         finite, kept within the model's limits, then rate-limited."""
-        steering = self.policy.step(frameset)
-        if pad is not None and pad.override:
+        steering = self._asked = self.policy.step(frameset)  # what the model (or a driver) asked
+        self._person = pad is not None and pad.override
+        if self._person:
             steering = pad.steering_rad
         if not math.isfinite(steering):
             self.policy.reset()
@@ -269,17 +269,9 @@ class DriveLoop:
         fill_row(row, frameset, command, steering, drops, times, self._armed, self.vesc.stops, values)
         self.telemetry.commit()
         if self.recorder is not None:
-            self.recorder.write(frameset, steering, command, values)
+            self.recorder.write(frameset, steering, command, values, self._asked, self._person)
         if failure := self.telemetry.failure or getattr(self.recorder, "failure", ""):  # the way out stops
             raise RecordingFailed(f"{failure}; the car was stopped")
-
-    def _summarize(self, now_s: float) -> None:
-        telemetry = self.telemetry
-        rows = telemetry.recent(telemetry.count - self._summary_from)
-        state = self.arming.status if not self._armed else "ARMED"
-        self.print(summary_line(rows, self.config.output.summary_s, self.result.stalls, state))
-        self._summary_from = telemetry.count
-        self._next_summary_s = now_s + self.config.output.summary_s
 
 
 def fill_row(

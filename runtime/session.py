@@ -163,8 +163,9 @@ def run_session(
                 check_vesc_timeout(vesc, say, warn, safety.beyond_caps.get("vesc_timeout", ""))
             stack.enter_context(stop_on_signals(stop, vesc))
             arming, control = _arming(safety, vesc, gamepad is not None, stack)
+            control.drop_s = config.output.drop_last_s
             stack.enter_context(telemetry)
-            recorder = _recorder(config, driver, source, stack, say)
+            recorder = control.recorder = _recorder(config, driver, source, stack, say)
             preview = _open_dashboard(config, control, telemetry, (driver, gamepad, source), say, stack)
             info = source.info
             say(f"edge-run: {_who(config, driver, gamepad)} on {info.name} {info.width}x{info.height}"
@@ -303,5 +304,5 @@ def _recorder(config: RunConfig, driver, source: FrameSource, stack: ExitStack, 
     recorder = EpisodeRecorder(
         Path(config.output.record), source.info, driver="human" if human else "model", extra=extra
     )
-    stack.callback(lambda: say(f"edge-run: recorded {recorder.frames} frames to {recorder.directory}"))
+    stack.callback(lambda: say(recorder.integrity_line()))
     return stack.enter_context(recorder)

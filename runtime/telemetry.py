@@ -137,3 +137,22 @@ def summary_line(rows: np.ndarray, seconds: float, stalls: int, state: str = "")
         f"drops {int(rows['drops'].sum())} | stalls {stalls} | steer {rows['steering_rad'][-1]:+.3f} rad "
         f"| duty {rows['duty'][-1]:.3f}{battery} | {state}"
     )
+
+
+class Summaries:
+    """`due(now_s, stalls, state)` once a step: every `every_s` (0: never) one summary line of
+    the rows since the last, said with `say`."""
+
+    def __init__(self, telemetry: Telemetry, every_s: float, say, now_s: float):
+        self.telemetry, self.every_s, self.say = telemetry, every_s, say
+        self._from, self._next_s = 0, now_s + every_s
+
+    def due(self, now_s: float, stalls: int, state: str) -> None:
+        if not self.every_s or now_s < self._next_s:
+            return
+        self.say(
+            summary_line(
+                self.telemetry.recent(self.telemetry.count - self._from), self.every_s, stalls, state
+            )
+        )
+        self._from, self._next_s = self.telemetry.count, now_s + self.every_s

@@ -4,6 +4,7 @@ unplugged) read as no person at all."""
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 
@@ -250,3 +251,91 @@ def test_the_human_driver_drives_the_loop_with_the_trigger_as_speed(wire):
     assert wire.wait_for(lambda w: w.ends_stopped(), 2.0)
     # Full left: +0.34 rad, servo −1.2135 · 0.34 + 0.5304 = 0.118, clamped to 0.15.
     assert min(s for _, s in wire.of("servo")) == pytest.approx(0.15)
+
+
+def test_a_takeover_and_a_dropped_take_reach_the_dataset_as_who_drove_and_what_it_weighs(wire, tmp_path):
+    """The model drives with a person's hand on the pad: the person takes over with the stick,
+    gives it back, presses drop (a bad take); every frame says who drove and what the model
+    asked, the episode where the takeover was and what was dropped, and the dataset built from
+    it weighs the person's frames and leaves the model's own commands and the dropped take out."""
+    import numpy as np
+
+    from edge.data.build import build_dataset
+    from edge.data.formats.episode import episode_recording
+    from edge.episodes import DRIVER_MODEL, DRIVER_PERSON, iter_chunks, read_episode_meta
+    from runtime.record import EpisodeRecorder
+
+    loop, pad = make_loop(wire, ScriptedPolicy([0.05]), **{"output.drop_last_s": 0.3})
+    recorder = EpisodeRecorder(tmp_path / "episodes", loop.source.info, driver="model")
+    loop.recorder = recorder
+
+    def actions(pad, reporter):
+        time.sleep(0.2)
+        pad.press(ecodes.BTN_TR)
+        assert wire.wait_for(lambda w: w.moving(), 2.0)
+        time.sleep(0.4)
+        pad.move(ecodes.ABS_X, 40)  # the person steers: a takeover
+        time.sleep(0.5)
+        pad.move(ecodes.ABS_X, 128)  # and gives the wheel back
+        time.sleep(0.8)
+        pad.press(ecodes.BTN_WEST)  # the last 0.3 s were a bad take
+        pad.press(ecodes.BTN_WEST, held=False)
+        time.sleep(0.3)
+
+    with recorder:
+        drive_with(loop, pad, actions)
+    meta = read_episode_meta(recorder.directory)
+    chunks = list(iter_chunks(recorder.directory))
+    driver = np.concatenate([c["driver"] for c in chunks])
+    asked = np.concatenate([c["model_steering_rad"] for c in chunks])
+    stamps = np.concatenate([c["timestamp_ms"] for c in chunks])
+    assert set(driver) == {DRIVER_MODEL, DRIVER_PERSON} and np.allclose(asked, 0.05)
+    ((start, end),) = meta["takeovers_ms"]
+    person = stamps[driver == DRIVER_PERSON]
+    assert (start, end) == (person.min(), person.max()) and 300 < end - start < 700
+    ((dropped_from, dropped_to),) = meta["dropped_ms"]
+    assert 250 <= dropped_to - dropped_from <= 350 and dropped_to > end
+    assert meta["integrity"]["ok"] and meta["integrity"]["frames"] == len(driver)
+
+    report = build_dataset([episode_recording(recorder.directory)], tmp_path / "dataset", downscale=2,
+                           correction_weight=3.0)  # fmt: skip
+    shards = [np.load(path) for path in sorted((tmp_path / "dataset").glob("shard-*.npz"))]
+    kept = np.concatenate([shard["timestamp_ms"] for shard in shards])
+    weight = np.concatenate([shard["weight"] for shard in shards])
+    assert not np.any((kept >= dropped_from) & (kept <= dropped_to))  # the bad take is out
+    assert report.frames == len(kept) < len(driver)
+    assert set(weight[np.isin(kept, person)]) == {3.0} and set(weight[~np.isin(kept, person)]) == {0.0}
+    manifest = json.loads((tmp_path / "dataset" / "manifest.json").read_text())
+    assert manifest["weighted"] and manifest["recordings"][0]["takeovers"] == 1
+
+
+def test_a_recording_that_failed_its_own_check_or_a_corrupt_chunk_is_refused_with_why(tmp_path):
+    import numpy as np
+
+    from edge.data.formats.episode import episode_recording
+    from edge.data.recording import SourceDataError
+    from runtime.frames import Frameset
+    from runtime.record import EpisodeRecorder
+
+    source = FakeSource(SPEC)
+    with EpisodeRecorder(tmp_path / "a", source.info, driver="model") as recorder:  # live, 30 fps
+        for number in range(1, 40):
+            rgb, depth = source._frames[0]
+            recorder.write(Frameset.of(rgb, depth, number * 3, number * 100.0), 0.0, None)  # 10 fps, gaps
+    assert not recorder.meta["integrity"]["ok"]
+    assert "FAILED its check: only 10.0 of the camera's 30 fps" in recorder.integrity_line()
+    with pytest.raises(SourceDataError, match="failed its own check when it was recorded .only 10.0"):
+        episode_recording(recorder.directory)
+    with EpisodeRecorder(tmp_path / "b", source.info, driver="model") as good:
+        for number in range(1, 40):
+            rgb, depth = source._frames[0]
+            good.write(Frameset.of(rgb, depth, number, number * 1000 / 30), 0.0, None)
+    assert good.meta["integrity"]["ok"], good.meta["integrity"]
+    chunk = good.directory / "chunk-00000.npz"
+    arrays = dict(np.load(chunk))
+    arrays["steering_rad"] = arrays["steering_rad"][:-3]  # a steering log out of step with the frames
+    np.savez(chunk, **arrays)
+    with pytest.raises(
+        SourceDataError, match="chunk-00000.npz: corrupt: 29 values of steering_rad for 32 frames"
+    ):
+        list(episode_recording(good.directory).chunks())

@@ -90,6 +90,14 @@ def main(argv: list[str] | None = None) -> int:
     build.add_argument("--steering-topic", help="ROS bag: AckermannDriveStamped or Float64 servo topic")
     build.add_argument("--camera-info-topic", help="ROS bag: sensor_msgs/CameraInfo (intrinsics)")
     build.add_argument("--car-config", type=Path, help="car.toml whose [steering] maps servo → angle")
+    build.add_argument(
+        "--correction-weight", type=float, default=1.0, metavar="W",
+        help="the loss weight of frames a person (or the simulator's expert) took over (HG-DAgger)",
+    )  # fmt: skip
+    build.add_argument(
+        "--takeovers-only", type=float, metavar="SECONDS",
+        help="of recordings with takeovers, keep each takeover and the SECONDS before it only",
+    )  # fmt: skip
     subset = commands.add_parser("subset", help="the recordings of a dataset that drove what another's did")
     subset.add_argument("dataset", type=Path)
     subset.add_argument("--like", type=Path, required=True, help="the dataset whose drives to keep")
@@ -111,7 +119,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"edge-data: error: {error}", file=sys.stderr)
         return 2
     try:
-        report = build_dataset(recordings, args.out, args.downscale, args.filter, args.depth_align_at)
+        if args.correction_weight < 0 or (args.takeovers_only is not None and args.takeovers_only < 0):
+            parser.error("--correction-weight and --takeovers-only take numbers of 0 or more")
+        report = build_dataset(recordings, args.out, args.downscale, args.filter, args.depth_align_at,
+                               args.correction_weight, args.takeovers_only)  # fmt: skip
     except (DatasetError, SourceDataError, ValueError) as error:
         print(f"edge-data: error: {error}", file=sys.stderr)
         return 1

@@ -27,6 +27,7 @@ from tqdm import tqdm
 
 from edge.camera import Intrinsics, depth_to_color
 from edge.data.recording import Recording, SourceDataError
+from edge.episodes import DRIVER_PERSON
 from edge.errors import EdgeError
 from edge.preprocess import DATASET_FILTER, FrameSpec
 from edge.preprocess_graph import Downscaler
@@ -34,7 +35,7 @@ from edge.preprocess_graph import Downscaler
 SHARD_FRAMES = 256
 FORMAT = "edge-dataset"
 FORMAT_VERSION = 1
-SHARD_KEYS = ("rgb", "depth", "steering_rad", "frame_number", "timestamp_ms", "lap")
+SHARD_KEYS = ("rgb", "depth", "steering_rad", "frame_number", "timestamp_ms", "lap", "driver", "weight")
 
 
 class DatasetError(EdgeError):
@@ -77,6 +78,38 @@ def _flush(out: Path, manifest: dict, pending: dict[str, list], recording: int) 
     )
     for values in pending.values():
         values.clear()
+
+
+def _within(timestamps_ms: np.ndarray, intervals: list) -> np.ndarray:
+    """Which frames lie in any of the [start, end] intervals (frame timestamps, ms)."""
+    inside = np.zeros(len(timestamps_ms), bool)
+    for start, end in intervals:
+        inside |= (timestamps_ms >= start) & (timestamps_ms <= end)
+    return inside
+
+
+def _weights(chunk: dict, meta: dict, correction_weight: float) -> np.ndarray:
+    """What each frame's label weighs in the loss: where the episode says who drove, a frame
+    the model drove on the car teaches nothing (its label is the model's own command: 0), one a
+    person took over weighs `correction_weight` (HG-DAgger); where the simulator's expert labels
+    every frame, every frame counts (1) and its takeovers weigh `correction_weight`; a person's
+    whole drive, or a recording that does not say, weighs 1 everywhere."""
+    ones = np.ones(len(chunk["steering_rad"]), np.float32)
+    if "driver" not in chunk:
+        return ones
+    person = chunk["driver"] == DRIVER_PERSON
+    if meta.get("labels") == "expert":
+        return np.where(person, correction_weight, 1.0).astype(np.float32)
+    if meta.get("driver") == "model":
+        return np.where(person, correction_weight, 0.0).astype(np.float32)
+    return ones
+
+
+def _unflush(out: Path, manifest: dict, first: int) -> None:
+    """Takes back the shards from `first` on (a recording left out after all)."""
+    for shard in manifest["shards"][first:]:
+        (out / shard["file"]).unlink(missing_ok=True)
+    del manifest["shards"][first:]
 
 
 def _lap_of(timestamps_ms: np.ndarray, laps_ms: list[list[float]] | None) -> np.ndarray:
@@ -133,17 +166,26 @@ def build_dataset(
     downscale: int = 4,
     filter: str = DATASET_FILTER,
     align_at: str = "camera",
+    correction_weight: float = 1.0,
+    takeovers_only_s: float | None = None,
 ) -> BuildReport:
     """Writes every recording's frames inside its lap intervals as shards (each shard: one
     lap's consecutive frames) and the manifest; returns what was written. `filter` names the
     antialiasing filter (`edge.preprocess.FILTERS`); `align_at` "model" aligns unaligned depth
-    at model resolution (`edge.preprocess.align_depth`, with each recording's calibration)."""
+    at model resolution (`edge.preprocess.align_depth`, with each recording's calibration).
+
+    Frames a person dropped as a bad take (`dropped_ms`) are left out. Where a recording says
+    who drove, each frame's loss weight (`_weights`) goes into the shards with it, takeovers
+    weighing `correction_weight`; with `takeovers_only_s`, a recording with takeovers keeps only
+    each takeover and the `takeovers_only_s` seconds before it (the model's approach to its
+    mistake, the context a recurrent model needs), and one whose frames all weigh 0 is left out."""
     out.mkdir(parents=True, exist_ok=True)
     manifest_path = out / "manifest.json"
     manifest = {"format": FORMAT, "format_version": FORMAT_VERSION, "complete": False, "recordings": [],
                 "shards": []}  # fmt: skip
     frames_total = 0
-    for recording_index, recording in enumerate(tqdm(recordings, desc="recordings", unit="rec")):
+    for recording in tqdm(recordings, desc="recordings", unit="rec"):
+        recording_index = len(manifest["recordings"])  # recordings left out take no index
         meta = recording.meta
         try:
             spec, calibration = _frame_spec(meta, downscale, filter, align_at)
@@ -154,12 +196,17 @@ def build_dataset(
         shards_before = len(manifest["shards"])
         frames_per_lap: dict[int, int] = {}
         duties: list[np.ndarray] = []  # the speed it was driven at, where the recording has it
-        current_lap = None
+        current_lap, weighed = None, 0.0
         try:
             for number, chunk in enumerate(recording.chunks()):
                 if number == 0:  # lap times in seconds count from the first frame
                     laps_ms = _laps_ms(meta, float(chunk["timestamp_ms"][0]))
                 lap = _lap_of(chunk["timestamp_ms"], laps_ms)
+                lap[_within(chunk["timestamp_ms"], meta.get("dropped_ms", []))] = -1  # a bad take
+                if takeovers_only_s is not None and meta.get("takeovers_ms"):
+                    reach = [[start - 1000 * takeovers_only_s, end] for start, end in meta["takeovers_ms"]]
+                    lap[~_within(chunk["timestamp_ms"], reach)] = -1
+                weight = _weights(chunk, meta, correction_weight)
                 for value in np.unique(lap[lap >= 0]):
                     keep = lap == value
                     if current_lap is not None and value != current_lap:
@@ -177,6 +224,12 @@ def build_dataset(
                     for key in ("steering_rad", "frame_number", "timestamp_ms"):
                         pending[key].append(chunk[key][keep])
                     pending["lap"].append(lap[keep])
+                    if "driver" in chunk:
+                        pending["driver"].append(chunk["driver"][keep])
+                        pending["weight"].append(weight[keep])
+                        if (weight[keep] != 1).any():  # the loader hands the weights to training
+                            manifest["weighted"] = True
+                    weighed += float(weight[keep].sum())
                     if "duty" in chunk:
                         duties.append(np.asarray(chunk["duty"])[keep])
                     frames_per_lap[current_lap] = frames_per_lap.get(current_lap, 0) + int(keep.sum())
@@ -188,6 +241,9 @@ def build_dataset(
             ) from None
         _flush(out, manifest, pending, recording_index)
         frames = sum(frames_per_lap.values())
+        if frames and not weighed:  # the model drove it all: nothing to learn from it
+            _unflush(out, manifest, shards_before)
+            continue
         manifest["recordings"].append(
             {
                 "index": recording_index,
@@ -203,6 +259,7 @@ def build_dataset(
                 "duty": round(float(np.median(np.concatenate(duties))), 4) if duties else None,
                 # The steering range of the car that drove it (its servo calibration); None: not said.
                 "steering_limits_rad": meta.get("steering_limits_rad"),
+                "takeovers": len(meta.get("takeovers_ms", [])),
                 "notes": recording.notes,
             }
         )

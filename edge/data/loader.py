@@ -48,7 +48,9 @@ def split_recordings(count: int, seed: int, fractions=(0.6, 0.2, 0.2)) -> dict[s
 
 class SequenceDataset(torch.utils.data.Dataset):
     """Windows of `sequence` consecutive frames of one recording: `(frames [T, C, h, w],
-    steering [T])`, RGB in [0, 1] then depth in metres (`with_depth`).
+    steering [T])`, RGB in [0, 1] then depth in metres (`with_depth`); of a dataset where some
+    frame weighs other than 1 (`weighted`: takeovers, the model's own commands), `(frames,
+    steering, weight [T])`, the loss weight of each frame's label (1 where a shard says nothing).
 
     Memory stays bounded for any dataset size: each compressed shard is unpacked once into
     uncompressed `.npy` files under `cache_dir` (default `DATASET/.cache`, keyed by the shard's
@@ -69,6 +71,7 @@ class SequenceDataset(torch.utils.data.Dataset):
     ):
         self.root = Path(root)
         manifest = read_manifest(root)
+        self.weighted = bool(manifest.get("weighted", False))
         self.sequence, self.stride, self.with_depth = sequence, stride or sequence, with_depth
         self.cache_dir = Path(cache_dir) if cache_dir else self.root / ".cache"
         self.open_shards = open_shards
@@ -133,6 +136,7 @@ class SequenceDataset(torch.utils.data.Dataset):
         if not self._cached(index, "done").exists():
             self._unpack(index)
         keys = ["rgb", "steering_rad"] + (["depth"] if self.with_depth else [])
+        keys += ["weight"] if self.weighted and self._cached(index, "weight").exists() else []
         arrays = {}
         for key in keys:
             path = self._cached(index, key)
@@ -160,4 +164,9 @@ class SequenceDataset(torch.utils.data.Dataset):
             depth = np.asarray(arrays["depth"][window], dtype=np.float32)
             channels.append(torch.from_numpy(depth)[:, None] * units)
         steering = np.array(arrays["steering_rad"][window], dtype=np.float32)
-        return torch.cat(channels, dim=1), torch.from_numpy(steering)
+        if not self.weighted:
+            return torch.cat(channels, dim=1), torch.from_numpy(steering)
+        weight = (
+            np.array(arrays["weight"][window], np.float32) if "weight" in arrays else np.ones_like(steering)
+        )
+        return torch.cat(channels, dim=1), torch.from_numpy(steering), torch.from_numpy(weight)

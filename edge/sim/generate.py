@@ -66,7 +66,7 @@ def expert_episode(
         extra["hall"] = hall.to_dict()
         extra["camera"] = {"mount_height_m": camera.mount_height_m, "pitch_down_deg": camera.pitch_down_deg}
         extra["width_m"] = track.width_m
-    recorder = EpisodeRecorder(out, info, driver="expert", extra=extra)
+    recorder = EpisodeRecorder(out, info, driver="expert", extra=extra, labels="expert")
     frames = int(laps * track.length_m / drive.speed_m_s * fps * 1.1)
     with recorder, World(track, camera, seed=seed, hall=hall) as world:
         try:

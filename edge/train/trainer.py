@@ -143,14 +143,26 @@ def _carry(state, carried: list[list[bool]] | None, step: int, device):
     return tuple(part.detach() * keep for part in state)
 
 
+def _loss(predicted, steering, weight=None):
+    """MSE over every output; of a weighted dataset, over what each label weighs (HG-DAgger: a
+    person's takeovers more, the model's own commands not at all)."""
+    if weight is None:
+        return torch.nn.functional.mse_loss(predicted, steering)
+    return (weight * (predicted - steering) ** 2).sum() / weight.sum().clamp(min=1e-6)
+
+
 def _evaluate(model, loader, device, carried: list[list[bool]] | None = None) -> float:
     """The MSE over the loader's windows, each from a zero state, or with `carried` (lanes of
     consecutive windows, `lane_batches`) from the state the window before left, as on the car."""
     model.eval()
     total, count, state = 0.0, 0, None
     with torch.no_grad():
-        for step, (frames, steering) in enumerate(loader):
+        for step, (frames, steering, *weight) in enumerate(loader):
             predicted, state = model(frames.to(device), _carry(state, carried, step, device))
+            if weight:  # a weighted dataset: the MSE over what its labels weigh
+                total += float((weight[0].to(device) * (predicted - steering.to(device)) ** 2).sum())
+                count += float(weight[0].sum())
+                continue
             total += float(((predicted - steering.to(device)) ** 2).sum())
             count += steering.numel()
     model.train()
@@ -258,9 +270,11 @@ def _train_epoch(
         loader = torch.utils.data.DataLoader(subset, batch_size=settings.batch_size, pin_memory=pin)
     total, count, state = 0.0, 0, None
     bar = tqdm(loader, desc=f"epoch {epoch}", unit="batch", leave=False, disable=not progress)
-    for step, (frames, steering) in enumerate(bar):
+    for step, (frames, steering, *weight) in enumerate(bar):
         predicted, state = model(frames.to(device, non_blocking=pin), _carry(state, carried, step, device))
-        loss = torch.nn.functional.mse_loss(predicted, steering.to(device, non_blocking=pin))
+        loss = _loss(
+            predicted, steering.to(device, non_blocking=pin), weight[0].to(device) if weight else None
+        )
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
