@@ -125,6 +125,10 @@ class SimSettings:
     noise_clip: bool = True  # clip to the valid range (RGB [0, 1], depth [0, 10 m])
     camera_noise_variance: float = 0.0  # sensor-like noise on the raw 8-bit RGB pixels instead
     delivered_fps: float = 0.0  # frames the car gets per second (e.g. 7 of 30); 0 = every frame
+    # The expert beside the model (DAgger, edge.dagger): it labels every frame (what --record
+    # writes as the label) and, as a person with the override would, takes over where the car
+    # strays this far (m) from the centreline; 0 = no expert.
+    expert_takeover_m: float = 0.0
 
 
 @dataclass
@@ -269,6 +273,7 @@ class RunConfig:
                 f"sim.noise_channels: unknown {self.sim.noise_channels!r}; choose one of rgbd, rgb, depth"
             )
         _range("sim.delivered_fps", self.sim.delivered_fps, 0.0, float(camera.fps))
+        _range("sim.expert_takeover_m", self.sim.expert_takeover_m, 0.0, 2.0)
 
     def _validate_caps(self) -> None:
         lifted = self.safety.beyond_caps

@@ -19,8 +19,9 @@ class Frameset:
     rgb: uint8 [H, W, 3]; depth: uint16 [H, W] in the camera's units (0 = no data) or None.
     `host_time_ms`: when the color frame was taken on the host's clock (`host_now_ms`): its
     exposure where the camera's clock is mapped to the host's (librealsense's global time), else
-    when it arrived; NaN where not known (a recording). The arrays are read-only: a frameset
-    never changes after it was made.
+    when it arrived; NaN where not known (a recording). `label_rad`: the steering an expert
+    gives for this very frame where one is there to ask (the simulator's, for DAgger), NaN on a
+    car. The arrays are read-only: a frameset never changes after it was made.
     """
 
     rgb: np.ndarray
@@ -28,6 +29,7 @@ class Frameset:
     frame_number: int
     timestamp_ms: float
     host_time_ms: float = math.nan
+    label_rad: float = math.nan
 
     @staticmethod
     def of(
@@ -36,11 +38,14 @@ class Frameset:
         frame_number: int,
         timestamp_ms: float,
         host_time_ms: float = math.nan,
+        label_rad: float = math.nan,
     ) -> Frameset:
         rgb.flags.writeable = False
         if depth is not None:
             depth.flags.writeable = False
-        return Frameset(rgb, depth, int(frame_number), float(timestamp_ms), float(host_time_ms))
+        return Frameset(
+            rgb, depth, int(frame_number), float(timestamp_ms), float(host_time_ms), float(label_rad)
+        )
 
 
 def host_now_ms() -> float:

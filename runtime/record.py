@@ -117,9 +117,12 @@ class EpisodeRecorder:
         model_steering_rad: float = math.nan,
         person: bool = False,
     ) -> None:
-        """One frameset with the command sent for it (or, with labels "expert", the expert's
-        label), the VESC's last report (`values`), what the model asked and whether a person
-        drove this frame (took over from the model, or drives the whole recording)."""
+        """One frameset with the command sent for it (or the expert's label: with labels
+        "expert", or where the frameset carries one), the VESC's last report (`values`), what
+        the model asked and whether a person drove this frame (took over from the model, or
+        drives the whole recording)."""
+        if math.isfinite(frameset.label_rad):  # an expert labels the frame (the simulator's DAgger)
+            steering_rad, self.meta["labels"] = frameset.label_rad, "expert"
         servo = command.servo if command else np.nan
         duty = command.duty if command else 0.0
         erpm = command.erpm if command else 0.0

@@ -5,7 +5,7 @@
 #   1. from zero states: lr 1e-3, at most 10 epochs of 700 random 16-frame windows, patience 3;
 #   2. then the state carried from window to window (--carry-state, truncated BPTT: a drive is
 #      thousands of frames), lr 5e-4, from 1's best model, at most 4 epochs, patience 3.
-# Runs go two at a time, one core each, seed 0 of every model first; each finished run is kept
+# Runs go JOBS at a time (default 2), one core each, seed 0 of every model first; each finished run is kept
 # (WORK_DIR/runs/ARCH-sSEED/done), an interrupted one resumes. Logs: WORK_DIR/runs/NAME.log.
 # Usage: scripts/seed-study-train.sh WORK_DIR [ARCH-sSEED ...]   (default: all 18)
 set -euo pipefail
@@ -40,9 +40,9 @@ if [ ${#names[@]} -eq 0 ]; then  # the slow pair, the middle one, the quick one;
     done
 fi
 running=0
-for name in "${names[@]}"; do  # two at a time: the next starts as soon as one ends
+for name in "${names[@]}"; do  # JOBS at a time: the next starts as soon as one ends
     train "$name" &
     running=$((running + 1))
-    if [ "$running" -ge 2 ]; then wait -n; running=$((running - 1)); fi  # a failed run stops the script
+    if [ "$running" -ge "${JOBS:-2}" ]; then wait -n; running=$((running - 1)); fi  # a failed run stops the script
 done
 wait

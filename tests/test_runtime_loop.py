@@ -311,11 +311,16 @@ def test_frames_too_old_to_act_on_are_not_and_only_such_frames_stop_the_car_as_a
         thread, errors = run_in_thread(loop, max_steps=150)
         try:
             assert wire.wait_for(lambda w: w.moving(), 5.0)  # young frames: it drives
-            late_at = time.monotonic()
+            late_at, sent, stalls = time.monotonic(), camera.sent, loop.result.stalls
             camera.late_ms = 150.0  # from now on every frame is 150 ms old when it arrives
-            assert wire.wait_for(lambda w: loop.result.stalls > 0, 3.0)
-            assert all(duty == 0 for duty in wire.duty_after_stop(late_at))
+            # a stall after the change, once the frame being sent at the change is out: from
+            # here on no young frame is left to act on (on a loaded machine a read may also
+            # time out before the late frames come: that stall stops the car as well)
+            assert wire.wait_for(lambda w: camera.sent >= sent + 2 and loop.result.stalls > stalls, 3.0)
+            stalled_at = time.monotonic()
             assert wire.stop_delay(late_at) <= 0.100 + 0.033 + STOP_WITHIN_S
+            time.sleep(0.3)
+            assert not any(duty != 0 for duty in wire.duty_after(stalled_at)) and wire.ends_stopped()
             camera.late_ms = 0.0
             thread.join(15)
         finally:

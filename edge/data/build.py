@@ -300,3 +300,38 @@ def same_drives(dataset: Path, like: Path, out: Path) -> BuildReport:
         json.dumps({**manifest, "recordings": recordings, "shards": shards}, indent=2)
     )
     return BuildReport(len(recordings), sum(r["frames"] for r in recordings), len(shards))
+
+
+def aggregate(base: Path, more: list[Path], out: Path) -> BuildReport:
+    """One dataset of `base`'s recordings and then those of `more` (DAgger's rounds), shards
+    linked rather than copied and unpacked into `base`'s cache (content-addressed). The
+    recordings of `more` train only (`"split": "train"`): the split of `base`'s recordings, its
+    validation and test drives, stays what it was (`edge.data.loader.dataset_split`)."""
+    manifests = [(path, json.loads((path / "manifest.json").read_text())) for path in [base, *more]]
+    specs = {json.dumps(r["frame_spec"], sort_keys=True) for _, m in manifests for r in m["recordings"]}
+    if len(specs) > 1:
+        raise DatasetError(
+            f"{', '.join(str(p) for p, _ in manifests)}: their frames differ ({' vs '.join(specs)})"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    cache = out / ".cache"
+    if not cache.exists():
+        (base / ".cache").mkdir(exist_ok=True)
+        cache.symlink_to((base / ".cache").resolve())
+    recordings: list[dict] = []
+    shards: list[dict] = []
+    for number, (path, manifest) in enumerate(manifests):
+        for recording in manifest["recordings"]:
+            numbers = []
+            for old in recording["shards"]:
+                name = f"shard-{len(shards):05d}.npz"
+                (out / name).unlink(missing_ok=True)
+                (out / name).symlink_to((path / manifest["shards"][old]["file"]).resolve())
+                numbers.append(len(shards))
+                shards.append({**manifest["shards"][old], "file": name, "recording": len(recordings)})
+            pinned = {"split": "train"} if number else {}
+            recordings.append({**recording, "index": len(recordings), "shards": numbers, **pinned})
+    aggregated = {**manifests[0][1], "recordings": recordings, "shards": shards, "complete": True,
+                  "weighted": any(m.get("weighted") for _, m in manifests)}  # fmt: skip
+    _write_manifest(out / "manifest.json", aggregated)
+    return BuildReport(len(recordings), sum(r["frames"] for r in recordings), len(shards))

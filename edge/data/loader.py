@@ -46,6 +46,17 @@ def split_recordings(count: int, seed: int, fractions=(0.6, 0.2, 0.2)) -> dict[s
     }
 
 
+def dataset_split(manifest: dict, seed: int) -> dict[str, list[int]]:
+    """A dataset's train/val/test recordings: `split_recordings` over those it leaves to the
+    draw; those it pins (`"split"`, as DAgger's rounds are pinned to training) join their part."""
+    free = [recording["index"] for recording in manifest["recordings"] if not recording.get("split")]
+    split = {part: [free[i] for i in drawn] for part, drawn in split_recordings(len(free), seed).items()}
+    for recording in manifest["recordings"]:
+        if recording.get("split"):
+            split[recording["split"]].append(recording["index"])
+    return {part: sorted(indices) for part, indices in split.items()}
+
+
 class SequenceDataset(torch.utils.data.Dataset):
     """Windows of `sequence` consecutive frames of one recording: `(frames [T, C, h, w],
     steering [T])`, RGB in [0, 1] then depth in metres (`with_depth`); of a dataset where some

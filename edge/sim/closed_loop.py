@@ -1,5 +1,6 @@
 """Closed-loop driving in the simulator through the car's own session: `edge-run --sim TRACK`
-(this module is edge-run's "sim" rig, found by entry point), and `drive()` for the study.
+(this module is edge-run's "sim" rig, found by entry point), and `drive()` for the study and
+DAgger (`sim.expert_takeover_m`: the expert labels what the model drives into and takes over).
 
 The simulator builds its parts, the simulated camera and the virtual VESC on a pseudo-terminal,
 and hands them to `runtime.session.run_session`, the same session the car runs.
@@ -15,6 +16,7 @@ from pathlib import Path
 
 from edge.input_noise import InputNoise, InputNoiseError, perturbed_model
 from edge.sim.car import CarParameters
+from edge.sim.expert import ExpertPad
 from edge.sim.simulation import SimReport, Simulation
 from edge.sim.track import Track, TrackError
 from edge.sim.world import CameraModel
@@ -75,7 +77,14 @@ def _drive(config: RunConfig, max_steps: int | None, say) -> SimOutcome:
         camera_noise_variance=config.sim.camera_noise_variance,
         delivered_fps=config.sim.delivered_fps,
         renderer=config.sim.renderer,
+        expert_takeover_m=config.sim.expert_takeover_m,
     )
+    if simulation.expert is not None:  # the expert's hand on the wheel, as a person's gamepad
+        if gamepad is not None:
+            raise ConfigError(
+                "sim.expert_takeover_m: the expert holds the gamepad here; leave teleop.device out"
+            )
+        gamepad = ExpertPad(simulation.expert)
     with simulation:
         outcome = run_session(config, driver, simulation.source, simulation.port, gamepad, max_steps, say)
     report = simulation.report

@@ -19,6 +19,7 @@ from edge.sim.car import Car, CarParameters, CarState
 from edge.sim.progress import Progress, start_state
 from edge.sim.track import Track
 from runtime.config import SteeringSettings
+from runtime.gamepad import PadState
 
 # The speed every training drive of the simulator is driven at (0.9 m/s at the car model's 10 m/s
 # per unit duty; the paper's human driver held ≤ 0.9 m/s): the one place the simulator, the data
@@ -126,3 +127,54 @@ class ExpertDrive:
                 return
             if len(progress.lap_times_s) > completed:
                 self.lap_starts_s.append(car.time_s)
+
+
+HEADING_LIMIT_RAD = 0.6  # the expert also takes over when the car heads this far off the track's way
+HAND_BACK_S = 0.5  # and holds the wheel at least this long, until the car is back near the centreline
+
+
+class Takeover:
+    """The expert beside a model's drive (DAgger): its label for each state the car is in (the
+    training drives' pure pursuit, without their noise) and, like a person with the override,
+    the wheel: it takes over where the car strays past `limit_m` from the centreline or heads
+    off the track's way by more than HEADING_LIMIT_RAD, and hands back once the car is within a
+    third of that and heading along the track, after at least HAND_BACK_S. `observe` once per
+    frame, in order (the pursuit's lag carries over)."""
+
+    def __init__(self, track: Track, limit_m: float, limits_rad: tuple[float, float], seed: int = 0):
+        self.track, self.limit_m = track, limit_m
+        self.pursuit = PurePursuit(track, limits_rad=limits_rad, noise_rad=0.0, seed=seed)
+        self.label, self.taking_over = 0.0, False
+        self._since_s = 0.0
+
+    def observe(self, state: CarState, time_s: float, dt: float) -> float:
+        """The label for the car where it is now; decides whether the expert holds the wheel."""
+        self.label = self.pursuit.steering(state, dt)
+        s, lateral, _ = self.track.project((state.x, state.y))
+        heading = abs((state.yaw - self.track.heading_at(s) + np.pi) % (2 * np.pi) - np.pi)
+        if not self.taking_over and (abs(lateral) > self.limit_m or heading > HEADING_LIMIT_RAD):
+            self.taking_over, self._since_s = True, time_s
+        elif (self.taking_over and time_s - self._since_s >= HAND_BACK_S
+              and abs(lateral) < self.limit_m / 3 and heading < HEADING_LIMIT_RAD / 3):  # fmt: skip
+            self.taking_over = False
+        return self.label
+
+
+class ExpertPad:
+    """The expert as the loop's gamepad (`run_session(gamepad=...)`): the dead-man held, the
+    override while it takes over, its label as the stick; full throttle (the configured speed).
+    The dead-man is up at the first poll and held from the second, as a person arms the car."""
+
+    def __init__(self, expert: Takeover):
+        self.expert = expert
+        self._pressed = False  # a dead-man held since the start does not arm: pressed after it
+
+    def __enter__(self) -> ExpertPad:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        pass
+
+    def poll(self) -> PadState:
+        expert, held, self._pressed = self.expert, self._pressed, True
+        return PadState(held, expert.taking_over and held, expert.label, 1.0 if held else 0.0)

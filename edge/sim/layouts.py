@@ -4,7 +4,8 @@ lap without a crash before it is accepted.
 
 Seeds are split so that training can never draw a test layout: `TEST_SEEDS` are the shipped
 unseen layouts (`edge/sim/tracks/gen-test-*.json`), training drives draw from `TRAINING_SEEDS`
-upwards.
+upwards, DAgger's rounds from `DAGGER_SEEDS` and its validation layouts are
+`DAGGER_VALIDATION_SEEDS`.
 """
 
 from __future__ import annotations
@@ -27,6 +28,17 @@ WIDTH_RANGE_M = (0.9, 1.5)
 # decides. (The shipped unseen layouts, drawn when this was 1.0 m, are the same draws.)
 MIN_BEND_RADIUS_M = 0.9
 ATTEMPTS = 200
+# DAgger's layouts (edge.dagger): the same generator with its bends allowed down to where the
+# expert still laps both ways (the car's turning limit decides, not a radius), kept only with a
+# bend under 0.95 m and one under 1.25 m each way; corridors 1.1-1.5 m wide.
+TIGHT_MIN_BEND_RADIUS_M = 0.6
+TIGHT_BENDS_M = (0.95, 1.25)
+TIGHT_WIDTH_RANGE_M = (1.1, 1.5)
+TIGHT_ATTEMPTS = 1000
+DAGGER_SEEDS = 20_000  # DAgger's rounds draw their layouts from here on
+# DAgger's validation layouts, declared before any DAgger model was trained: tight draws no
+# round takes (its seeds stay below them) and no training drive either.
+DAGGER_VALIDATION_SEEDS = tuple(range(30_000, 30_010))
 WALL = {"style": "pipe", "height_m": 0.25, "radius_m": 0.05}
 
 
@@ -34,10 +46,14 @@ class LayoutError(RuntimeError):
     pass
 
 
-def random_layout(seed: int, width_m: float | None = None) -> tuple[Track, list[list[float]]]:
-    """(track, its control points) for `seed`: the first feasible draw of a seeded sequence."""
+def random_layout(
+    seed: int, width_m: float | None = None, tight: bool = False
+) -> tuple[Track, list[list[float]]]:
+    """(track, its control points) for `seed`: the first feasible draw of a seeded sequence.
+    `tight` (DAgger's layouts): bends down to TIGHT_MIN_BEND_RADIUS_M, kept only where the
+    tightest bend is under TIGHT_BENDS_M[0] and each way's under TIGHT_BENDS_M[1]."""
     rng = np.random.default_rng(seed)
-    for _ in range(ATTEMPTS):
+    for _ in range(TIGHT_ATTEMPTS if tight else ATTEMPTS):
         # A star-shaped loop: the radius a smooth function of the angle (a few low harmonics,
         # which make bends, straights and S-curves), stretched along x, sampled at jittered
         # angles.
@@ -50,21 +66,37 @@ def random_layout(seed: int, width_m: float | None = None) -> tuple[Track, list[
         radii = rng.uniform(4.0, 7.0) * (1 + wobble)
         stretch = rng.uniform(1.0, 1.7)
         points = np.stack((stretch * radii * np.cos(angles), radii * np.sin(angles)), axis=1).round(3)
-        width = round(float(width_m if width_m is not None else rng.uniform(*WIDTH_RANGE_M)), 3)
+        widths = TIGHT_WIDTH_RANGE_M if tight else WIDTH_RANGE_M
+        width = round(float(width_m if width_m is not None else rng.uniform(*widths)), 3)
         track = Track(f"gen-{seed}", _catmull_rom_closed(points, SAMPLE_M), width, dict(WALL), {"seed": seed})
-        if _feasible(track) and _expert_laps(track):
+        if tight:
+            bends = tightest_bends(track)
+            if min(bends) >= TIGHT_BENDS_M[0] or max(bends) >= TIGHT_BENDS_M[1]:
+                continue
+        if _feasible(track, min_bend_m=TIGHT_MIN_BEND_RADIUS_M if tight else MIN_BEND_RADIUS_M) and (
+            _expert_laps(track)
+        ):
             return track, points.tolist()
-    raise LayoutError(f"seed {seed}: no feasible layout in {ATTEMPTS} draws")
+    raise LayoutError(f"seed {seed}: no feasible layout in {TIGHT_ATTEMPTS if tight else ATTEMPTS} draws")
 
 
-def _feasible(track: Track, apart_m: float | None = None) -> bool:
-    """Bends no tighter than MIN_BEND_RADIUS_M; any two places further apart than two widths
+def tightest_bends(track: Track) -> tuple[float, float]:
+    """The centreline radius of the tightest left-hand and right-hand bend (m, over ~30 cm;
+    inf where it never turns that way)."""
+    step = 6
+    heading = np.unwrap(np.arctan2(track.tangent[:, 1], track.tangent[:, 0]))
+    turn, arc = heading[step:] - heading[:-step], track.s[step:] - track.s[:-step]
+    radius = arc / np.maximum(np.abs(turn), 1e-9)
+    left, right = radius[turn > 0], radius[turn < 0]
+    return (float(left.min()) if len(left) else math.inf, float(right.min()) if len(right) else math.inf)
+
+
+def _feasible(track: Track, apart_m: float | None = None, min_bend_m: float = MIN_BEND_RADIUS_M) -> bool:
+    """Bends no tighter than `min_bend_m`; any two places further apart than two widths
     along the track are at least `apart_m` apart in the hall (default two widths and 0.3 m: no
     touching, no crossing)."""
     line, step = track.centreline, 6  # over ~30 cm
-    heading = np.unwrap(np.arctan2(track.tangent[:, 1], track.tangent[:, 0]))
-    turn, arc = np.abs(heading[step:] - heading[:-step]), track.s[step:] - track.s[:-step]
-    if np.min(arc / np.maximum(turn, 1e-9)) < MIN_BEND_RADIUS_M:
+    if min(tightest_bends(track)) < min_bend_m:
         return False
     if not 25.0 <= track.length_m <= 80.0:
         return False
@@ -90,16 +122,17 @@ def _expert_laps(track: Track) -> bool:
 
 
 def write_layout(
-    seed: int, path: Path, hall: str | dict = "paper", description: str = "", generator=None
-) -> Path:
+    seed: int, path: Path, hall: str | dict = "paper", description: str = "", generator=None,
+    reverse: bool = False,
+) -> Path:  # fmt: skip
     """The layout of `seed` (by `generator`, default `random_layout`) as a track file (what
-    `Track.load` reads)."""
+    `Track.load` reads); `reverse`: driven the other way round."""
     track, points = (generator or random_layout)(seed)
     data = {
         "name": path.stem,
         "description": description or f"Procedural layout, seed {seed}",
         "seed": seed,
-        "control_points": points,
+        "control_points": points[::-1] if reverse else points,
         "width_m": track.width_m,
         "wall": WALL,
         "floor": {"texture": "concrete"},

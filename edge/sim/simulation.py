@@ -9,6 +9,7 @@ not depend on how fast the host renders.
 
 from __future__ import annotations
 
+import math
 import threading
 from contextlib import ExitStack
 from dataclasses import dataclass, field
@@ -17,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from edge.sim.car import Car, CarParameters
+from edge.sim.expert import Takeover
 from edge.sim.progress import Progress, start_state
 from edge.sim.track import Track
 from edge.sim.world import CameraModel, World
@@ -40,6 +42,8 @@ class SimReport:
     frames: int = 0
     steering: list[float] = field(default_factory=list)
     trajectory: list[tuple[float, float]] = field(default_factory=list)
+    takeovers: int = 0  # times the expert took the wheel (DAgger: sim.expert_takeover_m)
+    expert_frames: int = 0  # frames it held it
 
     def plot(self, track: Track, path) -> None:
         """The trajectory over the track map, top-down, as a PNG."""
@@ -81,10 +85,12 @@ class SimReport:
             else "no crash"
         )
         laps = ", ".join(f"{t:.1f} s" for t in self.lap_times_s) or "none complete"
+        expert = (f"; the expert took over {self.takeovers}× for {self.expert_frames} of {self.frames} frames"
+                  if self.takeovers else "")  # fmt: skip
         return (
             f"sim {self.track}: {self.laps:.2f} laps, {crash}; lap times {laps}; "
             f"mean |Δ steering| {changes.mean():.4f} rad, max {changes.max():.4f} rad "
-            f"over {self.frames} frames"
+            f"over {self.frames} frames{expert}"
         )
 
 
@@ -108,6 +114,7 @@ class Simulation:
         camera_noise_variance: float = 0.0,
         delivered_fps: float = 0.0,
         renderer: str = "gl",
+        expert_takeover_m: float = 0.0,
     ):
         self.track, self.camera_model, self.fps, self.target_laps = track, camera, fps, laps
         self.renderer = renderer
@@ -123,6 +130,11 @@ class Simulation:
         self.noise_std = float(np.sqrt(camera_noise_variance)) * 255.0
         self.frames_per_delivery = fps / delivered_fps if delivered_fps else 1.0
         self.progress = Progress(track, self.car.state, self.car.parameters.half_width_m)
+        # DAgger: the expert labels every frame and takes over past `expert_takeover_m`, through
+        # the loop's gamepad (edge.sim.expert.ExpertPad).
+        self.expert = None
+        if expert_takeover_m:
+            self.expert = Takeover(track, expert_takeover_m, self.steering_settings.limits_rad, seed)
         self.source = SimCamera(self)
 
     def __enter__(self) -> Simulation:
@@ -216,6 +228,12 @@ class SimCamera:
             raise SourceEnded(f"crashed after {report.laps:.2f} laps")
         if report.laps >= sim.target_laps:
             raise SourceEnded(f"completed {report.laps:.2f} laps")
+        label = math.nan
+        if sim.expert is not None:  # its label for the state this frame shows; the wheel, maybe
+            was = sim.expert.taking_over
+            label = sim.expert.observe(sim.car.state, sim.car.time_s, sim.frames_per_delivery / sim.fps)
+            report.takeovers += sim.expert.taking_over and not was
+            report.expert_frames += sim.expert.taking_over
         rgb, depth = sim.world.render(sim.car.state)
         if sim.noise_std:
             noisy = rgb + self._rng.normal(0.0, sim.noise_std, rgb.shape)
@@ -225,4 +243,4 @@ class SimCamera:
         # opening stop, a late reply to the last frame) would let the next read run a frame
         # ahead of the loop, by how fast the host happens to be.
         self.commanded.clear()
-        return Frameset.of(rgb, depth, self._camera_frames + 1, 1000.0 * sim.car.time_s)
+        return Frameset.of(rgb, depth, self._camera_frames + 1, 1000.0 * sim.car.time_s, label_rad=label)

@@ -218,10 +218,10 @@ def label_variance(dataset: Path, split_seed: int) -> float:
     predicts their mean."""
     import numpy as np
 
-    from edge.data.loader import read_manifest, split_recordings
+    from edge.data.loader import dataset_split, read_manifest
 
     manifest = read_manifest(dataset)
-    test = set(split_recordings(len(manifest["recordings"]), split_seed)["test"])
+    test = set(dataset_split(manifest, split_seed)["test"])
     labels = []
     for shard in manifest["shards"]:
         if shard["recording"] in test:

@@ -26,7 +26,7 @@ from tqdm import tqdm
 
 from edge.camera import Intrinsics
 from edge.data.build import DatasetError
-from edge.data.loader import SequenceDataset, read_manifest, split_recordings
+from edge.data.loader import SequenceDataset, dataset_split, read_manifest
 from edge.errors import EdgeError
 from edge.models import build_model
 from edge.models.checkpoint import save_checkpoint
@@ -418,7 +418,7 @@ def train(
         raise TrainingError(str(error)) from None
     frame_spec, intrinsics = _dataset_facts(manifest, dataset)
     config = _model_config(settings, frame_spec, intrinsics)
-    split = split_recordings(len(manifest["recordings"]), settings.split_seed)
+    split = dataset_split(manifest, settings.split_seed)
     device = _device(settings.device)
     last_path, best_path = run_dir / "last.pt", run_dir / "best.pt"
     _open_run_dir(run_dir, resume)
