@@ -24,13 +24,13 @@ import onnxruntime as ort
 
 from benchmarks.settings import EDGE_RUN, Setting
 from runtime.config import load_config
+from runtime.cpu_latency import cores_held_awake
 from runtime.inference import OnnxPolicy, session_options
 from runtime.loop import DriveLoop, StopRequest
 from runtime.telemetry import Telemetry
 
 STAGES = ("wait_ms", "infer_ms", "write_ms", "total_ms")
 WARMUP_STEPS = 5  # left out of each measurement: a session's first calls are slower
-PM_QOS = Path("/dev/cpu_dma_latency")
 
 
 def percentiles(values) -> dict[str, float]:
@@ -92,26 +92,6 @@ class Browser:
                     urllib.request.urlopen(f"{self.url}{kind}.jpg", timeout=5).read()
                 next_images_s = time.monotonic() + 0.25
             self.requests += 1
-
-
-@contextlib.contextmanager
-def cores_held_awake(latency_us: int | None):
-    """Linux's PM QoS request: while `/dev/cpu_dma_latency` is held open with a value written,
-    no core enters an idle state slower to leave than `latency_us`; closing releases it. None:
-    no request. Yields whether the request is in force (it needs root)."""
-    if latency_us is None:
-        yield False
-        return
-    try:
-        descriptor = os.open(PM_QOS, os.O_WRONLY)
-    except OSError:
-        yield False
-        return
-    try:
-        os.write(descriptor, struct.pack("<i", latency_us))
-        yield True
-    finally:
-        os.close(descriptor)
 
 
 @contextlib.contextmanager

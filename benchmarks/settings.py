@@ -33,7 +33,8 @@ class Setting:
     filter: str | None = None  # another antialiasing filter (edge.preprocess.FILTERS); None: the model's
     align_at: str | None = None  # "model": the model's graph aligns depth (ALIGN_AT); None: the model's
     ort_defaults: bool = False  # onnxruntime's own session options (threads, spinning) instead
-    cpu_latency_us: int | None = None  # a PM QoS request held while it runs (cores kept out of deep idle)
+    # a PM QoS request held while it runs (cores kept out of deep idle): edge-run's, unless None
+    cpu_latency_us: int | None = 0 if ModelSettings.hold_cores_awake else None
     fifo_priority: int | None = None  # the loop's thread under SCHED_FIFO at this priority
 
 
@@ -61,7 +62,7 @@ EXPLORE = [
     Setting(f"int8, {setting_name(ModelSettings.threads, False)}", int8=True),
     Setting(f"{setting_name(ModelSettings.threads, False)}, pinned", pinned=True),
     Setting(f"{_TWO}, depth not aligned (what rs.align costs)", aligned=False),
-    Setting(f"{_TWO}, cores held awake (PM QoS 0 µs)", cpu_latency_us=0),
+    Setting(f"{_TWO}, cores free to idle deeply (no PM QoS request)", cpu_latency_us=None),
     Setting(f"{_TWO}, loop thread under SCHED_FIFO", fifo_priority=10),
     ALIGNED_IN_MODEL,
     Setting(f"{setting_name(ModelSettings.threads, False)}, lanczos filter", filter="lanczos"),

@@ -21,6 +21,7 @@ import numpy as np
 from runtime.arming import Arming
 from runtime.config import CAPS, RunConfig
 from runtime.control import Control, ControlServer, socket_path
+from runtime.cpu_latency import PM_QOS, cores_held_awake
 from runtime.errors import ConfigError
 from runtime.frames import FrameSource
 from runtime.inference import OnnxPolicy
@@ -28,6 +29,8 @@ from runtime.loop import DriveLoop, LoopResult, StopRequest, say_now
 from runtime.systemd import Notifier
 from runtime.telemetry import Telemetry
 from runtime.vesc import Vesc, check_vesc_timeout
+
+CPU_LATENCY_FILE = PM_QOS  # where the PM QoS request goes (tests point it elsewhere)
 
 # Every signal that would otherwise end the process without a word to the VESC stops the car
 # from the handler and ends the loop, like SIGTERM. (SIGKILL, SIGSTOP and crashes in native
@@ -173,6 +176,7 @@ def run_session(
             say(f"edge-run: {arming.status}")
             notifier = Notifier()
             stack.callback(notifier.close)
+            _hold_cores_awake(config, stack, say)
             loop = DriveLoop(
                 source, driver, vesc, config, telemetry, recorder, stop, print_fn=say, arming=arming,
                 gamepad=gamepad, stale_ms=stale_ms, steering_limits_rad=binding_limits(config, driver, say),
@@ -188,6 +192,14 @@ def run_session(
             warn(f"edge-run: error: the final stop did not reach {opened.description}; the motor is held "
                  "only by the VESC's own timeout")  # fmt: skip
     return SessionOutcome(result, telemetry.recent(len(telemetry.rows)).copy(), vesc.final_stop_delivered)
+
+
+def _hold_cores_awake(config: RunConfig, stack: ExitStack, say) -> None:
+    """model.hold_cores_awake: the PM QoS request for the whole drive, released as the run ends
+    (the kernel releases it too if the process dies); said when this process may not make it."""
+    if config.model.hold_cores_awake and not stack.enter_context(cores_held_awake(0, CPU_LATENCY_FILE)):
+        say(f"edge-run: cores not held out of deep idle (cannot write {CPU_LATENCY_FILE}: run as root, "
+            "or set model.hold_cores_awake = false to silence this)")  # fmt: skip
 
 
 def binding_limits(config: RunConfig, driver, say) -> tuple[float, float]:

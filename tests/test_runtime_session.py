@@ -142,3 +142,44 @@ def test_the_cars_servo_range_binds_a_model_that_asks_for_more_and_it_is_said(wi
     assert any("steering held to -0.263 … +0.314 rad" in line and "may ask -1.000 … +1.000" in line
                for line in said)  # fmt: skip
     assert list(outcome.telemetry["steering_rad"]) == pytest.approx([0.3135, -0.2634, 0.1], abs=1e-6)
+
+
+def _holders(path) -> int:
+    """How many of this process's descriptors are open on `path`."""
+    fds = os.listdir("/proc/self/fd")
+    return sum(1 for fd in fds if os.path.realpath(f"/proc/self/fd/{fd}") == str(path))
+
+
+def test_the_cores_are_held_awake_while_driving_and_released_after(wire, tmp_path, monkeypatch):
+    """model.hold_cores_awake: the PM QoS request (0 µs) is written and held for the whole drive,
+    and let go when the run ends; off, nothing is requested; where it cannot be made, it is said."""
+    import struct
+
+    import runtime.session as session
+
+    request = tmp_path / "cpu_dma_latency"
+    request.write_bytes(b"")
+    monkeypatch.setattr(session, "CPU_LATENCY_FILE", request)
+    seen = []
+
+    class Watching(ScriptedPolicy):
+        def step(self, frameset) -> float:
+            seen.append(_holders(request))
+            return super().step(frameset)
+
+    config = load_config(None, {"safety.require_arm": False})
+    run_session(config, Watching([0.0]), FakeSource(SPEC), wire.port, max_steps=5, say=lambda *a: None)
+    assert seen and all(held == 1 for held in seen) and _holders(request) == 0
+    assert struct.unpack("<i", request.read_bytes()) == (0,)
+
+    seen.clear()
+    request.write_bytes(b"")
+    config = load_config(None, {"safety.require_arm": False, "model.hold_cores_awake": False})
+    run_session(config, Watching([0.0]), FakeSource(SPEC), wire.port, max_steps=5, say=lambda *a: None)
+    assert seen and not any(seen) and request.read_bytes() == b""
+
+    said = []
+    monkeypatch.setattr(session, "CPU_LATENCY_FILE", tmp_path / "missing" / "cpu_dma_latency")
+    config = load_config(None, {"safety.require_arm": False})
+    run_session(config, ScriptedPolicy([0.0]), FakeSource(SPEC), wire.port, max_steps=3, say=said.append)
+    assert any("cores not held out of deep idle" in line for line in said)
