@@ -13,7 +13,6 @@ import contextlib
 import json
 import os
 import resource
-import struct
 import threading
 import time
 import urllib.request

@@ -34,6 +34,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from edge.camera import D435I_HEIGHT, D435I_WIDTH
+
 LANCZOS_LOBES = 3
 FILTERS = ("lanczos", "area")
 # Where depth is aligned to color: by the camera's driver at camera resolution (librealsense's
@@ -76,8 +78,8 @@ def lanczos_weights(in_size: int, out_size: int) -> np.ndarray:
 class FrameSpec:
     """What the camera delivers and how it becomes model input."""
 
-    raw_width: int = 848
-    raw_height: int = 480
+    raw_width: int = D435I_WIDTH
+    raw_height: int = D435I_HEIGHT
     downscale: int = 4
     depth_units_m: float = 0.001
     depth_aligned_to_color: bool = True

@@ -20,7 +20,7 @@ class ModelSettings:
     path: str = ""
     threads: int = 2  # onnxruntime intra-op threads (see runtime.inference.session_options)
     spinning: bool = False  # its workers spin between steps; `edge-bench --tune` says if that pays here
-    hold_cores_awake: bool = True  # a PM QoS request while driving: no deep idle between frames (runtime.cpu_latency)
+    hold_cores_awake: bool = True  # a PM QoS request while driving: no deep idle (runtime.cpu_latency)
 
 
 @dataclass

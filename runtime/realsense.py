@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pyrealsense2 as rs
 
-from edge.camera import Intrinsics
+from edge.camera import D435I_HEIGHT, D435I_WIDTH, Intrinsics
 from runtime.errors import SourceEnded, SourceError, SourceStalled
 from runtime.frames import Frameset, SourceInfo
 
@@ -76,12 +76,13 @@ def _to_frameset(frames, align, realtime: bool = True) -> Frameset | None:
 
 
 class RealSenseSource:
-    """848×480 RGB8 + Z16 at `fps` from a RealSense camera (or a given librealsense device)."""
+    """RGB8 + Z16 (by default the paper's 848×480) at `fps` from a RealSense camera (or a given
+    librealsense device)."""
 
     def __init__(
         self,
-        width: int = 848,
-        height: int = 480,
+        width: int = D435I_WIDTH,
+        height: int = D435I_HEIGHT,
         fps: int = 30,
         align_depth_to_color: bool = True,
         serial: str = "",

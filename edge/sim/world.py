@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from edge.camera import D435I_COLOR_BESIDE_DEPTH_M, Intrinsics, depth_to_color
+from edge.camera import D435I_COLOR_BESIDE_DEPTH_M, D435I_HEIGHT, D435I_WIDTH, Intrinsics, depth_to_color
 from edge.sim.car import CarState
 from edge.sim.hall import Hall
 from edge.sim.track import Track
@@ -26,9 +26,9 @@ class CameraModel:
     the right, its wider field of view), as a D435i delivers them without librealsense's
     alignment; `depth_intrinsics` and `depth_to_color_m` are then its calibration."""
 
-    width: int = 848
-    height: int = 480
-    vertical_fov_deg: float = 42.0  # 69° horizontal at 848×480
+    width: int = D435I_WIDTH
+    height: int = D435I_HEIGHT
+    vertical_fov_deg: float = 42.0  # the D435i's nominal 69°×42° (square pixels here)
     mount_forward_m: float = 0.10  # ahead of the pose the car model integrates
     mount_height_m: float = 0.15
     pitch_down_deg: float = 5.0
