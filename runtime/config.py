@@ -187,7 +187,7 @@ class RunConfig:
     def validate(self) -> RunConfig:
         self._validate_devices()
         self._validate_motion()
-        self._validate_the_rest()
+        self._validate_arming_and_outputs()
         return self
 
     def _validate_devices(self) -> None:
@@ -247,7 +247,7 @@ class RunConfig:
         # frame period it would stop the car between two frames.
         _range("safety.stale_ms", safety.stale_ms, max(20, frame_ms), 200)
 
-    def _validate_the_rest(self) -> None:
+    def _validate_arming_and_outputs(self) -> None:
         """Arming, summaries, the human driver, the dashboard, the simulator."""
         camera, safety, frame_ms = self.camera, self.safety, 1000.0 / self.camera.fps
         _range("safety.arm_frames", safety.arm_frames, 1, 1000)

@@ -29,7 +29,9 @@ def open_exclusively(name: str, baud: int, read_timeout_s: float, write_timeout_
     return port
 
 
-def open_for_good(open_port: Callable[[], serial.Serial], name: str, clock=time.monotonic) -> serial.Serial:
+def open_retrying_while_busy(
+    open_port: Callable[[], serial.Serial], name: str, clock=time.monotonic
+) -> serial.Serial:
     """`open_port()`, retried for BUSY_RETRY_S while the port is busy; an ActuatorError that
     says what to do when it cannot be had."""
     deadline = clock() + BUSY_RETRY_S

@@ -158,7 +158,9 @@ def run_session(
                 if part is not None:
                     stack.enter_context(part)
             driver.check_source(source.info)  # refuse before the VESC is even opened
-            stale_ms = _stale_ms(_refuse_unsafe_settings(safety, port, warn), source.info, safety)
+            practice = port is None or is_virtual_vesc(port)  # no VESC, or a virtual one
+            _refuse_unsafe_settings(safety, port, practice, warn)
+            stale_ms = _stale_ms(practice, source.info, safety)
             vesc = opened = stack.enter_context(_vesc(config, port, stale_ms))
             if notice:
                 warn(notice)
@@ -242,11 +244,9 @@ def _vesc(config: RunConfig, port: str | None, stale_ms: float) -> Vesc:
     )  # fmt: skip
 
 
-def _refuse_unsafe_settings(safety, port: str | None, warn) -> bool:
-    """Whether this is practice (no VESC, or a virtual one: `is_virtual_vesc`); on a real port,
-    the settings that are for practice only are refused with what to do. Settings past the caps
-    are announced."""
-    practice = port is None or is_virtual_vesc(port)
+def _refuse_unsafe_settings(safety, port: str | None, practice: bool, warn) -> None:
+    """On a real port (not `practice`), the settings that are for practice only are refused
+    with what to do. Settings past the caps are announced."""
     if not safety.require_arm and not practice:
         raise ConfigError(
             f"safety.require_arm = false is for the simulator and benchmarks only; a VESC on "
@@ -259,7 +259,6 @@ def _refuse_unsafe_settings(safety, port: str | None, warn) -> bool:
         )
     for name, reason in safety.beyond_caps.items():
         warn(f"edge-run: WARNING: past the caps of docs/car.md: {CAPS[name]} ({reason})")
-    return practice
 
 
 def _open_dashboard(config: RunConfig, control, telemetry, parts: tuple, say, stack: ExitStack):

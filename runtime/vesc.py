@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 from runtime.config import SpeedSettings, SteeringSettings
 from runtime.errors import ActuatorError, ConfigError
-from runtime.serial_port import open_for_good, release
+from runtime.serial_port import open_retrying_while_busy, release
 from runtime.vesc_guard import PortGuard
 from runtime.vesc_link import VescLink
 from runtime.vesc_protocol import (
@@ -111,7 +111,7 @@ class Vesc:
         link = self.link
         if not link.is_sink:
             with self._lock:
-                link.port = open_for_good(link.open, self.port_name, self.clock)
+                link.port = open_retrying_while_busy(link.open, self.port_name, self.clock)
                 self.guard.start(link.port.fd, self._stop_bytes)
                 if self.guard.failure:
                     link.port.write(self._stop_bytes)

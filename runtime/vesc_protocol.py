@@ -81,10 +81,6 @@ def encode_brake(current_a: float) -> bytes:
     return pyvesc.encode(SetCurrentBrake(int(round(current_a * 1000))))
 
 
-def encode_alive() -> bytes:
-    return pyvesc.encode(Alive())
-
-
 def encode_request(message_id: int) -> bytes:
     """A request the VESC answers: FW_VERSION, GET_VALUES or GET_APPCONF."""
     return frame(bytes([message_id]))

@@ -287,8 +287,8 @@ def test_the_car_is_tracked_in_an_overhead_video_where_the_true_path_is_known(tm
     assert main(argv) == 2 and "not a calibration file" in capsys.readouterr().err
 
 
-def _earlier_sitting(out: Path, models: tuple[str, ...], **fields) -> None:
-    """study.json and the figures of an earlier sitting: each model passed test-hall clean."""
+def _earlier_run(out: Path, models: tuple[str, ...], **fields) -> None:
+    """study.json and the figures of an earlier run: each model passed test-hall clean."""
     import dataclasses
 
     from edge.analysis.study_report import Run
@@ -303,13 +303,13 @@ def _earlier_sitting(out: Path, models: tuple[str, ...], **fields) -> None:
 
 
 def test_a_study_extended_by_a_model_keeps_the_rows_of_the_models_studied_before(tmp_path, monkeypatch):
-    """The models of an earlier sitting need not be at hand: their rows, figures and columns stay
+    """The models of an earlier run need not be at hand: their rows, figures and columns stay
     in the report, and only the new model is driven (again only if its weights changed)."""
     import edge.analysis.study as study_module
     from edge.analysis.study_report import Run
 
     out = tmp_path / "study"
-    _earlier_sitting(out, ("old", "tinylidarnet"))
+    _earlier_run(out, ("old", "tinylidarnet"))
     (out / "attention-old.png").write_bytes(b"png")
     driven = []
 
@@ -345,12 +345,12 @@ def test_a_study_extended_by_a_model_keeps_the_rows_of_the_models_studied_before
 
 def test_a_model_driven_again_keeps_its_column(tmp_path, monkeypatch):
     """Retrained (other weights), the first model of a study is driven again and stays first,
-    in the table and in study.json, for the sitting after."""
+    in the table and in study.json, for the run after."""
     import edge.analysis.study as study_module
     from edge.analysis.study_report import Run
 
     out = tmp_path / "study"
-    _earlier_sitting(out, ("first", "second"), weights="old")
+    _earlier_run(out, ("first", "second"), weights="old")
 
     def drive(onnx, name, condition, where, laps, duty, overrides, out):
         return Run(name, condition, "test-hall", 5.0, False, None, [49.0] * 5, 0.01, 4.0, 6.0,
@@ -371,7 +371,7 @@ def test_a_model_driven_again_keeps_its_column(tmp_path, monkeypatch):
 
 
 def test_a_study_model_kept_as_onnx_is_driven_as_it_is(tmp_path, monkeypatch):
-    """A later sitting has the study's exported models (results/study/models), not the training
+    """A later run has the study's exported models (results/study/models), not the training
     runs: an .onnx given is driven without exporting, and its attention figure is kept."""
     import edge.analysis.study as study_module
     import export.onnx_export

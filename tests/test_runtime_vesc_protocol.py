@@ -6,10 +6,12 @@ import random
 import struct
 
 import pytest
+import pyvesc
 
 from runtime.vesc_protocol import (
     GET_VALUES,
     MAX_FRAME_BYTES,
+    Alive,
     AppTimeout,
     Firmware,
     KeepAlive,
@@ -23,7 +25,6 @@ from runtime.vesc_protocol import (
     _float32_auto,
     _from_float32_auto,
     decode,
-    encode_alive,
     encode_brake,
     encode_duty,
     encode_erpm,
@@ -42,7 +43,8 @@ def test_encoding_matches_the_vesc_protocol_examples():
 
 def test_what_is_encoded_decodes_to_the_same_values():
     stream = (
-        encode_duty(-0.25) + encode_erpm(2307) + encode_servo(0.15) + encode_brake(2.5) + encode_alive()
+        encode_duty(-0.25) + encode_erpm(2307) + encode_servo(0.15) + encode_brake(2.5)
+        + pyvesc.encode(Alive())  # the keep-alive ROS's vesc_driver sends
         + encode_request(GET_VALUES)
     )  # fmt: skip
     messages, used = decode(stream)

@@ -1,7 +1,7 @@
 """The paper's closed-loop study, in the simulator: `python -m edge.analysis closed-loop`.
 
 Models: given as checkpoints or as their ONNX exports (the study's models kept in
-results/study/models, so a later sitting drives them without training again), or picked from a
+results/study/models, so a later run drives them without training again), or picked from a
 sweep's open-loop table by the paper's double grouping (the best two cores of each extractor and
 the best two extractors of each core, by test MSE). Each checkpoint is exported (parity-checked)
 and driven through `edge-run --sim` — the real loop, model file and serial bytes — on the test
@@ -180,7 +180,7 @@ def run_study(
     figures: list[Path] = []
     names_of_conditions = [c for c, _, _ in conditions]
     # Models studied before and not given now keep their rows and figures: a study is extended
-    # model by model (the models of a previous sitting need not be at hand again).
+    # model by model (the models of a previous run need not be at hand again).
     given = {name for name, _ in models} | ({"tinylidarnet"} if lidar else set())
     kept = [name for name in dict.fromkeys(model for model, _ in done) if name not in given]
     runs += [run for (model, cond), run in done.items() if model in kept and cond in names_of_conditions]
@@ -194,7 +194,7 @@ def run_study(
     def save() -> None:
         """The rows, and the report of what has finished (the rest marked as not yet driven):
         after every drive, so an interrupted study has its report. The rows in the columns'
-        order, so that the next sitting finds it."""
+        order, so that the next run finds it."""
         runs.sort(key=lambda run: names.index(run.model) if run.model in names else len(names))
         (out / "study.json").write_text(json.dumps([run.__dict__ for run in runs], indent=2))
         write_report(out, runs, names, names_of_conditions, laps, figures, expected)
@@ -281,7 +281,7 @@ def model_name(checkpoint: Path) -> str:
 def study_models(checkpoints: list[Path], out: Path, int8_calibration=None) -> list[tuple[str, Path]]:
     """(name, ONNX file) of each checkpoint, exported into `out` once (named by its run
     directory), and its int8 export after it with `int8_calibration`. A model given as an
-    exported .onnx (a study's model kept from an earlier sitting) is driven as it is."""
+    exported .onnx (a study's model kept from an earlier run) is driven as it is."""
     from export.onnx_export import export_checkpoint
     from export.quantize import quantize_model
 
