@@ -410,8 +410,8 @@ MUTATIONS = (
     ),
     Mutation(
         "a practice-only setting needs a virtual VESC of this process tree",
-        "runtime/session.py", "    practice = port is None or is_virtual_vesc(port)\n",
-        '    practice = port is None or os.path.realpath(port).startswith("/dev/pts/")\n',
+        "runtime/session.py", "practice = port is None or is_virtual_vesc(port)  # no VESC, or a virtual one\n",
+        'practice = port is None or os.path.realpath(port).startswith("/dev/pts/")\n',
         (SESSION + "test_a_real_vesc_bridged_onto_a_pseudo_terminal_is_no_practice",),
     ),
     Mutation(
