@@ -10,7 +10,7 @@ import onnxruntime as ort
 
 from edge.camera import depth_to_color
 from edge.metadata import MetadataError, ModelMetadata, check_graph, load_session, read_metadata
-from edge.preprocess import ALIGN_REACH, depth_bytes, depth_pixel_span
+from edge.preprocess import ALIGN_REACH, depth_pixel_span, frame_feeds
 from runtime.config import ModelSettings
 from runtime.errors import ModelError, ModelMismatch
 from runtime.frames import Frameset, SourceInfo
@@ -70,8 +70,7 @@ class OnnxPolicy:
         }
         self.uses_depth = meta.uses_depth
         self.frame = meta.frame  # what the source must deliver
-        # Files exported before the integer preprocessing take depth once.
-        self._depth_bytes = any(spec.name == "depth_bytes" for spec in meta.inputs)
+        self._inputs = {spec.name for spec in meta.inputs}  # older files take no depth_bytes
         self.name = meta.architecture
 
     def __enter__(self) -> OnnxPolicy:
@@ -140,12 +139,8 @@ class OnnxPolicy:
             buffer.fill(0.0)
 
     def step(self, frameset: Frameset) -> float:
-        feeds = self._feeds
-        feeds["rgb"] = frameset.rgb[None]
-        if self.uses_depth:
-            feeds["depth"] = frameset.depth[None]
-            if self._depth_bytes:
-                feeds["depth_bytes"] = depth_bytes(frameset.depth)[None]
+        feeds = self._feeds  # the state, and the camera's map where the graph aligns depth
+        feeds.update(frame_feeds(frameset.rgb, frameset.depth if self.uses_depth else None, self._inputs))
         steering, *next_state = self.session.run(self._outputs, feeds)
         for buffer, update in zip(self._state, next_state, strict=True):
             np.copyto(buffer, update)

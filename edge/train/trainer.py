@@ -31,6 +31,7 @@ from edge.errors import EdgeError
 from edge.models import build_model
 from edge.models.checkpoint import save_checkpoint
 from edge.models.config import FIDELITY_PRESETS, ModelConfig
+from edge.preprocess import FrameSpec
 
 RUN_FORMAT = "edge-training-run"
 
@@ -180,13 +181,13 @@ def _model_config(settings: TrainSettings, frame_spec: dict, intrinsics: Intrins
     fidelity = dict(FIDELITY_PRESETS[settings.fidelity])
     if settings.zacn_offsets:
         fidelity["zacn_offsets"] = settings.zacn_offsets
-    downscale = frame_spec["downscale"]
+    frame = FrameSpec.from_dict(frame_spec)
     return ModelConfig(
         settings.architecture,
         normalization=settings.normalization,
         padded=settings.padded,
-        input_height=frame_spec["raw_height"] // downscale,
-        input_width=frame_spec["raw_width"] // downscale,
+        input_height=frame.model_height,
+        input_width=frame.model_width,
         intrinsics=intrinsics,
         **fidelity,
     )
