@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING
 from edge.errors import EdgeError
 from runtime.config import RunConfig, load_config
 from runtime.errors import ConfigError, RuntimeFault
+from runtime.frames import Driver
 
 if TYPE_CHECKING:
     from edge.preprocess import FrameSpec
@@ -88,7 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def aligns_depth(config: RunConfig, driver, frame: FrameSpec) -> bool:
+def aligns_depth(config: RunConfig, driver: Driver, frame: FrameSpec) -> bool:
     """Whether librealsense aligns depth to color: when the model was trained on aligned depth
     (unless its graph aligns it, at model resolution) or a recording is kept (training data),
     not for an RGB model that records nothing; the
@@ -96,7 +97,7 @@ def aligns_depth(config: RunConfig, driver, frame: FrameSpec) -> bool:
     return (
         frame.depth_aligned_to_color
         and not frame.aligns_in_graph
-        and (getattr(driver, "uses_depth", True) or bool(config.output.record))
+        and (driver.uses_depth or bool(config.output.record))
     )
 
 

@@ -92,3 +92,28 @@ class FrameSource(Protocol):
     def read(self, timeout_s: float) -> Frameset: ...
 
     def reopen(self) -> bool: ...
+
+
+class Driver(Protocol):
+    """Who steers: the exported model (`runtime.inference.OnnxPolicy`) or a person on the gamepad
+    (`runtime.gamepad.HumanDriver`); the tests' scripted drivers and the benchmark's paper-style
+    pipeline fit it too. A context manager; `check_source(info)` refuses a camera it cannot
+    drive from (ModelMismatch) before anything moves; `step(frameset)` returns the steering in
+    rad; `reset()` forgets the recurrent state (after a stall); `throttle` scales the configured
+    speed; `uses_depth` says whether it reads depth (librealsense aligns it only then, or when
+    recording); `steering_limits_rad` what it may ask for."""
+
+    name: str
+    uses_depth: bool
+    throttle: float
+    steering_limits_rad: tuple[float, float]
+
+    def __enter__(self) -> Driver: ...
+
+    def __exit__(self, *exc) -> None: ...
+
+    def check_source(self, info: SourceInfo) -> None: ...
+
+    def step(self, frameset: Frameset) -> float: ...
+
+    def reset(self) -> None: ...

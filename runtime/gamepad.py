@@ -191,6 +191,7 @@ class HumanDriver:
     once per step; this reads the state it found."""
 
     name = "gamepad"
+    uses_depth = True  # a person's drive is recorded as training data: depth aligned as a model's
 
     def __init__(self, gamepad: Gamepad):
         self.gamepad = gamepad

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from runtime.arming import Arming
 from runtime.config import RunConfig
 from runtime.errors import RecordingFailed, SafetyFault, SourceEnded, SourceStalled, UnsafeOutput
-from runtime.frames import Frameset, FrameSource, host_now_ms
+from runtime.frames import Driver, Frameset, FrameSource, host_now_ms
 from runtime.gamepad import PadState
 from runtime.telemetry import Summaries, Telemetry
 from runtime.vesc import Command, Vesc
@@ -93,7 +93,7 @@ class DriveLoop:
     def __init__(
         self,
         source: FrameSource,
-        policy,
+        policy: Driver,
         vesc: Vesc,
         config: RunConfig,
         telemetry: Telemetry | None = None,

@@ -23,7 +23,7 @@ from runtime.config import CAPS, RunConfig
 from runtime.control import Control, ControlServer, socket_path
 from runtime.cpu_latency import PM_QOS, cores_held_awake
 from runtime.errors import ConfigError
-from runtime.frames import FrameSource
+from runtime.frames import Driver, FrameSource
 from runtime.inference import OnnxPolicy
 from runtime.loop import DriveLoop, LoopResult, StopRequest, say_now
 from runtime.systemd import Notifier
@@ -134,7 +134,7 @@ def stop_on_signals(stop: StopRequest, vesc: Vesc):
 
 def run_session(
     config: RunConfig,
-    driver,
+    driver: Driver,
     source: FrameSource,
     port: str | None,
     gamepad=None,

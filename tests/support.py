@@ -253,6 +253,7 @@ class ScriptedPolicy:
 
     throttle = 1.0
     name = "scripted policy"
+    uses_depth = True
     steering_limits_rad = (-1.0, 1.0)
 
     def __enter__(self):
