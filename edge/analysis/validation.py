@@ -3,7 +3,7 @@
     python -m edge.analysis validate runs/a/best.pt runs/b/best.pt --out out/validation [--laps 1]
 
 Open-loop losses say little about closed loop (seeds of one recipe lap from 3 to 15 of 16
-conditions, docs/benchmarks-history.md), so a choice between runs is made by driving them. Not
+conditions, results/filters/comparison.md), so a choice between runs is made by driving them. Not
 on test-hall or the unseen layouts (that would tune to the test), but on layouts of their own:
 procedural layouts of `VALIDATION_SEEDS` (neither the training seeds, 1000 up, nor the unseen
 layouts', 1-3), each in a hall of its own, fixed (green, red, grey and purple pipes on tiles, a
