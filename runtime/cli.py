@@ -221,8 +221,10 @@ def hold_arm(path) -> int:
         if not hold.armed:
             return 1
         print("edge-run arm: the car stays armed while this runs; Ctrl-C disarms it", flush=True)
+        # SIGINT too, explicitly: a shell that starts a command in the background without job
+        # control leaves it ignored, and the process would otherwise inherit that
         previous = {signum: signal.signal(signum, lambda *_: hold.ended.set())
-                    for signum in (signal.SIGTERM, signal.SIGHUP)}  # fmt: skip
+                    for signum in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}  # fmt: skip
         try:
             while not hold.ended.wait(0.1):
                 pass

@@ -185,15 +185,19 @@ def run_session(
                 notifier=notifier if notifier.active else None, preview=preview,
             )  # fmt: skip
             notifier.ready(arming.status)
-            # What was loaded lives for the whole run: out of the collector's sight (gc.freeze).
-            gc.collect()
-            gc.freeze()
+            _freeze_what_was_loaded()
             result = loop.run(max_steps)
     finally:
         if opened is not None and not opened.final_stop_delivered:
             warn(f"edge-run: error: the final stop did not reach {opened.description}; the motor is held "
                  "only by the VESC's own timeout")  # fmt: skip
     return SessionOutcome(result, telemetry.recent(len(telemetry.rows)).copy(), vesc.final_stop_delivered)
+
+
+def _freeze_what_was_loaded() -> None:
+    """What was loaded lives for the whole run: out of the collector's sight (no pauses for it)."""
+    gc.collect()
+    gc.freeze()
 
 
 def _hold_cores_awake(config: RunConfig, stack: ExitStack, say) -> None:
