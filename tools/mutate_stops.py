@@ -289,7 +289,8 @@ MUTATIONS = (
     ),
     Mutation(
         "the dashboard's ARM wants its own page",
-        "runtime/dashboard.py", "        refused = _cross_origin(request.headers, self.port, self.scheme)\n", '        refused = ""\n',
+        "runtime/dashboard.py", "        refused = _cross_origin(request.headers, self.port, self.scheme)\n        if refused:\n",
+        '        refused = ""\n        if refused:\n',
         (DASHBOARD + "test_arm_from_another_origin_a_rebound_name_or_a_simple_form_post_is_refused",),
     ),
     Mutation(
