@@ -1,7 +1,7 @@
 """Regenerates what the documentation shows from a run or from the code, so no table is kept by
 hand: every block between
 
-    <!-- generated: file results/analysis/open-loop.md -->
+    <!-- generated: file results/analysis/sweep/open-loop.md -->
     …
     <!-- end generated -->
 
