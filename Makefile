@@ -25,7 +25,7 @@ lint: setup
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/lint-imports
 
-# The closed-loop study (data, the models not bundled, drives, report) at the paper's scale: 5 laps a
-# drive, its noise and drops on the unseen layouts too; hours, resumable; see scripts/study.sh.
+# The closed-loop study on equal terms: the six models x 3 seeds trained (one core each) while
+# each trained one is driven through every condition at 5 laps; hours, resumable; results/study.
 study: setup
-	VENV=$(VENV) LAPS=5 SCALE=paper scripts/study.sh
+	VENV=$(VENV) scripts/seed-study-train.sh out/seeds & VENV=$(VENV) scripts/seed-study-drive.sh out/seeds; wait

@@ -324,8 +324,8 @@ def _dataset_facts(dataset: Path) -> dict:
 
 
 def write_report(state: dict, out: Path) -> Path:
-    """`report.md` and `dagger.png`: per round, how far the model drove before the expert had to
-    take the wheel, and how often it did."""
+    """`report.md` (and its table alone, `rounds.md`) and `dagger.png`: per round, how far the
+    model drove before the expert had to take the wheel, and how often it did."""
     lines = [
         f"# DAgger from {state['start']}", "",
         f"Base dataset {state['base_dataset']}; settings: {json.dumps(state['settings'])}.", "",
@@ -347,6 +347,7 @@ def write_report(state: dict, out: Path) -> Path:
             f"{training.get('val_loss') or math.nan:.5f} | {training.get('test_loss') or math.nan:.5f} |"
         )
     (out / "report.md").write_text("\n".join(lines) + "\n")
+    (out / "rounds.md").write_text("\n".join(lines[4:]) + "\n")  # the table alone, for the docs
     import matplotlib
 
     matplotlib.use("Agg")

@@ -31,6 +31,8 @@ from edge.errors import EdgeError
 from edge.preprocess_graph import DEPTH_SMALL, RGB_SMALL
 
 PAPER_VARIANCES = (0.1, 0.2, 0.3)
+# Past the paper's, until a model fails (edge.analysis.noise_failure); the simulator's limit too.
+MAX_VARIANCE = 16.0
 CHANNELS = ("rgbd", "rgb", "depth")
 DEPTH_CLIP_M = 10.0  # the D435's longest reported range; the simulated camera's too
 PERTURBATION_KEY = "edge.input_noise"  # metadata of a perturbed copy: never a file for the car
@@ -53,8 +55,8 @@ class InputNoise:
             raise InputNoiseError(
                 f"noise channels: unknown {self.channels!r}; choose one of {', '.join(CHANNELS)}"
             )
-        if not 0.0 <= self.variance <= 1.0:
-            raise InputNoiseError(f"noise variance: {self.variance} is outside [0, 1]")
+        if not 0.0 <= self.variance <= MAX_VARIANCE:
+            raise InputNoiseError(f"noise variance: {self.variance} is outside [0, {MAX_VARIANCE:g}]")
 
     @property
     def sigma(self) -> float:

@@ -6,7 +6,9 @@
 # by recording gives both models the same training, validation and test drives), driven
 # through every condition of the study (LAPS laps, default 5, the paper's noise and drops on the
 # unseen layouts too), and compared open and closed loop with the bundled model, trained on
-# camera-aligned depth (BASE_DIR/runs/ARCH/best.pt), whose drives are results/study's:
+# camera-aligned depth (BASE_DIR/runs/ARCH/best.pt), whose drives are in CAMERA_STUDY (a study.json
+# with that model's rows under the name ARCH; the one this was run with: git show
+# bd8876e:results/study/study.json):
 # results/analysis/alignment/ARCH-study.md. About 2 h on 2 cores (data ~25 min, training ~1 h
 # on one core as scripts/train-models.sh runs it, drives ~35 min).
 #
@@ -26,6 +28,6 @@ DEPTH=unaligned scripts/sim-dataset.sh "$work/drives"
 scripts/train-models.sh "$work" "$arch"
 "$bin/python" -m edge.analysis closed-loop "$work/runs/$arch/best.pt" --out "$work/study" \
     --laps "${LAPS:-5}" --drops-curve --on-unseen-layouts --ray "${RAY:-local}"
-"$bin/python" -m edge.analysis alignment --camera-run "$base/runs/$arch/best.pt" results/study/study.json \
+"$bin/python" -m edge.analysis alignment --camera-run "$base/runs/$arch/best.pt" "${CAMERA_STUDY:?give the study.json of the camera-aligned model}" \
     --model-run "$work/runs/$arch/best.pt" "$work/study/study.json" \
     --out "results/analysis/alignment/$arch-study.md"

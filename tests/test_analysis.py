@@ -205,7 +205,7 @@ def test_the_closed_loop_report_builds_on_a_tiny_configuration(tmp_path):
     argv = [str(checkpoint), "--out", str(out), "--laps", "0.01", "--lidar", str(lidar)]
     conditions = [
         "clean", "noise 0.1", "drops (23 of 30 fps)", "drops (10 of 30 fps)", "out of distribution", "carpet",
-        "noise 0.1, unseen layout 2",
+        "noise 0.1, unseen layout 2", "delay 66 ms", "ood layout 1",  # any condition: the delays, the family
     ]  # fmt: skip
     assert main(["closed-loop", *argv, "--conditions", *conditions]) == 0
     report = (out / "report.md").read_text()
@@ -222,7 +222,7 @@ def test_the_closed_loop_report_builds_on_a_tiny_configuration(tmp_path):
         ("tinylidarnet", "clean"), ("tinylidarnet", "out of distribution"),
     }  # fmt: skip
     assert list(out.glob("*.onnx")) == [out / "tiny.onnx"]  # the noisy copy is the simulator's, gone
-    assert "9 of 9 drives finished; " in report and all(r["wall_s"] > 0 for r in runs)
+    assert "11 of 11 drives finished; " in report and all(r["wall_s"] > 0 for r in runs)
     before = (out / "tiny-clean.png").stat().st_mtime_ns
     assert main(["closed-loop", *argv, "--conditions", *conditions]) == 0
     assert (out / "tiny-clean.png").stat().st_mtime_ns == before  # finished runs are not driven again
@@ -239,7 +239,7 @@ def test_the_closed_loop_report_builds_on_a_tiny_configuration(tmp_path):
         patch.setattr(study_module, "drive_row", interrupted)
         assert main(["closed-loop", *argv, "--conditions", *conditions]) != 0
     report = (out / "report.md").read_text()
-    assert "8 of 9 drives finished (— : not yet driven; the same command continues the study)" in report
+    assert "10 of 11 drives finished (— : not yet driven; the same command continues the study)" in report
     assert "| noise 0.1 | — | — |" in report and "| clean | " in report and "| clean | — |" not in report
 
 

@@ -125,7 +125,8 @@ def test_dagger_runs_its_rounds_from_one_call_resumes_and_refuses_other_settings
     (summary,) = state["rounds"]
     assert len(summary["drives"]) == 2  # one layout, both ways round
     assert summary["dataset"]["recordings"] == 2 and summary["dataset"]["takeovers"] >= 1
-    assert (out / "model.onnx").is_file() and (out / "report.md").is_file() and (out / "dagger.png").is_file()
+    assert (out / "model.onnx").is_file() and (out / "report.md").is_file()
+    assert (out / "rounds.md").read_text().startswith("| round | drives |") and (out / "dagger.png").is_file()
     assert not (out / "round-0" / "episodes").exists()  # built, then removed
     trained = (out / "round-0" / "train" / "best.pt").stat().st_mtime_ns
     drives = json.loads((out / "dagger.json").read_text())["rounds"][0]["drives"]

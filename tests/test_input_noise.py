@@ -118,7 +118,7 @@ def test_refusals_say_what_is_wrong(tmp_path):
     with pytest.raises(InputNoiseError, match="choose one of rgbd, rgb, depth"):
         InputNoise(0.1, channels="ir")
     with pytest.raises(InputNoiseError, match="outside"):
-        InputNoise(1.5)
+        InputNoise(-0.1)
     missing = tmp_path / "nothing.onnx"
     with pytest.raises(InputNoiseError, match="nothing.onnx"):
         perturbed_model(missing, InputNoise(0.1))
@@ -140,3 +140,14 @@ def test_the_simulator_drives_a_noisy_copy_and_leaves_the_model_alone(tmp_path):
 
     with pytest.raises(ConfigError, match="sim.noise_variance: .*sees no depth"):
         drive(load_config(None, rgb_only), max_steps=2)
+
+
+def test_noise_past_the_papers_goes_as_far_as_the_simulator_allows():
+    """noise-to-failure drives variances up to 16: the simulator's config and the noise agree."""
+    from edge.input_noise import MAX_VARIANCE, InputNoise, InputNoiseError
+    from runtime.config import load_config
+
+    InputNoise(2.0)  # noise-to-failure's step past 1
+    load_config(None, {"sim.noise_variance": MAX_VARIANCE})
+    with pytest.raises(InputNoiseError):
+        InputNoise(MAX_VARIANCE * 1.5)

@@ -122,16 +122,17 @@ def closed_loop(args) -> int:
         if not path.exists():
             raise AnalysisError(f"--int8 {path}: no such episode or .npz file")
     conditions = CONDITIONS + (DROPS_CURVE if args.drops_curve else ())
-    if args.conditions:
+    if args.on_unseen_layouts:
+        conditions += tuple(c for c in on_unseen_layouts(conditions) if c not in conditions)
+    conditions += (delays() if args.delays else ()) + (declared_ood() if args.declared_ood else ())
+    if args.conditions:  # a subset of any of them, the delays and the declared family included
         everything = CONDITIONS + DROPS_CURVE
-        known = {c[0]: c for c in everything + on_unseen_layouts(everything)}
+        everything += on_unseen_layouts(everything) + delays() + declared_ood()
+        known = {c[0]: c for c in everything}
         unknown = [c for c in args.conditions if c not in known]
         if unknown:
             raise AnalysisError(f"unknown conditions {unknown}; choose from {list(known)}")
         conditions = tuple(known[c] for c in args.conditions)
-    if args.on_unseen_layouts:
-        conditions += tuple(c for c in on_unseen_layouts(conditions) if c not in conditions)
-    conditions += (delays() if args.delays else ()) + (declared_ood() if args.declared_ood else ())
     try:
         report = run_study(
             checkpoints, args.out, args.laps, args.duty, args.lidar, conditions, args.ray, args.int8

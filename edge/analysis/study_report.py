@@ -79,7 +79,8 @@ def evidence(out: Path, runs) -> list[str]:
         "",
         delay_note(),
         f"The declared out-of-distribution family ({OOD_FAMILY.name}, sha256 {OOD_FAMILY_SHA256[:16]}…) was "
-        "written before the study's seeds were trained; the dark hall lies inside the training "
+        "written down before any of the study's results were seen (committed as its first seed-0 trainings "
+        "began; the training data did not change after); the dark hall lies inside the training "
         "halls' range since they were widened, and is reported as such.",
         "",
         "## Each seed: its test MSE and its drives",
