@@ -21,7 +21,7 @@ publish() {  # the study as it stands, into results/study
     mkdir -p results/study/models
     cp "$work/study"/{report.md,table.md,verdicts.md,study.json} "$work/study"/*.png results/study/
     cp "$work/study"/*.onnx results/study/models/
-    for extra in noise-to-failure.json noise-to-failure.png; do
+    for extra in noise-to-failure.json noise-to-failure-results.json noise-to-failure.png; do
         [ -f "$work/study/$extra" ] && cp "$work/study/$extra" results/study/
     done
     return 0
