@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Drives every model scripts/seed-study-train.sh trained through the study as soon as it is
 # trained: at 5 laps, every condition (the paper's at its scale, the drops curve, the car's delay,
-# the out-of-distribution family declared before training), two drives at a time, into
+# the out-of-distribution family declared before any result), two drives at a time, into
 # WORK_DIR/study (one study: its report covers every seed). Waits for models still training; a
 # finished model is not driven again (the study keeps its rows). After each pass the study is
 # published to results/study (report, tables, study.json, crash maps, the exported models in
