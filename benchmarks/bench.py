@@ -231,12 +231,37 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> t
     The settings and both baselines take turns, `args.rounds` times, so that a slow spell of
     this shared machine falls on all of them alike and the ratios between them hold; the paced
     runs, which count drops, follow once."""
-    from benchmarks.macs import count_bytes, count_macs
+    base = read_metadata(path).frame
+    models, int8_errors = derived_models(architecture, path, settings, args)
+    # The preprocessing alone, once per filter and session options the settings use (with the
+    # first setting that uses them), in the same turns.
+    first: dict[tuple, Setting] = {}
+    for setting in settings:
+        first.setdefault(_alone(setting, base), setting)
+    turns = _turns(architecture, path, models, settings, first, args)
+    paced = paced_turns(architecture, models, settings, args)
+    records = []
+    for setting in settings:
+        record = _record(setting, models[setting.name], base, turns["loop"][setting.name], paced)
+        if setting.name in int8_errors:
+            record["int8_steering_max_abs_error_rad"] = int8_errors[setting.name]
+        if first[_alone(setting, base)] is setting:
+            record["preprocess"] = {"step_ms": percentiles(turns["preprocess"][_alone(setting, base)])}
+        records.append(record)
+    records[0]["paper"] = {"step_ms": percentiles(turns["paper"])}
+    for fps in (30, 60):  # the paper's way through the same loop, camera and alignment
+        records[0]["paper"][f"paced_{fps}"] = loop_record(paced[PAPER, fps])
+    records[0]["ort_default"] = {"step_ms": loop_record(turns["default"])["total_ms"]}  # e2e, the same loop
+    records[0]["ort_default"]["paced_30"] = loop_record([run_loop(path, args.paced_frames, 30, ORT_DEFAULTS)])
+    records[0]["constant_job"] = {"step_ms": percentiles(turns["constant"])}
+    return records, np.concatenate([chunk["rows"]["total_ms"] for chunk in turns["loop"][settings[0].name]])
 
-    metadata = read_metadata(path)
-    uses_depth, base = metadata.uses_depth, metadata.frame
-    # What a setting derives (another filter or depth path: that model, untrained; an int8 copy)
-    # goes into the run's own directory, never beside the file measured (a shipped model's).
+
+def derived_models(architecture: str, path: Path, settings: list[Setting], args) -> tuple[dict, dict]:
+    """The model file each setting runs (`path`, or what the setting derives: another filter or
+    depth path, that model untrained; an int8 copy) and the int8 copies' steering error. Derived
+    files go into the run's own directory, never beside the file measured (a shipped model's)."""
+    base = read_metadata(path).frame
     resolution = f"{base.raw_width}x{base.raw_height}"
     derived = Path(args.out) / "models" / resolution if getattr(args, "out", None) else path.parent
     models, int8_errors = {}, {}
@@ -250,56 +275,50 @@ def bench_model(architecture: str, path: Path, settings: list[tuple], args) -> t
             int8 = derived / f"{models[setting.name].stem}.int8.onnx"
             models[setting.name], report = int8_variant(models[setting.name], 16, int8)
             int8_errors[setting.name] = report.steering_max_abs_error_rad
-    chunks = {setting.name: [] for setting in settings}
-    paper, default, constant = [], [], []
+    return models, int8_errors
 
-    # The preprocessing alone, once per filter and session options the settings use (with the
-    # first setting that uses them), in the same turns.
-    def alone(setting: Setting) -> tuple:
-        return spec_of(setting, base), setting.threads, setting.spinning
 
-    first: dict[tuple, Setting] = {}
-    for setting in settings:
-        first.setdefault(alone(setting), setting)
-    preprocess = {key: [] for key in first}
+def _alone(setting: Setting, base: FrameSpec) -> tuple:
+    """What the preprocessing alone depends on in a setting."""
+    return spec_of(setting, base), setting.threads, setting.spinning
+
+
+def _turns(architecture: str, path: Path, models: dict, settings: list, first: dict, args) -> dict:
+    """The unthrottled runs, in turns: each setting's loop chunks, the paper-style baseline,
+    onnxruntime's defaults, the preprocessing alone and the constant job."""
+    base, uses_depth = read_metadata(path).frame, read_metadata(path).uses_depth
+    turns = {"loop": {setting.name: [] for setting in settings}, "paper": [], "default": [], "constant": []}
+    turns["preprocess"] = {key: [] for key in first}
     steps, baseline_steps = max(1, args.steps // args.rounds), max(2, args.baseline_steps // args.rounds)
     for _ in range(args.rounds):
         for setting in settings:
-            chunks[setting.name].append(run_loop(models[setting.name], steps, None, setting))
-        paper += paper_baseline(architecture, baseline_steps, base)
-        default.append(run_loop(path, steps, None, ORT_DEFAULTS))
-        for key in preprocess:
-            preprocess[key] += preprocess_alone(uses_depth, steps, first[key], base)
-        constant += constant_job(steps, settings[0])
-    paced = paced_turns(architecture, models, settings, args)
-    records = []
-    for setting in settings:
-        macs = count_macs(models[setting.name])
-        record = {
-            "setting": setting.name,
-            "filter": spec_of(setting, base).filter,
-            "resolution": resolution,
-            "aligned_by_librealsense": paced[setting.name, 30][0]["aligned"],
-            "macs": macs["total"],
-            "macs_int8": macs["int8"],
-        }
-        record["bytes"] = count_bytes(models[setting.name])
-        record["memory"] = loop_record(chunks[setting.name])
-        for fps in (30, 60):  # at the camera's pace, where a spinning thread competes with the camera's own
-            if (setting.name, fps) in paced:
-                record[f"paced_{fps}"] = loop_record(paced[setting.name, fps])
-        if setting.name in int8_errors:
-            record["int8_steering_max_abs_error_rad"] = int8_errors[setting.name]
-        if first[alone(setting)] is setting:
-            record["preprocess"] = {"step_ms": percentiles(preprocess[alone(setting)])}
-        records.append(record)
-    records[0]["paper"] = {"step_ms": percentiles(paper)}
-    for fps in (30, 60):  # the paper's way through the same loop, camera and alignment
-        records[0]["paper"][f"paced_{fps}"] = loop_record(paced[PAPER, fps])
-    records[0]["ort_default"] = {"step_ms": loop_record(default)["total_ms"]}  # e2e, in the same loop
-    records[0]["ort_default"]["paced_30"] = loop_record([run_loop(path, args.paced_frames, 30, ORT_DEFAULTS)])
-    records[0]["constant_job"] = {"step_ms": percentiles(constant)}
-    return records, np.concatenate([chunk["rows"]["total_ms"] for chunk in chunks[settings[0].name]])
+            turns["loop"][setting.name].append(run_loop(models[setting.name], steps, None, setting))
+        turns["paper"] += paper_baseline(architecture, baseline_steps, base)
+        turns["default"].append(run_loop(path, steps, None, ORT_DEFAULTS))
+        for key in turns["preprocess"]:
+            turns["preprocess"][key] += preprocess_alone(uses_depth, steps, first[key], base)
+        turns["constant"] += constant_job(steps, settings[0])
+    return turns
+
+
+def _record(setting: Setting, model: Path, base: FrameSpec, chunks: list, paced: dict) -> dict:
+    from benchmarks.macs import count_bytes, count_macs
+
+    macs = count_macs(model)
+    record = {
+        "setting": setting.name,
+        "filter": spec_of(setting, base).filter,
+        "resolution": f"{base.raw_width}x{base.raw_height}",
+        "aligned_by_librealsense": paced[setting.name, 30][0]["aligned"],
+        "macs": macs["total"],
+        "macs_int8": macs["int8"],
+        "bytes": count_bytes(model),
+        "memory": loop_record(chunks),
+    }
+    for fps in (30, 60):  # at the camera's pace, where a spinning thread competes with the camera's own
+        if (setting.name, fps) in paced:
+            record[f"paced_{fps}"] = loop_record(paced[setting.name, fps])
+    return record
 
 
 PAPER = "paper-style pipeline"
@@ -331,7 +350,7 @@ def bundled_models() -> list[Path]:
     return sorted(BUNDLED.glob("*.onnx"), key=lambda path: (path.stem != "early-lstm", path.name))
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="edge-bench", description=__doc__.splitlines()[0])
     parser.add_argument(
         "files", nargs="*", type=Path, metavar="MODEL.onnx",
@@ -385,6 +404,12 @@ def main(argv: list[str] | None = None) -> int:
         metavar="MS",
         help="with --tune-fps: the most CPU per frame a setting may use (default half the frame period)",
     )
+    return parser
+
+
+def _parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[Path]]:
+    """The arguments, checked, and the shipped model files to measure."""
+    parser = _parser()
     args = parser.parse_args(argv)
     shipped = list(args.files) if args.files or args.models is not None else bundled_models()
     args.models = args.models if args.models is not None else [] if args.files else list(ARCHITECTURES)
@@ -407,21 +432,12 @@ def main(argv: list[str] | None = None) -> int:
             read_metadata(file)
         except EdgeError as error:
             parser.error(f"{file}: {error}")
-    cores = {int(core) for core in args.cores.split(",")}
-    os.sched_setaffinity(0, cores & set(range(os.cpu_count() or 1)) or cores)
-    warnings.simplefilter("ignore")
-    args.out.mkdir(parents=True, exist_ok=True)
-    if args.tune is not None:
-        from benchmarks.tune import tune
+    return args, shipped
 
-        model = Path(args.tune) if args.tune else None
-        model = model or export_models(["early-lstm"], args.out / "models", 32)["early-lstm"]
-        steps = args.paced_frames if args.tune_fps else args.steps
-        tune(model, args.config, max(1, steps // args.rounds), args.rounds, args.tune_fps, args.cpu_budget)
-        return 0
-    paths = export_models(sorted(set(args.models)), args.out / "models", 2 if args.quick else 32)
+
+def _environment() -> dict:
+    """What the figures were measured on."""
     here = cpu()
-    cpu_label = f"{here['model']} ({here['cpu_class']}: {' '.join(here['isa'])})"
     environment = {
         "cpu": here["model"],
         "cpu_class": here["cpu_class"],
@@ -438,19 +454,46 @@ def main(argv: list[str] | None = None) -> int:
         environment["torch"] = torch.__version__
     except ImportError:
         pass
+    return environment
+
+
+def _settings_for(architecture: str, path: Path, args) -> list[Setting]:
+    """The settings a model is measured in: --setting first (and with the dashboard), the RGB-D
+    path aligned in the graph beside rs.align, and every setting for the models explored."""
+    first = SETTINGS[args.setting]
+    settings = [first] + ([with_dashboard(first)] if args.dashboard else [])
+    metadata = read_metadata(path)
+    if metadata.uses_depth and spec_of(first, metadata.frame).depth_align_at != "model":
+        settings.append(ALIGNED_IN_MODEL)
+    if architecture in args.explore:
+        settings += [setting for setting in SETTINGS.values() if setting not in settings]
+    return settings
+
+
+def main(argv: list[str] | None = None) -> int:
+    args, shipped = _parse(argv)
+    cores = {int(core) for core in args.cores.split(",")}
+    os.sched_setaffinity(0, cores & set(range(os.cpu_count() or 1)) or cores)
+    warnings.simplefilter("ignore")
+    args.out.mkdir(parents=True, exist_ok=True)
+    if args.tune is not None:
+        from benchmarks.tune import tune
+
+        model = Path(args.tune) if args.tune else None
+        model = model or export_models(["early-lstm"], args.out / "models", 32)["early-lstm"]
+        steps = args.paced_frames if args.tune_fps else args.steps
+        tune(model, args.config, max(1, steps // args.rounds), args.rounds, args.tune_fps, args.cpu_budget)
+        return 0
+    paths = export_models(sorted(set(args.models)), args.out / "models", 2 if args.quick else 32)
+    environment = _environment()
+    cpu_label = f"{environment['cpu']} ({environment['cpu_class']}: {' '.join(environment['isa'])})"
     peaks = machine_peaks()
     records, latencies = [], {}
     # The shipped files as they are first, then the architectures at the paper's resolution.
     targets = [(file.name, read_metadata(file).architecture, file, True) for file in shipped]
     targets += [(name, name, paths[name], False) for name in args.models]
     for name, architecture, path, as_shipped in tqdm(targets, desc="bench", unit="model"):
-        first = SETTINGS[args.setting]
-        settings = [first] + ([with_dashboard(first)] if args.dashboard else [])
-        metadata = read_metadata(path)
-        if metadata.uses_depth and spec_of(first, metadata.frame).depth_align_at != "model":
-            settings.append(ALIGNED_IN_MODEL)  # the RGB-D path aligned in the graph, beside rs.align
-        if architecture in args.explore:
-            settings += [setting for setting in SETTINGS.values() if setting not in settings]
+        settings = _settings_for(architecture, path, args)
         measured, latencies[name] = bench_model(architecture, path, settings, args)
         measured[0].update(peaks=peaks, roofline=roofline(measured[0], peaks))
         extra = {"architecture": architecture, "shipped": str(path) if as_shipped else ""}

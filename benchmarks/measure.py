@@ -130,12 +130,9 @@ def run_loop(model, steps: int, fps: float | None, setting: Setting = EDGE_RUN) 
     pushed through a librealsense software_device at `fps`, at the model's raw resolution
     (drops, and latency from the moment a frameset was handed to librealsense). Returns a
     chunk for `loop_record`: telemetry rows, drops, frame→command latencies, CPU per step."""
-    from benchmarks.mock_devices import DrainedPort, SoftwareCamera
+    from benchmarks.mock_devices import DrainedPort
     from runtime.arming import Arming
-    from runtime.control import Control
-    from runtime.dashboard import Dashboard, Preview
-    from runtime.realsense import RealSenseSource
-    from runtime.synthetic_camera import SyntheticCamera
+    from runtime.dashboard import Preview
     from runtime.vesc import Vesc
 
     settings = {"output.summary_s": 0.0, "model.threads": setting.threads, "camera.timeout_ms": 1000}
@@ -150,13 +147,7 @@ def run_loop(model, steps: int, fps: float | None, setting: Setting = EDGE_RUN) 
     preview = Preview() if setting.dashboard else None
     sent_at: dict[int, float] = {}
     halt, aligned = None, _aligned(policy, setting, fps)
-    if fps is None:
-        source = SyntheticCamera(spec, paced=False)
-    else:
-        camera = SoftwareCamera(spec, fps=int(fps))
-        source = RealSenseSource(
-            spec.raw_width, spec.raw_height, int(fps), align_depth_to_color=aligned, device=camera.device
-        )
+    source, camera = _source(spec, fps, aligned)
     try:
         with contextlib.ExitStack() as stack:
             port = stack.enter_context(DrainedPort())
@@ -165,9 +156,7 @@ def run_loop(model, steps: int, fps: float | None, setting: Setting = EDGE_RUN) 
                 policy.check_source(source.info)
             vesc = stack.enter_context(Vesc(port.port, config.steering, config.speed))
             if setting.dashboard:
-                about = {"model": getattr(policy, "name", "model")}
-                board = Dashboard("127.0.0.1:0", Control(arming, vesc), telemetry, preview, about, say=str)
-                stack.enter_context(Browser(stack.enter_context(board).url))
+                _serve_dashboard(stack, getattr(policy, "name", "model"), arming, vesc, telemetry, preview)
             stack.enter_context(cores_held_awake(setting.cpu_latency_us))
             if fps is not None:
                 halt = camera.stream(sent_at=sent_at)
@@ -178,28 +167,57 @@ def run_loop(model, steps: int, fps: float | None, setting: Setting = EDGE_RUN) 
             if setting.pinned:
                 os.sched_setaffinity(0, cores[:1])
             with real_time(setting.fifo_priority):
-                used = resource.getrusage(resource.RUSAGE_SELF)
-                result = loop.run(max_steps=steps)
-                after = resource.getrusage(resource.RUSAGE_SELF)
+                result, cpu_s = _with_cpu_seconds(lambda: loop.run(max_steps=steps))
     finally:
         os.sched_setaffinity(0, cores)
         if halt is not None:
             halt.set()
     rows = telemetry.recent(steps)[WARMUP_STEPS:].copy()
-    frame_to_command = [
-        1e3 * (row["host_s"] - sent_at[row["frame_number"]]) for row in rows if row["frame_number"] in sent_at
-    ]
-    # The CPU the whole process used per step, all its threads (the camera's and librealsense's
-    # the same in every setting): what spinning costs the camera driver and the watchdog.
-    cpu_s = after.ru_utime + after.ru_stime - used.ru_utime - used.ru_stime
     return {
         "rows": rows,
         "drops": int(result.drops),
-        "frame_to_command_ms": frame_to_command,
+        "frame_to_command_ms": [
+            1e3 * (r["host_s"] - sent_at[r["frame_number"]]) for r in rows if r["frame_number"] in sent_at
+        ],
         "offered_fps": fps,
         "aligned": aligned,
         "cpu_ms_per_step": 1e3 * cpu_s / max(steps, 1),
     }
+
+
+def _with_cpu_seconds(call):
+    """(call's result, the CPU seconds the whole process used meanwhile): all its threads (the
+    camera's and librealsense's the same in every setting), so what spinning costs the camera
+    driver and the watchdog counts."""
+    used = resource.getrusage(resource.RUSAGE_SELF)
+    result = call()
+    after = resource.getrusage(resource.RUSAGE_SELF)
+    return result, after.ru_utime + after.ru_stime - used.ru_utime - used.ru_stime
+
+
+def _serve_dashboard(stack: contextlib.ExitStack, name: str, arming, vesc, telemetry, preview) -> None:
+    """The dashboard served for the run, and a browser polling it."""
+    from runtime.control import Control
+    from runtime.dashboard import Dashboard
+
+    board = Dashboard("127.0.0.1:0", Control(arming, vesc), telemetry, preview, {"model": name}, say=str)
+    stack.enter_context(Browser(stack.enter_context(board).url))
+
+
+def _source(spec, fps: float | None, aligned: bool):
+    """(the loop's frame source, the software camera behind it or None): frames from memory
+    as fast as the loop takes them, or a librealsense software_device offering them at `fps`."""
+    from benchmarks.mock_devices import SoftwareCamera
+    from runtime.realsense import RealSenseSource
+    from runtime.synthetic_camera import SyntheticCamera
+
+    if fps is None:
+        return SyntheticCamera(spec, paced=False), None
+    camera = SoftwareCamera(spec, fps=int(fps))
+    source = RealSenseSource(
+        spec.raw_width, spec.raw_height, int(fps), align_depth_to_color=aligned, device=camera.device
+    )
+    return source, camera
 
 
 def loop_record(chunks: list[dict]) -> dict:

@@ -221,37 +221,7 @@ def summary(records: list[dict]) -> str:
         "| depth aligned in the graph: e2e p50 / p99 |",
         "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    for r in firsts:
-        loop, paper = r["memory"]["total_ms"], r["paper"]["step_ms"]["p50"]
-        drops = f"{r['paced_30']['drops']} / {r['paced_60']['drops']}"
-        preprocess = r["preprocess"]["step_ms"]["p50"]
-        other = aligned.get(r["model"])
-        with_alignment = (
-            f"{other['memory']['total_ms']['p50']:.2f} / {other['memory']['total_ms']['p99']:.2f}"
-            if other is not None and other is not r
-            else "–"
-        )
-        ours, theirs = (
-            r["paced_30"]["frame_to_command_ms"],
-            r["paper"].get("paced_30", {}).get("frame_to_command_ms"),
-        )
-        versus = f"{theirs['p50']:.2f} ({theirs['p50'] / ours['p50']:.1f}×)" if theirs else "–"
-        by = (
-            "librealsense"
-            if r.get("aligned_by_librealsense")
-            else "the graph"
-            if r["setting"] == ALIGNED_IN_MODEL.name
-            else "–"
-        )
-        sixty = r["paced_60"]["frame_to_command_ms"]
-        lines.append(
-            f"| {r['model'].upper()} | {r.get('resolution', '848x480')} | {by} "
-            f"| {ours['p50']:.2f} / {ours['p99']:.2f} "
-            f"| {r['paced_30']['cpu_ms_per_step']:.1f} | {sixty['p50']:.2f} / {sixty['p99']:.2f} | {versus} "
-            f"| {preprocess:.2f} | {loop['p50']:.2f} | {loop['p99']:.2f} "
-            f"| {r['memory']['fps']:.0f} | {paper:.1f} | {paper / loop['p50']:.1f} | {drops} "
-            f"| {with_alignment} |"
-        )
+    lines += [_summary_row(r, aligned.get(r["model"])) for r in firsts]
     jobs = [r["constant_job"]["step_ms"] for r in firsts]
     lines += [
         "",
@@ -260,6 +230,33 @@ def summary(records: list[dict]) -> str:
         f"loop's e2e p99 − p50 was {_span(tail(r['memory']['total_ms']) for r in firsts)} ms.",
     ]
     return "\n".join(lines) + "\n"
+
+
+def _summary_row(r: dict, other: dict | None) -> str:
+    """One model's row of the summary; `other`: its record aligned in the graph, if measured."""
+    loop, paper = r["memory"]["total_ms"], r["paper"]["step_ms"]["p50"]
+    drops = f"{r['paced_30']['drops']} / {r['paced_60']['drops']}"
+    preprocess = r["preprocess"]["step_ms"]["p50"]
+    with_alignment = (
+        f"{other['memory']['total_ms']['p50']:.2f} / {other['memory']['total_ms']['p99']:.2f}"
+        if other is not None and other is not r
+        else "–"
+    )
+    ours = r["paced_30"]["frame_to_command_ms"]
+    theirs = r["paper"].get("paced_30", {}).get("frame_to_command_ms")
+    versus = f"{theirs['p50']:.2f} ({theirs['p50'] / ours['p50']:.1f}×)" if theirs else "–"
+    by = "librealsense" if r.get("aligned_by_librealsense") else "–"
+    if not r.get("aligned_by_librealsense") and r["setting"] == ALIGNED_IN_MODEL.name:
+        by = "the graph"
+    sixty = r["paced_60"]["frame_to_command_ms"]
+    return (
+        f"| {r['model'].upper()} | {r.get('resolution', '848x480')} | {by} "
+        f"| {ours['p50']:.2f} / {ours['p99']:.2f} "
+        f"| {r['paced_30']['cpu_ms_per_step']:.1f} | {sixty['p50']:.2f} / {sixty['p99']:.2f} | {versus} "
+        f"| {preprocess:.2f} | {loop['p50']:.2f} | {loop['p99']:.2f} "
+        f"| {r['memory']['fps']:.0f} | {paper:.1f} | {paper / loop['p50']:.1f} | {drops} "
+        f"| {with_alignment} |"
+    )
 
 
 def plot(latencies: dict[str, np.ndarray], path: Path, setting: str = EDGE_RUN.name) -> None:

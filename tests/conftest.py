@@ -48,9 +48,9 @@ def tiny_dataset(tmp_path_factory):
     pytest.importorskip("pybullet")
     from edge.data.build import build_dataset
     from edge.data.formats.episode import episode_recording
+    from edge.sim.camera_model import CameraModel
     from edge.sim.generate import expert_episode
     from edge.sim.track import Track
-    from edge.sim.world import CameraModel
 
     root = tmp_path_factory.mktemp("train")
     camera = CameraModel(width=128, height=96)

@@ -248,9 +248,10 @@ def test_the_car_is_tracked_in_an_overhead_video_where_the_true_path_is_known(tm
     import cv2
 
     from edge.analysis.__main__ import main
+    from edge.sim.camera_model import CameraModel
     from edge.sim.progress import start_state
     from edge.sim.track import Track
-    from edge.sim.world import CameraModel, World
+    from edge.sim.world import World
 
     track = Track.load("test-hall")
     truth = [start_state(track, s) for s in np.linspace(0.0, 30.0, 40)]  # 40 frames along the lap

@@ -1,5 +1,6 @@
-"""The house's limits on the code the car runs and on training: no function over 60 lines and
-no class over 200 (docstrings included), so that each does one job and can be read at once."""
+"""The house's limits on the code the car runs, on training, on the simulator and on the
+benchmarks: no function over 60 lines and no class over 200 (docstrings included), so that each
+does one job and can be read at once."""
 
 from __future__ import annotations
 
@@ -21,9 +22,14 @@ def oversized(source: str, where: str) -> list[str]:
     return found
 
 
-def test_no_function_or_class_in_runtime_or_training_outgrows_the_limits():
-    paths = sorted([*(ROOT / "runtime").rglob("*.py"), *(ROOT / "edge" / "train").rglob("*.py")])
-    assert [line for path in paths for line in oversized(path.read_text(), path.name)] == []
+ROOMS = ("runtime", "edge/train", "edge/sim", "benchmarks")
+
+
+def test_no_function_or_class_in_the_limited_rooms_outgrows_the_limits():
+    paths = sorted(path for room in ROOMS for path in (ROOT / room).rglob("*.py"))
+    assert len(paths) > 50
+    found = [line for path in paths for line in oversized(path.read_text(), str(path.relative_to(ROOT)))]
+    assert found == []
 
 
 def test_the_limits_are_measured_from_the_first_line_to_the_last():

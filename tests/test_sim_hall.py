@@ -10,18 +10,19 @@ import pytest
 
 pytest.importorskip("pybullet")
 
+from edge.sim.camera_model import CameraModel  # noqa: E402
 from edge.sim.hall import Hall, HallError  # noqa: E402
 from edge.sim.layouts import TEST_SEEDS, TRAINING_SEEDS, random_layout, write_layout  # noqa: E402
 from edge.sim.progress import start_state  # noqa: E402
 from edge.sim.track import Track  # noqa: E402
-from edge.sim.world import CameraModel, World  # noqa: E402
+from edge.sim.world import World  # noqa: E402
 
 CAMERA = CameraModel(width=106, height=60, depth_noise_at_1m_m=0.0, hole_fraction=0.0)
 
 
 def _pipe_colours(world: World) -> dict[str, set[tuple]]:
     colours = {}
-    for side, bodies in world.pipe_bodies.items():
+    for side, bodies in world.scene.pipe_bodies.items():
         colours[side] = {
             tuple(np.round(world.p.getVisualShapeData(body, physicsClientId=world.client)[0][7], 3))
             for body in bodies
@@ -33,11 +34,11 @@ def test_the_paper_hall_has_like_pipes_the_classic_one_tells_the_sides_by_colour
     track = Track.load("oval")
     with World(track, CAMERA, hall=Hall.preset("paper")) as world:
         paper = _pipe_colours(world)
-        assert world.clutter, "the paper's hall has things standing around the track"
+        assert world.scene.clutter, "the paper's hall has things standing around the track"
     assert paper["left"] == paper["right"] and len(paper["left"]) == 1
     with World(track, CAMERA, hall=Hall.preset("classic")) as world:
         classic = _pipe_colours(world)
-        assert world.clutter == []
+        assert world.scene.clutter == []
     assert classic["left"] != classic["right"]
 
 
@@ -45,8 +46,8 @@ def test_clutter_keeps_out_of_the_track_by_its_clearance():
     track = Track.load("kidney")
     hall = Hall(boxes=25, people=15, clearance_m=0.5, seed=3)
     with World(track, CAMERA, hall=hall) as world:
-        assert len(world.clutter) > 20
-        for centre, radius in world.clutter:
+        assert len(world.scene.clutter) > 20
+        for centre, radius in world.scene.clutter:
             nearest = np.min(np.linalg.norm(track.centreline - centre, axis=1))
             assert nearest - radius > track.width_m / 2 + 0.5
 

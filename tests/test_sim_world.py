@@ -10,9 +10,10 @@ import time
 import numpy as np
 import pytest
 
+from edge.sim.camera_model import CameraModel
 from edge.sim.car import CarState
 from edge.sim.track import Track
-from edge.sim.world import CameraModel, World
+from edge.sim.world import World
 from runtime.cli import main as run_main
 
 pytest.importorskip("pybullet")
@@ -161,7 +162,7 @@ def beam(angles_deg, ranges, angle_deg):
 
 
 def test_lidar_sees_both_walls_at_their_distance():
-    from edge.sim.world import LidarModel
+    from edge.sim.lidar import LidarModel
 
     with World(straight_hall(), CameraModel(width=64, height=36)) as world:
         ranges = world.lidar(CarState(8.0, 0.0, 0.0))
@@ -234,7 +235,7 @@ def test_ood_hall_has_an_intersection_boxes_another_car_and_foil():
     track = Track.load("ood-hall")
     assert {"openings", "branches", "obstacles", "dynamic_obstacles", "foil"} <= set(track.extras)
     with World(track, CameraModel(width=64, height=36)) as world:
-        assert len(world.obstacles) == 3 and len(world.movers) == 1
+        assert len(world.scene.obstacles) == 3 and len(world.scene.movers) == 1
         world.update(0.0)
         other_at_start = world._mover_poses[0][0].copy()
         world.update(10.0)
@@ -246,7 +247,7 @@ def test_ood_hall_has_an_intersection_boxes_another_car_and_foil():
         left = world.lidar(CarState(state.x, state.y, heading + math.pi / 2))
         assert np.isinf(left[540]) or left[540] > 2.0  # looking down the crossing corridor
         assert not world.hits_obstacle(*track.point_at(2.0), 0.15)
-        assert world.hits_obstacle(*world.obstacles[0][0], 0.15)
+        assert world.hits_obstacle(*world.scene.obstacles[0][0], 0.15)
 
 
 def test_the_bundled_model_drives_the_unseen_test_layout(capsys):
@@ -303,10 +304,10 @@ def raw_views(track, camera, state):
             world.render(state)  # the scene is uploaded to GL at the first frame
             view, eye = world.view(state)
             if renderer == "gl":
-                views[renderer] = world._gl.render(view, world._projection, eye, world.light_direction)
+                views[renderer] = world._gl.render(view, world._projection, eye, world.scene.light_direction)
             else:
                 views[renderer] = world._tiny(view, world._projection)
-            pipes = world.pipe_bodies["left"] + world.pipe_bodies["right"]
+            pipes = world.scene.pipe_bodies["left"] + world.scene.pipe_bodies["right"]
     return views, pipes
 
 

@@ -124,9 +124,10 @@ def attention_figure(checkpoint: Path, out: Path, name: str, positions=(0.1, 0.3
     from edge.input_noise import InputNoise
     from edge.preprocess import model_input
     from edge.preprocess_graph import Downscaler
+    from edge.sim.camera_model import CameraModel
     from edge.sim.progress import start_state
     from edge.sim.track import Track
-    from edge.sim.world import CameraModel, World
+    from edge.sim.world import World
 
     model, spec = load_model(checkpoint)
     track = Track.load("test-hall")

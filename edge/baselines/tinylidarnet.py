@@ -21,7 +21,7 @@ from torch import nn
 from tqdm import tqdm
 
 from edge.sim.expert import TRAINING_DUTY
-from edge.sim.world import LidarModel
+from edge.sim.lidar import LidarModel
 
 MAX_STEERING_RAD = 0.4
 MAX_SPEED_M_S = 2.0
@@ -63,8 +63,9 @@ def expert_scans(track, laps: float = 1.0, seed: int = 0, every: int = 2, duty: 
     """The expert's perturbed drive (the one behind `edge.sim.generate`'s episodes), recording
     LiDAR scans instead of frames: (ranges [n, 1081] float32, steering labels [n] rad, speed [n]
     m/s)."""
+    from edge.sim.camera_model import CameraModel
     from edge.sim.expert import ExpertDrive
-    from edge.sim.world import CameraModel, World
+    from edge.sim.world import World
 
     drive = ExpertDrive(track, duty, 1 / 30, seed, perturbation_rad=0.06, perturbation_time_s=0.6)
     scans, labels = [], []
@@ -172,8 +173,8 @@ def drive_lidar(
 ):
     """Closed loop in the simulator harness of `edge-run --sim` (same car, world, obstacles,
     crash and lap accounting): scan → policy → servo at 30 Hz. Returns the SimReport."""
+    from edge.sim.camera_model import CameraModel
     from edge.sim.simulation import Simulation
-    from edge.sim.world import CameraModel
 
     timeout_s = timeout_s or 3 * laps * track.length_m / 0.9 + 30
     with Simulation(track, CameraModel(width=64, height=48), laps=laps, seed=seed) as sim:

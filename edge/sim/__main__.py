@@ -13,8 +13,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from edge.sim.camera_model import CameraModel
 from edge.sim.track import Track, available
-from edge.sim.world import CameraModel
 
 TRAINING = ["oval", "kidney", "hairpin", "chicane", "technical"]
 

@@ -15,11 +15,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from edge.input_noise import InputNoise, InputNoiseError, perturbed_model
+from edge.sim.camera_model import CameraModel
 from edge.sim.car import CarParameters
 from edge.sim.expert import ExpertPad
 from edge.sim.simulation import SimReport, Simulation
 from edge.sim.track import Track, TrackError
-from edge.sim.world import CameraModel
 from runtime.config import RunConfig
 from runtime.errors import ConfigError
 from runtime.session import SessionOutcome, open_driver, run_session, say_now

@@ -21,11 +21,12 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from edge.sim.camera_model import CameraModel
 from edge.sim.expert import TRAINING_DUTY, ExpertDrive
 from edge.sim.hall import Hall
 from edge.sim.layouts import TRAINING_SEEDS, random_layout
 from edge.sim.track import Track
-from edge.sim.world import CameraModel, World
+from edge.sim.world import World
 from runtime.frames import Frameset, SourceInfo
 from runtime.record import EpisodeRecorder
 from runtime.vesc import Command

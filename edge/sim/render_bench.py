@@ -14,9 +14,10 @@ import time
 
 import numpy as np
 
+from edge.sim.camera_model import CameraModel
 from edge.sim.car import CarState
 from edge.sim.track import Track
-from edge.sim.world import CameraModel, World
+from edge.sim.world import World
 from runtime.versions import cpu
 
 
@@ -65,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
                         times.setdefault((what, world.renderer), []).append(
                             (time.perf_counter() - started) * 1e3
                         )
-        triangles = len(gl.geometry.array()) // 3
+        triangles = len(gl.scene.geometry.array()) // 3
     here = cpu()
     p50 = {key: float(np.median(values)) for key, values in times.items()}
     print(

@@ -17,11 +17,12 @@ from pathlib import Path
 
 import numpy as np
 
+from edge.sim.camera_model import CameraModel
 from edge.sim.car import Car, CarParameters
 from edge.sim.expert import Takeover
 from edge.sim.progress import Progress, start_state
 from edge.sim.track import Track
-from edge.sim.world import CameraModel, World
+from edge.sim.world import World
 from runtime.config import SpeedSettings, SteeringSettings
 from runtime.errors import SourceEnded
 from runtime.frames import Frameset, SourceInfo
