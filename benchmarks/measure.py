@@ -25,7 +25,7 @@ from benchmarks.settings import EDGE_RUN, Setting
 from runtime.config import load_config
 from runtime.cpu_latency import cores_held_awake
 from runtime.inference import OnnxPolicy, session_options
-from runtime.loop import DriveLoop, StopRequest
+from runtime.loop import DriveLoop, LoopOptions, StopRequest
 from runtime.telemetry import Telemetry
 
 STAGES = ("wait_ms", "infer_ms", "write_ms", "total_ms")
@@ -143,7 +143,7 @@ def run_loop(model, steps: int, fps: float | None, setting: Setting = EDGE_RUN) 
     spec = policy.frame
     steps += WARMUP_STEPS
     telemetry = Telemetry(capacity=max(steps, 256))
-    arming = Arming(require_person=False, warmup_steps=config.safety.arm_frames)
+    arming = Arming.of(config.safety)
     preview = Preview() if setting.dashboard else None
     sent_at: dict[int, float] = {}
     halt, aligned = None, _aligned(policy, setting, fps)
@@ -160,10 +160,10 @@ def run_loop(model, steps: int, fps: float | None, setting: Setting = EDGE_RUN) 
             stack.enter_context(cores_held_awake(setting.cpu_latency_us))
             if fps is not None:
                 halt = camera.stream(sent_at=sent_at)
+            options = LoopOptions(preview=preview)
             loop = DriveLoop(
-                source, policy, vesc, config, telemetry, stop=StopRequest(), print_fn=lambda *a, **k: None,
-                arming=arming, preview=preview,
-            )  # fmt: skip
+                source, policy, vesc, config, arming, telemetry, StopRequest(), options, lambda *a, **k: None
+            )
             if setting.pinned:
                 os.sched_setaffinity(0, cores[:1])
             with real_time(setting.fifo_priority):

@@ -49,6 +49,12 @@ class Arming:
     `request()` and `person_stopped()` come from other threads (the control channel).
     `status` says, for people, whether it is armed and what to do if not."""
 
+    @classmethod
+    def of(cls, safety, deadman: bool = False) -> Arming:
+        """The arming rule of the car's `safety` settings (a dead-man where a gamepad is)."""
+        lease_ms = safety.arm_lease_ms if safety.require_arm else 0
+        return cls(safety.require_arm, safety.arm_frames, deadman=deadman, lease_ms=lease_ms)
+
     def __init__(
         self,
         require_person: bool,

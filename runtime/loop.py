@@ -80,6 +80,19 @@ class YoungFrames:
                 raise SourceStalled(f"only frames older than camera.max_frame_age_ms ({age_ms:.0f} ms)")
 
 
+@dataclass(frozen=True)
+class LoopOptions:
+    """What a drive attaches to the loop beyond the camera, the driver, the VESC and who arms
+    it, each optional."""
+
+    recorder: object = None  # runtime.record.Recorder: every frame and command written
+    gamepad: object = None  # runtime.gamepad: the person's pad, polled each step
+    notifier: object = None  # systemd's watchdog, told every step that the loop is alive
+    preview: object = None  # the dashboard's mailbox: the newest frameset, by reference
+    stale_ms: float | None = None  # the watchdog's limit (default safety.stale_ms)
+    steering_limits_rad: tuple[float, float] = (-math.inf, math.inf)  # every command held within
+
+
 class DriveLoop:
     """`run(max_steps)` steps until `max_steps`, a stop request or the end of a recording.
 
@@ -87,7 +100,6 @@ class DriveLoop:
     the car), the drops before it, the steering (the policy's, or the person's when they
     override; refused when not finite; within the model's limits; rate-limited), the arming
     decision and the command, the guard's heartbeat, the telemetry row, now and then a summary.
-    `stale_ms` is the watchdog's limit (default `safety.stale_ms`).
     """
 
     def __init__(
@@ -96,27 +108,20 @@ class DriveLoop:
         policy: Driver,
         vesc: Vesc,
         config: RunConfig,
+        arming: Arming,
         telemetry: Telemetry | None = None,
-        recorder=None,
         stop: StopRequest | None = None,
+        options: LoopOptions = LoopOptions(),
         print_fn=say_now,
         clock=time.perf_counter,
-        arming: Arming | None = None,
-        gamepad=None,
-        stale_ms: float | None = None,
-        steering_limits_rad: tuple[float, float] = (-math.inf, math.inf),
-        notifier=None,
-        preview=None,
     ):
-        self.source, self.policy, self.vesc, self.config = source, policy, vesc, config
+        self.source, self.policy, self.vesc, self.config, self.arming = source, policy, vesc, config, arming
         self.telemetry = telemetry if telemetry is not None else Telemetry()
-        self.recorder, self.print, self.clock, self.gamepad = recorder, print_fn, clock, gamepad
         self.stop = stop if stop is not None else StopRequest()
-        safety = config.safety
-        self.arming = arming or Arming(safety.require_arm, safety.arm_frames, deadman=gamepad is not None)
-        self.stale_ms, self.steering_limits_rad = stale_ms or safety.stale_ms, steering_limits_rad
-        self.notifier = notifier  # systemd's watchdog, told every step that the loop is alive
-        self.preview = preview  # the dashboard's mailbox: the newest frameset, by reference
+        self.print, self.clock = print_fn, clock
+        self.recorder, self.gamepad, self.notifier = options.recorder, options.gamepad, options.notifier
+        self.preview, self.steering_limits_rad = options.preview, options.steering_limits_rad
+        self.stale_ms = options.stale_ms or config.safety.stale_ms
 
     def run(self, max_steps: int | None = None) -> LoopResult:
         """Exceptions (UnsafeOutput from a NaN steering, a SafetyFault, a RecordingFailed, any

@@ -25,7 +25,7 @@ from runtime.cpu_latency import PM_QOS, cores_held_awake
 from runtime.errors import ConfigError
 from runtime.frames import Driver, FrameSource
 from runtime.inference import OnnxPolicy
-from runtime.loop import DriveLoop, LoopResult, StopRequest, say_now
+from runtime.loop import DriveLoop, LoopOptions, LoopResult, StopRequest, say_now
 from runtime.systemd import Notifier
 from runtime.telemetry import Telemetry
 from runtime.vesc import Vesc, check_vesc_timeout
@@ -179,11 +179,11 @@ def run_session(
             notifier = Notifier()
             stack.callback(notifier.close)
             _hold_cores_awake(config, stack, say)
-            loop = DriveLoop(
-                source, driver, vesc, config, telemetry, recorder, stop, print_fn=say, arming=arming,
-                gamepad=gamepad, stale_ms=stale_ms, steering_limits_rad=binding_limits(config, driver, say),
-                notifier=notifier if notifier.active else None, preview=preview,
+            options = LoopOptions(
+                recorder, gamepad, notifier if notifier.active else None, preview, stale_ms,
+                binding_limits(config, driver, say),
             )  # fmt: skip
+            loop = DriveLoop(source, driver, vesc, config, arming, telemetry, stop, options, print_fn=say)
             notifier.ready(arming.status)
             _freeze_what_was_loaded()
             result = loop.run(max_steps)
@@ -222,8 +222,7 @@ def binding_limits(config: RunConfig, driver, say) -> tuple[float, float]:
 
 def _arming(safety, vesc: Vesc, deadman: bool, stack: ExitStack) -> tuple[Arming, Control]:
     """Who lets the car move, and the control channel a person arms and stops it through."""
-    arming = Arming(safety.require_arm, safety.arm_frames, deadman=deadman,
-                    lease_ms=safety.arm_lease_ms if safety.require_arm else 0)  # fmt: skip
+    arming = Arming.of(safety, deadman)
     control = Control(arming, vesc)
     if safety.require_arm:
         stack.enter_context(ControlServer(socket_path(safety.control_socket), control))

@@ -12,10 +12,11 @@ import pytest
 from evdev import AbsInfo, InputEvent, ecodes
 
 from edge.preprocess import FrameSpec
+from runtime.arming import Arming
 from runtime.config import TeleopSettings, load_config
 from runtime.errors import GamepadError
 from runtime.gamepad import Gamepad, HumanDriver
-from runtime.loop import DriveLoop, StopRequest
+from runtime.loop import DriveLoop, LoopOptions
 from runtime.telemetry import Telemetry
 from runtime.vesc import Vesc
 from tests.support import FakeSource, ScriptedPolicy
@@ -128,7 +129,15 @@ def make_loop(wire, policy, **overrides):
     pad = FakePad()
     gamepad = Gamepad(config.teleop, device=pad)
     vesc = Vesc(wire.port, config.steering, config.speed)
-    loop = DriveLoop(FakeSource(SPEC), policy, vesc, config, Telemetry(), stop=StopRequest(), gamepad=gamepad)
+    loop = DriveLoop(
+        FakeSource(SPEC),
+        policy,
+        vesc,
+        config,
+        Arming.of(config.safety, deadman=True),
+        Telemetry(),
+        options=LoopOptions(gamepad=gamepad),
+    )
     return loop, pad
 
 
@@ -235,7 +244,13 @@ def test_the_human_driver_drives_the_loop_with_the_trigger_as_speed(wire):
     gamepad = Gamepad(config.teleop, device=pad)
     vesc = Vesc(wire.port, config.steering, config.speed)
     loop = DriveLoop(
-        FakeSource(SPEC), HumanDriver(gamepad), vesc, config, Telemetry(), stop=StopRequest(), gamepad=gamepad
+        FakeSource(SPEC),
+        HumanDriver(gamepad),
+        vesc,
+        config,
+        Arming.of(config.safety, deadman=True),
+        Telemetry(),
+        options=LoopOptions(gamepad=gamepad),
     )
 
     def actions(pad, reporter):

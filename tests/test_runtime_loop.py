@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 
 from edge.preprocess import FrameSpec
+from runtime.arming import Arming
 from runtime.config import load_config
 from runtime.errors import SafetyFault, UnsafeOutput
-from runtime.loop import DriveLoop, StopRequest
+from runtime.loop import DriveLoop, LoopOptions, StopRequest
 from runtime.telemetry import Telemetry
 from runtime.vesc import Vesc
 from runtime.watchdog import Watchdog
@@ -31,7 +32,7 @@ def make_loop(wire, source, policy, **overrides):
     }
     config = load_config(None, {**settings, **overrides})
     vesc = Vesc(wire.port, config.steering, config.speed)
-    return DriveLoop(source, policy, vesc, config, Telemetry(), stop=StopRequest()), vesc
+    return DriveLoop(source, policy, vesc, config, Arming.of(config.safety), Telemetry(), StopRequest()), vesc
 
 
 def commands_on_the_wire(wire) -> list[tuple[float, float]]:
@@ -227,7 +228,9 @@ def test_a_vesc_that_stops_answering_stops_the_car_once_its_values_are_stale(wir
                                 "safety.require_arm": False, "vesc.values_hz": 50.0,
                                 "vesc.values_stale_ms": 150})  # fmt: skip
     vesc = Vesc(wire.port, config.steering, config.speed, values_hz=50.0, values_stale_ms=150)
-    loop = DriveLoop(FakeSource(SPEC), ScriptedPolicy([0.05]), vesc, config, Telemetry(), stop=StopRequest())
+    loop = DriveLoop(
+        FakeSource(SPEC), ScriptedPolicy([0.05]), vesc, config, Arming.of(config.safety), Telemetry()
+    )
     with vesc:
         thread, errors = run_in_thread(loop, max_steps=60)
         assert wire.wait_for(lambda w: w.moving() and vesc.reports.values is not None, 3.0)
@@ -247,7 +250,9 @@ def test_a_vesc_that_comes_back_with_an_unsafe_timeout_is_never_driven(wire):
     config = load_config(None, {"output.summary_s": 0.0, "safety.arm_frames": 3, "speed.duty": 0.1,
                                 "safety.require_arm": False})  # fmt: skip
     vesc = Vesc(wire.port, config.steering, config.speed, reconnect_interval_s=0.0, safe_timeout=True)
-    loop = DriveLoop(FakeSource(SPEC), ScriptedPolicy([0.05]), vesc, config, Telemetry(), stop=StopRequest())
+    loop = DriveLoop(
+        FakeSource(SPEC), ScriptedPolicy([0.05]), vesc, config, Arming.of(config.safety), Telemetry()
+    )
     with vesc:
         thread, errors = run_in_thread(loop, max_steps=90)
         assert wire.wait_for(lambda w: w.moving(), 3.0)
@@ -279,7 +284,15 @@ def test_a_full_disk_ends_the_drive_with_why_and_the_exit_never_hangs(wire, tmp_
     recorder = None
     if what == "recording":
         recorder = EpisodeRecorder(tmp_path / "episodes", source.info, driver="model")
-    loop = DriveLoop(source, ScriptedPolicy([0.05]), vesc, config, telemetry, recorder, stop=StopRequest())
+    loop = DriveLoop(
+        source,
+        ScriptedPolicy([0.05]),
+        vesc,
+        config,
+        Arming.of(config.safety),
+        telemetry,
+        options=LoopOptions(recorder=recorder),
+    )
     started = time.monotonic()
     with vesc, telemetry:
         if recorder is not None:
@@ -305,7 +318,7 @@ def test_frames_too_old_to_act_on_are_not_and_only_such_frames_stop_the_car_as_a
     camera = SoftwareCamera(SPEC, fps=30)
     vesc = Vesc(wire.port, config.steering, config.speed)
     with RealSenseSource(424, 240, 30, align_depth_to_color=False, device=camera.device) as source, vesc:
-        loop = DriveLoop(source, ScriptedPolicy([0.05]), vesc, config, Telemetry(), stop=StopRequest(),
+        loop = DriveLoop(source, ScriptedPolicy([0.05]), vesc, config, Arming.of(config.safety), Telemetry(),
                          print_fn=said.append)  # fmt: skip
         feed = camera.stream()
         thread, errors = run_in_thread(loop, max_steps=150)

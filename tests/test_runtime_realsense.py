@@ -146,6 +146,7 @@ def test_a_librealsense_error_is_a_stall():
 def test_a_camera_that_fails_while_driving_stops_the_car_until_a_person_arms_again(wire):
     import threading
 
+    from runtime.arming import Arming
     from runtime.config import load_config
     from runtime.loop import DriveLoop
     from runtime.telemetry import Telemetry
@@ -157,7 +158,7 @@ def test_a_camera_that_fails_while_driving_stops_the_car_until_a_person_arms_aga
     source = RealSenseSource(424, 240, 30, align_depth_to_color=False, device=camera.device)
     with source, Vesc(wire.port, config.steering, config.speed) as vesc:
         halt = camera.stream()
-        loop = DriveLoop(source, ScriptedPolicy([0.1]), vesc, config, Telemetry())
+        loop = DriveLoop(source, ScriptedPolicy([0.1]), vesc, config, Arming.of(config.safety), Telemetry())
         thread = threading.Thread(target=loop.run)
         thread.start()
         try:

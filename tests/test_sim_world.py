@@ -204,8 +204,9 @@ def test_obstacles_block_the_car():
 
 def test_perturbations_drop_frames_and_add_input_noise():
     from edge.sim.simulation import Simulation
+    from runtime.arming import Arming
     from runtime.config import load_config
-    from runtime.loop import DriveLoop, StopRequest
+    from runtime.loop import DriveLoop
     from runtime.telemetry import Telemetry
     from runtime.vesc import Vesc
     from tests.support import ScriptedPolicy
@@ -215,7 +216,7 @@ def test_perturbations_drop_frames_and_add_input_noise():
     with Simulation(Track.load("oval"), camera, fps=30, delivered_fps=10) as clean:
         with Vesc(clean.port, config.steering, config.speed) as vesc:
             loop = DriveLoop(
-                clean.source, ScriptedPolicy([0.0]), vesc, config, Telemetry(), stop=StopRequest()
+                clean.source, ScriptedPolicy([0.0]), vesc, config, Arming.of(config.safety), Telemetry()
             )
             result = loop.run(max_steps=10)
             frame_numbers = list(loop.telemetry.recent(10)["frame_number"])
