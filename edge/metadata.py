@@ -64,6 +64,16 @@ class ModelMetadata:
     def uses_depth(self) -> bool:
         return any(spec.name == "depth" for spec in self.inputs)
 
+    @property
+    def trained_duty(self) -> float | None:
+        """The duty the model was trained at (its training facts, from the dataset's
+        recordings), or None where they do not say (trained before the fact existed, or a real
+        car's mixed drives): what a simulated drive goes at unless told otherwise."""
+        duty = self.training.get("duty")
+        if isinstance(duty, bool) or not isinstance(duty, int | float):
+            return None
+        return float(duty)
+
     def to_json(self) -> str:
         data = asdict(self)
         data["format"], data["format_version"] = FORMAT, FORMAT_VERSION

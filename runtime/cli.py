@@ -36,18 +36,16 @@ RIGS = "edge_drive.rigs"
 
 
 def trained_duty(config: RunConfig) -> float:
-    """The duty a simulated drive goes at without --duty: the one the model was trained at
-    (its metadata's training facts, from the dataset's recordings), else speed.duty. It passes
-    the same checks as any speed.duty (safety.max_duty)."""
+    """The duty a simulated drive goes at without --duty: the model's trained duty
+    (`ModelMetadata.trained_duty`), else speed.duty; it passes the same checks as any
+    speed.duty (safety.max_duty)."""
     from edge.metadata import read_metadata
 
     try:
-        duty = read_metadata(config.model.path).training.get("duty")
+        duty = read_metadata(config.model.path).trained_duty
     except EdgeError:
         return config.speed.duty  # the model is refused with its own message when it opens
-    if isinstance(duty, bool) or not isinstance(duty, int | float):
-        return config.speed.duty  # not said (trained before the fact existed, or a real car's mixed drives)
-    return float(duty)
+    return config.speed.duty if duty is None else duty
 
 
 def build_parser() -> argparse.ArgumentParser:

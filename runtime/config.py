@@ -140,7 +140,6 @@ class TeleopSettings:
     steering_axis: str = "ABS_X"  # left stick, or the wheel
     throttle_axis: str = "ABS_RZ"  # right trigger: fraction of the configured speed
     deadman_button: str = "BTN_TR"  # right shoulder: hold to drive
-    max_steering_rad: float = 0.34
     invert_steering: bool = True  # stick right (positive) = steer right (negative angle)
     stale_ms: int = 150  # no event (not even a SYN report) for this long: the person is gone; 0 = off
     override_button: str = "BTN_TL"  # left shoulder: the person takes steering and throttle
@@ -255,7 +254,6 @@ class RunConfig:
                "the F1TENTH mux's 0.2 s, at least two frames")  # fmt: skip
         _range("output.summary_s", self.output.summary_s, 0.0, 3600.0)
         _range("output.drop_last_s", self.output.drop_last_s, 0.1, 600.0)
-        _range("teleop.max_steering_rad", self.teleop.max_steering_rad, 0.0, 1.0)
         if "teleop_stale_ms" in safety.beyond_caps:
             if self.teleop.stale_ms:
                 _range("teleop.stale_ms", self.teleop.stale_ms, max(30, frame_ms), 5000)

@@ -42,15 +42,20 @@ def _fraction(value: int, low: int, high: int) -> float:
 class Gamepad:
     """Entering the context opens the device (`settings.device`, or the `device` given: any
     object with evdev's `absinfo()`, `active_keys()` and a non-blocking `read()`) and reads its
-    state; `poll()` once per loop step drains the events and returns the PadState."""
+    state; `poll()` once per loop step drains the events and returns the PadState. The stick's
+    full travel either way is the car's steering range, `limits_rad` (low, high): the car's own
+    (`SteeringSettings.limits_rad`, its servo range)."""
 
-    def __init__(self, settings: TeleopSettings, device=None, clock=time.monotonic):
+    def __init__(
+        self, settings: TeleopSettings, limits_rad: tuple[float, float], device=None, clock=time.monotonic
+    ):
         try:
             from evdev import ecodes
         except ImportError:
             raise GamepadError("the gamepad needs python-evdev: pip install 'edge-drive[teleop]'") from None
         self._ecodes = ecodes
         self.settings, self._given_device, self.clock = settings, device, clock
+        self.limits_rad = tuple(limits_rad)
         try:
             self._steer_code = ecodes.ecodes[settings.steering_axis]
             self._throttle_code = ecodes.ecodes[settings.throttle_axis]
@@ -170,15 +175,17 @@ class Gamepad:
         if settings.invert_steering:
             stick = -stick
         stick = max(-1.0, min(1.0, stick))
+        low, high = self.limits_rad
+        steering_rad = stick * (high if stick > 0 else -low)
         if problem:
-            return PadState(False, False, stick * settings.max_steering_rad, 0.0, problem)
+            return PadState(False, False, steering_rad, 0.0, problem)
         trigger = min(max(_fraction(self._throttle_value, *self._throttle_range), 0.0), 1.0)
         override = self._override or abs(stick) > settings.override_deadzone
         held = self._deadman
         return PadState(
             held,
             override,
-            stick * settings.max_steering_rad,
+            steering_rad,
             trigger if held else 0.0,
             released=self._released,
             drop=self._drop,
@@ -195,8 +202,7 @@ class HumanDriver:
 
     def __init__(self, gamepad: Gamepad):
         self.gamepad = gamepad
-        limit = gamepad.settings.max_steering_rad
-        self.steering_limits_rad = (-limit, limit)
+        self.steering_limits_rad = gamepad.limits_rad
 
     def __enter__(self) -> HumanDriver:
         return self

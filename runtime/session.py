@@ -92,7 +92,7 @@ def open_driver(config: RunConfig):
     if config.teleop.device:
         from runtime.gamepad import Gamepad, HumanDriver
 
-        gamepad = Gamepad(config.teleop)
+        gamepad = Gamepad(config.teleop, config.steering.limits_rad)
         if not config.model.path:
             return HumanDriver(gamepad), FrameSpec(), gamepad
     if not config.model.path:

@@ -378,7 +378,7 @@ def test_depth_is_aligned_for_models_that_read_it_and_for_recordings_only():
 
     aligned, unaligned = FrameSpec(), FrameSpec(depth_aligned_to_color=False)
     rgb, rgbd = SimpleNamespace(uses_depth=False), SimpleNamespace(uses_depth=True)
-    person = HumanDriver(SimpleNamespace(settings=SimpleNamespace(max_steering_rad=0.34)))
+    person = HumanDriver(SimpleNamespace(limits_rad=(-0.263, 0.313)))
     plain, recording = load_config(), load_config(None, {"output.record": "/tmp/episodes"})
     assert aligns_depth(plain, rgbd, aligned) and aligns_depth(plain, person, aligned)
     assert not aligns_depth(plain, rgb, aligned)  # an RGB model: the alignment is wasted work

@@ -13,7 +13,7 @@ from evdev import AbsInfo, InputEvent, ecodes
 
 from edge.preprocess import FrameSpec
 from runtime.arming import Arming
-from runtime.config import TeleopSettings, load_config
+from runtime.config import SteeringSettings, TeleopSettings, load_config
 from runtime.errors import GamepadError
 from runtime.gamepad import Gamepad, HumanDriver
 from runtime.loop import DriveLoop, LoopOptions
@@ -22,6 +22,7 @@ from runtime.vesc import Vesc
 from tests.support import FakeSource, ScriptedPolicy
 
 SPEC = FrameSpec(raw_width=424, raw_height=240, downscale=2)
+CAR_RANGE = SteeringSettings().limits_rad  # the F1TENTH mapping: −0.263 … +0.313 rad
 FRAME_S = 1 / 30
 
 
@@ -85,12 +86,15 @@ class FakePad:
 
 def test_stick_trigger_and_deadman_map_to_steering_and_throttle():
     pad = FakePad()
-    with Gamepad(TeleopSettings(device="fake"), device=pad) as gamepad:
+    with Gamepad(TeleopSettings(device="fake"), CAR_RANGE, device=pad) as gamepad:
         assert gamepad.poll().steering_rad == pytest.approx(0.0, abs=0.002) and gamepad.state.throttle == 0.0
         pad.move(ecodes.ABS_X, 255)  # stick full right
         pad.move(ecodes.ABS_RZ, 128)  # trigger half way, dead-man not held
         state = gamepad.poll()
-        assert state.steering_rad == pytest.approx(-0.34) and state.throttle == 0.0 and state.override
+        assert state.steering_rad == pytest.approx(CAR_RANGE[0]) and state.throttle == 0.0 and state.override
+        pad.move(ecodes.ABS_X, 0)  # full left: the car's whole range that way (it is not symmetric)
+        assert gamepad.poll().steering_rad == pytest.approx(CAR_RANGE[1])
+        pad.move(ecodes.ABS_X, 255)
         pad.press(ecodes.BTN_TR)
         state = gamepad.poll()
         assert state.deadman and state.throttle == pytest.approx(128 / 255)
@@ -100,14 +104,14 @@ def test_stick_trigger_and_deadman_map_to_steering_and_throttle():
 
 def test_unknown_axis_name_is_refused():
     with pytest.raises(GamepadError, match="unknown input code 'ABS_NOPE'"):
-        Gamepad(TeleopSettings(device="fake", steering_axis="ABS_NOPE"), device=FakePad())
+        Gamepad(TeleopSettings(device="fake", steering_axis="ABS_NOPE"), CAR_RANGE, device=FakePad())
 
 
 def test_silence_dropped_events_and_an_unplug_read_as_no_person():
     pad = FakePad()
     clock = [0.0]
     settings = TeleopSettings(device="fake", stale_ms=150)
-    with Gamepad(settings, device=pad, clock=lambda: clock[0]) as gamepad:
+    with Gamepad(settings, CAR_RANGE, device=pad, clock=lambda: clock[0]) as gamepad:
         pad.press(ecodes.BTN_TR)
         assert gamepad.poll().deadman
         clock[0] = 0.2  # nothing for 200 ms, not even a SYN report
@@ -127,7 +131,7 @@ def make_loop(wire, policy, **overrides):
     settings = {"output.summary_s": 0.0, "safety.arm_frames": 2, "speed.duty": 0.1, "teleop.device": "fake"}
     config = load_config(None, {**settings, **overrides})
     pad = FakePad()
-    gamepad = Gamepad(config.teleop, device=pad)
+    gamepad = Gamepad(config.teleop, config.steering.limits_rad, device=pad)
     vesc = Vesc(wire.port, config.steering, config.speed)
     loop = DriveLoop(
         FakeSource(SPEC),
@@ -228,7 +232,7 @@ def test_the_stick_takes_steering_and_throttle_over_from_the_model(wire):
         pad.move(ecodes.ABS_RZ, 255)  # full trigger
         pad.press(ecodes.BTN_TR)
         assert wire.wait_for(lambda w: w.moving(), 2.0)
-        pad.move(ecodes.ABS_X, 0)  # stick full left: +0.34 rad, servo clamped to 0.15
+        pad.move(ecodes.ABS_X, 0)  # stick full left: the car's +0.313 rad, its servo's 0.15
         assert wire.wait_for(lambda w: any(abs(s - 0.15) < 1e-3 for _, s in w.of("servo")), 2.0)
 
     drive_with(loop, pad, actions)
@@ -241,7 +245,7 @@ def test_the_human_driver_drives_the_loop_with_the_trigger_as_speed(wire):
     config = load_config(None, {"output.summary_s": 0.0, "safety.arm_frames": 2, "speed.duty": 0.2})
     pad = FakePad()
     pad.press(ecodes.BTN_TR)  # held since before the start: it must be released and pressed
-    gamepad = Gamepad(config.teleop, device=pad)
+    gamepad = Gamepad(config.teleop, config.steering.limits_rad, device=pad)
     vesc = Vesc(wire.port, config.steering, config.speed)
     loop = DriveLoop(
         FakeSource(SPEC),
@@ -264,7 +268,7 @@ def test_the_human_driver_drives_the_loop_with_the_trigger_as_speed(wire):
 
     drive_with(loop, pad, actions)
     assert wire.wait_for(lambda w: w.ends_stopped(), 2.0)
-    # Full left: +0.34 rad, servo −1.2135 · 0.34 + 0.5304 = 0.118, clamped to 0.15.
+    # Full left: the car's +0.313 rad, servo −1.2135 · 0.313 + 0.5304 = 0.15, its servo_min.
     assert min(s for _, s in wire.of("servo")) == pytest.approx(0.15)
 
 

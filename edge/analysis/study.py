@@ -85,8 +85,8 @@ def drive_model(onnx: Path, track: str, laps: float, duty: float | None, overrid
     """One closed-loop run of an exported model through edge-run's own session (the simulator
     rig), at `duty` or (None) the duty the model was trained at, as `edge-run --sim` drives it;
     the whole run's telemetry is written beside the plot. Returns (outcome, telemetry)."""
+    from edge.metadata import read_metadata
     from edge.sim.closed_loop import drive
-    from runtime.cli import trained_duty
     from runtime.config import load_config
     from runtime.telemetry import read_telemetry
 
@@ -100,9 +100,9 @@ def drive_model(onnx: Path, track: str, laps: float, duty: float | None, overrid
         "output.telemetry": str(telemetry),
         **overrides,
     }
-    if duty is None:
-        duty = trained_duty(load_config(None, settings))
-    outcome = drive(load_config(None, {**settings, "speed.duty": duty}))
+    if duty is None:  # the duty it was trained at, where its metadata says; else speed.duty
+        duty = read_metadata(onnx).trained_duty
+    outcome = drive(load_config(None, settings if duty is None else {**settings, "speed.duty": duty}))
     if outcome.result.reason.startswith("signal "):
         # The session stopped the car for a signal sent to the study: that ends the study, it
         # is not the model's result (a run cut short would be kept as done).

@@ -22,8 +22,11 @@ from tqdm import tqdm
 
 from edge.sim.expert import TRAINING_DUTY
 from edge.sim.lidar import LidarModel
+from runtime.config import SteeringSettings
 
-MAX_STEERING_RAD = 0.4
+# The tanh's reach: the car's widest steering either way (its servo range, the one owner); the
+# simulated car holds each command to its range as the real one does.
+MAX_STEERING_RAD = max(abs(limit) for limit in SteeringSettings().limits_rad)
 MAX_SPEED_M_S = 2.0
 RANGE_M = LidarModel().range_m
 
