@@ -406,6 +406,12 @@ def _number(value) -> bool:
     return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
 
 
+# Settings that were and what took their place, for configs written before.
+RETIRED = {
+    "teleop.max_steering_rad": "the stick's full travel is the car's steering range (steering.servo_*)",
+}
+
+
 def _set(config: RunConfig, dotted: str, value: object) -> None:
     section_name, _, key = dotted.partition(".")
     sections = {f.name for f in dataclasses.fields(config)}
@@ -415,6 +421,8 @@ def _set(config: RunConfig, dotted: str, value: object) -> None:
         )
     section = getattr(config, section_name)
     known = {f.name: f for f in dataclasses.fields(section)}
+    if dotted in RETIRED:
+        raise ConfigError(f"{dotted} is gone: {RETIRED[dotted]}; remove it from the config")
     if key not in known:
         raise ConfigError(f"unknown config key {dotted}; [{section_name}] has {', '.join(known)}")
     default = getattr(section, key)

@@ -144,3 +144,10 @@ def test_arm_from_the_network_needs_the_page_over_https():
     with pytest.raises(ConfigError, match="reaches beyond this computer, but the page is plain HTTP"):
         load_config(None, {"dashboard.arm_from": ["127.0.0.0/8", "192.168.1.0/24"]})
     assert load_config(None, {"dashboard.arm_from": ["127.0.0.0/8", "::1/128"]})
+
+
+def test_a_retired_setting_is_refused_with_what_took_its_place(tmp_path):
+    path = tmp_path / "car.toml"
+    path.write_text("[teleop]\nmax_steering_rad = 0.34\n")
+    with pytest.raises(ConfigError, match=r"teleop.max_steering_rad is gone: .*steering.servo_\*.*remove it"):
+        load_config(path)
