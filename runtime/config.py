@@ -111,28 +111,6 @@ class SafetySettings:
 
 
 @dataclass
-class SimSettings:
-    """The simulated car and track (camera.source = "sim"; needs the `sim` extra)."""
-
-    track: str = "test-hall"  # a shipped layout or a track file
-    renderer: str = "gl"  # the camera: gl (OpenGL on EGL, where it opens) or tiny (pybullet's TinyRenderer)
-    laps: float = 2.0  # end the run after this many laps (or at a crash)
-    actuation_delay_ms: float = 0.0  # model latency injected as actuation delay
-    plot: str = ""  # PNG of the trajectory over the track map; empty = none
-    # The paper's noise test: Gaussian noise at the model's input (after the downscale; RGB in
-    # [0, 1], depth in metres), variance 0.1-0.3 in the paper; see edge.input_noise.
-    noise_variance: float = 0.0
-    noise_channels: str = "rgbd"  # rgbd (the paper's "RGB-D stream input"), rgb or depth
-    noise_clip: bool = True  # clip to the valid range (RGB [0, 1], depth [0, 10 m])
-    camera_noise_variance: float = 0.0  # sensor-like noise on the raw 8-bit RGB pixels instead
-    delivered_fps: float = 0.0  # frames the car gets per second (e.g. 7 of 30); 0 = every frame
-    # The expert beside the model (DAgger, edge.dagger): it labels every frame (what --record
-    # writes as the label) and, as a person with the override would, takes over where the car
-    # strays this far (m) from the centreline; 0 = no expert.
-    expert_takeover_m: float = 0.0
-
-
-@dataclass
 class TeleopSettings:
     """A human driver on a gamepad or wheel instead of the model (for recording drives)."""
 
@@ -179,7 +157,9 @@ class RunConfig:
     speed: SpeedSettings = field(default_factory=SpeedSettings)
     safety: SafetySettings = field(default_factory=SafetySettings)
     teleop: TeleopSettings = field(default_factory=TeleopSettings)
-    sim: SimSettings = field(default_factory=SimSettings)
+    # [sim]: the simulator's own settings (camera.source = "sim"), carried unread here;
+    # edge.sim.settings gives them their meaning and checks them when the simulator starts.
+    sim: dict = field(default_factory=dict)
     dashboard: DashboardSettings = field(default_factory=DashboardSettings)
     output: OutputSettings = field(default_factory=OutputSettings)
 
@@ -192,21 +172,21 @@ class RunConfig:
     def _validate_devices(self) -> None:
         """The camera, the model's threads, the VESC's link."""
         camera = self.camera
-        _choice("camera.source", camera.source, ("realsense", "bag", "synthetic", "sim"))
-        _choice("camera.fps", camera.fps, (6, 15, 30, 60, 90))
+        check_choice("camera.source", camera.source, ("realsense", "bag", "synthetic", "sim"))
+        check_choice("camera.fps", camera.fps, (6, 15, 30, 60, 90))
         frame_ms = 1000.0 / camera.fps
-        _range("camera.timeout_ms", camera.timeout_ms, max(10, frame_ms), 5000)
-        _range("camera.max_frame_age_ms", camera.max_frame_age_ms, 20, 2000)
+        check_range("camera.timeout_ms", camera.timeout_ms, max(10, frame_ms), 5000)
+        check_range("camera.max_frame_age_ms", camera.max_frame_age_ms, 20, 2000)
         if camera.source == "bag" and not camera.bag:
             raise ConfigError("camera.bag: give the recording to replay when camera.source = 'bag'")
-        _range("model.threads", self.model.threads, 1, 16)
-        _range("vesc.baud", self.vesc.baud, 9600, 4_000_000)
+        check_range("model.threads", self.model.threads, 1, 16)
+        check_range("vesc.baud", self.vesc.baud, 9600, 4_000_000)
         vesc = self.vesc
-        _range("vesc.values_hz", vesc.values_hz, 0.0, 50.0)
+        check_range("vesc.values_hz", vesc.values_hz, 0.0, 50.0)
         if vesc.values_hz:
-            _range("vesc.values_stale_ms", vesc.values_stale_ms, max(100, 2000 / vesc.values_hz), 10_000,
-                   "vesc.values_hz: at least two of its periods")  # fmt: skip
-        _range("vesc.min_voltage", vesc.min_voltage, 0.0, 100.0)
+            check_range("vesc.values_stale_ms", vesc.values_stale_ms, max(100, 2000 / vesc.values_hz), 10_000,
+                        "vesc.values_hz: at least two of its periods")  # fmt: skip
+        check_range("vesc.min_voltage", vesc.min_voltage, 0.0, 100.0)
         if vesc.min_voltage and not vesc.values_hz:
             raise ConfigError(
                 f"vesc.min_voltage = {vesc.min_voltage:g} needs the VESC's values, but vesc.values_hz = 0 "
@@ -217,13 +197,13 @@ class RunConfig:
         """Steering, speed and their caps: past a cap only with a reason (safety.beyond_caps)."""
         speed, safety, steering = self.speed, self.safety, self.steering
         frame_ms = 1000.0 / self.camera.fps
-        _range("steering.servo_min", steering.servo_min, 0.0, 1.0)
-        _range("steering.servo_max", steering.servo_max, steering.servo_min, 1.0)
-        _range("steering.servo_gain", steering.servo_gain, -10.0, 10.0)
+        check_range("steering.servo_min", steering.servo_min, 0.0, 1.0)
+        check_range("steering.servo_max", steering.servo_max, steering.servo_min, 1.0)
+        check_range("steering.servo_gain", steering.servo_gain, -10.0, 10.0)
         if steering.servo_gain == 0:
             raise ConfigError("steering.servo_gain = 0 would never steer; allowed -10.0 … 10.0 but not 0")
-        _range("steering.servo_offset", steering.servo_offset, steering.servo_min, steering.servo_max)
-        _range("steering.max_rate_rad_s", steering.max_rate_rad_s, 0.0, 100.0)
+        check_range("steering.servo_offset", steering.servo_offset, steering.servo_min, steering.servo_max)
+        check_range("steering.max_rate_rad_s", steering.max_rate_rad_s, 0.0, 100.0)
         self._validate_caps()
         _capped("safety.max_duty", safety.max_duty, 0.0, CAP_DUTY, 1.0, "max_duty", safety.beyond_caps)
         _capped("safety.max_speed_m_s", safety.max_speed_m_s, 0.0, CAP_SPEED_M_S, 20.0, "max_speed_m_s",
@@ -231,48 +211,38 @@ class RunConfig:
         low, high = CAP_ERPM_PER_M_S
         if "erpm_per_m_s" in safety.beyond_caps:
             low, high = 1.0, 100_000.0
-        _range("speed.erpm_per_m_s", speed.erpm_per_m_s, low, high, _caps("erpm_per_m_s"))
-        _choice("speed.mode", speed.mode, ("duty", "erpm"))
-        _choice("speed.stop", speed.stop, ("coast", "brake"))
+        check_range("speed.erpm_per_m_s", speed.erpm_per_m_s, low, high, _caps("erpm_per_m_s"))
+        check_choice("speed.mode", speed.mode, ("duty", "erpm"))
+        check_choice("speed.stop", speed.stop, ("coast", "brake"))
         low_duty, low_speed = (-safety.max_duty, -safety.max_speed_m_s) if speed.allow_reverse else (0.0, 0.0)
-        _range("speed.duty", speed.duty, low_duty, safety.max_duty, "safety.max_duty and speed.allow_reverse")
-        _range("speed.speed_m_s", speed.speed_m_s, low_speed, safety.max_speed_m_s,
-               "safety.max_speed_m_s and speed.allow_reverse")  # fmt: skip
+        check_range("speed.duty", speed.duty, low_duty, safety.max_duty,
+                    "safety.max_duty and speed.allow_reverse")  # fmt: skip
+        check_range("speed.speed_m_s", speed.speed_m_s, low_speed, safety.max_speed_m_s,
+                    "safety.max_speed_m_s and speed.allow_reverse")  # fmt: skip
         # The ERPM it may command, whatever the split between speed and gearing factor.
         _capped("speed.speed_m_s × speed.erpm_per_m_s (ERPM)", abs(speed.speed_m_s) * speed.erpm_per_m_s, 0.0,
                 CAP_ERPM, 2_000_000.0, "max_erpm", safety.beyond_caps)  # fmt: skip
-        _range("speed.brake_current_a", speed.brake_current_a, 0.0, 50.0)
+        check_range("speed.brake_current_a", speed.brake_current_a, 0.0, 50.0)
         # Above the F1TENTH mux's 0.2 s the watchdog would act later than the mux does; below a
         # frame period it would stop the car between two frames.
-        _range("safety.stale_ms", safety.stale_ms, max(20, frame_ms), 200)
+        check_range("safety.stale_ms", safety.stale_ms, max(20, frame_ms), 200)
 
     def _validate_arming_and_outputs(self) -> None:
-        """Arming, summaries, the human driver, the dashboard, the simulator."""
-        camera, safety, frame_ms = self.camera, self.safety, 1000.0 / self.camera.fps
-        _range("safety.arm_frames", safety.arm_frames, 1, 1000)
-        _range("safety.arm_lease_ms", safety.arm_lease_ms, max(200, 2 * frame_ms), 500,
-               "the F1TENTH mux's 0.2 s, at least two frames")  # fmt: skip
-        _range("output.summary_s", self.output.summary_s, 0.0, 3600.0)
-        _range("output.drop_last_s", self.output.drop_last_s, 0.1, 600.0)
+        """Arming, summaries, the human driver, the dashboard."""
+        safety, frame_ms = self.safety, 1000.0 / self.camera.fps
+        check_range("safety.arm_frames", safety.arm_frames, 1, 1000)
+        check_range("safety.arm_lease_ms", safety.arm_lease_ms, max(200, 2 * frame_ms), 500,
+                    "the F1TENTH mux's 0.2 s, at least two frames")  # fmt: skip
+        check_range("output.summary_s", self.output.summary_s, 0.0, 3600.0)
+        check_range("output.drop_last_s", self.output.drop_last_s, 0.1, 600.0)
         if "teleop_stale_ms" in safety.beyond_caps:
             if self.teleop.stale_ms:
-                _range("teleop.stale_ms", self.teleop.stale_ms, max(30, frame_ms), 5000)
+                check_range("teleop.stale_ms", self.teleop.stale_ms, max(30, frame_ms), 5000)
         else:
-            _range("teleop.stale_ms", self.teleop.stale_ms, max(30, frame_ms), CAP_TELEOP_STALE_MS,
-                   _caps("teleop_stale_ms"))  # fmt: skip
-        _range("teleop.override_deadzone", self.teleop.override_deadzone, 0.0, 1.0)
+            check_range("teleop.stale_ms", self.teleop.stale_ms, max(30, frame_ms), CAP_TELEOP_STALE_MS,
+                        _caps("teleop_stale_ms"))  # fmt: skip
+        check_range("teleop.override_deadzone", self.teleop.override_deadzone, 0.0, 1.0)
         self._validate_dashboard()
-        _choice("sim.renderer", self.sim.renderer, ("gl", "tiny"))
-        _range("sim.laps", self.sim.laps, 0.01, 1000.0)
-        _range("sim.actuation_delay_ms", self.sim.actuation_delay_ms, 0.0, 1000.0)
-        _range("sim.noise_variance", self.sim.noise_variance, 0.0, 16.0)  # past the paper's 0.3, to failure
-        _range("sim.camera_noise_variance", self.sim.camera_noise_variance, 0.0, 1.0)
-        if self.sim.noise_channels not in ("rgbd", "rgb", "depth"):
-            raise ConfigError(
-                f"sim.noise_channels: unknown {self.sim.noise_channels!r}; choose one of rgbd, rgb, depth"
-            )
-        _range("sim.delivered_fps", self.sim.delivered_fps, 0.0, float(camera.fps))
-        _range("sim.expert_takeover_m", self.sim.expert_takeover_m, 0.0, 2.0)
 
     def _validate_caps(self) -> None:
         lifted = self.safety.beyond_caps
@@ -419,19 +389,28 @@ def _set(config: RunConfig, dotted: str, value: object) -> None:
         raise ConfigError(
             f"unknown config section [{section_name}]; sections are {', '.join(sorted(sections))}"
         )
-    section = getattr(config, section_name)
-    known = {f.name: f for f in dataclasses.fields(section)}
     if dotted in RETIRED:
         raise ConfigError(f"{dotted} is gone: {RETIRED[dotted]}; remove it from the config")
-    if key not in known:
-        raise ConfigError(f"unknown config key {dotted}; [{section_name}] has {', '.join(known)}")
-    default = getattr(section, key)
     if dotted == "safety.beyond_caps" and isinstance(value, str):
         raise ConfigError(
             "safety.beyond_caps names each cap it lifts with its reason, e.g. "
             '{ max_duty = "a 1/8 car on a race track, marshals at the fence" }; caps: ' + ", ".join(CAPS)
         )
-    expected = type(default)
+    section = getattr(config, section_name)
+    if isinstance(section, dict):  # a table another layer reads (and checks): [sim]
+        section[key] = value
+        return
+    set_setting(section, dotted, value)
+
+
+def set_setting(section, dotted: str, value: object) -> None:
+    """`section.key = value` (`dotted` is "section.key", for messages), of the default's type."""
+    key = dotted.partition(".")[2]
+    known = {f.name: f for f in dataclasses.fields(section)}
+    if key not in known:
+        section_name = dotted.partition(".")[0]
+        raise ConfigError(f"unknown config key {dotted}; [{section_name}] has {', '.join(known)}")
+    expected = type(getattr(section, key))
     if expected is float and isinstance(value, int) and not isinstance(value, bool):
         value = float(value)
     if type(value) is not expected:
@@ -468,17 +447,17 @@ def _caps(name: str) -> str:
 def _capped(key: str, value: float, low: float, cap: float, wide: float, name: str, lifted: dict) -> None:
     """`value` within [low, cap], or [low, wide] where safety.beyond_caps lifts cap `name`."""
     if name in lifted:
-        _range(key, value, low, wide)
+        check_range(key, value, low, wide)
     else:
-        _range(key, value, low, cap, _caps(name))
+        check_range(key, value, low, cap, _caps(name))
 
 
-def _range(key: str, value: float, low: float, high: float, limits: str = "") -> None:
+def check_range(key: str, value: float, low: float, high: float, limits: str = "") -> None:
     if not (low <= value <= high) or (isinstance(value, float) and not math.isfinite(value)):
         set_by = f" (set by {limits})" if limits else ""
         raise ConfigError(f"{key} = {value!r} is out of range; allowed {low:.4g} … {high:.4g}{set_by}")
 
 
-def _choice(key: str, value, allowed: tuple) -> None:
+def check_choice(key: str, value, allowed: tuple) -> None:
     if value not in allowed:
         raise ConfigError(f"{key} = {value!r} is not allowed; choose one of {', '.join(map(str, allowed))}")

@@ -22,9 +22,15 @@ def test_the_shipped_car_toml_is_valid_and_complete():
 
     config = load_config("runtime/deploy/car.toml")
     assert config.model.path == "/opt/edge/model.onnx" and config.safety.require_arm
+    from edge.sim.settings import SimSettings, sim_settings
+
     written = tomllib.loads(open("runtime/deploy/car.toml").read())
     for section in dataclasses.fields(config):
-        keys = {f.name for f in dataclasses.fields(getattr(config, section.name))}
+        settings = getattr(config, section.name)
+        if isinstance(settings, dict):  # [sim]: the simulator's, which it checks itself
+            assert section.name == "sim" and sim_settings(config) is not None
+            settings = SimSettings()
+        keys = {f.name for f in dataclasses.fields(settings)}
         assert set(written[section.name]) == keys, section.name
 
 

@@ -100,3 +100,22 @@ def test_start_state_is_on_the_centreline_facing_along_it():
     state = start_state(track, 3.0)
     s, lateral, _ = track.project((state.x, state.y))
     assert s == pytest.approx(3.0, abs=0.02) and abs(lateral) < 0.01
+
+
+def test_the_sim_table_is_the_simulators_the_car_carries_it_unread_and_the_simulator_checks_it():
+    from edge.sim.settings import sim_settings
+    from runtime.config import load_config
+    from runtime.errors import ConfigError
+
+    odd = load_config(None, {"sim.laps": 0.0, "sim.no_such_key": 1})  # the car does not read [sim]
+    assert odd.sim == {"laps": 0.0, "no_such_key": 1}
+    with pytest.raises(ConfigError, match=r"unknown config key sim.no_such_key; \[sim\] has track"):
+        sim_settings(odd)
+    with pytest.raises(ConfigError, match=r"sim.laps = 0.0 is out of range"):
+        sim_settings(load_config(None, {"sim.laps": 0.0}))
+    with pytest.raises(ConfigError, match=r"sim.laps = 'two': expected a float"):
+        sim_settings(load_config(None, {"sim.laps": "two"}))
+    with pytest.raises(ConfigError, match=r"sim.delivered_fps = 31.0 is out of range"):
+        sim_settings(load_config(None, {"sim.delivered_fps": 31}))  # past camera.fps
+    settings = sim_settings(load_config(None, {"sim.track": "oval", "sim.laps": 3}))
+    assert (settings.track, settings.laps, settings.renderer) == ("oval", 3.0, "gl")

@@ -18,6 +18,7 @@ from edge.input_noise import InputNoise, InputNoiseError, perturbed_model
 from edge.sim.camera_model import CameraModel
 from edge.sim.car import CarParameters
 from edge.sim.expert import ExpertPad
+from edge.sim.settings import SimSettings, sim_settings
 from edge.sim.simulation import SimReport, Simulation
 from edge.sim.track import Track, TrackError
 from runtime.config import RunConfig
@@ -36,17 +37,17 @@ def drive(config: RunConfig, max_steps: int | None = None, say=say_now) -> SimOu
     simulated car arms itself (safety.require_arm is off: nobody stands beside it)."""
     if importlib.util.find_spec("pybullet") is None:
         raise ConfigError("the simulator needs its extra: pip install 'edge-drive[sim]'")
+    sim = sim_settings(config)
     config = dataclasses.replace(config, safety=dataclasses.replace(config.safety, require_arm=False))
     with tempfile.TemporaryDirectory(prefix="edge-sim-") as scratch:
-        if config.sim.noise_variance:
-            config = _with_input_noise(config, Path(scratch))
-        return _drive(config, max_steps, say)
+        if sim.noise_variance:
+            config = _with_input_noise(config, sim, Path(scratch))
+        return _drive(config, sim, max_steps, say)
 
 
-def _with_input_noise(config: RunConfig, scratch: Path) -> RunConfig:
+def _with_input_noise(config: RunConfig, sim: SimSettings, scratch: Path) -> RunConfig:
     """The config with its model swapped for a copy that adds the paper's noise at the
     network's input (edge.input_noise), in `scratch`: the model file itself is not touched."""
-    sim = config.sim
     if not config.model.path:
         raise ConfigError("sim.noise_variance: noise at the model's input needs a model (--model)")
     noise = InputNoise(sim.noise_variance, sim.noise_channels, sim.noise_clip)
@@ -59,10 +60,10 @@ def _with_input_noise(config: RunConfig, scratch: Path) -> RunConfig:
     return dataclasses.replace(config, model=dataclasses.replace(config.model, path=str(path)))
 
 
-def _drive(config: RunConfig, max_steps: int | None, say) -> SimOutcome:
+def _drive(config: RunConfig, sim: SimSettings, max_steps: int | None, say) -> SimOutcome:
     driver, frame, gamepad = open_driver(config)
     try:
-        track = Track.load(config.sim.track)
+        track = Track.load(sim.track)
     except TrackError as error:
         raise ConfigError(f"sim.track: {error}") from None
     simulation = Simulation(
@@ -70,14 +71,14 @@ def _drive(config: RunConfig, max_steps: int | None, say) -> SimOutcome:
         # A model whose graph aligns depth gets the depth camera's own frames, as on the car.
         CameraModel(width=frame.raw_width, height=frame.raw_height, depth_aligned=not frame.aligns_in_graph),
         fps=config.camera.fps,
-        laps=config.sim.laps,
+        laps=sim.laps,
         steering=config.steering,
         speed=config.speed,
-        car=CarParameters(actuation_delay_s=config.sim.actuation_delay_ms / 1000.0),
-        camera_noise_variance=config.sim.camera_noise_variance,
-        delivered_fps=config.sim.delivered_fps,
-        renderer=config.sim.renderer,
-        expert_takeover_m=config.sim.expert_takeover_m,
+        car=CarParameters(actuation_delay_s=sim.actuation_delay_ms / 1000.0),
+        camera_noise_variance=sim.camera_noise_variance,
+        delivered_fps=sim.delivered_fps,
+        renderer=sim.renderer,
+        expert_takeover_m=sim.expert_takeover_m,
     )
     if simulation.expert is not None:  # the expert's hand on the wheel, as a person's gamepad
         if gamepad is not None:
@@ -89,7 +90,7 @@ def _drive(config: RunConfig, max_steps: int | None, say) -> SimOutcome:
         outcome = run_session(config, driver, simulation.source, simulation.port, gamepad, max_steps, say)
     report = simulation.report
     say(report.summary())
-    if config.sim.plot:
-        report.plot(track, config.sim.plot)
-        say(f"edge-run: wrote {config.sim.plot}")
+    if sim.plot:
+        report.plot(track, sim.plot)
+        say(f"edge-run: wrote {sim.plot}")
     return SimOutcome(outcome.result, outcome.telemetry, outcome.final_stop_delivered, report)
