@@ -20,6 +20,7 @@ from __future__ import annotations
 import itertools
 import json
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -177,33 +178,12 @@ def run_study(
     if lidar is not None:
         weights["tinylidarnet"] = weights_sha(lidar)
     done = finished_runs(out, laps, weights)
-    runs: list[Run] = []
-    figures: list[Path] = []
-    names_of_conditions = [c for c, _, _ in conditions]
-    # Models studied before and not given now keep their rows and figures: a study is extended
-    # model by model (the models of a previous run need not be at hand again).
-    given = {name for name, _ in models} | ({"tinylidarnet"} if lidar else set())
-    kept = [name for name in dict.fromkeys(model for model, _ in done) if name not in given]
-    runs += [run for (model, cond), run in done.items() if model in kept and cond in names_of_conditions]
-    figures += [path for name in kept if (path := out / f"attention-{name}.png").exists()]
-    names = [name for name in kept if name != "tinylidarnet"] + [name for name, _ in models]
-    # A model studied before keeps its column, driven again or not; new models come after.
-    before = list(dict.fromkeys(row["model"] for row in _rows(out)))
-    names.sort(key=lambda name: before.index(name) if name in before else len(before))
-    names += ["tinylidarnet"] if "tinylidarnet" in kept else []
-
-    def save() -> None:
-        """The rows, and the report of what has finished (the rest marked as not yet driven):
-        after every drive, so an interrupted study has its report. The rows in the columns'
-        order, so that the next run finds it."""
-        runs.sort(key=lambda run: names.index(run.model) if run.model in names else len(names))
-        (out / "study.json").write_text(json.dumps([run.__dict__ for run in runs], indent=2))
-        write_report(out, runs, names, names_of_conditions, laps, figures, expected)
-
+    report = _Report(out, [c for c, _, _ in conditions], laps)
+    report.names, report.runs, report.figures = _kept(out, models, done, lidar, report.conditions)
     jobs = []
     for (model, path), (condition, track, overrides) in itertools.product(models, conditions):
         if (model, condition) in done:
-            runs.append(done[(model, condition)])
+            report.runs.append(done[(model, condition)])
         else:
             jobs.append(
                 (path, model, condition, track_file(out, condition, track), laps, duty, dict(overrides), out)
@@ -212,31 +192,78 @@ def run_study(
     lidar_drives = [
         (condition, track)
         for condition, track in (("clean", "test-hall"), ("out of distribution", "ood-hall"))
-        if lidar is not None and condition in names_of_conditions
+        if lidar is not None and condition in report.conditions
     ]
     if lidar_drives:
-        names.append("tinylidarnet")
-        runs += [done[key] for c, _ in lidar_drives if (key := ("tinylidarnet", c)) in done]
-    expected = len(runs) + len(jobs) + sum(("tinylidarnet", c) not in done for c, _ in lidar_drives)
-    save()  # the report of the runs kept, before the first drive
+        report.names.append("tinylidarnet")
+        report.runs += [done[key] for c, _ in lidar_drives if (key := ("tinylidarnet", c)) in done]
+    lidar_left = sum(("tinylidarnet", c) not in done for c, _ in lidar_drives)
+    report.expected = len(report.runs) + len(jobs) + lidar_left
+    report.save()  # the report of the runs kept, before the first drive
     for run in _drive_all(jobs, ray_address):
         run.weights = weights[run.model]
-        runs.append(run)
-        save()
+        report.runs.append(run)
+        report.save()
+    report.figures += _attention_figures(checkpoints, out)
+    for condition, track in lidar_drives:
+        if ("tinylidarnet", condition) not in done:
+            report.runs.append(drive_lidar_row(lidar, condition, track, laps, duty or TRAINING_DUTY, out))
+            report.runs[-1].weights = weights["tinylidarnet"]
+            report.save()
+    report.save()
+    return report.save(drops_curve(report.runs, out))
+
+
+@dataclass
+class _Report:
+    """The study's rows (`runs`, in its columns' order `names`) and its report of what has
+    finished, the rest marked as not yet driven (of `expected` drives)."""
+
+    out: Path
+    conditions: list[str]
+    laps: float
+    names: list[str] = field(default_factory=list)
+    runs: list[Run] = field(default_factory=list)
+    figures: list[Path] = field(default_factory=list)
+    expected: int = 0
+
+    def save(self, curve=None) -> Path:
+        """The rows and the report, after every drive, so that an interrupted study has its
+        report; the rows in the columns' order, so that the next run finds it."""
+        names = self.names
+        self.runs.sort(key=lambda run: names.index(run.model) if run.model in names else len(names))
+        (self.out / "study.json").write_text(json.dumps([run.__dict__ for run in self.runs], indent=2))
+        return write_report(
+            self.out, self.runs, names, self.conditions, self.laps, self.figures, self.expected, curve
+        )
+
+
+def _kept(out: Path, models: list, done: dict, lidar, conditions: list[str]) -> tuple[list, list, list]:
+    """What the study keeps of its earlier runs: (the columns' names, the runs and the attention
+    figures of the models studied before and not given now). A study is extended model by model
+    (the models of a previous run need not be at hand again); a model studied before keeps its
+    column, driven again or not; new models come after."""
+    given = {name for name, _ in models} | ({"tinylidarnet"} if lidar else set())
+    kept = [name for name in dict.fromkeys(model for model, _ in done) if name not in given]
+    runs = [run for (model, cond), run in done.items() if model in kept and cond in conditions]
+    figures = [path for name in kept if (path := out / f"attention-{name}.png").exists()]
+    names = [name for name in kept if name != "tinylidarnet"] + [name for name, _ in models]
+    before = list(dict.fromkeys(row["model"] for row in _rows(out)))
+    names.sort(key=lambda name: before.index(name) if name in before else len(before))
+    names += ["tinylidarnet"] if "tinylidarnet" in kept else []
+    return names, runs, figures
+
+
+def _attention_figures(checkpoints: list[Path], out: Path) -> list[Path]:
+    """Each model's attention maps: drawn from a PyTorch checkpoint, or kept from before."""
+    figures = []
     for checkpoint in checkpoints:
         name = model_name(checkpoint)
         if checkpoint.suffix != ".onnx":  # the attention maps need the PyTorch model
             figures.append(attention_figure(checkpoint, out, name))
         elif (figure := out / f"attention-{name}.png").exists():
             figures.append(figure)
-    for condition, track in lidar_drives:
-        if ("tinylidarnet", condition) not in done:
-            runs.append(drive_lidar_row(lidar, condition, track, laps, duty or TRAINING_DUTY, out))
-            runs[-1].weights = weights["tinylidarnet"]
-            save()
-    save()
-    curve = drops_curve(runs, out)
-    return write_report(out, runs, names, names_of_conditions, laps, figures, expected, curve)
+    return figures
 
 
 def finished_runs(out: Path, laps: float, weights: dict | None = None) -> dict[tuple[str, str], Run]:
