@@ -277,3 +277,29 @@ def plot(latencies: dict[str, np.ndarray], path: Path, setting: str = EDGE_RUN.n
     figure.tight_layout()
     figure.savefig(path, dpi=120)
     plt.close(figure)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m benchmarks.report dashboard FILE.json`: what serving the dashboard cost in an
+    edge-bench --dashboard run, model by model (docs/car.md shows it, generated)."""
+    import argparse
+    import json
+
+    parser = argparse.ArgumentParser(
+        prog="python -m benchmarks.report", description=main.__doc__.split(":")[0]
+    )
+    parser.add_argument("what", choices=("dashboard",))
+    parser.add_argument("results", type=Path, help="an edge-bench results.json")
+    args = parser.parse_args(argv)
+    records = json.loads(args.results.read_text())
+    where = records[0]
+    isa = f" ({where['cpu_class']}: {' '.join(where['isa'])})" if where.get("cpu_class") else ""
+    print(
+        f"Measured on {where.get('cpu', 'an unnamed CPU')}{isa}, onnxruntime {where.get('onnxruntime', '?')}:"
+    )
+    print("\n".join(f"- {line.strip()}" for line in dashboard_cost(records)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

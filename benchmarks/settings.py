@@ -6,10 +6,10 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from edge.preprocess import DATASET_FILTER, FrameSpec
+from edge.preprocess import FrameSpec
 from runtime.config import ModelSettings
 
-SPEC = FrameSpec(filter=DATASET_FILTER)  # the car's camera: 848×480, 4× down to 212×120, as new data
+SPEC = FrameSpec()  # the car's camera: 848×480, 4× down to 212×120 with new data's filter
 
 
 def setting_name(threads: int, spinning: bool) -> str:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from edge.camera import Intrinsics
 from edge.errors import EdgeError
-from edge.preprocess import ALIGN_AT, FILTERS, FrameSpec
+from edge.preprocess import ALIGN_AT, FILTERS, LEGACY_FILTER, FrameSpec
 
 METADATA_KEY = "edge"
 FORMAT = "edge-onnx"
@@ -285,7 +285,7 @@ def _frame(item) -> FrameSpec:
             downscale=fields.integer("downscale", 1, 64, default.downscale),
             depth_units_m=fields.number("depth_units_m", 1e-6, 1.0, default.depth_units_m),
             depth_aligned_to_color=fields.get("depth_aligned_to_color", bool, default.depth_aligned_to_color),
-            filter=fields.choice("filter", FILTERS, default.filter),  # files from before the area filter
+            filter=fields.choice("filter", FILTERS, LEGACY_FILTER),  # files from before the area filter
             depth_align_at=fields.choice("depth_align_at", ALIGN_AT, default.depth_align_at),
         )
     except ValueError as error:

@@ -46,8 +46,11 @@ ALIGN_AT = ("camera", "model")
 # 1.4 color pixels wide; `depth_pixel_span` measures a calibration.
 ALIGN_REACH = 2
 # The filter `edge-data build` gives a new dataset unless told (and so its models, the bundled
-# ones and edge-bench's headline): the one that is fast on every CPU class.
+# ones and edge-bench's headline): the one that is fast on every CPU class; FrameSpec's default.
 DATASET_FILTER = "area"
+# What a frame spec that names no filter was made with: model files, checkpoints and datasets
+# from before the area filter existed.
+LEGACY_FILTER = "lanczos"
 # The area filter's depth mean is exact in float32 up to this factor (docs in `downscale_depth`).
 AREA_MAX_DOWNSCALE = 8
 # Below this share of filter weight on valid depth, an output depth pixel is "no data".
@@ -83,7 +86,7 @@ class FrameSpec:
     downscale: int = 4
     depth_units_m: float = 0.001
     depth_aligned_to_color: bool = True
-    filter: str = "lanczos"  # the antialiasing filter: one of FILTERS
+    filter: str = DATASET_FILTER  # the antialiasing filter: one of FILTERS
     depth_align_at: str = "camera"  # one of ALIGN_AT, where depth_aligned_to_color
 
     def __post_init__(self) -> None:
@@ -128,11 +131,13 @@ class FrameSpec:
 
     @classmethod
     def from_dict(cls, data: dict) -> FrameSpec:
+        """A frame spec as `to_dict` wrote it; one that names no filter is from before the area
+        filter (LEGACY_FILTER)."""
         known = set(cls.__dataclass_fields__)
         unknown = sorted(set(data) - known)
         if unknown:
             raise ValueError(f"frame spec: unknown keys {', '.join(unknown)}")
-        return cls(**data)
+        return cls(**{"filter": LEGACY_FILTER, **data})
 
 
 # Exactness bounds. uint8 × int8 products: 127 is the largest int8 tap; where adjacent bytes of

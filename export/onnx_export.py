@@ -19,7 +19,7 @@ from edge.errors import EdgeError
 from edge.metadata import METADATA_KEY, MetadataError, ModelMetadata, StateSpec, TensorSpec, read_metadata
 from edge.models import CheckpointError, build_model, load_checkpoint, save_checkpoint
 from edge.models.config import ModelConfig, ModelConfigError
-from edge.preprocess import FrameSpec, frame_feeds
+from edge.preprocess import DATASET_FILTER, FrameSpec, frame_feeds
 from edge.preprocess_graph import DEPTH_SMALL, RGB_SMALL, Downscaler, build_preprocess_graph
 from edge.synthetic_frames import synthetic_frames
 from export.graph import StepGraph
@@ -139,11 +139,11 @@ def export_untrained(
 ) -> Path:
     """`directory/<architecture>.onnx` of a seeded, untrained model (cached, until another
     version of this package exports): for demos and latency figures, which do not depend on
-    the weights. `spec`: the camera frames and filter (default: the D435i's 848×480, 4×
-    Lanczos); a filter other than Lanczos is named in the file name, and so is depth aligned
-    at model resolution."""
+    the weights. `spec`: the camera frames and filter (default: the D435i's 848×480, 4× down
+    with new data's filter, DATASET_FILTER); another filter is named in the file name, and so is
+    depth aligned at model resolution."""
     spec = spec or FrameSpec()
-    name = architecture if spec.filter == "lanczos" else f"{architecture}-{spec.filter}"
+    name = architecture if spec.filter == DATASET_FILTER else f"{architecture}-{spec.filter}"
     name += "-align-in-model" if spec.aligns_in_graph else ""
     path = directory / f"{name}.onnx"
     if not path.exists() or (

@@ -122,7 +122,7 @@ def test_the_lanczos_setting_runs_its_own_model_and_measures_its_own_preprocessi
     model = export_untrained("early-lstm", tmp_path, 2, SPEC)
     args = Namespace(steps=10, rounds=1, baseline_steps=4, paced_frames=6)
     (boxed, paper), _ = bench_model("early-lstm", model, [EDGE_RUN, lanczos], args)
-    assert read_metadata(tmp_path / "early-lstm.onnx").frame.filter == "lanczos"
+    assert read_metadata(tmp_path / "early-lstm-lanczos.onnx").frame.filter == "lanczos"
     assert boxed["macs_int8"] < paper["macs_int8"] / 2  # its own file, with far more integer MACs
     assert boxed["preprocess"]["step_ms"]["p50"] > 0 and paper["preprocess"]["step_ms"]["p50"] > 0
     records = [{"model": "early-lstm", **record} for record in (boxed, paper)]
@@ -142,7 +142,7 @@ def test_the_int8_settings_quantize_the_area_model(tmp_path):
     model = export_untrained("early-lstm", tmp_path, 2, SPEC)
     args = Namespace(steps=10, rounds=1, baseline_steps=4, paced_frames=6)
     (_, record, single), _ = bench_model("early-lstm", model, [EDGE_RUN, two, one], args)
-    int8 = read_metadata(tmp_path / "early-lstm-area.int8.onnx")
+    int8 = read_metadata(tmp_path / "early-lstm.int8.onnx")
     assert int8.frame.filter == "area" and int8.precision == "int8"
     assert record["filter"] == "area" and record["int8_steering_max_abs_error_rad"] < 1e-2
     assert record["macs_int8"] > 0.5 * record["macs"]  # the inner convolutions run in int8

@@ -18,7 +18,7 @@ import torch
 
 from edge.metadata import METADATA_KEY, MetadataError, read_metadata
 from edge.models import ARCHITECTURES, build_model, save_checkpoint
-from edge.preprocess import FrameSpec, frame_feeds
+from edge.preprocess import FILTERS, FrameSpec, frame_feeds
 from edge.preprocess_graph import Downscaler
 from edge.synthetic_frames import synthetic_frames
 from edge.verify import verify_model
@@ -89,7 +89,7 @@ def test_full_camera_resolution_export_declares_raw_camera_inputs(tmp_path, intr
     ]
 
 
-@pytest.mark.parametrize("spec", [HALF, dataclasses.replace(HALF, filter="area")], ids=["lanczos", "area"])
+@pytest.mark.parametrize("spec", [dataclasses.replace(HALF, filter=f) for f in FILTERS], ids=FILTERS)
 def test_the_exported_model_sees_the_dataset_builders_frames_bit_for_bit(tmp_path, intrinsics, spec):
     """The file's own preprocessing nodes, read out at their end, against the Downscaler that
     builds datasets: training data and the car see the same numbers."""
@@ -330,7 +330,7 @@ def division_inputs(path, tmp_path) -> list[tuple[str, list[int]]]:
     ]
 
 
-@pytest.mark.parametrize("spec", [HALF, dataclasses.replace(HALF, filter="area")], ids=["lanczos", "area"])
+@pytest.mark.parametrize("spec", [dataclasses.replace(HALF, filter=f) for f in FILTERS], ids=FILTERS)
 def test_the_network_scales_its_frames_batch_first(tmp_path, intrinsics, spec):
     """onnxruntime's layout optimizer moves its channels-last transposes into the preprocessing;
     once it left ZACN's input scaling on a [h, w, 1, 3] tensor, where a `Div` by 255 took

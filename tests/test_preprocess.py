@@ -11,6 +11,7 @@ from PIL import Image
 
 from edge.preprocess import (
     ADJACENT_TAP_LIMIT,
+    DATASET_FILTER,
     FLOAT_EXACT,
     INTERLEAVED_TAP_LIMIT,
     FrameSpec,
@@ -26,11 +27,11 @@ from edge.preprocess_graph import Downscaler
 from edge.synthetic_frames import synthetic_frames
 from tests.support import hard_edges_image, pillow_lanczos
 
-SPECS = [
-    FrameSpec(),
-    FrameSpec(raw_width=424, raw_height=240, downscale=2),
-    FrameSpec(raw_width=636, raw_height=480, downscale=3),
-    FrameSpec(raw_width=212, raw_height=120, downscale=1),
+SPECS = [  # Lanczos (AREA: the same with the area filter, new data's default)
+    FrameSpec(filter="lanczos"),
+    FrameSpec(raw_width=424, raw_height=240, downscale=2, filter="lanczos"),
+    FrameSpec(raw_width=636, raw_height=480, downscale=3, filter="lanczos"),
+    FrameSpec(raw_width=212, raw_height=120, downscale=1, filter="lanczos"),
 ]
 SPEC_IDS = ["848x480-by-4", "424x240-by-2", "636x480-by-3", "212x120-by-1"]
 AREA = [dataclasses.replace(spec, filter="area") for spec in SPECS]
@@ -204,7 +205,7 @@ def test_area_depth_edges_do_not_ring_where_lanczos_overshoots():
     sides next to it (surfaces that are not there); block means never leave [0.5, 5] m."""
     depth = np.full((480, 848), 500, np.uint16)
     depth[:, 423:] = 5000
-    lanczos = downscale_depth(depth, FrameSpec())
+    lanczos = downscale_depth(depth, FrameSpec(filter="lanczos"))
     area = downscale_depth(depth, FrameSpec(filter="area"))
     assert lanczos.min() < 500 or lanczos.max() > 5000
     assert area.min() == 500 and area.max() == 5000
@@ -216,4 +217,5 @@ def test_a_bad_filter_is_named():
     with pytest.raises(ValueError, match="filter: area is exact up to downscale 8"):
         FrameSpec(raw_width=160, raw_height=160, downscale=16, filter="area")
     before_filters = {k: v for k, v in FrameSpec().to_dict().items() if k != "filter"}
-    assert FrameSpec.from_dict(before_filters) == FrameSpec()  # files from before: Lanczos
+    assert FrameSpec().filter == DATASET_FILTER == "area"  # the one default: new data's
+    assert FrameSpec.from_dict(before_filters) == FrameSpec(filter="lanczos")  # files from before

@@ -17,7 +17,7 @@ import torch
 from edge.errors import EdgeError
 from edge.models.config import ModelConfig, ModelConfigError
 from edge.models.policy import Policy
-from edge.preprocess import FrameSpec
+from edge.preprocess import LEGACY_FILTER, FrameSpec
 
 FORMAT = "edge-checkpoint"
 FORMAT_VERSION = 1
@@ -35,13 +35,14 @@ class Checkpoint:
 
     @property
     def frame_spec(self) -> FrameSpec:
-        """The camera frames the model was trained on: the `frame_spec` fact, or a D435i-style
-        4× downscale to the model's input size."""
+        """The camera frames the model was trained on: the `frame_spec` fact, or (a checkpoint
+        from before the fact) a D435i-style 4× Lanczos downscale to the model's input size."""
         config = self.model.config
         if "frame_spec" not in self.facts:
             return FrameSpec(
-                raw_width=config.input_width * 4, raw_height=config.input_height * 4, downscale=4
-            )
+                raw_width=config.input_width * 4, raw_height=config.input_height * 4, downscale=4,
+                filter=LEGACY_FILTER,
+            )  # fmt: skip
         try:
             return FrameSpec.from_dict(self.facts["frame_spec"])
         except (TypeError, ValueError) as error:
