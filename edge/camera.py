@@ -91,13 +91,17 @@ def depth_to_color(
 # The D435i's color mode the paper streams (and every default here: the camera, the simulator,
 # the frames of untrained models): its one owner.
 D435I_WIDTH, D435I_HEIGHT = 848, 480
-# The D435i color camera in that mode from its nominal field of view (69°×42°): for examples,
-# tests and untrained models. Trained models take the intrinsics of their own camera.
-D435I_NOMINAL = Intrinsics.from_fov(D435I_WIDTH, D435I_HEIGHT, 69.0, 42.0)
-# The D435i's depth camera (the left imager, its nominal 87°×58°) and the color camera about
-# 15 mm beside it: a stand-in calibration for synthetic frames, parity checks and benchmarks of
-# models that align depth at model resolution. On the car the camera's own calibration is used.
-D435I_DEPTH_NOMINAL = Intrinsics.from_fov(D435I_WIDTH, D435I_HEIGHT, 87.0, 58.0)
+# The D435i's nominal fields of view (horizontal, vertical degrees): its color camera and its
+# depth camera (the left imager); the simulator draws both from them.
+D435I_COLOR_FOV_DEG = (69.0, 42.0)
+D435I_DEPTH_FOV_DEG = (87.0, 58.0)
+# The D435i color camera in that mode from its nominal field of view: for examples, tests and
+# untrained models. Trained models take the intrinsics of their own camera.
+D435I_NOMINAL = Intrinsics.from_fov(D435I_WIDTH, D435I_HEIGHT, *D435I_COLOR_FOV_DEG)
+# The D435i's depth camera and the color camera about 15 mm beside it: a stand-in calibration
+# for synthetic frames, parity checks and benchmarks of models that align depth at model
+# resolution. On the car the camera's own calibration is used.
+D435I_DEPTH_NOMINAL = Intrinsics.from_fov(D435I_WIDTH, D435I_HEIGHT, *D435I_DEPTH_FOV_DEG)
 D435I_COLOR_BESIDE_DEPTH_M = (0.015, 0.0, 0.0)
 
 

@@ -15,8 +15,8 @@ BUNDLED = Path(__file__).resolve().parent.parent / "edge" / "sim" / "models"
 
 def table(directory: Path = BUNDLED) -> str:
     lines = [
-        "| model | frames (camera → model, filter) | best epoch (of at most) | val MSE ×10⁻³ | test MSE ×10⁻³ "
-        "| seed | trained at duty |",
+        "| model | frames (camera → model, filter) | best epoch (of at most) | val MSE ×10⁻³ "
+        "| test MSE ×10⁻³ | seed | trained at duty |",
         "|---|---|---|---:|---:|---:|---:|",
     ]
     for path in sorted(directory.glob("*.onnx"), key=lambda path: (path.stem != "early-lstm", path.name)):

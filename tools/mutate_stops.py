@@ -274,7 +274,7 @@ MUTATIONS = (
     ),
     Mutation(
         "the dashboard's STOP stops the car",
-        "runtime/dashboard.py", 'reply = self.owner.control.stop("the dashboard")', "reply = self.owner.control.status()",
+        "runtime/dashboard_server.py", 'reply = self.owner.control.stop("the dashboard")', "reply = self.owner.control.status()",
         (DASHBOARD + "test_stop_acts_on_its_request_line_before_headers_or_body_arrive",),
     ),
     Mutation(
@@ -383,7 +383,7 @@ MUTATIONS = (
     ),
     Mutation(
         "a flood from other addresses never closes a waiting STOP",
-        "runtime/dashboard.py", "                self._drop_oldest_of(flooder)\n",
+        "runtime/dashboard_server.py", "                self._drop_oldest_of(flooder)\n",
         "                self._drop(min(self.connections.values(), key=lambda c: c.opened_s))\n",
         (DASHBOARD + "test_a_stop_client_that_connected_before_a_flood_is_answered_and_stops_the_car",),
     ),

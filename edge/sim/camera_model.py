@@ -9,7 +9,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from edge.camera import D435I_COLOR_BESIDE_DEPTH_M, D435I_HEIGHT, D435I_WIDTH, Intrinsics, depth_to_color
+from edge.camera import (
+    D435I_COLOR_BESIDE_DEPTH_M,
+    D435I_COLOR_FOV_DEG,
+    D435I_DEPTH_FOV_DEG,
+    D435I_HEIGHT,
+    D435I_WIDTH,
+    Intrinsics,
+    depth_to_color,
+)
 
 
 @dataclass(frozen=True)
@@ -22,7 +30,9 @@ class CameraModel:
 
     width: int = D435I_WIDTH
     height: int = D435I_HEIGHT
-    vertical_fov_deg: float = 42.0  # the D435i's nominal 69°×42° (square pixels here)
+    # The D435i's nominal vertical field of view, drawn with square pixels: fx = fy, so the
+    # horizontal one is a little narrower than its nominal (the car's own camera is calibrated).
+    vertical_fov_deg: float = D435I_COLOR_FOV_DEG[1]
     mount_forward_m: float = 0.10  # ahead of the pose the car model integrates
     mount_height_m: float = 0.15
     pitch_down_deg: float = 5.0
@@ -33,7 +43,7 @@ class CameraModel:
     foil_depth_missing: float = 0.5  # reflective foil: share of its pixels with no depth
     foil_depth_wrong: float = 0.3  # and with a depth too far (the mirrored scene)
     depth_aligned: bool = True
-    depth_vertical_fov_deg: float = 58.0  # the D435i's depth camera (the left imager): 87°×58°
+    depth_vertical_fov_deg: float = D435I_DEPTH_FOV_DEG[1]  # the depth camera (the left imager)
     depth_beside_color_m: float = D435I_COLOR_BESIDE_DEPTH_M[0]
 
     @property
