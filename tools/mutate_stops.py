@@ -315,7 +315,7 @@ MUTATIONS = (
     ),
     Mutation(
         "the caps hold",
-        "runtime/config.py", '        _range(key, value, low, cap, _caps(name))\n', "        pass\n",
+        "runtime/config.py", '        check_range(key, value, low, cap, _caps(name))\n', "        pass\n",
         (CONFIG + "test_limits_past_the_caps_need_that_cap_named_with_a_reason",),
     ),
     Mutation(
