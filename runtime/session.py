@@ -180,8 +180,8 @@ def run_session(
             stack.callback(notifier.close)
             _hold_cores_awake(config, stack, say)
             options = LoopOptions(
-                recorder, gamepad, notifier if notifier.active else None, preview, stale_ms,
-                binding_limits(config, driver, say),
+                recorder=recorder, gamepad=gamepad, notifier=notifier if notifier.active else None,
+                preview=preview, stale_ms=stale_ms, steering_limits_rad=binding_limits(config, driver, say),
             )  # fmt: skip
             loop = DriveLoop(source, driver, vesc, config, arming, telemetry, stop, options, print_fn=say)
             notifier.ready(arming.status)
