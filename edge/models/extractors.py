@@ -99,8 +99,9 @@ class ConvStack(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         # Channels-last memory (the same numbers, another layout): oneDNN's convolutions, forward
-        # and backward, run ~2x faster on it on an AVX2 CPU than on NCHW (a training epoch on 2
-        # cores is mostly these). Left out of an export's trace, where layout is onnxruntime's.
+        # and backward, run faster on it than on NCHW (a training epoch on 2 cores is mostly
+        # these; an EARLY-LSTM batch: 2.4× on an AVX-512 EPYC, 1.56× with oneDNN held to AVX2).
+        # Left out of an export's trace, where layout is onnxruntime's.
         if not (torch.jit.is_tracing() or torch.onnx.is_in_onnx_export()):
             x = x.contiguous(memory_format=torch.channels_last)
         return self.layers(x)

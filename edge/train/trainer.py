@@ -390,7 +390,7 @@ def _model_to_train(config, settings: TrainSettings, device) -> torch.nn.Module:
                 "with these options); start from a checkpoint of the same architecture and dataset"
             )
         model.load_state_dict(start.model.state_dict())
-    # NHWC convolutions: ~1.6× faster training on CPU here (oneDNN), no change in results.
+    # NHWC convolutions: faster training on CPU (oneDNN; edge.models.extractors), same results.
     return model.to(memory_format=torch.channels_last)
 
 
