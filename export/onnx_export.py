@@ -21,15 +21,13 @@ from edge.models import CheckpointError, build_model, load_checkpoint, save_chec
 from edge.models.config import ModelConfig, ModelConfigError
 from edge.preprocess import DATASET_FILTER, FrameSpec, frame_feeds
 from edge.preprocess_graph import DEPTH_SMALL, RGB_SMALL, Downscaler, build_preprocess_graph
+from edge.steering import F1TENTH_STEERING_RAD
 from edge.synthetic_frames import synthetic_frames
 from export.graph import StepGraph
 
 MIN_OPSET = 17
 DEFORM_CONV_OPSET = 19  # DeformConv entered the standard ONNX domain in opset 19
 TOLERANCE = 1e-4
-# For checkpoints whose data did not say its car's steering range (datasets built before recordings
-# said it: training then records the range, edge.train.trainer._steering_limits).
-DEFAULT_STEERING_LIMITS_RAD = (-0.4, 0.4)
 
 
 class ExportError(EdgeError):
@@ -236,7 +234,10 @@ def _metadata(checkpoint, spec: FrameSpec, names: dict, opset: int, model) -> Mo
     inputs += [TensorSpec(item.input, item.shape, "float32") for item in state]
     outputs = [TensorSpec("steering", (1,), "float32", "rad")]
     outputs += [TensorSpec(item.output, item.shape, "float32") for item in state]
-    limits = tuple(facts.get("steering_limits_rad", DEFAULT_STEERING_LIMITS_RAD))
+    # A checkpoint whose data did not say its car's steering range (an untrained model, or a
+    # dataset built before recordings said it: training records it, edge.train.trainer) gets
+    # the default car's; the car binds any model to its own range at start, and says so.
+    limits = tuple(facts.get("steering_limits_rad", F1TENTH_STEERING_RAD))
     training = {
         key: value for key, value in facts.items() if key not in ("frame_spec", "steering_limits_rad")
     }

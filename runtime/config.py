@@ -12,6 +12,13 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from edge.steering import (
+    F1TENTH_SERVO_GAIN,
+    F1TENTH_SERVO_MAX,
+    F1TENTH_SERVO_MIN,
+    F1TENTH_SERVO_OFFSET,
+    steering_range,
+)
 from runtime.errors import ConfigError
 
 
@@ -48,11 +55,11 @@ class VescSettings:
 
 @dataclass
 class SteeringSettings:
-    # F1TENTH mapping: servo = gain · angle + offset, clamped.
-    servo_gain: float = -1.2135
-    servo_offset: float = 0.5304
-    servo_min: float = 0.15
-    servo_max: float = 0.85
+    # F1TENTH mapping: servo = gain · angle + offset, clamped (edge.steering).
+    servo_gain: float = F1TENTH_SERVO_GAIN
+    servo_offset: float = F1TENTH_SERVO_OFFSET
+    servo_min: float = F1TENTH_SERVO_MIN
+    servo_max: float = F1TENTH_SERVO_MAX
     max_rate_rad_s: float = 0.0  # 0 = no steering rate limit
 
     def servo_for(self, steering_rad: float) -> float:
@@ -72,8 +79,7 @@ class SteeringSettings:
     def limits_rad(self) -> tuple[float, float]:
         """The steering range of this car: the angles its servo range reaches (the one owner of
         it; with the F1TENTH mapping −0.263 … +0.313 rad)."""
-        ends = sorted(self.angle_for(servo) for servo in (self.servo_min, self.servo_max))
-        return round(ends[0], 4), round(ends[1], 4)
+        return steering_range(self.servo_gain, self.servo_offset, self.servo_min, self.servo_max)
 
 
 @dataclass
